@@ -1,0 +1,52 @@
+"""One controller per channel: the three-axis attitude autopilot core (pure)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from autopilot.fuzzy import FuzzyPDController, MembershipLayout
+from autopilot.pd import PDController, PDGains
+
+ChannelController = Callable[[float, float, float], float]
+CONTROLLER_KINDS = ("pd", "fuzzy")
+
+
+@dataclass(frozen=True)
+class AutopilotConfig:
+    """Same design, gains and table in every channel by default, as in the paper."""
+
+    controller: str = "pd"
+    pd_gains: PDGains = PDGains()
+    fuzzy_layout: MembershipLayout = MembershipLayout()
+
+    def __post_init__(self) -> None:
+        if self.controller not in CONTROLLER_KINDS:
+            raise ValueError(f"controller must be one of {CONTROLLER_KINDS}, got {self.controller!r}")
+
+    def make_channel(self) -> ChannelController:
+        if self.controller == "pd":
+            return PDController(self.pd_gains)
+        return FuzzyPDController(self.fuzzy_layout)
+
+
+class AttitudeAutopilot:
+    """Maps (reference angles, measured angles, dt) to swing angles.
+
+    Angle order follows the command order of the wire contract:
+    (pitch theta, yaw psi, roll phi) -> (delta_theta, delta_psi, delta_phi).
+    """
+
+    def __init__(self, config: AutopilotConfig = AutopilotConfig()) -> None:
+        self.config = config
+        self.pitch = config.make_channel()
+        self.yaw = config.make_channel()
+        self.roll = config.make_channel()
+
+    def __call__(self, reference_rad: tuple[float, float, float], angles_rad: tuple[float, float, float],
+                 dt_s: float) -> tuple[float, float, float]:
+        return (
+            self.pitch(reference_rad[0], angles_rad[0], dt_s),
+            self.yaw(reference_rad[1], angles_rad[1], dt_s),
+            self.roll(reference_rad[2], angles_rad[2], dt_s),
+        )

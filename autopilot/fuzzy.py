@@ -1,0 +1,124 @@
+"""Fuzzy PD controller of paper section IV.B.
+
+Two inputs, e and de/dt, seven triangular sets each (NB NM NS ZE PS PM PB),
+rule AND = min, crisp output by centre average over the rule centres of TABLE I.
+
+Facts found when reproducing the paper (see docs/paper-reproduction.md):
+  * TABLE I as printed stabilises only when fed e = angle - reference;
+  * inputs beyond the outermost sets must saturate, or no rule fires;
+  * the membership layout sets the steady-state error.
+"""
+
+from __future__ import annotations
+
+import bisect
+import itertools
+from dataclasses import dataclass
+
+SET_NAMES = ("NB", "NM", "NS", "ZE", "PS", "PM", "PB")
+
+# TABLE I of the paper: rows = e set, columns = de/dt set, both NB..PB.
+TABLE_I: tuple[tuple[float, ...], ...] = (
+    (21, 21, 21, 21, 14, 7, 0),
+    (21, 21, 21, 14, 7, 0, -7),
+    (21, 21, 14, 7, 0, -7, -14),
+    (21, 14, 7, 0, -7, -14, -21),
+    (14, 7, 0, -7, -14, -21, -21),
+    (7, 0, -7, -14, -21, -21, -21),
+    (0, -7, -14, -21, -21, -21, -21),
+)
+
+# Default layout: sets halve in width toward zero (0, 1/4, 1/2, 1 of the universe),
+# fine resolution near equilibrium. With the paper's plant this gives a steady-state
+# error of 0.0149 for a 1 rad step (paper: 0.015); a uniform layout gives 0.0197.
+DEFAULT_ERROR_CENTERS_RAD = (-0.5, -0.25, -0.125, 0.0, 0.125, 0.25, 0.5)
+DEFAULT_ERROR_RATE_CENTERS_RAD_S = (-20.0, -10.0, -5.0, 0.0, 5.0, 10.0, 20.0)
+
+
+def _check_centers(name: str, centers: tuple[float, ...]) -> None:
+    if len(centers) != len(SET_NAMES):
+        raise ValueError(f"{name}: need {len(SET_NAMES)} set centres, got {len(centers)}")
+    if any(b <= a for a, b in itertools.pairwise(centers)):
+        raise ValueError(f"{name}: set centres must be strictly increasing, got {centers}")
+
+
+@dataclass(frozen=True)
+class MembershipLayout:
+    """Centres of the seven triangular sets of each input.
+
+    Each triangle peaks at its centre and has its feet on the neighbouring centres
+    (a Ruspini partition: memberships sum to one). Inputs are clamped to the
+    outermost centres, so the outer sets saturate as shoulders.
+    """
+
+    error_centers_rad: tuple[float, ...] = DEFAULT_ERROR_CENTERS_RAD
+    error_rate_centers_rad_s: tuple[float, ...] = DEFAULT_ERROR_RATE_CENTERS_RAD_S
+
+    def __post_init__(self) -> None:
+        _check_centers("error_centers_rad", tuple(self.error_centers_rad))
+        _check_centers("error_rate_centers_rad_s", tuple(self.error_rate_centers_rad_s))
+
+    @classmethod
+    def uniform(cls, error_half_width_rad: float = 0.5, error_rate_half_width_rad_s: float = 20.0) -> MembershipLayout:
+        def spread(w: float) -> tuple[float, ...]:
+            return tuple(w * k / 3.0 for k in range(-3, 4))
+
+        return cls(spread(error_half_width_rad), spread(error_rate_half_width_rad_s))
+
+
+def _bracket(centers: tuple[float, ...], x: float) -> tuple[int, float]:
+    """(i, w): x lies between centers[i] and centers[i+1] with membership 1-w in set i
+    and w in set i+1; x is clamped to the universe first (outer sets saturate)."""
+    last = len(centers) - 1
+    if x <= centers[0]:
+        return 0, 0.0
+    if x >= centers[last]:
+        return last - 1, 1.0
+    i = bisect.bisect_right(centers, x) - 1
+    return i, (x - centers[i]) / (centers[i + 1] - centers[i])
+
+
+def memberships(centers: tuple[float, ...], x: float) -> list[tuple[int, float]]:
+    """Non-zero (set index, membership) pairs of x, with x clamped to the universe."""
+    i, w = _bracket(centers, x)
+    return [(k, mu) for k, mu in ((i, 1.0 - w), (i + 1, w)) if mu > 0.0]
+
+
+def fuzzy_surface(layout: MembershipLayout, table: tuple[tuple[float, ...], ...], e: float, de: float) -> float:
+    """F(e, de): TABLE I's function as printed (rows = e, columns = de).
+
+    At most two sets of each input fire, so at most four rules; AND = min and the
+    centre average over them, unrolled because this runs per channel per period.
+    """
+    i, we = _bracket(layout.error_centers_rad, e)
+    j, wd = _bracket(layout.error_rate_centers_rad_s, de)
+    e0, e1 = 1.0 - we, we
+    d0, d1 = 1.0 - wd, wd
+    m00 = e0 if e0 < d0 else d0
+    m01 = e0 if e0 < d1 else d1
+    m10 = e1 if e1 < d0 else d0
+    m11 = e1 if e1 < d1 else d1
+    row0, row1 = table[i], table[i + 1]
+    num = m00 * row0[j] + m01 * row0[j + 1] + m10 * row1[j] + m11 * row1[j + 1]
+    return num / (m00 + m01 + m10 + m11)
+
+
+class FuzzyPDController:
+    """Fuzzy PD for one channel: u = F(angle - reference, d/dt of that).
+
+    The sign convention is fact (a) above: TABLE I expects e = angle - reference.
+    `previous_error_rad` starts at 0 for the same reason as the classical PD.
+    """
+
+    def __init__(self, layout: MembershipLayout = MembershipLayout(),
+                 table: tuple[tuple[float, ...], ...] = TABLE_I,
+                 previous_error_rad: float = 0.0) -> None:
+        self.layout = layout
+        self.table = table
+        self.previous_error_rad = previous_error_rad
+
+    def __call__(self, reference_rad: float, angle_rad: float, dt_s: float) -> float:
+        error = angle_rad - reference_rad
+        rate = (error - self.previous_error_rad) / dt_s
+        self.previous_error_rad = error
+        return fuzzy_surface(self.layout, self.table, error, rate)

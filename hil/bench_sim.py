@@ -1,0 +1,43 @@
+"""Benchmark: how much faster than real time the offline closed loop runs."""
+
+from __future__ import annotations
+
+import cProfile
+import io
+import pstats
+import time
+from dataclasses import replace
+
+from autopilot.attitude import AutopilotConfig
+from hil.simulate import simulate
+from plant_server.scenario import load_scenario
+
+TARGET_REALTIME_FACTOR = 100.0
+
+
+def run_sim_benchmark(scenario_name: str, controller: str, sim_seconds: float, profile: bool = False) -> str:
+    scenario = replace(load_scenario(scenario_name), duration_s=sim_seconds)
+    config = AutopilotConfig(controller)
+    simulate(replace(scenario, duration_s=0.1), config)  # warm-up
+    best = float("inf")
+    for _ in range(3):
+        start = time.perf_counter()
+        simulate(scenario, config)
+        best = min(best, time.perf_counter() - start)
+    factor = sim_seconds / best
+    lines = [
+        f"offline loop: {scenario.name}, {controller}, {scenario.rate_hz:g} Hz x {scenario.physics_substeps} "
+        f"RK4 substep(s), {sim_seconds:g} simulated s",
+        f"best of 3: {best:.3f} s wall -> {factor:.0f}x real time "
+        f"({1e6 * best / scenario.steps:.1f} us per control period; target >= {TARGET_REALTIME_FACTOR:.0f}x)",
+    ]
+    if profile or factor < TARGET_REALTIME_FACTOR:
+        prof = cProfile.Profile()
+        prof.enable()
+        simulate(scenario, config)
+        prof.disable()
+        buf = io.StringIO()
+        pstats.Stats(prof, stream=buf).sort_stats("tottime").print_stats(8)
+        lines.append("where the time goes (cProfile, tottime):")
+        lines.append(buf.getvalue())
+    return "\n".join(lines)

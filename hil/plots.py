@@ -1,0 +1,42 @@
+"""PNG figures. matplotlib is an optional extra (`pip install .[plots]`), imported lazily
+so the plant server and the autopilot never need it."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+
+class PlottingUnavailable(RuntimeError):
+    pass
+
+
+def pyplot() -> Any:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        raise PlottingUnavailable("plots need matplotlib: pip install 'launch-hil[plots]'") from None
+    return plt
+
+
+def plot_attitude(runs: Mapping[str, Any], path: Path, title: str) -> None:
+    """One panel per channel: angle against its reference for each named Trajectory."""
+    plt = pyplot()
+    fig, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
+    for ax, channel in zip(axes, ("pitch", "yaw", "roll")):
+        for label, tr in runs.items():
+            ax.plot(tr.t_s, tr.angle(channel), label=label)
+        ref = next(iter(runs.values())).reference[("pitch", "yaw", "roll").index(channel)]
+        ax.axhline(ref, color="k", linestyle=":", linewidth=1, label="reference")
+        ax.set_ylabel(f"{channel} [rad]")
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="lower right", fontsize=8)
+    axes[-1].set_xlabel("time [s]")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,68 @@
+"""Offline closed loop: plant and autopilot in one process, no transport delay.
+
+Sampling is that of the real loop: at t_k the autopilot reads the state, its
+command is held over [t_k, t_k+1). The same Plant and controller objects serve
+the two-process rehearsal, so differences between the two are the link's.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from autopilot.attitude import AttitudeAutopilot, AutopilotConfig
+from logs.step_metrics import StepMetrics, step_metrics
+from plant_server.plant import Plant
+from plant_server.scenario import Scenario
+
+CHANNEL_NAMES = ("pitch", "yaw", "roll")
+
+
+@dataclass
+class Trajectory:
+    """Sampled run: row k is the state at t_k and the command computed from it."""
+
+    t_s: np.ndarray  # (n,)
+    state: np.ndarray  # (n, 6): phi, psi, theta, w_x, w_y, w_z
+    command: np.ndarray  # (n, 3): delta_theta, delta_psi, delta_phi as applied (saturated)
+    reference: tuple[float, float, float]  # pitch, yaw, roll
+    saturation_counts: dict[str, int]
+
+    def angle(self, channel: str) -> np.ndarray:
+        return self.state[:, {"pitch": 2, "yaw": 1, "roll": 0}[channel]]
+
+    def metrics(self) -> dict[str, StepMetrics]:
+        return {
+            ch: step_metrics(self.t_s, self.angle(ch), ref)
+            for ch, ref in zip(CHANNEL_NAMES, self.reference)
+        }
+
+
+def simulate(scenario: Scenario, config: AutopilotConfig, delay_steps: int = 0) -> Trajectory:
+    """Run the scenario for its duration at its control rate.
+
+    `delay_steps` > 0 applies each command that many periods after the state it
+    answers (zero command before), to show what a late command does to the loop.
+    """
+    plant = Plant(scenario.model, scenario.rate_hz, scenario.swing_limit_rad, scenario.physics_substeps)
+    autopilot = AttitudeAutopilot(config)
+    ref = scenario.command.as_tuple()
+    n = scenario.steps + 1
+    states: list[tuple[float, ...]] = []
+    commands: list[tuple[float, float, float]] = []
+    dt = plant.period_s
+    pending: deque[tuple[float, float, float]] = deque([(0.0, 0.0, 0.0)] * delay_steps)
+    for k in range(n):
+        s = plant.state
+        states.append(s)
+        pending.append(autopilot(ref, (s[2], s[1], s[0]), dt))
+        u = pending.popleft()
+        if k + 1 < n:
+            plant.step(u)
+            commands.append(plant.applied)
+        else:
+            commands.append(plant.limiter(u))
+    t = np.arange(n) * dt
+    return Trajectory(t, np.array(states), np.array(commands), ref, dict(plant.limiter.saturation_counts))

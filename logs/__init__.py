@@ -1,0 +1,1 @@
+"""Recording and offline review: MCAP logs and the metrics computed from them."""

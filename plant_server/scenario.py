@@ -1,0 +1,211 @@
+"""Scenario files: TOML under `scenarios/`, loaded by name or path, strictly validated.
+
+Every key has the paper's value as its default, so a file names only what it
+changes. A bad file raises ScenarioError with one line naming the file and key.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, replace
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from plant_server.vehicle import CouplingConfig, VehicleModel, VehicleParams
+
+
+class ScenarioError(ValueError):
+    """A scenario file that cannot be used; the message is one line for the user."""
+
+
+@dataclass(frozen=True)
+class GuidanceCommand:
+    """Reference angles, stepped at t = 0 (radians)."""
+
+    pitch_rad: float = 1.0
+    yaw_rad: float = 0.0
+    roll_rad: float = 0.0
+
+    def as_tuple(self) -> tuple[float, float, float]:
+        return (self.pitch_rad, self.yaw_rad, self.roll_rad)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str = "default"
+    description: str = ""
+    vehicle: VehicleParams = VehicleParams()
+    coupling: CouplingConfig = CouplingConfig()
+    command: GuidanceCommand = GuidanceCommand()
+    # The paper's linear model has no actuator limit; this one is large enough
+    # not to clip the discrete PD's derivative kick at 1 kHz (~357 rad).
+    swing_limit_rad: float = 400.0
+    duration_s: float = 3.0
+    rate_hz: float = 1000.0
+    physics_substeps: int = 1
+    source: str = field(default="<defaults>", compare=False)
+
+    @property
+    def model(self) -> VehicleModel:
+        return VehicleModel(self.vehicle, self.coupling)
+
+    @property
+    def steps(self) -> int:
+        return round(self.duration_s * self.rate_hz)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The scenario as the TOML-shaped dict it was loaded from (for recordings)."""
+        c = self.coupling
+        return {
+            "name": self.name,
+            "description": self.description,
+            "vehicle": {k: getattr(self.vehicle, k) for k in _FLOAT_KEYS["vehicle"]},
+            "coupling": {
+                "inertia": c.inertia,
+                "kinematic": c.kinematic,
+                "earth_rotation": c.earth_rotation,
+                "launch_azimuth_deg": math.degrees(c.launch_azimuth_rad),
+                "launch_latitude_deg": math.degrees(c.launch_latitude_rad),
+            },
+            "command": {"pitch_rad": self.command.pitch_rad, "yaw_rad": self.command.yaw_rad,
+                        "roll_rad": self.command.roll_rad},
+            "actuator": {"swing_limit_rad": self.swing_limit_rad},
+            "run": {"duration_s": self.duration_s, "rate_hz": self.rate_hz,
+                    "physics_substeps": self.physics_substeps},
+        }
+
+
+# Schema: section -> key -> constraint. "pos" > 0, "nonneg" >= 0, "any" finite,
+# "lat" within +/-90, "bool", "int_pos" integer >= 1.
+_FLOAT_KEYS: dict[str, dict[str, str]] = {
+    "vehicle": {
+        "pitch_stiffness_per_s2": "any",
+        "pitch_damping_per_s": "any",
+        "pitch_control_per_s2": "pos",
+        "roll_damping_per_s": "any",
+        "roll_control_per_s2": "pos",
+        "ix_over_ic": "nonneg",
+    },
+}
+_SCHEMA: dict[str, dict[str, str]] = {
+    **_FLOAT_KEYS,
+    "coupling": {
+        "inertia": "bool",
+        "kinematic": "bool",
+        "earth_rotation": "bool",
+        "launch_azimuth_deg": "any",
+        "launch_latitude_deg": "lat",
+    },
+    "command": {"pitch_rad": "any", "yaw_rad": "any", "roll_rad": "any"},
+    "actuator": {"swing_limit_rad": "pos"},
+    "run": {"duration_s": "pos", "rate_hz": "pos", "physics_substeps": "int_pos"},
+}
+_TOP_LEVEL_STRINGS = ("name", "description")
+
+PRESET_PACKAGE = "scenarios"
+
+
+def _check_value(where: str, kind: str, value: Any) -> Any:
+    if kind == "bool":
+        if not isinstance(value, bool):
+            raise ScenarioError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if kind == "int_pos":
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ScenarioError(f"{where}: expected an integer, got {value!r}")
+        if value < 1:
+            raise ScenarioError(f"{where}: must be at least 1, got {value}")
+        return value
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ScenarioError(f"{where}: expected a number, got {value!r}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise ScenarioError(f"{where}: must be finite, got {value}")
+    if kind == "pos" and value <= 0.0:
+        raise ScenarioError(f"{where}: must be positive, got {value}")
+    if kind == "nonneg" and value < 0.0:
+        raise ScenarioError(f"{where}: must not be negative, got {value}")
+    if kind == "lat" and abs(value) > 90.0:
+        raise ScenarioError(f"{where}: latitude must be within [-90, 90] degrees, got {value}")
+    return value
+
+
+def _validated(data: dict[str, Any], source: str) -> dict[str, dict[str, Any]]:
+    out: dict[str, dict[str, Any]] = {}
+    for key, value in data.items():
+        if key in _TOP_LEVEL_STRINGS:
+            if not isinstance(value, str):
+                raise ScenarioError(f"{source}: {key}: expected a string, got {value!r}")
+            continue
+        if key not in _SCHEMA:
+            known = ", ".join([*_TOP_LEVEL_STRINGS, *(f"[{s}]" for s in _SCHEMA)])
+            raise ScenarioError(f"{source}: {key}: unknown key (expected one of {known})")
+        if not isinstance(value, dict):
+            raise ScenarioError(f"{source}: {key}: expected a [{key}] table, got {value!r}")
+        section = {}
+        for sub, subvalue in value.items():
+            where = f"{source}: [{key}] {sub}"
+            if sub not in _SCHEMA[key]:
+                raise ScenarioError(f"{where}: unknown key (expected one of {', '.join(_SCHEMA[key])})")
+            section[sub] = _check_value(where, _SCHEMA[key][sub], subvalue)
+        out[key] = section
+    return out
+
+
+def scenario_from_dict(data: dict[str, Any], source: str = "<dict>") -> Scenario:
+    """Build a Scenario from a TOML-shaped dict, validating every key."""
+    s = _validated(data, source)
+    base = Scenario()
+    coupling_in = dict(s.get("coupling", {}))
+    coupling = base.coupling
+    if "launch_azimuth_deg" in coupling_in:
+        coupling = replace(coupling, launch_azimuth_rad=math.radians(coupling_in.pop("launch_azimuth_deg")))
+    if "launch_latitude_deg" in coupling_in:
+        coupling = replace(coupling, launch_latitude_rad=math.radians(coupling_in.pop("launch_latitude_deg")))
+    coupling = replace(coupling, **coupling_in)
+    run = s.get("run", {})
+    return Scenario(
+        name=data.get("name", Path(source).stem if source.endswith(".toml") else base.name),
+        description=data.get("description", ""),
+        vehicle=replace(base.vehicle, **s.get("vehicle", {})),
+        coupling=coupling,
+        command=replace(base.command, **s.get("command", {})),
+        swing_limit_rad=s.get("actuator", {}).get("swing_limit_rad", base.swing_limit_rad),
+        duration_s=run.get("duration_s", base.duration_s),
+        rate_hz=run.get("rate_hz", base.rate_hz),
+        physics_substeps=run.get("physics_substeps", base.physics_substeps),
+        source=source,
+    )
+
+
+def preset_names() -> list[str]:
+    root = resources.files(PRESET_PACKAGE)
+    return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".toml"))
+
+
+def load_scenario(name_or_path: str) -> Scenario:
+    """Load a preset by name (e.g. "paper-coupled") or a TOML file by path."""
+    path = Path(name_or_path)
+    if path.suffix == ".toml" or path.exists() or "/" in name_or_path:
+        source = str(path)
+        try:
+            text = path.read_text(encoding="utf-8")
+        except FileNotFoundError:
+            raise ScenarioError(f"{source}: no such scenario file") from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ScenarioError(f"{source}: cannot read: {exc}") from None
+    else:
+        preset = resources.files(PRESET_PACKAGE) / f"{name_or_path}.toml"
+        source = f"{name_or_path} (preset)"
+        if not preset.is_file():
+            raise ScenarioError(
+                f"{name_or_path}: no such preset scenario (presets: {', '.join(preset_names())}; or give a path)"
+            )
+        text = preset.read_text(encoding="utf-8")
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
+    return scenario_from_dict(data, source)

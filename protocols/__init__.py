@@ -1,0 +1,1 @@
+"""The contract between plant and autopilot: typed messages, MAVLink mapping, CAN database."""
