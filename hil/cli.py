@@ -55,10 +55,17 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_bench(args: argparse.Namespace) -> int:
+def cmd_bench_sim(args: argparse.Namespace) -> int:
     from hil.bench_sim import run_sim_benchmark
 
     print(run_sim_benchmark(args.scenario, args.controller, args.sim_seconds, profile=args.profile))
+    return 0
+
+
+def cmd_bench_codecs(args: argparse.Namespace) -> int:
+    from hil.bench_codecs import run_codec_benchmark
+
+    print(run_codec_benchmark(args.n))
     return 0
 
 
@@ -84,7 +91,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--controller", choices=CONTROLLER_KINDS, default="fuzzy")
     b.add_argument("--sim-seconds", type=float, default=10.0)
     b.add_argument("--profile", action="store_true", help="also print where the time goes")
-    b.set_defaults(func=cmd_bench)
+    b.set_defaults(func=cmd_bench_sim)
+    b = bench.add_parser("codecs", help="encode + decode microseconds per message of each wire mapping")
+    b.add_argument("--n", type=int, default=2000, help="messages per timing run")
+    b.set_defaults(func=cmd_bench_codecs)
     return parser
 
 

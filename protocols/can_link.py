@@ -1,0 +1,108 @@
+"""CAN adapter: a python-can bus for transport, CanCodec for frames.
+
+Bus configuration follows python-can: explicit arguments win, then python-can's own
+sources (can.rc, $CAN_INTERFACE / $CAN_CHANNEL / $CAN_BITRATE, ~/.canrc and the other
+config files), then this rig's defaults, socketcan on vcan0.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import replace
+from typing import Any
+
+import can
+
+from protocols.can_codec import (
+    CAN_EFF_FLAG,
+    CAN_ERR_FLAG,
+    CAN_RTR_FLAG,
+    SEQ_MODULUS,
+    CanCodec,
+    pack_frame,
+    unpack_frame,
+)
+from protocols.link import Ignored, Link, Rejection, Tap
+from protocols.messages import Message, Node, SwingCommand
+
+DEFAULT_INTERFACE = "socketcan"
+DEFAULT_CHANNEL = "vcan0"
+
+
+def bus_config(interface: str | None = None, channel: str | None = None, bitrate: int | None = None,
+               **extra: Any) -> dict[str, Any]:
+    given = {k: v for k, v in (("interface", interface), ("channel", channel), ("bitrate", bitrate)) if v is not None}
+    given |= extra
+    try:
+        config = dict(can.util.load_config(config=given))
+    except can.exceptions.CanInterfaceNotImplementedError as exc:
+        if "interface" in given or os.environ.get("CAN_INTERFACE"):
+            raise ValueError(str(exc)) from None
+        # Nothing anywhere names an interface: python-can refuses, this rig defaults.
+        config = dict(can.util.load_config(config={"interface": DEFAULT_INTERFACE, **given}))
+    if config.get("channel") is None:
+        config["channel"] = DEFAULT_CHANNEL
+    return config
+
+
+def frame_of(msg: can.Message) -> bytes:
+    """A python-can message as a SocketCAN can_frame image."""
+    can_id = msg.arbitration_id
+    if msg.is_extended_id:
+        can_id |= CAN_EFF_FLAG
+    if msg.is_remote_frame:
+        can_id |= CAN_RTR_FLAG
+    if msg.is_error_frame:
+        can_id |= CAN_ERR_FLAG
+    return pack_frame(can_id, bytes(msg.data)[:8])
+
+
+class CanLink(Link):
+    transport = "can"
+
+    def __init__(self, role: Node | None, *, tap: Tap | None = None, interface: str | None = None,
+                 channel: str | None = None, bitrate: int | None = None, bus: can.BusABC | None = None,
+                 **bus_kwargs: Any) -> None:
+        super().__init__(role, tap)
+        self.monitor = role is None
+        self.codec = CanCodec(role)
+        self.config = bus_config(interface, channel, bitrate, **bus_kwargs) if bus is None else {}
+        try:
+            self.bus = bus if bus is not None else can.Bus(**self.config)
+        except (OSError, can.CanError, ValueError, ImportError) as exc:
+            raise ValueError(f"cannot open CAN bus {self.config}: {exc}") from exc
+
+    def announce(self, full_scale_rad: float, rate_hz: float) -> None:
+        self.codec.swing_full_scale_rad = full_scale_rad
+        self.codec.rate_hz = rate_hz
+        self.max_abs_deflection_rad = full_scale_rad
+
+    def _send_internal(self, message: Message) -> list[bytes]:
+        if self.monitor:
+            raise RuntimeError("a bus monitor does not send")
+        units = self.codec.encode(message)
+        for raw in units:
+            can_id, _, data = unpack_frame(raw)
+            self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+        return units
+
+    def _read(self, timeout_s: float) -> bytes | None:
+        msg = self.bus.recv(timeout_s)
+        return None if msg is None else frame_of(msg)
+
+    def _decode(self, raw: bytes) -> list[Message | Rejection | Ignored]:
+        items = self.codec.decode(raw)
+        for peer, event, n in self.codec.peer_events:
+            self.counters.peer_event(peer, event, n)
+        self.codec.peer_events.clear()
+        out: list[Message | Rejection | Ignored] = []
+        for item in items:
+            if isinstance(item, SwingCommand):
+                found = self.resolve_echo(item.state_seq, None, SEQ_MODULUS)
+                item = replace(item, state_seq=found[0], state_time_us=found[1]) if found else \
+                    Rejection("unknown_state_echo", repr(item))
+            out.append(item)
+        return out
+
+    def _close(self) -> None:
+        self.bus.shutdown()

@@ -1,0 +1,240 @@
+"""The link interface: one small base class, adapters that only speak their wire.
+
+Like python-can's BusABC, `send` and `recv` are concrete here: the base owns the
+clock (time.monotonic_ns, shared by all processes on a host), counters, value
+checks, rejection accounting, the record of sent states that command echoes are
+resolved against, and the recording tap. An adapter implements four methods:
+
+    _send_internal(message) -> list[bytes]     encode and write; the raw units sent
+    _read(timeout_s) -> bytes | None            one raw unit from the wire (or None)
+    _decode(raw) -> list[Message | Rejection | Ignored]   what that unit completes, or why not
+    _close()
+"""
+
+from __future__ import annotations
+
+import time
+from abc import ABC, abstractmethod
+from collections import Counter, OrderedDict, deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from types import TracebackType
+
+from protocols.messages import Message, Node, SwingCommand, VehicleState
+from protocols.validate import rejection_reason
+
+
+@dataclass(frozen=True, slots=True)
+class Rejection:
+    """A unit (or message) refused on receive: counted, recorded, never acted on."""
+
+    reason: str
+    detail: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class Ignored:
+    """A valid unit this rig has no use for (a display message, another tool's traffic)."""
+
+    kind: str
+
+
+@dataclass(frozen=True, slots=True)
+class Received:
+    message: Message
+    rx_time_ns: int
+    raw: bytes
+
+
+@dataclass(frozen=True, slots=True)
+class WireRecord:
+    """What the recording tap sees: raw units as they crossed the wire, and their meaning."""
+
+    direction: str  # "tx" or "rx"
+    time_ns: int
+    transport: str
+    units: tuple[bytes, ...]
+    decoded: tuple[Message | Rejection | Ignored, ...]
+
+
+Tap = Callable[[WireRecord], None]
+
+
+@dataclass
+class LinkCounters:
+    sent: Counter[str] = field(default_factory=Counter)  # by message type
+    received: Counter[str] = field(default_factory=Counter)  # by message type, accepted only
+    rejected: Counter[str] = field(default_factory=Counter)  # by reason
+    ignored: Counter[str] = field(default_factory=Counter)  # by kind
+    tx_units: int = 0
+    rx_units: int = 0
+    # Integrity events per peer that are not rejections: "lost", "out_of_order", ...
+    peers: dict[str, Counter[str]] = field(default_factory=dict)
+
+    @property
+    def sent_total(self) -> int:
+        return sum(self.sent.values())
+
+    @property
+    def received_total(self) -> int:
+        return sum(self.received.values())
+
+    @property
+    def rejected_total(self) -> int:
+        return sum(self.rejected.values())
+
+    def peer_event(self, peer: str, event: str, n: int = 1) -> None:
+        self.peers.setdefault(peer, Counter())[event] += n
+
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "sent": dict(self.sent), "received": dict(self.received), "rejected": dict(self.rejected),
+            "ignored": dict(self.ignored),
+            "tx_units": self.tx_units, "rx_units": self.rx_units,
+            "peers": {p: dict(c) for p, c in self.peers.items()},
+        }
+
+
+class SentStates:
+    """The last `capacity` states this end sent, so a command's echo can be resolved
+    to the full (seq, time) of the state it answers, on any transport."""
+
+    def __init__(self, capacity: int = 4096) -> None:
+        self.capacity = capacity
+        self._by_time: OrderedDict[int, int] = OrderedDict()
+        self._by_seq: dict[int, int] = {}
+        self.last_seq: int | None = None
+
+    def add(self, state: VehicleState) -> None:
+        self._by_time[state.sim_time_us] = state.seq
+        self._by_seq[state.seq] = state.sim_time_us
+        self.last_seq = state.seq
+        while len(self._by_time) > self.capacity:
+            _, seq = self._by_time.popitem(last=False)
+            self._by_seq.pop(seq, None)
+
+    def by_time(self, time_us: int) -> tuple[int, int] | None:
+        seq = self._by_time.get(time_us)
+        return None if seq is None else (seq, time_us)
+
+    def by_seq_modulo(self, seq_mod: int, modulus: int) -> tuple[int, int] | None:
+        """The most recent sent seq congruent to seq_mod."""
+        if self.last_seq is None:
+            return None
+        seq = self.last_seq - ((self.last_seq - seq_mod) % modulus)
+        t = self._by_seq.get(seq)
+        return None if t is None else (seq, t)
+
+
+class Link(ABC):
+    """Send and receive typed messages; see the module docstring for the split of work."""
+
+    transport: str = "abstract"
+
+    def __init__(self, role: Node | None, tap: Tap | None = None,
+                 clock: Callable[[], int] = time.monotonic_ns) -> None:
+        self.role = role  # None: a monitor that only listens (a bus logger)
+        self.tap = tap
+        self.clock = clock
+        self.counters = LinkCounters()
+        self.sent_states = SentStates()
+        # Set by the plant to its announced full scale: larger deflections are refused.
+        self.max_abs_deflection_rad: float | None = None
+        self._pending: deque[Received] = deque()
+        self._closed = False
+
+    # -- adapter interface -------------------------------------------------------------
+    @abstractmethod
+    def _send_internal(self, message: Message) -> list[bytes]: ...
+
+    @abstractmethod
+    def _read(self, timeout_s: float) -> bytes | None: ...
+
+    @abstractmethod
+    def _decode(self, raw: bytes) -> list[Message | Rejection | Ignored]: ...
+
+    def _close(self) -> None:  # noqa: B027 - optional hook
+        pass
+
+    # -- concrete API ------------------------------------------------------------------
+    def send(self, message: Message) -> int:
+        """Encode and send; returns the send time (monotonic ns) that latency is measured from."""
+        t_ns = self.clock()
+        if isinstance(message, VehicleState):
+            self.sent_states.add(message)
+        units = self._send_internal(message)
+        self.counters.sent[type(message).__name__] += 1
+        self.counters.tx_units += len(units)
+        if self.tap is not None:
+            self.tap(WireRecord("tx", t_ns, self.transport, tuple(units), (message,)))
+        return t_ns
+
+    def recv(self, timeout_s: float | None = 0.0) -> Received | None:
+        """The next accepted message, waiting up to timeout_s (None: forever).
+
+        Rejected units are counted and tapped here and never returned.
+        """
+        if self._pending:
+            return self._pending.popleft()
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while True:
+            remaining = 3600.0 if deadline is None else max(0.0, deadline - time.monotonic())
+            raw = self._read(remaining)
+            if raw is not None:
+                self._accept(raw, self.clock())
+                if self._pending:
+                    return self._pending.popleft()
+            if deadline is not None and time.monotonic() >= deadline:
+                return None
+
+    def _accept(self, raw: bytes, rx_ns: int) -> None:
+        self.counters.rx_units += 1
+        try:
+            items = self._decode(raw)
+        except Exception as exc:  # a decoder bug must not take the process down
+            items = [Rejection("decoder_error", f"{type(exc).__name__}: {exc}")]
+        checked: list[Message | Rejection | Ignored] = []
+        for item in items:
+            if isinstance(item, Ignored):
+                self.counters.ignored[item.kind] += 1
+                checked.append(item)
+                continue
+            if not isinstance(item, Rejection):
+                reason = rejection_reason(item, self.max_abs_deflection_rad)
+                if reason is None and isinstance(item, SwingCommand) and self.role is not Node.AUTOPILOT \
+                        and self.sent_states.by_time(item.state_time_us) is None:
+                    reason = "unknown_state_echo"  # answers no state sent (or, monitoring, seen) recently
+                if reason is not None:
+                    item = Rejection(reason, repr(item))
+            checked.append(item)
+            if isinstance(item, Rejection):
+                self.counters.rejected[item.reason] += 1
+            else:
+                self.counters.received[type(item).__name__] += 1
+                if self.role is None and isinstance(item, VehicleState):
+                    self.sent_states.add(item)  # a monitor resolves echoes against what it saw
+                self._pending.append(Received(item, rx_ns, raw))
+        if self.tap is not None:
+            self.tap(WireRecord("rx", rx_ns, self.transport, (raw,), tuple(checked)))
+
+    def resolve_echo(self, seq: int | None, time_us: int | None,
+                     seq_modulus: int | None = None) -> tuple[int, int] | None:
+        """Full (seq, time_us) of a sent state from whatever the wire carried of it."""
+        if time_us is not None:
+            return self.sent_states.by_time(time_us)
+        if seq is not None and seq_modulus is not None:
+            return self.sent_states.by_seq_modulo(seq, seq_modulus)
+        return None
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self._close()
+
+    def __enter__(self) -> Link:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+

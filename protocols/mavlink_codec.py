@@ -1,0 +1,256 @@
+"""The MAVLink 2 mapping of the messages (common dialect, pure bytes in and out).
+
+| message            | MAVLink (common)                                                      |
+|--------------------|-----------------------------------------------------------------------|
+| VehicleState       | HIL_STATE_QUATERNION: time_usec = sim time, attitude_quaternion       |
+|                    | (w, x, y, z) launch->body, rollspeed = w_x, pitchspeed = w_z,         |
+|                    | yawspeed = w_y; plus ATTITUDE every `attitude_every` states (display) |
+| Guidance           | SET_ATTITUDE_TARGET: q in the same convention, rates/thrust ignored   |
+| SwingCommand       | HIL_ACTUATOR_CONTROLS: time_usec echoes the state, controls[0..2] =   |
+|                    | delta_theta, delta_psi, delta_phi / full scale; controls[15] =         |
+|                    | compute time [s]; flags bit 0 = lockstep (as the spec defines)         |
+| Heartbeat          | HEARTBEAT: plant MAV_TYPE_ROCKET, autopilot MAV_TYPE_ONBOARD_CONTROLLER;|
+|                    | custom_mode = Mode, system_status from Mode and Health                 |
+| PlantAnnouncement  | DEBUG_VECT "HIL_CFG": x = swing full scale [rad], y = rate [Hz]        |
+| Counters           | SYS_STATUS: errors_count1 = rx, errors_count2 = tx, errors_comm =      |
+|                    | rejected (each modulo 2^16)                                            |
+
+A state's seq is not on the wire: it is time_usec * rate / 1e6, with the rate the
+plant announced, so states received before the announcement are refused.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+from protocols.link import Ignored, Rejection
+from protocols.mavlink_signing import SignatureVerifier, signing_timestamp_now
+from protocols.messages import (
+    Counters,
+    Guidance,
+    Health,
+    Heartbeat,
+    Message,
+    Mode,
+    Node,
+    PlantAnnouncement,
+    StateFlags,
+    SwingCommand,
+    VehicleState,
+)
+from protocols.quaternion import euler_to_quaternion, quaternion_to_euler
+
+DEFAULT_SYSTEM_ID = {Node.PLANT: 1, Node.AUTOPILOT: 2}
+COMPONENT_ID = 1
+ANNOUNCE_NAME = b"HIL_CFG"
+# Ignore body rates (bits 0-2) and thrust (bit 6): only the attitude is a reference.
+ATTITUDE_ONLY_TYPE_MASK = 0b0100_0111
+LOCKSTEP_FLAG = 1
+COMPUTE_TIME_CHANNEL = 15
+
+_MAV_TYPE = {Node.PLANT: mavlink2.MAV_TYPE_ROCKET, Node.AUTOPILOT: mavlink2.MAV_TYPE_ONBOARD_CONTROLLER}
+_NODE_OF_TYPE = {v: k for k, v in _MAV_TYPE.items()}
+_AUTOPILOT_FIELD = {Node.PLANT: mavlink2.MAV_AUTOPILOT_INVALID, Node.AUTOPILOT: mavlink2.MAV_AUTOPILOT_GENERIC}
+_STATUS_OF_MODE = {Mode.INIT: mavlink2.MAV_STATE_BOOT, Mode.WAITING: mavlink2.MAV_STATE_STANDBY,
+                   Mode.RUNNING: mavlink2.MAV_STATE_ACTIVE, Mode.FAILSAFE: mavlink2.MAV_STATE_CRITICAL,
+                   Mode.STOPPED: mavlink2.MAV_STATE_POWEROFF}
+_HEALTH_OF_STATUS = {mavlink2.MAV_STATE_CRITICAL: Health.DEGRADED, mavlink2.MAV_STATE_EMERGENCY: Health.FAULT}
+_BAD_DATA_REASONS = (("Bad prefix", "garbage"), ("invalid MAVLink CRC", "bad_crc"),
+                     ("invalid MAVLink message length", "wrong_length"), ("invalid incompat_flags", "bad_header"),
+                     ("Invalid signature", "bad_signature"))
+
+
+def _new_mavlink(system_id: int, component_id: int) -> mavlink2.MAVLink:
+    mav = mavlink2.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+    mav.robust_parsing = True
+    return mav
+
+
+class MavlinkCodec:
+    """Encodes messages to MAVLink 2 packets and decodes packets back, for one end of the link."""
+
+    def __init__(self, role: Node, system_id: int | None = None, component_id: int = COMPONENT_ID,
+                 signing_key: bytes | None = None, require_signed: bool = True, link_id: int = 0,
+                 attitude_every: int = 20) -> None:
+        self.role = role
+        self.system_id = DEFAULT_SYSTEM_ID[role] if system_id is None else system_id
+        self.attitude_every = attitude_every
+        self._encoder = _new_mavlink(self.system_id, component_id)
+        self._parser = _new_mavlink(self.system_id, component_id)  # never given the key: see mavlink_signing
+        self.verifier: SignatureVerifier | None = None
+        if signing_key is not None:
+            self._encoder.signing.secret_key = signing_key
+            self._encoder.signing.sign_outgoing = True
+            self._encoder.signing.link_id = link_id
+            self._encoder.signing.timestamp = signing_timestamp_now()
+            self.verifier = SignatureVerifier(signing_key, require_signed)
+        self.boot_ns = time.monotonic_ns()
+        # The plant sets its own; the autopilot learns them from the plant's announcement.
+        self.swing_full_scale_rad: float | None = None
+        self.rate_hz: float | None = None
+        self.lockstep = False
+        self._states_sent = 0
+        self._last_seq: dict[tuple[int, int], int] = {}
+        self.peer_events: list[tuple[str, str, int]] = []  # (peer, event, n), drained by the link
+
+    # -- encoding ------------------------------------------------------------------------
+    def _pack(self, msg: mavlink2.MAVLink_message) -> bytes:
+        raw = msg.pack(self._encoder)
+        self._encoder.seq = (self._encoder.seq + 1) % 256
+        return bytes(raw)
+
+    def _time_boot_ms(self) -> int:
+        return ((time.monotonic_ns() - self.boot_ns) // 1_000_000) & 0xFFFFFFFF
+
+    def encode(self, message: Message) -> list[bytes]:
+        m = mavlink2
+        if isinstance(message, VehicleState):
+            q = euler_to_quaternion(message.phi_rad, message.psi_rad, message.theta_rad)
+            units = [self._pack(m.MAVLink_hil_state_quaternion_message(
+                message.sim_time_us, q, message.w_x_rad_s, message.w_z_rad_s, message.w_y_rad_s,
+                0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0))]
+            self._states_sent += 1
+            if self.attitude_every and (self._states_sent - 1) % self.attitude_every == 0:
+                units.append(self._pack(m.MAVLink_attitude_message(
+                    (message.sim_time_us // 1000) & 0xFFFFFFFF, message.phi_rad, message.theta_rad, message.psi_rad,
+                    message.w_x_rad_s, message.w_z_rad_s, message.w_y_rad_s)))
+            return units
+        if isinstance(message, SwingCommand):
+            fs = self.swing_full_scale_rad
+            if fs is None:
+                raise ValueError("no swing full scale known yet: the plant has not announced it")
+            controls = [0.0] * 16
+            controls[0] = message.delta_theta_rad / fs
+            controls[1] = message.delta_psi_rad / fs
+            controls[2] = message.delta_phi_rad / fs
+            controls[COMPUTE_TIME_CHANNEL] = message.compute_time_us * 1e-6
+            return [self._pack(m.MAVLink_hil_actuator_controls_message(
+                message.state_time_us, controls, m.MAV_MODE_FLAG_HIL_ENABLED,
+                LOCKSTEP_FLAG if self.lockstep else 0))]
+        if isinstance(message, Guidance):
+            q = euler_to_quaternion(message.roll_rad, message.yaw_rad, message.pitch_rad)
+            return [self._pack(m.MAVLink_set_attitude_target_message(
+                self._time_boot_ms(), DEFAULT_SYSTEM_ID[self.role.peer], COMPONENT_ID,
+                ATTITUDE_ONLY_TYPE_MASK, q, 0.0, 0.0, 0.0, 0.0))]
+        if isinstance(message, Heartbeat):
+            status = _STATUS_OF_MODE[message.mode]
+            if message.health is Health.FAULT:
+                status = m.MAV_STATE_EMERGENCY
+            elif message.health is Health.DEGRADED:
+                status = m.MAV_STATE_CRITICAL
+            return [self._pack(m.MAVLink_heartbeat_message(
+                _MAV_TYPE[message.node], _AUTOPILOT_FIELD[message.node],
+                m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | m.MAV_MODE_FLAG_HIL_ENABLED, int(message.mode), status, 3))]
+        if isinstance(message, PlantAnnouncement):
+            return [self._pack(m.MAVLink_debug_vect_message(
+                ANNOUNCE_NAME, 0, message.swing_full_scale_rad, message.rate_hz, 0.0))]
+        if isinstance(message, Counters):
+            return [self._pack(m.MAVLink_sys_status_message(
+                0, 0, 0, 0, 0, -1, -1, 0, message.rejected_count & 0xFFFF,
+                message.rx_count & 0xFFFF, message.tx_count & 0xFFFF, 0, 0))]
+        raise TypeError(f"no MAVLink mapping for {type(message).__name__}")
+
+    # -- decoding ------------------------------------------------------------------------
+    def decode_datagram(self, raw: bytes) -> list[Message | Rejection | Ignored]:
+        """Everything in one datagram; a packet cut off at its end is 'truncated'."""
+        out = self.decode_stream(raw)
+        if self._parser.buf_len() > 0:
+            out.append(Rejection("truncated", f"{self._parser.buf_len()} bytes of an incomplete packet"))
+            self.reset_parser()
+        return out
+
+    def reset_parser(self) -> None:
+        p = self._parser
+        p.buf = bytearray()
+        p.buf_index = 0
+        p.expected_length = mavlink2.HEADER_LEN_V1 + 2
+
+    def decode_stream(self, raw: bytes) -> list[Message | Rejection | Ignored]:
+        """Packets completed by these bytes (partial packets wait for more, as on TCP or serial)."""
+        try:
+            packets = self._parser.parse_buffer(raw) or []
+        except mavlink2.MAVError as exc:  # robust parsing should prevent this; never let it escape
+            self.reset_parser()
+            return [Rejection("malformed", str(exc))]
+        return [self._decode_packet(p) for p in packets if p is not None]
+
+    def _decode_packet(self, pkt: mavlink2.MAVLink_message) -> Message | Rejection | Ignored:
+        if isinstance(pkt, mavlink2.MAVLink_bad_data):
+            reason = next((r for text, r in _BAD_DATA_REASONS if text in str(pkt.reason)), "malformed")
+            return Rejection(reason, str(pkt.reason))
+        if isinstance(pkt, mavlink2.MAVLink_unknown):
+            return Rejection("unknown_id", f"MAVLink message id {pkt.get_msgId()}")
+        buf = bytes(pkt.get_msgbuf())
+        if self.verifier is not None:
+            problem = self.verifier.check(buf)
+            if problem is not None:
+                return Rejection(problem, pkt.get_type())
+        header = pkt.get_header()
+        peer = (header.srcSystem, header.srcComponent)
+        problem = self._check_sequence(peer, header.seq)
+        if problem is not None:
+            return problem
+        return self._to_message(pkt)
+
+    def _check_sequence(self, peer: tuple[int, int], seq: int) -> Rejection | None:
+        last = self._last_seq.get(peer)
+        name = f"mavlink:{peer[0]}/{peer[1]}"
+        if last is not None:
+            delta = (seq - last) % 256
+            if delta == 0:
+                return Rejection("duplicate", f"{name} seq {seq} again")
+            if delta > 128:
+                self.peer_events.append((name, "out_of_order", 1))
+                return Rejection("out_of_order", f"{name} seq {seq} after {last}")
+            if delta > 1:
+                self.peer_events.append((name, "lost", delta - 1))
+        self._last_seq[peer] = seq
+        return None
+
+    def _to_message(self, pkt: mavlink2.MAVLink_message) -> Message | Rejection | Ignored:
+        kind = pkt.get_type()
+        if kind == "HIL_STATE_QUATERNION":
+            if self.rate_hz is None:
+                return Rejection("awaiting_announcement", "state before the plant announced its rate")
+            try:
+                phi, psi, theta = quaternion_to_euler(pkt.attitude_quaternion)
+            except ValueError as exc:
+                return Rejection("out_of_range", str(exc))
+            seq = round(pkt.time_usec * self.rate_hz / 1e6)
+            return VehicleState(seq, pkt.time_usec, phi, psi, theta, pkt.rollspeed, pkt.yawspeed, pkt.pitchspeed,
+                                int(StateFlags.NONE))
+        if kind == "HIL_ACTUATOR_CONTROLS":
+            fs = self.swing_full_scale_rad
+            if fs is None:
+                return Rejection("awaiting_announcement", "command before a full scale was known")
+            c = pkt.controls
+            if not all(math.isfinite(v) for v in c[:3]):
+                return Rejection("non_finite", f"controls {c[:3]}")
+            if any(abs(v) > 1.0 for v in c[:3]):
+                return Rejection("out_of_range", f"|controls| > 1: {c[:3]}")
+            compute_s = c[COMPUTE_TIME_CHANNEL]
+            compute_us = round(compute_s * 1e6) if math.isfinite(compute_s) and 0 <= compute_s < 1e3 else 0
+            return SwingCommand(-1, pkt.time_usec, c[0] * fs, c[1] * fs, c[2] * fs, compute_us, 0)
+        if kind == "SET_ATTITUDE_TARGET":
+            try:
+                roll, yaw, pitch = quaternion_to_euler(pkt.q)
+            except ValueError as exc:
+                return Rejection("out_of_range", str(exc))
+            return Guidance(pitch, yaw, roll)
+        if kind == "HEARTBEAT":
+            node = _NODE_OF_TYPE.get(pkt.type)
+            if node is None:
+                return Ignored(f"HEARTBEAT from MAV_TYPE {pkt.type}")
+            try:
+                mode = Mode(pkt.custom_mode)
+            except ValueError:
+                return Rejection("out_of_range", f"custom_mode {pkt.custom_mode}")
+            return Heartbeat(node, mode, _HEALTH_OF_STATUS.get(pkt.system_status, Health.OK))
+        if kind == "DEBUG_VECT" and pkt.name.encode() == ANNOUNCE_NAME:
+            return PlantAnnouncement(float(pkt.x), float(pkt.y))
+        if kind == "SYS_STATUS":
+            return Counters(self.role.peer, pkt.errors_count2, pkt.errors_count1, pkt.errors_comm)
+        return Ignored(kind)
