@@ -43,6 +43,11 @@ class AttitudeAutopilot:
         self.yaw = config.make_channel()
         self.roll = config.make_channel()
 
+    def prime(self, reference_rad: tuple[float, float, float], angles_rad: tuple[float, float, float]) -> None:
+        """Bumpless (re)start: take the current errors as the previous ones."""
+        for controller, ref, angle in zip((self.pitch, self.yaw, self.roll), reference_rad, angles_rad):
+            controller.prime(ref, angle)  # type: ignore[attr-defined]
+
     def __call__(self, reference_rad: tuple[float, float, float], angles_rad: tuple[float, float, float],
                  dt_s: float) -> tuple[float, float, float]:
         return (

@@ -8,6 +8,7 @@ import math
 import sys
 from pathlib import Path
 
+from autopilot.attitude import CONTROLLER_KINDS
 from autopilot.fuzzy import MembershipLayout
 from autopilot.surface import surface_points, write_csv, write_png
 
@@ -63,13 +64,76 @@ def surface_main(argv: list[str]) -> int:
     return 0
 
 
+def node_parser() -> argparse.ArgumentParser:
+    from protocols.config import TRANSPORTS
+
+    p = argparse.ArgumentParser(
+        prog="autopilot", description="Attitude autopilot node: answers each plant state with swing commands. "
+        "`autopilot surface --help` inspects the fuzzy rule surface.")
+    p.add_argument("--transport", choices=TRANSPORTS, default="mavlink")
+    p.add_argument("--mavlink", metavar="URL", help="pymavlink connection string (default udpout:127.0.0.1:14560)")
+    p.add_argument("--signing-key-file", metavar="FILE", help="MAVLink 2 signing key (else $HIL_MAVLINK_KEY)")
+    p.add_argument("--allow-unsigned", action="store_true", help="with a key: accept (and count) unsigned packets")
+    p.add_argument("--can-interface", help="python-can interface (default: python-can config, then socketcan)")
+    p.add_argument("--can-channel", help="python-can channel (default: python-can config, then vcan0)")
+    p.add_argument("--can-bitrate", type=int)
+    p.add_argument("--controller", choices=CONTROLLER_KINDS, default="pd")
+    p.add_argument("--config", metavar="FILE", help="TOML with [pd] and [fuzzy] sections (gains, layout)")
+    p.add_argument("--stale-after-s", type=float, default=0.5, help="no state for this long: FAILSAFE")
+    p.add_argument("--max-runtime-s", type=float, help="exit after this long in any case")
+    p.add_argument("--keep-running", action="store_true", help="do not exit when the plant reports STOPPED")
+    p.add_argument("--summary-json", metavar="FILE", help="write the run summary as JSON")
+    p.add_argument("--quiet", action="store_true")
+    return p
+
+
+def node_main(argv: list[str]) -> int:
+    import signal
+
+    from autopilot.config import ConfigError, load_autopilot_config
+    from autopilot.node import AutopilotNode, NodeConfig
+    from protocols.config import LinkConfig, open_link
+    from protocols.mavlink_signing import SigningKeyError
+    from protocols.messages import Node
+
+    args = node_parser().parse_args(argv)
+    try:
+        controller = load_autopilot_config(args.config, args.controller)
+        link = open_link(Node.AUTOPILOT, LinkConfig(args.transport, args.mavlink, args.signing_key_file,
+                                                    args.allow_unsigned, args.can_interface, args.can_channel,
+                                                    args.can_bitrate))
+    except (ConfigError, SigningKeyError, ValueError) as exc:
+        print(f"autopilot: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    node = AutopilotNode(link, controller, NodeConfig(stale_after_s=args.stale_after_s,
+                                                      exit_on_plant_stop=not args.keep_running,
+                                                      max_runtime_s=args.max_runtime_s),
+                         None if args.quiet else sys.stderr)
+
+    def on_signal(signum: int, _frame: object) -> None:
+        node.request_stop(signal.Signals(signum).name)
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        summary = node.run()
+    finally:
+        link.close()
+    if args.summary_json:
+        Path(args.summary_json).write_text(json.dumps(summary, indent=2), encoding="utf-8")
+    if not args.quiet:
+        c = summary["compute_p50_us"]
+        print(f"autopilot: {summary['outcome']}: answered {summary['answered']} states, "
+              f"compute p50 {'-' if c is None else f'{c:.1f} us'}, clipped {summary['clipped']}, "
+              f"failsafe {summary['failsafe_engaged']}x, rejected {summary['link']['rejected'] or 0}", file=sys.stderr)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["surface"]:
         return surface_main(argv[1:])
-    print("autopilot: the autopilot node is not implemented yet; try `autopilot surface --help`",
-          file=sys.stderr)
-    return EXIT_USAGE
+    return node_main(argv)
 
 
 if __name__ == "__main__":

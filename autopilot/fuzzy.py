@@ -117,6 +117,10 @@ class FuzzyPDController:
         self.table = table
         self.previous_error_rad = previous_error_rad
 
+    def prime(self, reference_rad: float, angle_rad: float) -> None:
+        """Start from this operating point without a derivative kick (bumpless start)."""
+        self.previous_error_rad = angle_rad - reference_rad
+
     def __call__(self, reference_rad: float, angle_rad: float, dt_s: float) -> float:
         error = angle_rad - reference_rad
         rate = (error - self.previous_error_rad) / dt_s

@@ -33,6 +33,12 @@ class PDController:
         self.previous_angle_rad = previous_angle_rad
         self.filtered_rate_rad_s = 0.0
 
+    def prime(self, reference_rad: float, angle_rad: float) -> None:
+        """Start from this operating point without a derivative kick (bumpless start)."""
+        self.previous_error_rad = reference_rad - angle_rad
+        self.previous_angle_rad = angle_rad
+        self.filtered_rate_rad_s = 0.0
+
     def __call__(self, reference_rad: float, angle_rad: float, dt_s: float) -> float:
         g = self.gains
         error = reference_rad - angle_rad

@@ -45,6 +45,67 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def format_loop(loop: dict) -> str:
+    from logs.tables import format_table
+
+    def us(v: float | None) -> str | None:
+        return None if v is None else f"{v:.0f}"
+
+    lat = loop.get("latency", {})
+    rows = [["loop latency [us]", f"p50 {us(lat.get('p50_us'))}  p95 {us(lat.get('p95_us'))}  "
+             f"p99 {us(lat.get('p99_us'))}  max {us(lat.get('max_us'))}  ({lat.get('samples', 0)} samples)"]]
+    if "state_period" in loop:
+        sp = loop["state_period"]
+        rows.append(["state period [us]", f"mean {sp['mean_us']:.1f}  jitter p99 {sp['jitter_p99_us']:.1f}"])
+    if "lateness" in loop:
+        rows.append(["step lateness [us]", f"p50 {us(loop['lateness']['p50_us'])}  p99 {us(loop['lateness']['p99_us'])}"
+                     f"  max {us(loop['lateness']['max_us'])}"])
+    rows.append(["deadline misses", str(loop.get("deadline_misses", 0))])
+    if "states_sent" in loop:
+        rows.append(["states sent / answered", f"{loop['states_sent']} / {loop['states_answered']}"
+                     f"  (duplicates {loop['duplicate_commands']}, out of order {loop['out_of_order_commands']})"])
+        ac = loop["autopilot_compute_us"]
+        rows.append(["autopilot compute [us]", f"p50 {ac['p50']:.0f}  p99 {ac['p99']:.0f}  max {ac['max']:.0f}"])
+    rows.append(["failsafe / saturated steps", f"{loop.get('failsafe_steps', 0)} / {loop.get('saturated_steps', 0)}"])
+    rows.append(["rejected", ", ".join(f"{k} {v}" for k, v in loop.get("rejected", {}).items()) or "0"])
+    return format_table(["loop", "value"], rows)
+
+
+def cmd_rehearse(args: argparse.Namespace) -> int:
+    from hil.rehearse import Rehearsal, run_rehearsal
+
+    r = Rehearsal(args.scenario, args.transport, args.mode, args.controller, args.out, args.port,
+                  args.can_interface, args.can_channel, args.duration_s, args.rate_hz, quiet=args.json)
+    results = run_rehearsal(r)
+    status = results["exit_status"]
+    if args.json:
+        print(json.dumps(results, indent=2, allow_nan=False, default=str))
+    else:
+        print(f"rehearsal {r.scenario}: {r.controller} over {r.transport}, {r.mode}")
+        if results["results"]:
+            print(format_metrics(results["results"]))
+        if "loop" in results:
+            print(format_loop(results["loop"]))
+        for w in results.get("warnings", []):
+            print(f"warning: {w}")
+        print(f"recording: {results['recording']}")
+    if status["plant"] != 0:
+        print(f"hil rehearse: plant-server exited with status {status['plant']}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    from hil.bus_logger import record_bus
+
+    try:
+        record_bus(args.can_interface, args.can_channel, args.out, args.duration_s, args.summary_json)
+    except ValueError as exc:
+        print(f"hil record: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    return 0
+
+
 def cmd_reproduce(args: argparse.Namespace) -> int:
     from hil.reproduce import reproduce, summary_table
 
@@ -79,6 +140,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     p.add_argument("--plot", metavar="FILE.png", help="write attitude against command")
     p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("rehearse", help="plant server and autopilot as two processes, metrics from the recording")
+    p.add_argument("--scenario", default="paper-nominal")
+    p.add_argument("--transport", choices=["mavlink", "can"], default="mavlink")
+    p.add_argument("--mode", choices=["realtime", "lockstep"], default="realtime")
+    p.add_argument("--controller", choices=CONTROLLER_KINDS, default="pd")
+    p.add_argument("--out", metavar="FILE.mcap", help="recording (default out/SCENARIO-CONTROLLER-TRANSPORT-MODE.mcap)")
+    p.add_argument("--port", type=int, default=14560, help="MAVLink UDP port on 127.0.0.1 (default 14560)")
+    p.add_argument("--can-interface", help="python-can interface for both nodes (default socketcan)")
+    p.add_argument("--can-channel", help="CAN channel (default vcan0)")
+    p.add_argument("--duration-s", type=float)
+    p.add_argument("--rate-hz", type=float)
+    p.add_argument("--json", action="store_true", help="print one JSON object (hil simulate --json shape + loop)")
+    p.set_defaults(func=cmd_rehearse)
+
+    p = sub.add_parser("record", help="log every frame on a CAN bus to MCAP (listen only)")
+    p.add_argument("--can-interface")
+    p.add_argument("--can-channel")
+    p.add_argument("--out", required=True, metavar="FILE.mcap")
+    p.add_argument("--duration-s", type=float, help="stop after this long (default: until SIGINT/SIGTERM)")
+    p.add_argument("--summary-json", metavar="FILE")
+    p.set_defaults(func=cmd_record)
 
     p = sub.add_parser("reproduce", help="paper TABLE II and Fig. 9/10 beside this project's numbers")
     p.add_argument("--out", default="out/reproduce", help="output folder (default out/reproduce)")

@@ -1,14 +1,155 @@
-"""`plant-server`: the real-time plant process (the two-process rehearsal is issue #4)."""
+"""`plant-server`: the real-time plant process."""
 
 from __future__ import annotations
 
+import argparse
+import json
+import signal
 import sys
+from dataclasses import replace
+from pathlib import Path
+
+from logs.recorder import Recorder
+from plant_server.pacing import tune_process
+from plant_server.scenario import ScenarioError, load_scenario
+from plant_server.server import FAILSAFE_POLICIES, MODES, NoAutopilot, PlantServer, ServerConfig
+from plant_server.versions import versions
+from protocols.config import TRANSPORTS, LinkConfig, open_link
+from protocols.mavlink_signing import SigningKeyError
+from protocols.messages import Node
+
+EXIT_FAILED, EXIT_USAGE, EXIT_NO_AUTOPILOT = 1, 2, 3
+
+
+def add_link_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--transport", choices=TRANSPORTS, default="mavlink")
+    p.add_argument("--mavlink", metavar="URL", help="pymavlink connection string (plant default udpin:127.0.0.1:14560)")
+    p.add_argument("--signing-key-file", metavar="FILE", help="MAVLink 2 signing key (else $HIL_MAVLINK_KEY)")
+    p.add_argument("--allow-unsigned", action="store_true", help="with a key: accept (and count) unsigned packets")
+    p.add_argument("--can-interface", help="python-can interface (default: python-can config, then socketcan)")
+    p.add_argument("--can-channel", help="python-can channel (default: python-can config, then vcan0)")
+    p.add_argument("--can-bitrate", type=int)
+
+
+def link_config(args: argparse.Namespace) -> LinkConfig:
+    return LinkConfig(args.transport, args.mavlink, args.signing_key_file, args.allow_unsigned,
+                      args.can_interface, args.can_channel, args.can_bitrate)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="plant-server", description="Real-time plant server of the launch-vehicle rig.")
+    p.add_argument("--scenario", default="paper-nominal", help="preset name or TOML path")
+    add_link_arguments(p)
+    p.add_argument("--mode", choices=MODES, default="realtime")
+    p.add_argument("--rate-hz", type=float, help="override the scenario's loop rate")
+    p.add_argument("--duration-s", type=float, help="override the scenario's duration")
+    p.add_argument("--record", metavar="FILE.mcap", help="record all traffic to this MCAP file")
+    p.add_argument("--failsafe", choices=FAILSAFE_POLICIES, default="hold",
+                   help="on stale commands: hold the last valid command, or neutral (zero swing)")
+    p.add_argument("--stale-after-periods", type=int, default=5, help="realtime: command age that counts as stale")
+    p.add_argument("--command-timeout-s", type=float, default=1.0, help="lockstep: wait per command")
+    p.add_argument("--wait-s", type=float, default=30.0, help="wait this long for the autopilot's heartbeat")
+    p.add_argument("--sched-fifo", type=int, metavar="PRIO", help="run SCHED_FIFO at this priority if permitted")
+    p.add_argument("--cpu", type=int, help="pin to this CPU")
+    p.add_argument("--freeze-gc", action="store_true", help="freeze and disable the garbage collector for the run")
+    p.add_argument("--summary-json", metavar="FILE", help="also write the run summary as JSON")
+    p.add_argument("--label", action="append", default=[], metavar="KEY=VALUE",
+                   help="recorded in the run metadata (e.g. controller=fuzzy); repeatable")
+    p.add_argument("--quiet", action="store_true", help="no status lines")
+    return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    print("plant-server: the networked plant server is not implemented yet; "
-          "run the offline loop with `hil simulate`", file=sys.stderr)
-    return 2
+    args = build_parser().parse_args(argv)
+    try:
+        scenario = load_scenario(args.scenario)
+        if args.rate_hz is not None or args.duration_s is not None:
+            scenario = replace(scenario, rate_hz=args.rate_hz or scenario.rate_hz,
+                               duration_s=args.duration_s or scenario.duration_s)
+            if not (scenario.rate_hz > 0 and scenario.duration_s > 0):
+                raise ScenarioError("--rate-hz and --duration-s must be positive")
+        config = ServerConfig(mode=args.mode, wait_for_autopilot_s=args.wait_s,
+                              command_timeout_s=args.command_timeout_s,
+                              stale_after_periods=args.stale_after_periods, failsafe=args.failsafe)
+        link = open_link(Node.PLANT, link_config(args))
+    except (ScenarioError, SigningKeyError, ValueError) as exc:
+        print(f"plant-server: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    # The recorder thread must hand the GIL back within 50 us when the loop wakes up,
+    # not after CPython's default 5 ms switch interval.
+    sys.setswitchinterval(50e-6)
+    for note in tune_process(args.sched_fifo, args.cpu, args.freeze_gc):
+        print(f"plant-server: {note}", file=sys.stderr)
+    labels = {}
+    for item in args.label:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            print(f"plant-server: --label wants KEY=VALUE, got {item!r}", file=sys.stderr)
+            return EXIT_USAGE
+        labels[f"label.{key}"] = value
+    recorder = None
+    if args.record:
+        meta = {
+            "scenario": {"json": json.dumps(scenario.to_dict()), "name": scenario.name, "source": scenario.source},
+            "run": {"role": "plant-server", "mode": args.mode, "transport": args.transport,
+                    "rate_hz": str(scenario.rate_hz), "duration_s": str(scenario.duration_s),
+                    "failsafe": args.failsafe, "stale_after_periods": str(args.stale_after_periods), **labels},
+            "versions": versions(),
+        }
+        recorder = Recorder(args.record, meta)
+        link.tap = recorder.tap
+    log = None if args.quiet else sys.stderr
+    server = PlantServer(scenario, link, config, recorder, log)
+
+    def on_signal(signum: int, _frame: object) -> None:
+        server.request_stop(signal.Signals(signum).name)
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    status = 0
+    try:
+        summary = server.run()
+        if summary["outcome"].startswith("diverged"):
+            status = EXIT_FAILED
+    except NoAutopilot as exc:
+        print(f"plant-server: {exc}", file=sys.stderr)
+        summary, status = {"outcome": str(exc)}, EXIT_NO_AUTOPILOT
+    finally:
+        link.close()
+        if recorder is not None:
+            recorder.close()
+    if recorder is not None:
+        summary["recording"] = {"path": str(recorder.path), "messages": recorder.written}
+    text = json.dumps(summary, indent=2, default=str)
+    if args.summary_json:
+        Path(args.summary_json).write_text(text, encoding="utf-8")
+    if not args.quiet:
+        print(format_summary(summary), file=sys.stderr)
+    return status
+
+
+def format_summary(s: dict) -> str:
+    if "steps" not in s:
+        return f"plant-server: {s['outcome']}"
+
+    def us(v: float | None) -> str:
+        return "-" if v is None else f"{v:.0f} us"
+
+    link = s["link"]
+    lines = [
+        f"plant-server: {s['outcome']}: {s['steps']} steps, {s['sim_time_s']:.3f} s simulated in "
+        f"{s['wall_time_s']:.3f} s ({s['realtime_factor']:.2f}x real time, {s['achieved_rate_hz']:.1f} Hz)",
+        f"  latency p50 {us(s['latency_p50_us'])}, p99 {us(s['latency_p99_us'])}, max {us(s['latency_max_us'])}"
+        f" over {s['latency_samples']} samples",
+        f"  deadline misses {s['deadline_misses']}, overruns {s['overruns']}, lateness p99 {us(s['lateness_p99_us'])}",
+        f"  failsafe engaged {s['failsafe_engaged']}x ({s['failsafe_steps']} steps), command timeouts "
+        f"{s['command_timeouts']}, stale commands {s['stale_commands']}",
+        f"  sent {sum(link['sent'].values())}, received {sum(link['received'].values())}, "
+        f"rejected {dict(link['rejected']) or 0}, saturation {s['saturation_counts']}",
+    ]
+    if "recording" in s:
+        lines.append(f"  recording {s['recording']['path']} ({s['recording']['messages']} messages)")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

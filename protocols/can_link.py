@@ -73,9 +73,9 @@ class CanLink(Link):
             raise ValueError(f"cannot open CAN bus {self.config}: {exc}") from exc
 
     def announce(self, full_scale_rad: float, rate_hz: float) -> None:
-        self.codec.swing_full_scale_rad = full_scale_rad
+        super().announce(full_scale_rad, rate_hz)
+        self.codec.swing_full_scale_rad = full_scale_rad  # sent in PLANT_STATUS
         self.codec.rate_hz = rate_hz
-        self.max_abs_deflection_rad = full_scale_rad
 
     def _send_internal(self, message: Message) -> list[bytes]:
         if self.monitor:

@@ -157,6 +157,10 @@ class Link(ABC):
         pass
 
     # -- concrete API ------------------------------------------------------------------
+    def announce(self, full_scale_rad: float, rate_hz: float) -> None:
+        """Plant side: the swing full scale and loop rate this end announces and enforces."""
+        self.max_abs_deflection_rad = full_scale_rad
+
     def send(self, message: Message) -> int:
         """Encode and send; returns the send time (monotonic ns) that latency is measured from."""
         t_ns = self.clock()

@@ -34,10 +34,9 @@ class MavlinkLink(Link):
         self._datagram = isinstance(self.conn, mavutil.mavudp)
 
     def announce(self, full_scale_rad: float, rate_hz: float) -> None:
-        """Plant side: set what this end announces and uses to scale commands."""
-        self.codec.swing_full_scale_rad = full_scale_rad
+        super().announce(full_scale_rad, rate_hz)
+        self.codec.swing_full_scale_rad = full_scale_rad  # scales HIL_ACTUATOR_CONTROLS
         self.codec.rate_hz = rate_hz
-        self.max_abs_deflection_rad = full_scale_rad
 
     def _send_internal(self, message: Message) -> list[bytes]:
         units = self.codec.encode(message)

@@ -1,0 +1,175 @@
+"""The autopilot process loop: answer every state with a swing command.
+
+It holds no scenario: the plant announces the full scale and loop rate and sends
+the guidance (reference angles) on the link. Watchdog: when no state has arrived
+for `stale_after_s` the node reports FAILSAFE in its heartbeat (there is no state
+to answer, so it sends no commands) and logs the event; when states return it
+restarts its controllers bumplessly and reports RUNNING again.
+"""
+
+from __future__ import annotations
+
+import time
+from array import array
+from dataclasses import dataclass, field
+from typing import Any, TextIO
+
+import numpy as np
+
+from autopilot.attitude import AttitudeAutopilot, AutopilotConfig
+from protocols.link import Link
+from protocols.messages import (
+    CommandFlags,
+    Counters,
+    Guidance,
+    Health,
+    Heartbeat,
+    Mode,
+    Node,
+    PlantAnnouncement,
+    SwingCommand,
+    VehicleState,
+)
+
+
+@dataclass(frozen=True)
+class NodeConfig:
+    stale_after_s: float = 0.5
+    heartbeat_period_s: float = 1.0
+    exit_on_plant_stop: bool = True
+    max_runtime_s: float | None = None
+
+
+@dataclass
+class NodeStats:
+    answered: int = 0
+    clipped: int = 0
+    failsafe_engaged: int = 0
+    compute_ns: array = field(default_factory=lambda: array("q"))
+
+
+class AutopilotNode:
+    def __init__(self, link: Link, controller: AutopilotConfig, config: NodeConfig = NodeConfig(),
+                 log: TextIO | None = None) -> None:
+        self.link = link
+        self.controller_config = controller
+        self.config = config
+        self.log = log
+        self.autopilot = AttitudeAutopilot(controller)
+        self.reference: tuple[float, float, float] | None = None
+        self.full_scale_rad: float | None = None
+        self.rate_hz: float | None = None
+        self.mode = Mode.WAITING
+        self.stats = NodeStats()
+        self.stop_requested: str | None = None
+        self._last_state: VehicleState | None = None
+        self._last_state_mono = 0.0
+        self._primed = False
+        self._next_heartbeat = 0.0
+
+    def _say(self, text: str) -> None:
+        if self.log is not None:
+            print(f"autopilot: {text}", file=self.log, flush=True)
+
+    def request_stop(self, why: str) -> None:
+        self.stop_requested = why
+
+    def _heartbeat(self, now: float) -> None:
+        if now < self._next_heartbeat:
+            return
+        self._next_heartbeat = now + self.config.heartbeat_period_s
+        health = Health.DEGRADED if self.mode is Mode.FAILSAFE else Health.OK
+        self.link.send(Heartbeat(Node.AUTOPILOT, self.mode, health))
+        c = self.link.counters
+        self.link.send(Counters(Node.AUTOPILOT, c.sent_total + 1, c.received_total, c.rejected_total))
+
+    def _answer(self, state: VehicleState) -> None:
+        assert self.reference is not None and self.full_scale_rad is not None
+        angles = state.angles_rad
+        prev = self._last_state
+        if not self._primed:
+            # A run starts at rest on a zero reference, so sample 0 keeps the paper's
+            # derivative kick; joining later (or after a failsafe) starts bumplessly.
+            if state.seq != 0:
+                self.autopilot.prime(self.reference, angles)
+            self._primed = True
+        if prev is not None and state.sim_time_us > prev.sim_time_us:
+            dt = (state.sim_time_us - prev.sim_time_us) * 1e-6
+        else:
+            dt = 1.0 / self.rate_hz if self.rate_hz else 1e-3
+        t0 = time.perf_counter_ns()
+        deltas = self.autopilot(self.reference, angles, dt)
+        fs = self.full_scale_rad
+        clipped = [max(-fs, min(fs, d)) for d in deltas]
+        compute_ns = time.perf_counter_ns() - t0
+        flags = CommandFlags.NONE
+        if clipped != list(deltas):
+            flags |= CommandFlags.CLIPPED
+            self.stats.clipped += 1
+        self.link.send(SwingCommand(state.seq, state.sim_time_us, clipped[0], clipped[1], clipped[2],
+                                    compute_ns // 1000, int(flags)))
+        self.stats.answered += 1
+        self.stats.compute_ns.append(compute_ns)
+        self._last_state = state
+
+    def _watchdog(self, now: float) -> None:
+        if self.mode is Mode.RUNNING and now - self._last_state_mono > self.config.stale_after_s:
+            self.mode = Mode.FAILSAFE
+            self.stats.failsafe_engaged += 1
+            self._primed = False
+            self._say(f"stale attitude: no state for {self.config.stale_after_s:g} s, FAILSAFE")
+            self._next_heartbeat = 0.0
+
+    def run(self) -> dict[str, Any]:
+        start = time.monotonic()
+        outcome = "stopped"
+        self._say(f"{self.controller_config.controller} controller on {self.link.transport}, waiting for the plant")
+        while True:
+            now = time.monotonic()
+            if self.stop_requested:
+                outcome = f"stopped by {self.stop_requested}"
+                break
+            if self.config.max_runtime_s is not None and now - start > self.config.max_runtime_s:
+                outcome = "max runtime reached"
+                break
+            self._heartbeat(now)
+            self._watchdog(now)
+            got = self.link.recv(0.05)
+            if got is None:
+                continue
+            msg = got.message
+            if isinstance(msg, VehicleState):
+                if self.reference is None or self.full_scale_rad is None:
+                    continue  # cannot answer before the plant said what to track and how to scale
+                if self.mode is not Mode.RUNNING:
+                    if self.mode is Mode.FAILSAFE:
+                        self._say("attitude back, RUNNING")
+                    self.mode = Mode.RUNNING
+                    self._next_heartbeat = 0.0
+                self._last_state_mono = time.monotonic()
+                self._answer(msg)
+            elif isinstance(msg, Guidance):
+                self.reference = msg.as_tuple()
+            elif isinstance(msg, PlantAnnouncement):
+                self.full_scale_rad, self.rate_hz = msg.swing_full_scale_rad, msg.rate_hz
+            elif isinstance(msg, Heartbeat) and msg.node is Node.PLANT and msg.mode is Mode.STOPPED \
+                    and self.config.exit_on_plant_stop and self.stats.answered:
+                outcome = "plant stopped"
+                break
+        self.mode = Mode.STOPPED
+        self.link.send(Heartbeat(Node.AUTOPILOT, Mode.STOPPED, Health.OK))
+        return self.summary(outcome)
+
+    def summary(self, outcome: str) -> dict[str, Any]:
+        c = np.frombuffer(self.stats.compute_ns, dtype=np.int64) if len(self.stats.compute_ns) else None
+        return {
+            "outcome": outcome,
+            "controller": self.controller_config.controller,
+            "answered": self.stats.answered,
+            "clipped": self.stats.clipped,
+            "failsafe_engaged": self.stats.failsafe_engaged,
+            "compute_p50_us": None if c is None else float(np.percentile(c, 50)) / 1e3,
+            "compute_p99_us": None if c is None else float(np.percentile(c, 99)) / 1e3,
+            "compute_max_us": None if c is None else float(c.max()) / 1e3,
+            "link": self.link.counters.as_dict(),
+        }

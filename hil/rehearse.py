@@ -1,0 +1,95 @@
+"""`hil rehearse`: plant server and autopilot as two processes, then the metrics from the recording."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from hil.processes import python_module, start, stop
+from logs.loop_metrics import run_results
+from logs.recording import read_recording
+from plant_server.scenario import load_scenario
+
+DEFAULT_PORT = 14560
+STARTUP_MARGIN_S = 60.0
+
+
+@dataclass(frozen=True)
+class Rehearsal:
+    scenario: str = "paper-nominal"
+    transport: str = "mavlink"
+    mode: str = "realtime"
+    controller: str = "pd"
+    out: str | None = None
+    port: int = DEFAULT_PORT
+    can_interface: str | None = None
+    can_channel: str | None = None
+    duration_s: float | None = None
+    rate_hz: float | None = None
+    plant_args: tuple[str, ...] = ()
+    autopilot_args: tuple[str, ...] = ()
+    quiet: bool = False
+
+    def out_path(self) -> Path:
+        if self.out:
+            return Path(self.out)
+        name = Path(self.scenario).stem
+        return Path("out") / f"{name}-{self.controller}-{self.transport}-{self.mode}.mcap"
+
+
+def _link_args(r: Rehearsal, role: str) -> list[str]:
+    if r.transport == "mavlink":
+        kind = "udpin" if role == "plant" else "udpout"
+        return ["--transport", "mavlink", "--mavlink", f"{kind}:127.0.0.1:{r.port}"]
+    args = ["--transport", "can"]
+    if r.can_interface:
+        args += ["--can-interface", r.can_interface]
+    if r.can_channel:
+        args += ["--can-channel", r.can_channel]
+    return args
+
+
+def run_rehearsal(r: Rehearsal) -> dict[str, Any]:
+    """Run both processes to the end of the scenario; returns results, summaries and exit codes."""
+    scenario = load_scenario(r.scenario)  # fail here, with the scenario's own message, not in a child
+    duration = r.duration_s or scenario.duration_s
+    out = r.out_path()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix="hil-rehearse-") as tmp:
+        plant_summary, ap_summary = Path(tmp) / "plant.json", Path(tmp) / "autopilot.json"
+        plant_argv = python_module("plant_server.cli", [
+            "--scenario", r.scenario, *_link_args(r, "plant"), "--mode", r.mode, "--record", str(out),
+            "--summary-json", str(plant_summary), "--label", f"controller={r.controller}",
+            *(["--duration-s", str(r.duration_s)] if r.duration_s else []),
+            *(["--rate-hz", str(r.rate_hz)] if r.rate_hz else []),
+            *(["--quiet"] if r.quiet else []), *r.plant_args])
+        ap_argv = python_module("autopilot.cli", [
+            *_link_args(r, "autopilot"), "--controller", r.controller, "--summary-json", str(ap_summary),
+            "--max-runtime-s", str(duration * 20 + STARTUP_MARGIN_S),
+            *(["--quiet"] if r.quiet else []), *r.autopilot_args])
+        plant = start(plant_argv)
+        autopilot = start(ap_argv)
+        try:
+            plant_status = plant.wait(timeout=duration * 20 + STARTUP_MARGIN_S)
+        except subprocess.TimeoutExpired:
+            plant_status = stop(plant)
+        finally:
+            if plant.poll() is None:  # interrupted (Ctrl-C): stop cleanly so the recording is finalised
+                plant_status = stop(plant)
+            try:
+                ap_status = autopilot.wait(timeout=5.0)
+            except subprocess.TimeoutExpired:
+                ap_status = stop(autopilot)
+        summaries = {}
+        for name, path in (("plant", plant_summary), ("autopilot", ap_summary)):
+            summaries[name] = json.loads(path.read_text()) if path.exists() else None
+    results = run_results(read_recording(out)) if out.exists() else {"results": {}, "warnings": ["no recording"]}
+    results["recording"] = str(out)
+    results["plant"] = summaries["plant"]
+    results["autopilot"] = summaries["autopilot"]
+    results["exit_status"] = {"plant": plant_status, "autopilot": ap_status}
+    return results

@@ -1,0 +1,73 @@
+"""JSON Schemas of the decoded channels, derived from the message dataclasses.
+
+Foxglove (and any JSON Schema reader) can then plot every field of every channel.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import typing
+from enum import IntEnum
+from typing import Any
+
+from protocols.messages import MESSAGE_TYPES
+
+_JSON_TYPES = {int: "integer", float: "number", bool: "boolean", str: "string"}
+
+
+def _field_schema(tp: Any) -> dict[str, Any]:
+    if isinstance(tp, type) and issubclass(tp, IntEnum):
+        return {"type": "integer", "enum": [int(v) for v in tp],
+                "description": ", ".join(f"{int(v)} {v.name}" for v in tp)}
+    if tp in _JSON_TYPES:
+        return {"type": _JSON_TYPES[tp]}
+    args = [a for a in typing.get_args(tp) if a is not type(None)]
+    if args:
+        out = _field_schema(args[0])
+        if len(args) < len(typing.get_args(tp)):
+            out = {**out, "type": [out["type"], "null"]}
+        return out
+    return {}
+
+
+def dataclass_schema(cls: type) -> dict[str, Any]:
+    hints = typing.get_type_hints(cls)
+    props = {f.name: _field_schema(hints[f.name]) for f in dataclasses.fields(cls)}
+    return {"title": cls.__name__, "type": "object", "properties": props, "required": list(props)}
+
+
+MESSAGE_SCHEMAS: dict[str, dict[str, Any]] = {cls.__name__: dataclass_schema(cls) for cls in MESSAGE_TYPES}
+
+EVENT_SCHEMA: dict[str, Any] = {
+    "title": "Event",
+    "type": "object",
+    "properties": {
+        "kind": {"type": "string", "description": "e.g. rejected, stale_command, failsafe_engaged, deadline_miss"},
+        "detail": {"type": "string"},
+        "seq": {"type": ["integer", "null"], "description": "plant step the event belongs to, if any"},
+        "reason": {"type": ["string", "null"]},
+        "direction": {"type": ["string", "null"]},
+    },
+    "required": ["kind"],
+}
+
+STEP_SCHEMA: dict[str, Any] = {
+    "title": "PlantStep",
+    "type": "object",
+    "properties": {
+        "seq": {"type": "integer"},
+        "sim_time_us": {"type": "integer"},
+        "applied_rad": {"type": "array", "items": {"type": "number"},
+                        "description": "delta_theta, delta_psi, delta_phi as applied (after saturation/failsafe)"},
+        "command_seq": {"type": ["integer", "null"], "description": "seq of the state the applied command answered"},
+        "failsafe": {"type": "boolean"},
+        "saturated": {"type": "boolean"},
+        "late_ns": {"type": ["integer", "null"], "description": "realtime: step time minus its deadline"},
+    },
+    "required": ["seq", "sim_time_us", "applied_rad", "failsafe", "saturated"],
+}
+
+
+def schema_bytes(schema: dict[str, Any]) -> bytes:
+    return json.dumps(schema, separators=(",", ":")).encode()

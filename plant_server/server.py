@@ -1,0 +1,363 @@
+"""The plant server loop: publish state k, take the command answering it, step.
+
+Modes:
+  lockstep  state k+1 is computed only once the command answering state k has arrived
+            (deterministic; runs as fast as the two processes allow). A command that
+            does not arrive within `command_timeout_s` is an explicit `command_timeout`
+            event and the failsafe applies; while failsafe is engaged the plant steps
+            at the real-time rate, so a dead autopilot neither stalls nor races the run.
+  realtime  steps on absolute wall-clock deadlines; the freshest command that arrived
+            by the deadline is applied (zero-order hold). Misses, overruns and period
+            lateness are counted and recorded.
+
+Watchdog: a command is stale when the newest one answers a state more than
+`stale_after_periods` old (realtime) or did not come in time (lockstep). The failsafe
+then applies, `hold` (the last valid command) or `neutral` (zero swing), from the next
+step on; it clears as soon as a fresh command arrives. Both edges are events.
+"""
+
+from __future__ import annotations
+
+import time
+from array import array
+from dataclasses import dataclass, field
+from typing import Any, TextIO
+
+import numpy as np
+
+from logs.recorder import Recorder
+from plant_server.pacing import RealtimePacer
+from plant_server.plant import Plant
+from plant_server.scenario import Scenario
+from plant_server.vehicle import ModelDomainError
+from protocols.link import Link
+from protocols.messages import (
+    Counters,
+    Guidance,
+    Health,
+    Heartbeat,
+    Mode,
+    Node,
+    PlantAnnouncement,
+    StateFlags,
+    SwingCommand,
+    VehicleState,
+)
+
+MODES = ("realtime", "lockstep")
+FAILSAFE_POLICIES = ("hold", "neutral")
+
+
+@dataclass(frozen=True)
+class ServerConfig:
+    mode: str = "realtime"
+    wait_for_autopilot_s: float = 30.0
+    command_timeout_s: float = 1.0  # lockstep
+    stale_after_periods: int = 5  # realtime
+    failsafe: str = "hold"
+    heartbeat_period_s: float = 1.0
+    guidance_period_s: float = 0.5
+    status_period_s: float = 1.0
+    heartbeat_lost_after_s: float = 3.0
+    drain_s: float = 1.0  # after the run: wait this long for the autopilot's last words
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if self.failsafe not in FAILSAFE_POLICIES:
+            raise ValueError(f"failsafe must be one of {FAILSAFE_POLICIES}, got {self.failsafe!r}")
+
+
+class NoAutopilot(RuntimeError):
+    pass
+
+
+@dataclass
+class _Latched:
+    command: SwingCommand
+    rx_ns: int
+
+
+@dataclass
+class RunStats:
+    steps: int = 0
+    latency_ns: array = field(default_factory=lambda: array("q"))
+    failsafe_engaged: int = 0
+    failsafe_steps: int = 0
+    command_timeouts: int = 0
+    stale_commands: int = 0  # arrived answering an older state than one already applied
+
+
+def percentiles_us(samples_ns: Any, qs: tuple[float, ...] = (50, 99)) -> list[float | None]:
+    if len(samples_ns) == 0:
+        return [None for _ in qs]
+    arr = np.frombuffer(samples_ns, dtype=np.int64) if isinstance(samples_ns, array) else np.asarray(samples_ns)
+    return [float(v) / 1e3 for v in np.percentile(arr, qs)]
+
+
+class PlantServer:
+    def __init__(self, scenario: Scenario, link: Link, config: ServerConfig, recorder: Recorder | None = None,
+                 log: TextIO | None = None) -> None:
+        self.scenario = scenario
+        self.link = link
+        self.config = config
+        self.recorder = recorder
+        self.log = log
+        self.plant = Plant(scenario.model, scenario.rate_hz, scenario.swing_limit_rad, scenario.physics_substeps)
+        self.period_s = self.plant.period_s
+        self.guidance = Guidance(*scenario.command.as_tuple())
+        self.stats = RunStats()
+        self.stop_requested: str | None = None
+        self.mode = Mode.INIT
+        self._latched: _Latched | None = None
+        self._last_valid: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self._failsafe = False
+        self._state_tx_ns: dict[int, int] = {}
+        self._autopilot_seen_ns: int | None = None
+        self._autopilot_lost = False
+        self._next_heartbeat = 0.0
+        self._next_guidance = 0.0
+        self._next_status = 0.0
+        self._status_latency: list[int] = []
+        self._status_mark = (time.monotonic(), 0)
+        link.announce(scenario.swing_limit_rad, scenario.rate_hz)
+
+    # -- small helpers -----------------------------------------------------------------
+    def _event(self, kind: str, **fields: Any) -> None:
+        if self.recorder is not None:
+            self.recorder.event(time.monotonic_ns(), kind, **fields)
+        if self.log is not None and kind not in ("rejected", "deadline_miss"):
+            detail = " ".join(f"{k}={v}" for k, v in fields.items())
+            print(f"plant-server: {kind} {detail}".rstrip(), file=self.log, flush=True)
+
+    def request_stop(self, why: str) -> None:
+        self.stop_requested = why
+
+    def _send_announcements(self) -> None:
+        self.link.send(PlantAnnouncement(self.scenario.swing_limit_rad, self.scenario.rate_hz))
+        self.link.send(self.guidance)
+
+    def _periodic(self) -> None:
+        now = time.monotonic()
+        if now >= self._next_heartbeat:
+            self._next_heartbeat = now + self.config.heartbeat_period_s
+            health = Health.DEGRADED if self._failsafe else Health.OK
+            self.link.send(Heartbeat(Node.PLANT, self.mode, health))
+            self.link.send(PlantAnnouncement(self.scenario.swing_limit_rad, self.scenario.rate_hz))
+            c = self.link.counters
+            self.link.send(Counters(Node.PLANT, c.sent_total + 1, c.received_total, c.rejected_total))
+            if self._autopilot_seen_ns is not None and not self._autopilot_lost and \
+                    time.monotonic_ns() - self._autopilot_seen_ns > self.config.heartbeat_lost_after_s * 1e9:
+                self._autopilot_lost = True
+                self._event("heartbeat_lost", seq=self.plant.step_index)
+        if now >= self._next_guidance:
+            self._next_guidance = now + self.config.guidance_period_s
+            self.link.send(self.guidance)
+        if self.log is not None and now >= self._next_status:
+            self._next_status = now + self.config.status_period_s
+            self._print_status(now)
+
+    def _print_status(self, now: float) -> None:
+        t0, k0 = self._status_mark
+        self._status_mark = (now, self.plant.step_index)
+        rate = (self.plant.step_index - k0) / (now - t0) if now > t0 else 0.0
+        p50, p99 = percentiles_us(self._status_latency)
+        self._status_latency.clear()
+        misses = self._pacer.stats.misses if self.config.mode == "realtime" else 0
+        lat = "-" if p50 is None else f"{p50:.0f}/{p99:.0f} us"
+        print(f"plant-server: t={self.plant.time_s:7.3f} s step {self.plant.step_index:7d} "
+              f"rate {rate:8.1f} Hz misses {misses} latency p50/p99 {lat} "
+              f"rejected {self.link.counters.rejected_total} failsafe {'ON' if self._failsafe else 'off'}",
+              file=self.log, flush=True)
+
+    # -- receiving ---------------------------------------------------------------------
+    def _handle_one(self, timeout_s: float) -> SwingCommand | None:
+        """Receive at most one message and act on it; returns a newly latched command."""
+        got = self.link.recv(timeout_s)
+        if got is None:
+            return None
+        msg = got.message
+        if isinstance(msg, SwingCommand):
+            latched = self._latched
+            if latched is not None and msg.state_seq <= latched.command.state_seq:
+                self.stats.stale_commands += 1
+                self._event("stale_command", seq=self.plant.step_index,
+                            detail=f"answers state {msg.state_seq}, already applied {latched.command.state_seq}")
+                return None
+            tx = self._state_tx_ns.pop(msg.state_seq, None)
+            if tx is not None:
+                lat = got.rx_time_ns - tx
+                self.stats.latency_ns.append(lat)
+                self._status_latency.append(lat)
+            self._latched = _Latched(msg, got.rx_time_ns)
+            return msg
+        if isinstance(msg, Heartbeat) and msg.node is Node.AUTOPILOT:
+            if self._autopilot_lost:
+                self._autopilot_lost = False
+                self._event("heartbeat_recovered", seq=self.plant.step_index)
+            if self._autopilot_seen_ns is None or self._autopilot_lost or msg.mode in (Mode.INIT, Mode.WAITING):
+                self._send_announcements()  # a (re)started autopilot needs scale and reference
+            self._autopilot_seen_ns = got.rx_time_ns
+        return None
+
+    def wait_for_autopilot(self) -> None:
+        self.mode = Mode.WAITING
+        deadline = time.monotonic() + self.config.wait_for_autopilot_s
+        while self._autopilot_seen_ns is None:
+            if self.stop_requested or time.monotonic() > deadline:
+                raise NoAutopilot(f"no autopilot heartbeat within {self.config.wait_for_autopilot_s:g} s "
+                                  f"on {self.link.transport}")
+            self._handle_one(0.1)
+        self._event("autopilot_connected")
+        self._send_announcements()
+
+    # -- stepping ----------------------------------------------------------------------
+    def _publish(self) -> int:
+        k = self.plant.step_index
+        s = self.plant.state
+        flags = StateFlags.LOCKSTEP if self.config.mode == "lockstep" else StateFlags.NONE
+        if self._failsafe:
+            flags |= StateFlags.FAILSAFE
+        if any(abs(a) >= self.plant.limiter.limit_rad for a in self.plant.applied):
+            flags |= StateFlags.SATURATED
+        state = VehicleState(k, round(k * 1e6 / self.scenario.rate_hz), s[0], s[1], s[2], s[3], s[4], s[5],
+                             int(flags))
+        t = self.link.send(state)
+        self._state_tx_ns[k] = t
+        if len(self._state_tx_ns) > 4096:
+            self._state_tx_ns.pop(next(iter(self._state_tx_ns)))
+        return k
+
+    def _command_for_step(self, k: int, fresh: bool) -> tuple[tuple[float, float, float], int | None]:
+        if fresh and self._latched is not None:
+            if self._failsafe:
+                self._failsafe = False
+                self._event("failsafe_cleared", seq=k)
+            cmd = self._latched.command
+            self._last_valid = cmd.deltas_rad
+            return cmd.deltas_rad, cmd.state_seq
+        if not self._failsafe:
+            self._failsafe = True
+            self.stats.failsafe_engaged += 1
+            self._event("failsafe_engaged", seq=k, detail=f"policy {self.config.failsafe}")
+        self.stats.failsafe_steps += 1
+        return (self._last_valid if self.config.failsafe == "hold" else (0.0, 0.0, 0.0)), None
+
+    def _step(self, k: int, command: tuple[float, float, float], command_seq: int | None,
+              late_ns: int | None) -> None:
+        before = dict(self.plant.limiter.saturation_counts)
+        self.plant.step(command)
+        saturated = self.plant.limiter.saturation_counts != before
+        self.stats.steps += 1
+        if self.recorder is not None:
+            self.recorder.step(time.monotonic_ns(), {
+                "seq": k, "sim_time_us": round(k * 1e6 / self.scenario.rate_hz),
+                "applied_rad": list(self.plant.applied), "command_seq": command_seq,
+                "failsafe": self._failsafe, "saturated": saturated, "late_ns": late_ns})
+
+    def _lockstep_period(self, k: int) -> None:
+        timeout = self.period_s if self._failsafe else self.config.command_timeout_s
+        deadline = time.monotonic() + timeout
+        while True:
+            cmd = self._handle_one(max(0.0, deadline - time.monotonic()))
+            if cmd is not None and cmd.state_seq == k:
+                self._step(k, *self._command_for_step(k, True), None)
+                return
+            if time.monotonic() >= deadline or self.stop_requested:
+                break
+        if not self._failsafe:
+            self.stats.command_timeouts += 1
+            self._event("command_timeout", seq=k, detail=f"no command for state {k} within {timeout:g} s")
+        self._step(k, *self._command_for_step(k, False), None)
+
+    def _realtime_period(self, k: int) -> None:
+        pacer = self._pacer
+        while True:
+            budget = pacer.wait_budget_s()
+            if budget <= 0.0:
+                break
+            self._handle_one(budget)
+        while time.monotonic_ns() < pacer.deadline_ns:
+            self._handle_one(0.0)
+        late = pacer.mark_step()
+        if late > pacer.tolerance_ns:
+            self._event("deadline_miss", seq=k, detail=f"{late / 1e3:.0f} us late")
+        latched = self._latched
+        age = None if latched is None else k - latched.command.state_seq
+        fresh = age is not None and age <= self.config.stale_after_periods
+        if age is not None and not fresh and not self._failsafe:
+            self._event("stale_command", seq=k, detail=f"newest command answers state {k - age}")
+        self._step(k, *self._command_for_step(k, fresh), late)
+
+    def run(self) -> dict[str, Any]:
+        """Wait for the autopilot, run the scenario, return the summary (raises NoAutopilot)."""
+        self._pacer = RealtimePacer(self.period_s)
+        self.wait_for_autopilot()
+        self._next_status = time.monotonic() + self.config.status_period_s
+        self._status_mark = (time.monotonic(), 0)
+        self.mode = Mode.RUNNING
+        self.link.send(Heartbeat(Node.PLANT, self.mode, Health.OK))
+        n = self.scenario.steps
+        outcome = "completed"
+        start = time.monotonic()
+        try:
+            for i in range(n):
+                if self.stop_requested:
+                    outcome = f"stopped by {self.stop_requested}"
+                    break
+                k = self._publish()
+                if self.config.mode == "lockstep":
+                    self._lockstep_period(k)
+                elif i == 0:
+                    # The real-time clock starts once the loop is closed: the first answer
+                    # takes both processes through cold code paths and would otherwise
+                    # arrive late and hold the first command (the PD's kick) twice.
+                    self._lockstep_period(k)
+                    self._pacer.start()
+                else:
+                    self._realtime_period(k)
+                self._periodic()
+            else:
+                self._publish()  # the final state, so the recording ends on t = duration
+        except ModelDomainError as exc:
+            outcome = f"diverged: {exc}"
+            self._event("model_domain_error", seq=self.plant.step_index, detail=str(exc))
+        wall = time.monotonic() - start
+        self.mode = Mode.STOPPED
+        for _ in range(3):
+            self.link.send(Heartbeat(Node.PLANT, Mode.STOPPED, Health.OK))
+        self._drain()
+        return self.summary(outcome, wall)
+
+    def _drain(self) -> None:
+        """Keep receiving (and so recording) until the autopilot says it stopped, so the
+        answer to the last state and its final heartbeat are in the recording too."""
+        deadline = time.monotonic() + self.config.drain_s
+        while time.monotonic() < deadline:
+            got = self.link.recv(max(0.0, deadline - time.monotonic()))
+            if got is not None and isinstance(got.message, Heartbeat) and got.message.node is Node.AUTOPILOT \
+                    and got.message.mode is Mode.STOPPED:
+                return
+
+    def summary(self, outcome: str, wall_s: float) -> dict[str, Any]:
+        p50, p99, pmax = percentiles_us(self.stats.latency_ns, (50, 99, 100))
+        pacer = self._pacer.stats
+        jitter = percentiles_us(pacer.lateness_ns, (99,))[0] if self.config.mode == "realtime" else None
+        return {
+            "outcome": outcome,
+            "mode": self.config.mode,
+            "transport": self.link.transport,
+            "steps": self.stats.steps,
+            "sim_time_s": self.plant.time_s,
+            "wall_time_s": wall_s,
+            "achieved_rate_hz": self.stats.steps / wall_s if wall_s > 0 else None,
+            "realtime_factor": self.plant.time_s / wall_s if wall_s > 0 else None,
+            "deadline_misses": pacer.misses, "overruns": pacer.overruns,
+            "lateness_p99_us": jitter,
+            "latency_p50_us": p50, "latency_p99_us": p99, "latency_max_us": pmax,
+            "latency_samples": len(self.stats.latency_ns),
+            "failsafe_engaged": self.stats.failsafe_engaged, "failsafe_steps": self.stats.failsafe_steps,
+            "command_timeouts": self.stats.command_timeouts, "stale_commands": self.stats.stale_commands,
+            "saturation_counts": dict(self.plant.limiter.saturation_counts),
+            "link": self.link.counters.as_dict(),
+        }
