@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import tempfile
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -61,9 +62,10 @@ def run_rehearsal(r: Rehearsal) -> dict[str, Any]:
     out.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="hil-rehearse-") as tmp:
         plant_summary, ap_summary = Path(tmp) / "plant.json", Path(tmp) / "autopilot.json"
+        ready = Path(tmp) / "plant.ready"
         plant_argv = python_module("plant_server.cli", [
             "--scenario", r.scenario, *_link_args(r, "plant"), "--mode", r.mode, "--record", str(out),
-            "--summary-json", str(plant_summary), "--label", f"controller={r.controller}",
+            "--summary-json", str(plant_summary), "--label", f"controller={r.controller}", "--ready-file", str(ready),
             *(["--duration-s", str(r.duration_s)] if r.duration_s else []),
             *(["--rate-hz", str(r.rate_hz)] if r.rate_hz else []),
             *(["--quiet"] if r.quiet else []), *r.plant_args])
@@ -72,6 +74,10 @@ def run_rehearsal(r: Rehearsal) -> dict[str, Any]:
             "--max-runtime-s", str(duration * 20 + STARTUP_MARGIN_S),
             *(["--quiet"] if r.quiet else []), *r.autopilot_args])
         plant = start(plant_argv)
+        # Start the autopilot once the plant listens, or its first messages go nowhere.
+        deadline = time.monotonic() + STARTUP_MARGIN_S
+        while not ready.exists() and plant.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.02)
         autopilot = start(ap_argv)
         try:
             plant_status = plant.wait(timeout=duration * 20 + STARTUP_MARGIN_S)

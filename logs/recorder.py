@@ -1,4 +1,11 @@
-"""MCAP recording of everything that crosses the link, off the loop's thread.
+"""MCAP recording of everything that crosses the link, in a process of its own.
+
+The loop process only pickles each record (a few microseconds) onto a pipe; a
+recorder process (`python -m logs.recorder`) turns them into MCAP. Writing, JSON
+encoding and compression then take neither the loop's GIL nor its time. If the loop
+process dies, even by SIGKILL, the pipe closes and the recorder still finishes the
+file with its summary and indexes; if the recorder itself is killed, the file stays
+readable up to the last chunk it flushed (every `flush_interval_s`, with fsync).
 
 Channels (log_time = send or receive time, CLOCK_MONOTONIC ns; see the "clock" metadata):
   /raw/tx, /raw/rx       every wire unit as it crossed the wire (message encoding
@@ -6,24 +13,21 @@ Channels (log_time = send or receive time, CLOCK_MONOTONIC ns; see the "clock" m
   /tx/<Type>, /rx/<Type>  the decoded view of accepted messages, JSON with a JSON Schema
   /events                 rejections, watchdog, failsafe, deadline misses, ... (JSON)
   /plant/step             what the plant applied each period (JSON)
-Metadata records: "scenario" (the scenario as JSON), "run", "versions", "clock".
-
-The loop only appends to a queue; a writer thread encodes, writes and, every
-`flush_interval_s`, closes the open chunk and fsyncs, so a recording cut by SIGKILL
-or power loss stays readable up to its last flushed chunk. close() drains the
-queue and writes the summary and indexes.
+Metadata records: "clock", then whatever the caller gives ("scenario", "run", "versions").
 """
 
 from __future__ import annotations
 
 import json
 import os
-import queue
-import threading
+import pickle
+import select
+import struct
+import subprocess
+import sys
 import time
-from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 from mcap.writer import CompressionType, Writer
 
@@ -32,7 +36,9 @@ from protocols.link import Ignored, Rejection, WireRecord
 
 RAW_ENCODING = {"mavlink": "mavlink2", "can": "can_frame", "memory": "json"}
 PROFILE = "launch-hil"
-_STOP = object()
+FRAME = struct.Struct("<I")
+PIPE_BYTES = 1 << 20  # Linux F_SETPIPE_SZ: a second of 1 kHz traffic fits in the pipe
+F_SETPIPE_SZ = 1031
 
 
 def clock_metadata() -> dict[str, str]:
@@ -45,39 +51,108 @@ def clock_metadata() -> dict[str, str]:
     }
 
 
+def _items(record: WireRecord) -> tuple[tuple[Any, ...], ...]:
+    out = []
+    for item in record.decoded:
+        if isinstance(item, Rejection):
+            out.append(("r", item.reason, item.detail[:500]))
+        elif isinstance(item, Ignored):
+            continue
+        else:
+            out.append(("m", type(item).__name__, tuple(getattr(item, f) for f in item.__slots__)))
+    return tuple(out)
+
+
 class Recorder:
+    """The loop's end: cheap calls that hand records to the recorder process.
+
+    Records collect in a buffer that `commit()` writes to the pipe in one system call;
+    the loop calls it when it is about to wait anyway (after publishing a state), so
+    the pipe write, and the recorder process waking up, fall into time the loop idles.
+    """
+
+    AUTO_COMMIT_BYTES = 64 * 1024
+
     def __init__(self, path: str | Path, metadata: dict[str, dict[str, str]] | None = None,
-                 flush_interval_s: float = 0.5, chunk_size: int = 512 * 1024) -> None:
+                 flush_interval_s: float = 0.5) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = self.path.open("wb")
-        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._proc = subprocess.Popen(
+            [sys.executable, "-m", "logs.recorder", str(self.path), str(flush_interval_s)],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, bufsize=0)
+        assert self._proc.stdin is not None
+        self._pipe = self._proc.stdin
+        try:
+            import fcntl
+
+            fcntl.fcntl(self._pipe.fileno(), F_SETPIPE_SZ, PIPE_BYTES)
+        except (ImportError, OSError):
+            pass  # the default pipe size only means the loop may wait sooner on a slow disk
+        self.written = 0
+        self._buffer = bytearray()
+        self._closed = False
+        self._send(("meta", {"clock": clock_metadata(), **(metadata or {})}))
+        self.commit()
+
+    def _send(self, obj: object) -> None:
+        data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+        self._buffer += FRAME.pack(len(data))
+        self._buffer += data
+        self.written += 1
+        if len(self._buffer) > self.AUTO_COMMIT_BYTES:
+            self.commit()
+
+    def commit(self) -> None:
+        """Write everything buffered to the recorder process."""
+        if self._buffer:
+            self._pipe.write(self._buffer)
+            self._buffer.clear()
+
+    def tap(self, record: WireRecord) -> None:
+        self._send(("w", record.direction, record.time_ns, record.transport, record.units, _items(record)))
+
+    def event(self, time_ns: int, kind: str, **fields: Any) -> None:
+        self._send(("j", "/events", time_ns, {"kind": kind, **fields}))
+
+    def step(self, time_ns: int, data: dict[str, Any]) -> None:
+        self._send(("j", "/plant/step", time_ns, data))
+
+    def close(self) -> None:
+        """Hand over the last records and wait for the summary and indexes to be written."""
+        if self._closed:
+            return
+        self._closed = True
+        self.commit()
+        self._pipe.close()
+        assert self._proc.stdout is not None
+        out = self._proc.stdout.read()
+        self._proc.stdout.close()
+        self._proc.wait(timeout=120)
+        if self._proc.returncode != 0:
+            raise RuntimeError(f"recorder for {self.path} failed (status {self._proc.returncode})")
+        self.written = int(out.decode().strip() or self.written)
+
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class McapSink:
+    """The recorder process's end: records in, MCAP out."""
+
+    def __init__(self, path: Path, flush_interval_s: float) -> None:
+        self._file = path.open("wb")
+        self._writer = Writer(self._file, chunk_size=512 * 1024, compression=CompressionType.ZSTD)
         self._writer.start(profile=PROFILE, library="launch-hil recorder")
-        for name, data in {"clock": clock_metadata(), **(metadata or {})}.items():
-            self._writer.add_metadata(name, data)
-        self._file.flush()
         self._channels: dict[tuple[str, str], int] = {}
         self._schemas: dict[str, int] = {}
         self._sequence: dict[int, int] = {}
-        self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self._fields = {name: list(schema["properties"]) for name, schema in MESSAGE_SCHEMAS.items()}
         self.flush_interval_s = flush_interval_s
-        self.written = 0
-        self.error: BaseException | None = None
-        self._closed = False
-        self._thread = threading.Thread(target=self._run, name="mcap-recorder", daemon=True)
-        self._thread.start()
+        self.messages = 0
 
-    # -- called from the loop (cheap) ------------------------------------------------------
-    def tap(self, record: WireRecord) -> None:
-        self._queue.put(("wire", record))
-
-    def event(self, time_ns: int, kind: str, **fields: Any) -> None:
-        self._queue.put(("json", "/events", time_ns, {"kind": kind, **fields}))
-
-    def step(self, time_ns: int, data: dict[str, Any]) -> None:
-        self._queue.put(("json", "/plant/step", time_ns, data))
-
-    # -- writer thread ---------------------------------------------------------------------
     def _channel(self, topic: str, encoding: str, schema_name: str | None = None,
                  schema: dict[str, Any] | None = None) -> int:
         key = (topic, encoding)
@@ -97,77 +172,91 @@ class Recorder:
         seq = self._sequence.get(cid, 0)
         self._sequence[cid] = seq + 1
         self._writer.add_message(cid, log_time=time_ns, data=data, publish_time=time_ns, sequence=seq)
-        self.written += 1
+        self.messages += 1
 
-    def _write_wire(self, rec: WireRecord) -> None:
-        raw_cid = self._channel(f"/raw/{rec.direction}", RAW_ENCODING.get(rec.transport, rec.transport))
-        for unit in rec.units:
-            self._add(raw_cid, rec.time_ns, unit)
-        for item in rec.decoded:
-            if isinstance(item, Ignored):
-                continue
-            if isinstance(item, Rejection):
-                self._write_json("/events", rec.time_ns, {
-                    "kind": "rejected", "reason": item.reason, "detail": item.detail[:500],
-                    "direction": rec.direction, "raw_hex": rec.units[0].hex() if rec.units else ""})
-                continue
-            name = type(item).__name__
-            cid = self._channel(f"/{rec.direction}/{name}", "json", name, MESSAGE_SCHEMAS[name])
-            # IntEnum fields encode as their integer values.
-            self._add(cid, rec.time_ns, json.dumps(asdict(item), allow_nan=True).encode())
+    def handle(self, rec: tuple[Any, ...]) -> None:
+        kind = rec[0]
+        if kind == "w":
+            _, direction, time_ns, transport, units, items = rec
+            raw_cid = self._channel(f"/raw/{direction}", RAW_ENCODING.get(transport, transport))
+            for unit in units:
+                self._add(raw_cid, time_ns, unit)
+            for item in items:
+                if item[0] == "r":
+                    self.json("/events", time_ns, {"kind": "rejected", "reason": item[1], "detail": item[2],
+                                                   "direction": direction, "raw_hex": units[0].hex() if units else ""})
+                else:
+                    name, values = item[1], item[2]
+                    cid = self._channel(f"/{direction}/{name}", "json", name, MESSAGE_SCHEMAS[name])
+                    doc = dict(zip(self._fields[name], values))
+                    self._add(cid, time_ns, json.dumps(doc, allow_nan=True).encode())
+        elif kind == "j":
+            self.json(rec[1], rec[2], rec[3])
+        elif kind == "meta":
+            for name, data in rec[1].items():
+                self._writer.add_metadata(name, {k: str(v) for k, v in data.items()})
+            self.flush()
 
-    def _write_json(self, topic: str, time_ns: int, data: dict[str, Any]) -> None:
+    def json(self, topic: str, time_ns: int, data: dict[str, Any]) -> None:
         schema, name = (EVENT_SCHEMA, "Event") if topic == "/events" else (STEP_SCHEMA, "PlantStep")
         cid = self._channel(topic, "json", name, schema)
         self._add(cid, time_ns, json.dumps(data, allow_nan=True).encode())
 
-    def _run(self) -> None:
-        next_flush = time.monotonic() + self.flush_interval_s
-        try:
-            while True:
-                timeout = max(0.0, next_flush - time.monotonic())
-                try:
-                    item = self._queue.get(timeout=timeout)
-                except queue.Empty:
-                    item = None
-                if item is _STOP:
-                    break
-                if item is not None:
-                    if item[0] == "wire":
-                        self._write_wire(item[1])
-                    else:
-                        self._write_json(item[1], item[2], item[3])
-                if time.monotonic() >= next_flush:
-                    self._flush()
-                    next_flush = time.monotonic() + self.flush_interval_s
-        except BaseException as exc:  # never lose the reason a recording stopped
-            self.error = exc
-
-    def _flush(self) -> None:
+    def flush(self) -> None:
         self._writer.flush()
         self._file.flush()
         os.fsync(self._file.fileno())
 
-    def pending(self) -> int:
-        return self._queue.qsize()
-
-    def close(self) -> None:
-        """Drain everything queued, write summary and indexes, close the file."""
-        if self._closed:
-            return
-        self._closed = True
-        self._queue.put(_STOP)
-        self._thread.join()
-        if self.error is None:
-            self._writer.finish()
+    def finish(self) -> None:
+        self._writer.finish()
         self._file.flush()
         os.fsync(self._file.fileno())
         self._file.close()
-        if self.error is not None:
-            raise RuntimeError(f"recording {self.path} failed: {self.error!r}") from self.error
 
-    def __enter__(self) -> Recorder:
-        return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+BATCH_S = 0.01  # wake at most 100 times a second: each wake-up takes a core from the loop
+
+
+def serve(path: Path, flush_interval_s: float, stream: IO[bytes]) -> int:
+    """Recorder process main loop: until the pipe closes (clean stop or a dead loop)."""
+    import signal
+
+    # The loop process owns the run; a Ctrl-C to the process group must not cut the file.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    sink = McapSink(path, flush_interval_s)
+    next_flush = time.monotonic() + flush_interval_s
+    fd = stream.fileno()
+    pending = bytearray()
+    eof = False
+    while not eof:
+        ready, _, _ = select.select([fd], [], [], max(0.0, next_flush - time.monotonic()))
+        if ready:
+            time.sleep(BATCH_S)
+            chunk = os.read(fd, PIPE_BYTES)
+            eof = not chunk
+            pending += chunk
+            pos = 0
+            while len(pending) - pos >= FRAME.size:
+                (n,) = FRAME.unpack_from(pending, pos)
+                if len(pending) - pos - FRAME.size < n:
+                    break
+                sink.handle(pickle.loads(pending[pos + FRAME.size: pos + FRAME.size + n]))
+                pos += FRAME.size + n
+            del pending[:pos]  # a partial record left at EOF is from a loop that died mid-write
+        if time.monotonic() >= next_flush:
+            sink.flush()
+            next_flush = time.monotonic() + flush_interval_s
+    sink.finish()
+    return sink.messages
+
+
+def main() -> int:
+    path, interval = Path(sys.argv[1]), float(sys.argv[2])
+    count = serve(path, interval, sys.stdin.buffer)
+    print(count, flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

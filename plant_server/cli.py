@@ -56,6 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--label", action="append", default=[], metavar="KEY=VALUE",
                    help="recorded in the run metadata (e.g. controller=fuzzy); repeatable")
     p.add_argument("--quiet", action="store_true", help="no status lines")
+    p.add_argument("--ready-file", metavar="FILE",
+                   help="create FILE once the link is open and recording, e.g. for a launcher to wait on")
     return p
 
 
@@ -106,6 +108,8 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    if args.ready_file:
+        Path(args.ready_file).write_text("ready\n", encoding="utf-8")
     status = 0
     try:
         summary = server.run()

@@ -223,6 +223,8 @@ class PlantServer:
         state = VehicleState(k, round(k * 1e6 / self.scenario.rate_hz), s[0], s[1], s[2], s[3], s[4], s[5],
                              int(flags))
         t = self.link.send(state)
+        if self.recorder is not None:
+            self.recorder.commit()  # now, while the autopilot computes its answer
         self._state_tx_ns[k] = t
         if len(self._state_tx_ns) > 4096:
             self._state_tx_ns.pop(next(iter(self._state_tx_ns)))

@@ -1,0 +1,96 @@
+"""Plant server and autopilot node loops in one process (threads), over the in-memory link
+and over python-can's in-process virtual bus."""
+
+from __future__ import annotations
+
+import threading
+import uuid
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from autopilot.attitude import AutopilotConfig
+from autopilot.node import AutopilotNode, NodeConfig
+from hil.simulate import simulate
+from logs.recorder import Recorder
+from logs.recording import read_recording
+from plant_server.scenario import load_scenario
+from plant_server.server import NoAutopilot, PlantServer, ServerConfig
+from protocols.can_link import CanLink
+from protocols.memory import MemoryLink
+from protocols.messages import Health, Heartbeat, Mode, Node
+
+pytestmark = pytest.mark.timeout(120)
+
+
+def run_pair(scenario, plant_link, ap_link, controller="pd", mode="lockstep", recorder=None, **server_kw):
+    node = AutopilotNode(ap_link, AutopilotConfig(controller), NodeConfig(max_runtime_s=60))
+    result = {}
+    t = threading.Thread(target=lambda: result.setdefault("ap", node.run()), daemon=True)
+    t.start()
+    server = PlantServer(scenario, plant_link, ServerConfig(mode=mode, **server_kw), recorder)
+    result["plant"] = server.run()
+    t.join(30)
+    assert not t.is_alive()
+    return server, result
+
+
+@pytest.mark.parametrize("controller", ["pd", "fuzzy"])
+def test_lockstep_over_memory_link_is_exactly_the_offline_simulation(controller):
+    scenario = replace(load_scenario("paper-coupled"), duration_s=1.0)
+    plant_link, ap_link = MemoryLink.pair()
+    states = []
+    plant_link.tap = lambda rec: states.extend(m for m in rec.decoded if type(m).__name__ == "VehicleState"
+                                               and rec.direction == "tx")
+    _, res = run_pair(scenario, plant_link, ap_link, controller)
+    assert res["plant"]["outcome"] == "completed" and res["ap"]["answered"] == 1001
+    offline = simulate(scenario, AutopilotConfig(controller))
+    sent = np.array([[s.phi_rad, s.psi_rad, s.theta_rad, s.w_x_rad_s, s.w_y_rad_s, s.w_z_rad_s] for s in states])
+    np.testing.assert_array_equal(sent, offline.state)  # JSON carries floats exactly: same loop, same numbers
+
+
+# DBC quantisation: feedback angles to 2^-18 rad (x kd/dt = 351: 1.3e-3 rad of deflection noise)
+# and deflections to 2^-11 rad; through the loop that keeps pitch within a few 1e-3 rad.
+CAN_PITCH_TOLERANCE_RAD = 5e-3
+
+
+@pytest.mark.parametrize("controller", ["pd", "fuzzy"])
+def test_lockstep_over_python_can_virtual_bus_within_dbc_quantisation(tmp_path, controller):
+    scenario = load_scenario("paper-nominal")
+    channel = f"hil-{uuid.uuid4().hex[:8]}"
+    out = tmp_path / "can.mcap"
+    recorder = Recorder(out, {"run": {"label.controller": controller}})
+    with CanLink(Node.PLANT, interface="virtual", channel=channel, tap=recorder.tap) as plant_link, \
+            CanLink(Node.AUTOPILOT, interface="virtual", channel=channel) as ap_link:
+        _, res = run_pair(scenario, plant_link, ap_link, controller, recorder=recorder)
+    recorder.close()
+    assert res["plant"]["outcome"] == "completed"
+    assert res["plant"]["link"]["rejected"] == {}
+    run = read_recording(out)
+    theta = run.states["theta_rad"][np.argsort(run.states["seq"])]
+    offline = simulate(scenario, AutopilotConfig(controller)).angle("pitch")
+    err = np.max(np.abs(theta - offline))
+    assert 0.0 < err < CAN_PITCH_TOLERANCE_RAD
+    assert run.topics["/raw/tx"] == res["plant"]["link"]["tx_units"]
+
+
+def test_plant_without_autopilot_says_so():
+    plant_link, _ = MemoryLink.pair()
+    server = PlantServer(load_scenario("paper-nominal"), plant_link, ServerConfig(mode="lockstep",
+                                                                                  wait_for_autopilot_s=0.3))
+    with pytest.raises(NoAutopilot, match=r"no autopilot heartbeat within 0\.3 s"):
+        server.run()
+
+
+def test_lockstep_command_timeout_engages_failsafe_and_steps_on():
+    scenario = replace(load_scenario("paper-nominal"), duration_s=0.05)
+    plant_link, ap_link = MemoryLink.pair()
+    ap_link.send(Heartbeat(Node.AUTOPILOT, Mode.WAITING, Health.OK))  # alive, but never answers
+    server = PlantServer(scenario, plant_link, ServerConfig(mode="lockstep", command_timeout_s=0.05,
+                                                            failsafe="neutral"))
+    summary = server.run()
+    assert summary["outcome"] == "completed" and summary["steps"] == 50
+    assert summary["command_timeouts"] == 1 and summary["failsafe_engaged"] == 1
+    assert summary["failsafe_steps"] == 50
+    assert server.plant.state == (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # neutral swing from rest: nothing moved
