@@ -5,7 +5,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: rehearse test lint reproduce bench clean
+.PHONY: rehearse test lint simulate reproduce bench clean
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "need Python 3.11 or newer, found " + sys.version.split()[0])'
@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 	@touch $(STAMP)
 
 rehearse: $(STAMP)
-	$(BIN)/hil simulate --scenario paper-nominal
+	$(BIN)/hil rehearse --scenario paper-nominal --transport mavlink --mode realtime --out out/rehearsal.mcap
 
 test: $(STAMP)
 	$(BIN)/ruff check .
@@ -24,11 +24,16 @@ test: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
+simulate: $(STAMP)
+	$(BIN)/hil simulate --scenario paper-nominal
+
 reproduce: $(STAMP)
 	$(BIN)/hil reproduce --out docs/reproduction
 
 bench: $(STAMP)
 	$(BIN)/hil bench sim
+	$(BIN)/hil bench codecs
+	$(BIN)/hil bench loop
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

@@ -123,6 +123,14 @@ def cmd_bench_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_loop(args: argparse.Namespace) -> int:
+    from hil.bench_loop import format_loop_benchmark, run_loop_benchmark
+
+    b = run_loop_benchmark(args.duration_s, args.rate_hz)
+    print(json.dumps(b, indent=2, default=str) if args.json else format_loop_benchmark(b))
+    return 0
+
+
 def cmd_bench_codecs(args: argparse.Namespace) -> int:
     from hil.bench_codecs import run_codec_benchmark
 
@@ -175,6 +183,11 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--sim-seconds", type=float, default=10.0)
     b.add_argument("--profile", action="store_true", help="also print where the time goes")
     b.set_defaults(func=cmd_bench_sim)
+    b = bench.add_parser("loop", help="two-process loop latency, jitter and speed against a raw UDP floor")
+    b.add_argument("--duration-s", type=float, default=5.0)
+    b.add_argument("--rate-hz", type=float, default=1000.0)
+    b.add_argument("--json", action="store_true")
+    b.set_defaults(func=cmd_bench_loop)
     b = bench.add_parser("codecs", help="encode + decode microseconds per message of each wire mapping")
     b.add_argument("--n", type=int, default=2000, help="messages per timing run")
     b.set_defaults(func=cmd_bench_codecs)

@@ -34,6 +34,7 @@ class Rehearsal:
     plant_args: tuple[str, ...] = ()
     autopilot_args: tuple[str, ...] = ()
     quiet: bool = False
+    record: bool = True
 
     def out_path(self) -> Path:
         if self.out:
@@ -64,7 +65,8 @@ def run_rehearsal(r: Rehearsal) -> dict[str, Any]:
         plant_summary, ap_summary = Path(tmp) / "plant.json", Path(tmp) / "autopilot.json"
         ready = Path(tmp) / "plant.ready"
         plant_argv = python_module("plant_server.cli", [
-            "--scenario", r.scenario, *_link_args(r, "plant"), "--mode", r.mode, "--record", str(out),
+            "--scenario", r.scenario, *_link_args(r, "plant"), "--mode", r.mode,
+            *(["--record", str(out)] if r.record else []),
             "--summary-json", str(plant_summary), "--label", f"controller={r.controller}", "--ready-file", str(ready),
             *(["--duration-s", str(r.duration_s)] if r.duration_s else []),
             *(["--rate-hz", str(r.rate_hz)] if r.rate_hz else []),
@@ -93,7 +95,10 @@ def run_rehearsal(r: Rehearsal) -> dict[str, Any]:
         summaries = {}
         for name, path in (("plant", plant_summary), ("autopilot", ap_summary)):
             summaries[name] = json.loads(path.read_text()) if path.exists() else None
-    results = run_results(read_recording(out)) if out.exists() else {"results": {}, "warnings": ["no recording"]}
+    if r.record and out.exists():
+        results = run_results(read_recording(out))
+    else:
+        results = {"results": {}, "warnings": ["no recording"]}
     results["recording"] = str(out)
     results["plant"] = summaries["plant"]
     results["autopilot"] = summaries["autopilot"]

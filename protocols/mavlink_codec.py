@@ -17,17 +17,24 @@
 
 A state's seq is not on the wire: it is time_usec * rate / 1e6, with the rate the
 plant announced, so states received before the announcement are refused.
+
+Decoding the two loop-rate messages (HIL_STATE_QUATERNION, HIL_ACTUATOR_CONTROLS) takes
+a fast path: measured, pymavlink's generic `decode` was 25 us of the 39 us a received
+packet cost, most of it building its message object. The fast path uses pymavlink's
+own layout data (struct format, CRC_EXTRA) and CRC; everything else, and anything
+unusual, goes through pymavlink. tests/test_mavlink.py checks the two agree.
 """
 
 from __future__ import annotations
 
 import math
+import struct
 import time
 
 from pymavlink.dialects.v20 import common as mavlink2
 
 from protocols.link import Ignored, Rejection
-from protocols.mavlink_signing import SignatureVerifier, signing_timestamp_now
+from protocols.mavlink_signing import SIGNATURE_LEN, SIGNED_FLAG, SignatureVerifier, signing_timestamp_now
 from protocols.messages import (
     Counters,
     Guidance,
@@ -63,6 +70,17 @@ _BAD_DATA_REASONS = (("Bad prefix", "garbage"), ("invalid MAVLink CRC", "bad_crc
                      ("Invalid signature", "bad_signature"))
 
 
+_FAST = {
+    cls.id: (cls.unpacker, cls.crc_extra)
+    for cls in (mavlink2.MAVLink_hil_state_quaternion_message, mavlink2.MAVLink_hil_actuator_controls_message)
+}
+_HEADER = struct.Struct("<BBBBBBBH")  # magic, len, incompat, compat, seq, sysid, compid, msgid low 16 bits
+
+
+def _x25(data: bytes) -> int:
+    return mavlink2.x25crc(data).crc
+
+
 def _new_mavlink(system_id: int, component_id: int) -> mavlink2.MAVLink:
     mav = mavlink2.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
     mav.robust_parsing = True
@@ -78,6 +96,7 @@ class MavlinkCodec:
         self.role = role
         self.system_id = DEFAULT_SYSTEM_ID[role] if system_id is None else system_id
         self.attitude_every = attitude_every
+        self._component_id = component_id
         self._encoder = _new_mavlink(self.system_id, component_id)
         self._parser = _new_mavlink(self.system_id, component_id)  # never given the key: see mavlink_signing
         self.verifier: SignatureVerifier | None = None
@@ -97,6 +116,19 @@ class MavlinkCodec:
         self.peer_events: list[tuple[str, str, int]] = []  # (peer, event, n), drained by the link
 
     # -- encoding ------------------------------------------------------------------------
+    def _pack_fast(self, msgid: int, *values: object) -> bytes:
+        """The loop-rate messages, packed as pymavlink packs them (unsigned links only)."""
+        unpacker, crc_extra = _FAST[msgid]
+        payload = unpacker.pack(*values)
+        end = len(payload)
+        while end > 1 and payload[end - 1] == 0:  # MAVLink 2 drops trailing zeros, keeps one byte
+            end -= 1
+        seq = self._encoder.seq
+        self._encoder.seq = (seq + 1) % 256
+        head = _HEADER.pack(0xFD, end, 0, 0, seq, self.system_id, self._component_id, msgid & 0xFFFF)
+        body = head + bytes((msgid >> 16,)) + payload[:end]
+        return body + _x25(body[1:] + bytes((crc_extra,))).to_bytes(2, "little")
+
     def _pack(self, msg: mavlink2.MAVLink_message) -> bytes:
         raw = msg.pack(self._encoder)
         self._encoder.seq = (self._encoder.seq + 1) % 256
@@ -107,11 +139,17 @@ class MavlinkCodec:
 
     def encode(self, message: Message) -> list[bytes]:
         m = mavlink2
+        fast = self.verifier is None  # signing: let pymavlink sign
         if isinstance(message, VehicleState):
             q = euler_to_quaternion(message.phi_rad, message.psi_rad, message.theta_rad)
-            units = [self._pack(m.MAVLink_hil_state_quaternion_message(
-                message.sim_time_us, q, message.w_x_rad_s, message.w_z_rad_s, message.w_y_rad_s,
-                0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0))]
+            if fast:
+                units = [self._pack_fast(m.MAVLINK_MSG_ID_HIL_STATE_QUATERNION, message.sim_time_us, *q,
+                                         message.w_x_rad_s, message.w_z_rad_s, message.w_y_rad_s,
+                                         0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)]
+            else:
+                units = [self._pack(m.MAVLink_hil_state_quaternion_message(
+                    message.sim_time_us, q, message.w_x_rad_s, message.w_z_rad_s, message.w_y_rad_s,
+                    0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0))]
             self._states_sent += 1
             if self.attitude_every and (self._states_sent - 1) % self.attitude_every == 0:
                 units.append(self._pack(m.MAVLink_attitude_message(
@@ -127,9 +165,12 @@ class MavlinkCodec:
             controls[1] = message.delta_psi_rad / fs
             controls[2] = message.delta_phi_rad / fs
             controls[COMPUTE_TIME_CHANNEL] = message.compute_time_us * 1e-6
+            flags = LOCKSTEP_FLAG if self.lockstep else 0
+            if fast:  # wire order: time_usec, flags, controls[16], mode
+                return [self._pack_fast(m.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS, message.state_time_us, flags,
+                                        *controls, m.MAV_MODE_FLAG_HIL_ENABLED)]
             return [self._pack(m.MAVLink_hil_actuator_controls_message(
-                message.state_time_us, controls, m.MAV_MODE_FLAG_HIL_ENABLED,
-                LOCKSTEP_FLAG if self.lockstep else 0))]
+                message.state_time_us, controls, m.MAV_MODE_FLAG_HIL_ENABLED, flags))]
         if isinstance(message, Guidance):
             q = euler_to_quaternion(message.roll_rad, message.yaw_rad, message.pitch_rad)
             return [self._pack(m.MAVLink_set_attitude_target_message(
@@ -156,6 +197,19 @@ class MavlinkCodec:
     # -- decoding ------------------------------------------------------------------------
     def decode_datagram(self, raw: bytes) -> list[Message | Rejection | Ignored]:
         """Everything in one datagram; a packet cut off at its end is 'truncated'."""
+        n = len(raw)
+        if n >= 12 and raw[0] == 0xFD and not raw[2] & ~SIGNED_FLAG & 0xFF:
+            # The usual case, one whole MAVLink 2 packet: frame it here and let pymavlink
+            # check and unpack it, skipping its byte-at-a-time stream parser.
+            expected = raw[1] + 12 + (SIGNATURE_LEN if raw[2] & SIGNED_FLAG else 0)
+            if expected == n and self._parser.buf_len() == 0:
+                if raw[9] == 0 and _HEADER.unpack_from(raw)[7] in _FAST:
+                    return [self._fast(raw)]
+                try:
+                    pkt = self._parser.decode(bytearray(raw))
+                except mavlink2.MAVError as exc:
+                    return [self._decode_packet(mavlink2.MAVLink_bad_data(bytearray(raw), str(exc)))]
+                return [self._decode_packet(pkt)]
         out = self.decode_stream(raw)
         if self._parser.buf_len() > 0:
             out.append(Rejection("truncated", f"{self._parser.buf_len()} bytes of an incomplete packet"))
@@ -195,6 +249,52 @@ class MavlinkCodec:
             return problem
         return self._to_message(pkt)
 
+    def _fast(self, raw: bytes) -> Message | Rejection | Ignored:
+        """One whole, framed HIL_STATE_QUATERNION or HIL_ACTUATOR_CONTROLS packet."""
+        _, mlen, _, _, seq, sysid, compid, msgid = _HEADER.unpack_from(raw)
+        unpacker, crc_extra = _FAST[msgid]
+        end = 10 + mlen
+        if int.from_bytes(raw[end:end + 2], "little") != _x25(raw[1:end] + bytes((crc_extra,))):
+            return Rejection("bad_crc", f"MAVLink message id {msgid}")
+        if self.verifier is not None:
+            problem = self.verifier.check(raw)
+            if problem is not None:
+                return Rejection(problem, f"MAVLink message id {msgid}")
+        problem = self._check_sequence((sysid, compid), seq)
+        if problem is not None:
+            return problem
+        payload = raw[10:end]
+        if len(payload) < unpacker.size:  # MAVLink 2 drops trailing zero bytes
+            payload = payload + bytes(unpacker.size - len(payload))
+        v = unpacker.unpack_from(payload)
+        if msgid == mavlink2.MAVLINK_MSG_ID_HIL_STATE_QUATERNION:
+            # time_usec, q[4], rollspeed, pitchspeed, yawspeed, ...
+            return self._state(v[0], v[1:5], v[5], v[6], v[7])
+        return self._command(v[0], v[2:18])  # time_usec, flags, controls[16], mode
+
+    def _state(self, time_usec: int, q: tuple[float, ...] | list[float], rollspeed: float, pitchspeed: float,
+               yawspeed: float) -> Message | Rejection:
+        if self.rate_hz is None:
+            return Rejection("awaiting_announcement", "state before the plant announced its rate")
+        try:
+            phi, psi, theta = quaternion_to_euler(q)
+        except ValueError as exc:
+            return Rejection("out_of_range", str(exc))
+        seq = round(time_usec * self.rate_hz / 1e6)
+        return VehicleState(seq, time_usec, phi, psi, theta, rollspeed, yawspeed, pitchspeed, int(StateFlags.NONE))
+
+    def _command(self, time_usec: int, c: tuple[float, ...] | list[float]) -> Message | Rejection:
+        fs = self.swing_full_scale_rad
+        if fs is None:
+            return Rejection("awaiting_announcement", "command before a full scale was known")
+        if not all(math.isfinite(v) for v in c[:3]):
+            return Rejection("non_finite", f"controls {list(c[:3])}")
+        if any(abs(v) > 1.0 for v in c[:3]):
+            return Rejection("out_of_range", f"|controls| > 1: {list(c[:3])}")
+        compute_s = c[COMPUTE_TIME_CHANNEL]
+        compute_us = round(compute_s * 1e6) if math.isfinite(compute_s) and 0 <= compute_s < 1e3 else 0
+        return SwingCommand(-1, time_usec, c[0] * fs, c[1] * fs, c[2] * fs, compute_us, 0)
+
     def _check_sequence(self, peer: tuple[int, int], seq: int) -> Rejection | None:
         last = self._last_seq.get(peer)
         name = f"mavlink:{peer[0]}/{peer[1]}"
@@ -213,27 +313,9 @@ class MavlinkCodec:
     def _to_message(self, pkt: mavlink2.MAVLink_message) -> Message | Rejection | Ignored:
         kind = pkt.get_type()
         if kind == "HIL_STATE_QUATERNION":
-            if self.rate_hz is None:
-                return Rejection("awaiting_announcement", "state before the plant announced its rate")
-            try:
-                phi, psi, theta = quaternion_to_euler(pkt.attitude_quaternion)
-            except ValueError as exc:
-                return Rejection("out_of_range", str(exc))
-            seq = round(pkt.time_usec * self.rate_hz / 1e6)
-            return VehicleState(seq, pkt.time_usec, phi, psi, theta, pkt.rollspeed, pkt.yawspeed, pkt.pitchspeed,
-                                int(StateFlags.NONE))
+            return self._state(pkt.time_usec, pkt.attitude_quaternion, pkt.rollspeed, pkt.pitchspeed, pkt.yawspeed)
         if kind == "HIL_ACTUATOR_CONTROLS":
-            fs = self.swing_full_scale_rad
-            if fs is None:
-                return Rejection("awaiting_announcement", "command before a full scale was known")
-            c = pkt.controls
-            if not all(math.isfinite(v) for v in c[:3]):
-                return Rejection("non_finite", f"controls {c[:3]}")
-            if any(abs(v) > 1.0 for v in c[:3]):
-                return Rejection("out_of_range", f"|controls| > 1: {c[:3]}")
-            compute_s = c[COMPUTE_TIME_CHANNEL]
-            compute_us = round(compute_s * 1e6) if math.isfinite(compute_s) and 0 <= compute_s < 1e3 else 0
-            return SwingCommand(-1, pkt.time_usec, c[0] * fs, c[1] * fs, c[2] * fs, compute_us, 0)
+            return self._command(pkt.time_usec, pkt.controls)
         if kind == "SET_ATTITUDE_TARGET":
             try:
                 roll, yaw, pitch = quaternion_to_euler(pkt.q)

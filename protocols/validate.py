@@ -1,38 +1,79 @@
-"""Value checks every decoded message passes before it may reach a controller or actuator."""
+"""Value checks every decoded message passes before it may reach a controller or actuator.
+
+One small function per message type: this runs for every message received, and a
+generic walk over dataclass fields cost more than decoding the packet.
+"""
 
 from __future__ import annotations
 
 import math
-from dataclasses import fields
+from collections.abc import Callable
+from typing import Any
 
-from protocols.messages import Guidance, Message, PlantAnnouncement, SwingCommand, VehicleState
+from protocols.messages import Counters, Guidance, Heartbeat, Message, PlantAnnouncement, SwingCommand, VehicleState
 
 # Beyond these the message is not a state of this vehicle but a fault.
 MAX_ABS_ANGLE_RAD = 2.0 * math.pi
 MAX_ABS_RATE_RAD_S = 1000.0
 
+_isfinite = math.isfinite
+
+
+def _finite(*values: float) -> bool:
+    return all(_isfinite(v) for v in values)
+
+
+def _state(m: VehicleState, _limit: float | None) -> str | None:
+    if not _finite(m.phi_rad, m.psi_rad, m.theta_rad, m.w_x_rad_s, m.w_y_rad_s, m.w_z_rad_s):
+        return "non_finite"
+    if m.seq < 0 or m.sim_time_us < 0 or m.flags < 0:
+        return "out_of_range"
+    if max(abs(m.phi_rad), abs(m.psi_rad), abs(m.theta_rad)) > MAX_ABS_ANGLE_RAD or \
+            max(abs(m.w_x_rad_s), abs(m.w_y_rad_s), abs(m.w_z_rad_s)) > MAX_ABS_RATE_RAD_S:
+        return "out_of_range"
+    return None
+
+
+def _command(m: SwingCommand, limit: float | None) -> str | None:
+    if not _finite(m.delta_theta_rad, m.delta_psi_rad, m.delta_phi_rad):
+        return "non_finite"
+    if m.state_seq < 0 or m.state_time_us < 0 or m.compute_time_us < 0 or m.flags < 0:
+        return "out_of_range"
+    if limit is not None and max(abs(m.delta_theta_rad), abs(m.delta_psi_rad), abs(m.delta_phi_rad)) > limit:
+        return "out_of_range"
+    return None
+
+
+def _guidance(m: Guidance, _limit: float | None) -> str | None:
+    if not _finite(m.pitch_rad, m.yaw_rad, m.roll_rad):
+        return "non_finite"
+    if max(abs(m.pitch_rad), abs(m.yaw_rad), abs(m.roll_rad)) > MAX_ABS_ANGLE_RAD:
+        return "out_of_range"
+    return None
+
+
+def _announcement(m: PlantAnnouncement, _limit: float | None) -> str | None:
+    if not _finite(m.swing_full_scale_rad, m.rate_hz):
+        return "non_finite"
+    if not (m.swing_full_scale_rad > 0.0 and m.rate_hz > 0.0):
+        return "out_of_range"
+    return None
+
+
+def _counters(m: Counters, _limit: float | None) -> str | None:
+    return "out_of_range" if min(m.tx_count, m.rx_count, m.rejected_count) < 0 else None
+
+
+def _heartbeat(_m: Heartbeat, _limit: float | None) -> str | None:
+    return None  # enum fields: the decoders already refused values outside them
+
+
+_CHECKS: dict[type, Callable[[Any, float | None], str | None]] = {
+    VehicleState: _state, SwingCommand: _command, Guidance: _guidance, PlantAnnouncement: _announcement,
+    Counters: _counters, Heartbeat: _heartbeat,
+}
+
 
 def rejection_reason(message: Message, max_abs_deflection_rad: float | None = None) -> str | None:
     """None if the message is acceptable, else a short reason ("non_finite", "out_of_range")."""
-    for f in fields(message):
-        value = getattr(message, f.name)
-        if isinstance(value, float) and not math.isfinite(value):
-            return "non_finite"
-        if isinstance(value, int) and value < 0:
-            return "out_of_range"
-    if isinstance(message, VehicleState):
-        if max(abs(message.phi_rad), abs(message.psi_rad), abs(message.theta_rad)) > MAX_ABS_ANGLE_RAD:
-            return "out_of_range"
-        if max(abs(message.w_x_rad_s), abs(message.w_y_rad_s), abs(message.w_z_rad_s)) > MAX_ABS_RATE_RAD_S:
-            return "out_of_range"
-    elif isinstance(message, Guidance):
-        if max(abs(v) for v in message.as_tuple()) > MAX_ABS_ANGLE_RAD:
-            return "out_of_range"
-    elif isinstance(message, SwingCommand):
-        if max_abs_deflection_rad is not None and max(abs(v) for v in message.deltas_rad) > max_abs_deflection_rad:
-            return "out_of_range"
-    elif isinstance(message, PlantAnnouncement) and not (
-        message.swing_full_scale_rad > 0.0 and message.rate_hz > 0.0
-    ):
-        return "out_of_range"
-    return None
+    return _CHECKS[type(message)](message, max_abs_deflection_rad)

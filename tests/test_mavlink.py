@@ -281,3 +281,37 @@ def test_links_over_udp_loopback_count_and_reject(free_udp_port):
         assert plant.counters.rejected["unknown_state_echo"] == 1
         assert plant.counters.rejected_total >= 3
         assert plant.counters.received["SwingCommand"] == 1
+
+
+@settings(max_examples=200)
+@given(st.integers(0, 2**40), angles, angles, angles, rates, rates, st.sampled_from([0.0, 1.0]))
+def test_fast_path_agrees_with_pymavlink_path(t_us, phi, psi, theta, wx, wy, zero_tail):
+    """The datagram fast path and pymavlink's own stream parser decode identically."""
+    state_raw = plant_codec().encode(VehicleState(t_us, t_us, phi, psi, theta, wx, wy, 0.0 * zero_tail))[0]
+    cmd_raw = autopilot_codec().encode(SwingCommand(1, t_us, phi * 100, 0.0, zero_tail * wy))[0]
+    for raw in (state_raw, cmd_raw):
+        fast = plant_codec().decode_datagram(raw) if raw is cmd_raw else autopilot_codec().decode_datagram(raw)
+        slow = plant_codec().decode_stream(raw) if raw is cmd_raw else autopilot_codec().decode_stream(raw)
+        assert fast == slow
+
+
+@settings(max_examples=200)
+@given(st.integers(0, 2**40), angles, angles, angles, rates, st.floats(-FULL_SCALE, FULL_SCALE),
+       st.integers(0, 255))
+def test_fast_encoder_writes_the_bytes_pymavlink_writes(t_us, phi, psi, theta, w, d, seq):
+    """Byte for byte against pymavlink's own pack, zero-truncation and sequence included."""
+    from protocols.quaternion import euler_to_quaternion
+
+    plant, ap = plant_codec(), autopilot_codec()
+    plant._encoder.seq = ap._encoder.seq = seq
+    ref = reference_dialect.MAVLink(None, srcSystem=1, srcComponent=1)
+    ref.seq = seq
+    q = euler_to_quaternion(phi, psi, theta)
+    expected = ref.hil_state_quaternion_encode(t_us, q, w, 0.0, -w, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0).pack(ref)
+    assert plant.encode(VehicleState(0, t_us, phi, psi, theta, w, -w, 0.0))[0] == bytes(expected)
+    ref2 = reference_dialect.MAVLink(None, srcSystem=2, srcComponent=1)
+    ref2.seq = seq
+    controls = [d / FULL_SCALE, 0.0, 0.5] + [0.0] * 12 + [7e-6]
+    expected = ref2.hil_actuator_controls_encode(t_us, controls, reference_dialect.MAV_MODE_FLAG_HIL_ENABLED,
+                                                 0).pack(ref2)
+    assert ap.encode(SwingCommand(0, t_us, d, 0.0, 0.5 * FULL_SCALE, 7))[0] == bytes(expected)

@@ -1,0 +1,61 @@
+"""The latency floor: a raw UDP ping-pong between two Python processes on 127.0.0.1.
+
+No MAVLink, no recording, no control law: what any Python loop over loopback UDP
+pays on this machine. The rig's loop latency is reported against it.
+"""
+
+from __future__ import annotations
+
+import socket
+import struct
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+PAYLOAD = struct.Struct("<Q52x")  # 60 bytes, the size of a HIL_STATE_QUATERNION packet
+
+
+def echo(port: int, count: int) -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", port))
+        s.settimeout(30)
+        print("ready", flush=True)
+        for _ in range(count):
+            data, addr = s.recvfrom(2048)
+            s.sendto(data, addr)
+
+
+def pingpong(count: int = 5000, rate_hz: float = 1000.0) -> np.ndarray:
+    """Round-trip times (ns) of `count` pings paced at `rate_hz`."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    child = subprocess.Popen([sys.executable, "-m", "hil.udp_pingpong", str(port), str(count)],
+                             stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout is not None and child.stdout.readline().strip() == "ready"
+        rtt = np.empty(count, dtype=np.int64)
+        period = round(1e9 / rate_hz)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.settimeout(5)
+            next_t = time.monotonic_ns()
+            for i in range(count):
+                t0 = time.monotonic_ns()
+                s.sendto(PAYLOAD.pack(i), ("127.0.0.1", port))
+                s.recvfrom(2048)
+                rtt[i] = time.monotonic_ns() - t0
+                next_t += period
+                while time.monotonic_ns() < next_t:
+                    time.sleep(max(0.0, (next_t - time.monotonic_ns()) / 1e9 - 100e-6))
+        child.wait(10)
+        return rtt
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait()
+
+
+if __name__ == "__main__":
+    echo(int(sys.argv[1]), int(sys.argv[2]))
