@@ -10,6 +10,7 @@ import json
 import signal
 import sys
 import time
+from collections.abc import Callable
 from typing import Any
 
 from logs.recorder import Recorder
@@ -18,28 +19,44 @@ from protocols.can_link import CanLink
 
 
 def record_bus(interface: str | None, channel: str | None, out: str, duration_s: float | None = None,
-               summary_json: str | None = None) -> dict[str, Any]:
+               summary_json: str | None = None, should_stop: Callable[[], str | None] | None = None,
+               ready: Callable[[], None] | None = None) -> dict[str, Any]:
+    """Log until `should_stop()` returns a reason (or duration_s passes)."""
     link = CanLink(None, interface=interface, channel=channel)
     recorder = Recorder(out, {"run": {"role": "bus-logger", "transport": "can",
                                       "bus": json.dumps(link.config, default=str)}, "versions": versions()})
     link.tap = recorder.tap
-    stop: list[str] = []
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda signum, _f: stop.append(signal.Signals(signum).name))
     print(f"hil record: logging {link.config.get('interface')}/{link.config.get('channel')} to {out}",
           file=sys.stderr, flush=True)
+    if ready is not None:
+        ready()
     start = time.monotonic()
+    stopped_by = "duration"
     try:
-        while not stop and (duration_s is None or time.monotonic() - start < duration_s):
-            link.recv(0.1)
+        while duration_s is None or time.monotonic() - start < duration_s:
+            reason = should_stop() if should_stop is not None else None
+            if reason:
+                stopped_by = reason
+                break
+            link.recv(0.05)
+            recorder.commit()
     finally:
         link.close()
         recorder.close()
     summary = {"frames": link.counters.rx_units, "messages": link.counters.as_dict()["received"],
                "rejected": dict(link.counters.rejected), "recording": out,
-               "stopped_by": stop[0] if stop else "duration"}
+               "stopped_by": stopped_by}
     if summary_json:
         with open(summary_json, "w", encoding="utf-8") as fh:
             json.dump(summary, fh, indent=2)
     print(f"hil record: {summary['frames']} frames, rejected {summary['rejected'] or 0}", file=sys.stderr)
     return summary
+
+
+def record_bus_until_signalled(interface: str | None, channel: str | None, out: str,
+                               duration_s: float | None = None, summary_json: str | None = None) -> dict[str, Any]:
+    """The CLI's version: SIGINT or SIGTERM ends the log cleanly (summary and index written)."""
+    stop: list[str] = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda signum, _f: stop.append(signal.Signals(signum).name))
+    return record_bus(interface, channel, out, duration_s, summary_json, lambda: stop[0] if stop else None)

@@ -96,10 +96,11 @@ def cmd_rehearse(args: argparse.Namespace) -> int:
 
 
 def cmd_record(args: argparse.Namespace) -> int:
-    from hil.bus_logger import record_bus
+    from hil.bus_logger import record_bus_until_signalled
 
     try:
-        record_bus(args.can_interface, args.can_channel, args.out, args.duration_s, args.summary_json)
+        record_bus_until_signalled(args.can_interface, args.can_channel, args.out, args.duration_s,
+                                   args.summary_json)
     except ValueError as exc:
         print(f"hil record: {exc}", file=sys.stderr)
         return EXIT_USAGE

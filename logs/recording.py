@@ -19,9 +19,11 @@ from mcap.reader import make_reader
 from mcap.records import Channel, Message, Metadata
 from mcap.stream_reader import StreamReader
 
-STATE_TOPIC = "/tx/VehicleState"
+# The plant's view; a bus logger (`hil record`) receives everything, so its states,
+# guidance and commands are all on /rx/.
+STATE_TOPICS = ("/tx/VehicleState", "/rx/VehicleState")
 COMMAND_TOPIC = "/rx/SwingCommand"
-GUIDANCE_TOPIC = "/tx/Guidance"
+GUIDANCE_TOPICS = ("/tx/Guidance", "/rx/Guidance")
 STEP_TOPIC = "/plant/step"
 EVENT_TOPIC = "/events"
 
@@ -117,12 +119,14 @@ def _fill(run: RunData, messages: list[tuple[Channel, Message]]) -> None:
     states: list[list[Any]] = []
     commands: list[list[Any]] = []
     steps: list[list[Any]] = []
+    view = 1 if run.run.get("role") == "bus-logger" else 0
+    state_topic, guidance_topic = STATE_TOPICS[view], GUIDANCE_TOPICS[view]
     for channel, msg in messages:
         topic = channel.topic
         run.topics[topic] += 1
         if channel.message_encoding != "json":
             continue
-        if topic == STATE_TOPIC:
+        if topic == state_topic:
             d = json.loads(msg.data)
             states.append([d[k] for k in _STATE_FIELDS] + [msg.log_time])
         elif topic == COMMAND_TOPIC:
@@ -133,7 +137,7 @@ def _fill(run: RunData, messages: list[tuple[Channel, Message]]) -> None:
             a = d["applied_rad"]
             steps.append([d["seq"], d["sim_time_us"], a[0], a[1], a[2], d["failsafe"], d["saturated"],
                           -1 if d.get("late_ns") is None else d["late_ns"], msg.log_time])
-        elif topic == GUIDANCE_TOPIC and run.guidance is None:
+        elif topic == guidance_topic and run.guidance is None:
             d = json.loads(msg.data)
             run.guidance = (d["pitch_rad"], d["yaw_rad"], d["roll_rad"])
         elif topic == EVENT_TOPIC:
@@ -143,7 +147,7 @@ def _fill(run: RunData, messages: list[tuple[Channel, Message]]) -> None:
     run.steps = _columns(steps, ("seq", "sim_time_us", "delta_theta_rad", "delta_psi_rad", "delta_phi_rad",
                                  "failsafe", "saturated", "late_ns", "log_time"))
     if not states:
-        run.warnings.append(f"no {STATE_TOPIC} messages: is this a launch-hil recording?")
+        run.warnings.append(f"no {state_topic} messages: is this a launch-hil recording?")
     if run.guidance is None and states:
         run.warnings.append("no guidance recorded: step metrics need the reference")
 

@@ -3,6 +3,7 @@ the functional checks, so they are deterministic), MCAP recording, faults."""
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
@@ -262,3 +263,58 @@ def test_garbage_and_nan_commands_during_a_run_are_rejected_and_counted(procs, t
     assert sum(1 for e in run.events if e["kind"] == "rejected") == n_nan + n_garbage
     assert np.all(np.isfinite(run.states["theta_rad"])) and np.all(np.isfinite(run.steps["delta_theta_rad"]))
     assert run_results(run)["results"]["autopilot"]["pitch"]["sse"] == pytest.approx(0.1265, abs=2e-3)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_signal_stops_cleanly_and_finalises_the_recording(procs, tmp_path, free_udp_port, sig):
+    plant, ap, rec, summary = _start_pair(procs, free_udp_port, tmp_path, "--mode", "realtime", "--rate-hz", "250",
+                                          "--duration-s", "60")
+    time.sleep(2.0)
+    plant.send_signal(sig)
+    _, err = plant.communicate(timeout=30)
+    assert plant.returncode == 0, err
+    s = json.loads(summary.read_text())
+    assert s["outcome"] == f"stopped by {signal.Signals(sig).name}" and 0 < s["steps"] < 15000
+    run = read_recording(rec)
+    assert run.complete and not run.warnings
+    assert ap.wait(10) == 0  # the autopilot left when the plant said STOPPED
+
+
+def test_recording_passes_doctor_style_checks(tmp_path, free_udp_port):
+    """What `mcap doctor` checks, with the mcap library (the Go CLI is not installable here):
+    chunk CRCs, that the indexes and statistics agree with the messages actually stored,
+    and that messages on each channel are in log-time order with their sequence numbers."""
+    from mcap.reader import make_reader
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader
+
+    out = tmp_path / "run.mcap"
+    run_rehearsal(Rehearsal("paper-coupled", "mavlink", "lockstep", "fuzzy", str(out), free_udp_port,
+                            duration_s=0.5, quiet=True))
+    with out.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    with out.open("rb") as f:  # decompresses every chunk and checks its CRC (raises on a bad one)
+        inner = list(StreamReader(f, skip_magic=False, validate_crcs=True).records)
+    with out.open("rb") as f:
+        chunks = [r for r in StreamReader(f, skip_magic=False, emit_chunks=True).records if isinstance(r, Chunk)]
+    assert inner and all(c.uncompressed_crc != 0 for c in chunks)
+    assert len(chunks) == len(summary.chunk_indexes) == summary.statistics.chunk_count
+    per_channel: dict[int, list] = {}
+    with out.open("rb") as f:
+        for _, channel, msg in make_reader(f).iter_messages(log_time_order=False):
+            per_channel.setdefault(channel.id, []).append((msg.log_time, msg.sequence))
+    assert sum(len(v) for v in per_channel.values()) == summary.statistics.message_count
+    for cid, msgs in per_channel.items():
+        assert len(msgs) == summary.statistics.channel_message_counts[cid]
+        assert [s for _, s in msgs] == list(range(len(msgs)))
+        assert all(a <= b for (a, _), (b, _) in itertools.pairwise(msgs))
+    assert summary.statistics.message_start_time <= summary.statistics.message_end_time
+
+
+def test_autopilot_deploys_without_the_plant_side():
+    code = ("import sys, autopilot.cli, autopilot.node, autopilot.config, protocols.config, "
+            "protocols.mavlink_link, protocols.can_link; "
+            "bad = [m for m in sys.modules if m.split('.')[0] in ('plant_server', 'logs', 'hil', 'scenarios')]; "
+            "print(bad); sys.exit(1 if bad else 0)")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=REPO)
+    assert proc.returncode == 0, proc.stdout + proc.stderr

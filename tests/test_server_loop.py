@@ -94,3 +94,32 @@ def test_lockstep_command_timeout_engages_failsafe_and_steps_on():
     assert summary["command_timeouts"] == 1 and summary["failsafe_engaged"] == 1
     assert summary["failsafe_steps"] == 50
     assert server.plant.state == (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # neutral swing from rest: nothing moved
+
+
+def test_bus_logger_sees_every_frame_both_nodes_sent(tmp_path):
+    from hil.bus_logger import record_bus
+
+    channel = f"hil-{uuid.uuid4().hex[:8]}"
+    done = threading.Event()
+    listening = threading.Event()
+    out = tmp_path / "bus.mcap"
+    logger: dict = {}
+    t = threading.Thread(target=lambda: logger.update(record_bus(
+        "virtual", channel, str(out), should_stop=lambda: "done" if done.is_set() else None,
+        ready=listening.set)), daemon=True)
+    t.start()
+    assert listening.wait(10)
+    scenario = replace(load_scenario("paper-coupled"), duration_s=0.5)
+    with CanLink(Node.PLANT, interface="virtual", channel=channel) as plant_link, \
+            CanLink(Node.AUTOPILOT, interface="virtual", channel=channel) as ap_link:
+        _, res = run_pair(scenario, plant_link, ap_link, "fuzzy")
+        import time
+
+        time.sleep(0.3)  # let the logger drain the bus
+        done.set()
+        t.join(30)
+    sent = res["plant"]["link"]["tx_units"] + res["ap"]["link"]["tx_units"]
+    assert logger["frames"] == sent and logger["rejected"] == {}
+    run = read_recording(out)
+    assert run.complete and run.topics["/raw/rx"] == sent
+    assert len(run.states["seq"]) == 501 and len(run.commands["state_seq"]) == 501  # decoded, echoes resolved
