@@ -5,7 +5,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: rehearse test lint simulate reproduce bench clean
+.PHONY: rehearse test test-vcan lint simulate reproduce bench clean
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "need Python 3.11 or newer, found " + sys.version.split()[0])'
@@ -20,6 +20,23 @@ rehearse: $(STAMP)
 test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/pytest
+	@$(MAKE) --no-print-directory test-vcan
+
+# The vcan tests: natively where vcan0 exists, else in a VM (tools/vcan-vm), else a loud skip.
+HAS_VCAN0 := $(BIN)/python -c 'import socket; socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).bind(("vcan0",))'
+test-vcan: $(STAMP)
+	@if $(HAS_VCAN0) 2>/dev/null; then \
+		echo "vcan0 is here: running the vcan tests natively"; \
+		$(BIN)/pytest -p no:cacheprovider tests/vcan; \
+	elif command -v qemu-system-x86_64 >/dev/null 2>&1 || [ "$$(id -u)" = 0 ]; then \
+		echo "no SocketCAN here: running the vcan tests in a VM (tools/vcan-vm, a few minutes)"; \
+		tools/vcan-vm $(BIN)/pytest -p no:cacheprovider tests/vcan; \
+	else \
+		echo "*******************************************************************************"; \
+		echo "*** SKIPPED the vcan tests: no vcan0 and no qemu to make one.                ***"; \
+		echo "*** apt-get install qemu-system-x86 busybox-static kmod cpio can-utils        ***"; \
+		echo "*******************************************************************************"; \
+	fi
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

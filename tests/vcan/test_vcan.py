@@ -1,0 +1,177 @@
+"""The two-process rehearsal over a real SocketCAN vcan0.
+
+These run where vcan0 exists: natively, or inside the VM of tools/vcan-vm (`make test-vcan`,
+which README's `make test` runs). Elsewhere they skip with the reason. Under the VM's
+software emulation Python runs ~50x slower, so timings here are never performance figures.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cantools
+import pytest
+
+from hil.rehearse import Rehearsal, run_rehearsal
+from logs.recording import read_recording
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _vcan0() -> bool:
+    try:
+        with socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW) as s:
+            s.bind(("vcan0",))
+        return True
+    except (OSError, AttributeError):
+        return False
+
+
+pytestmark = [
+    pytest.mark.skipif(not _vcan0(), reason="no SocketCAN vcan0 here: `make test-vcan` runs these in a VM"),
+    pytest.mark.timeout(900),
+]
+# DBC quantisation (docs/wire-contract.md): step metrics of CAN and MAVLink runs agree to
+# a few 1e-3 of the 1 rad command; measured agreement is reported by the assertion message.
+METRIC_TOLERANCE = 5e-3
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _can(tmp_path, name, **kw):
+    return run_rehearsal(Rehearsal(transport="can", can_interface="socketcan", can_channel="vcan0",
+                                   out=str(tmp_path / f"{name}.mcap"), quiet=True, **kw))
+
+
+@pytest.mark.parametrize("scenario", ["paper-nominal", "paper-coupled"])
+def test_can_lockstep_metrics_match_mavlink_lockstep(tmp_path, scenario):
+    can_res = _can(tmp_path, "can", scenario=scenario, mode="lockstep", controller="pd")
+    mav_res = run_rehearsal(Rehearsal(scenario, "mavlink", "lockstep", "pd", str(tmp_path / "mav.mcap"),
+                                      _free_port(), quiet=True))
+    assert can_res["exit_status"]["plant"] == 0 and mav_res["exit_status"]["plant"] == 0
+    assert can_res["loop"]["rejected"] == {} and can_res["loop"]["states_answered"] == 3001
+    for channel, metrics in mav_res["results"]["pd"].items():
+        for name, value in metrics.items():
+            other = can_res["results"]["pd"][channel][name]
+            if value is None:
+                assert other is None
+            else:
+                assert abs(other - value) <= METRIC_TOLERANCE, (channel, name, other, value)
+
+
+def _start_logger(tmp_path):
+    summary = tmp_path / "logger.json"
+    proc = subprocess.Popen([sys.executable, "-m", "hil.cli", "record", "--can-interface", "socketcan",
+                             "--can-channel", "vcan0", "--out", str(tmp_path / "bus.mcap"),
+                             "--summary-json", str(summary)], cwd=REPO, stderr=subprocess.PIPE, text=True)
+    assert "logging" in proc.stderr.readline()
+    return proc, summary
+
+
+def test_bus_logger_process_sees_every_frame_both_nodes_sent(tmp_path):
+    logger, summary = _start_logger(tmp_path)
+    try:
+        res = _can(tmp_path, "run", scenario="paper-coupled", mode="lockstep", controller="fuzzy", duration_s=0.5)
+        time.sleep(2.0)  # let the logger drain its socket
+    finally:
+        logger.send_signal(signal.SIGINT)
+        logger.wait(120)
+    frames = json.loads(summary.read_text())["frames"]
+    sent = res["plant"]["link"]["tx_units"] + res["autopilot"]["link"]["tx_units"]
+    assert frames == sent
+    run = read_recording(tmp_path / "bus.mcap")
+    assert run.complete and run.topics["/raw/rx"] == sent
+
+
+def _parse_candump(text: str) -> list[tuple[int, bytes]]:
+    frames = []
+    for line in text.splitlines():
+        parts = line.split()
+        if len(parts) == 3 and "#" in parts[2]:
+            ident, data = parts[2].split("#", 1)
+            frames.append((int(ident, 16), bytes.fromhex(data)))
+    return frames
+
+
+@pytest.mark.skipif(shutil.which("candump") is None, reason="needs can-utils (candump, cansend)")
+def test_candump_log_decodes_with_cantools_and_the_project_dbc(tmp_path):
+    log = tmp_path / "candump.log"
+    with log.open("w") as fh:  # -d: candump reports frames the kernel dropped for it
+        dump = subprocess.Popen(["stdbuf", "-oL", "candump", "-L", "-d", "vcan0"], stdout=fh, text=True)
+        time.sleep(1.0)
+        try:
+            res = _can(tmp_path, "run", scenario="paper-nominal", mode="lockstep", controller="pd", duration_s=0.5)
+            time.sleep(3.0)
+        finally:
+            dump.send_signal(signal.SIGINT)
+            dump.wait(60)
+    frames = _parse_candump(log.read_text())
+    db = cantools.database.load_file(str(REPO / "protocols" / "hil.dbc"), strict=True)
+    decoded = [db.decode_message(ident, data) for ident, data in frames]  # raises on anything foreign
+    assert len(decoded) == res["plant"]["link"]["tx_units"] + res["autopilot"]["link"]["tx_units"]
+    thetas = [d["Theta"] for (ident, _), d in zip(frames, decoded) if ident == 0x100]
+    assert len(thetas) == 501 and max(thetas) > 1.0  # the PD's overshoot, read by cantools alone
+
+
+@pytest.mark.skipif(shutil.which("cansend") is None, reason="needs can-utils (candump, cansend)")
+def test_injected_bad_frames_are_rejected_counted_and_recorded(tmp_path, free_run_seconds=1.0):
+    rec = tmp_path / "run.mcap"
+    summary = tmp_path / "plant.json"
+    ready = tmp_path / "ready"
+    plant = subprocess.Popen([sys.executable, "-m", "plant_server.cli", "--transport", "can", "--can-interface",
+                              "socketcan", "--can-channel", "vcan0", "--mode", "lockstep", "--duration-s",
+                              str(free_run_seconds), "--record", str(rec), "--summary-json", str(summary),
+                              "--ready-file", str(ready), "--quiet"], cwd=REPO)
+    while not ready.exists():
+        time.sleep(0.05)
+    # Catch the autopilot's first counters frame (0x1E1) as it goes by, to replay it.
+    catch = subprocess.Popen(["candump", "-L", "-n", "1", "vcan0,1E1:7FF"], stdout=subprocess.PIPE, text=True)
+    time.sleep(0.3)
+    ap = subprocess.Popen([sys.executable, "-m", "autopilot.cli", "--transport", "can", "--can-interface",
+                           "socketcan", "--can-channel", "vcan0", "--quiet"], cwd=REPO)
+    try:
+        out, _ = catch.communicate(timeout=120)
+        [(ident, data)] = _parse_candump(out)
+        frame = data.hex().upper()
+        flipped = bytearray(data)
+        flipped[7] ^= 0x10
+        for spec in (f"{ident:03X}#{frame}",  # replay: the same alive counter again
+                     f"{ident:03X}#{flipped.hex().upper()}",  # a corrupted bit: bad CRC
+                     "555#0011223344556677",  # an id the DBC does not have
+                     f"{ident:03X}#0102"):  # the right id with the wrong length
+            subprocess.run(["cansend", "vcan0", spec], check=True, timeout=30)
+        assert plant.wait(600) == 0
+    finally:
+        for p in (plant, ap):
+            if p.poll() is None:
+                p.kill()
+        ap.wait(60)
+    rejected = json.loads(summary.read_text())["link"]["rejected"]
+    # The replay is "repeated" if it beat the autopilot's next counters frame, "stale" if not.
+    replay = {"repeated_counter", "stale_counter"} & set(rejected)
+    assert replay and rejected[replay.pop()] >= 1, rejected
+    for reason in ("bad_crc", "unknown_id", "wrong_length"):
+        assert rejected.get(reason, 0) >= 1, (reason, rejected)
+    run = read_recording(rec)
+    recorded = {e.get("reason") for e in run.events if e["kind"] == "rejected"}
+    assert {"bad_crc", "unknown_id", "wrong_length"} <= recorded and recorded & {"repeated_counter", "stale_counter"}
+    assert len(run.states["seq"]) == int(free_run_seconds * 1000) + 1  # the run completed
+
+
+def test_realtime_run_over_vcan_completes(tmp_path):
+    """Realtime under emulation: only completion is checked; its timings are not figures."""
+    res = _can(tmp_path, "rt", scenario="paper-nominal", mode="realtime", controller="pd", duration_s=2.0,
+               rate_hz=50.0)
+    assert res["exit_status"]["plant"] == 0
+    assert res["plant"]["outcome"] == "completed" and res["plant"]["steps"] == 100
