@@ -28,6 +28,15 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         from hil.plots import plot_attitude
 
         plot_attitude(runs, Path(args.plot), f"hil simulate: {scenario.name}")
+    written = []
+    if args.out:
+        from hil.simulate import record_offline
+
+        out = Path(args.out)
+        for c, tr in runs.items():
+            path = out if len(runs) == 1 else out.with_name(f"{out.stem}-{c}{out.suffix}")
+            path.parent.mkdir(parents=True, exist_ok=True)
+            written.append(record_offline(tr, scenario, c, path))
     if args.json:
         doc = {"scenario": scenario.name, "results": results,
                "saturation_counts": {c: tr.saturation_counts for c, tr in runs.items()}}
@@ -42,33 +51,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
                 print(f"{c}: actuator saturated (periods per channel): {tr.saturation_counts}")
         if args.plot:
             print(f"plot written to {args.plot}")
+        for path in written:
+            print(f"recording written to {path}")
     return 0
-
-
-def format_loop(loop: dict) -> str:
-    from logs.tables import format_table
-
-    def us(v: float | None) -> str | None:
-        return None if v is None else f"{v:.0f}"
-
-    lat = loop.get("latency", {})
-    rows = [["loop latency [us]", f"p50 {us(lat.get('p50_us'))}  p95 {us(lat.get('p95_us'))}  "
-             f"p99 {us(lat.get('p99_us'))}  max {us(lat.get('max_us'))}  ({lat.get('samples', 0)} samples)"]]
-    if "state_period" in loop:
-        sp = loop["state_period"]
-        rows.append(["state period [us]", f"mean {sp['mean_us']:.1f}  jitter p99 {sp['jitter_p99_us']:.1f}"])
-    if "lateness" in loop:
-        rows.append(["step lateness [us]", f"p50 {us(loop['lateness']['p50_us'])}  p99 {us(loop['lateness']['p99_us'])}"
-                     f"  max {us(loop['lateness']['max_us'])}"])
-    rows.append(["deadline misses", str(loop.get("deadline_misses", 0))])
-    if "states_sent" in loop:
-        rows.append(["states sent / answered", f"{loop['states_sent']} / {loop['states_answered']}"
-                     f"  (duplicates {loop['duplicate_commands']}, out of order {loop['out_of_order_commands']})"])
-        ac = loop["autopilot_compute_us"]
-        rows.append(["autopilot compute [us]", f"p50 {ac['p50']:.0f}  p99 {ac['p99']:.0f}  max {ac['max']:.0f}"])
-    rows.append(["failsafe / saturated steps", f"{loop.get('failsafe_steps', 0)} / {loop.get('saturated_steps', 0)}"])
-    rows.append(["rejected", ", ".join(f"{k} {v}" for k, v in loop.get("rejected", {}).items()) or "0"])
-    return format_table(["loop", "value"], rows)
 
 
 def cmd_rehearse(args: argparse.Namespace) -> int:
@@ -85,6 +70,8 @@ def cmd_rehearse(args: argparse.Namespace) -> int:
         if results["results"]:
             print(format_metrics(results["results"]))
         if "loop" in results:
+            from hil.review import format_loop
+
             print(format_loop(results["loop"]))
         for w in results.get("warnings", []):
             print(f"warning: {w}")
@@ -93,6 +80,43 @@ def cmd_rehearse(args: argparse.Namespace) -> int:
         print(f"hil rehearse: plant-server exited with status {status['plant']}", file=sys.stderr)
         return 1
     return 0
+
+
+def cmd_review(args: argparse.Namespace) -> int:
+    from hil import review
+
+    try:
+        run, doc = review.load(args.recording)
+        runs, docs = [run], [doc]
+        if args.compare:
+            other_run, other = review.load(args.compare)
+            runs.append(other_run)
+            docs.append(other)
+            doc["compare"] = {"other": other, "delta": review.compare(doc, other)}
+    except review.ReviewError as exc:
+        print(f"hil review: {exc}", file=sys.stderr)
+        return exc.status
+    if args.plots:
+        from logs.plotting import PlottingUnavailable
+        from logs.review_plots import write_plots
+
+        try:
+            doc["plots"] = [str(p) for p in write_plots(runs, Path(args.plots))]
+        except (PlottingUnavailable, OSError) as exc:
+            print(f"hil review: plots: {exc}", file=sys.stderr)
+            return EXIT_USAGE
+    if args.json:
+        print(json.dumps(doc, indent=2, allow_nan=False, default=str))
+    else:
+        print(review.format_review(doc))
+        if args.compare:
+            print()
+            print(review.format_review(docs[1]))
+            print()
+            print(review.format_comparison(doc, docs[1], doc["compare"]["delta"]))
+        for p in doc.get("plots", []):
+            print(f"plot: {p}")
+    return review.exit_status(docs)
 
 
 def cmd_record(args: argparse.Namespace) -> int:
@@ -148,6 +172,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controller", choices=[*CONTROLLER_KINDS, "both"], default="both")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     p.add_argument("--plot", metavar="FILE.png", help="write attitude against command")
+    p.add_argument("--out", metavar="FILE.mcap", help="record the run in the rig's format, for hil review "
+                   "(with both controllers: FILE-pd.mcap and FILE-fuzzy.mcap)")
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("rehearse", help="plant server and autopilot as two processes, metrics from the recording")
@@ -163,6 +189,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate-hz", type=float)
     p.add_argument("--json", action="store_true", help="print one JSON object (hil simulate --json shape + loop)")
     p.set_defaults(func=cmd_rehearse)
+
+    p = sub.add_parser("review", help="metrics, loop figures, events and plots from a recording alone")
+    p.add_argument("recording", metavar="RUN.mcap")
+    p.add_argument("--json", action="store_true", help="one JSON object: results, loop, events, warnings")
+    p.add_argument("--plots", metavar="DIR", help="write PNG figures into DIR")
+    p.add_argument("--compare", metavar="OTHER.mcap", help="put another run beside this one, with deltas")
+    p.set_defaults(func=cmd_review)
 
     p = sub.add_parser("record", help="log every frame on a CAN bus to MCAP (listen only)")
     p.add_argument("--can-interface")

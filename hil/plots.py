@@ -7,20 +7,9 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from logs.plotting import PlottingUnavailable, pyplot
 
-class PlottingUnavailable(RuntimeError):
-    pass
-
-
-def pyplot() -> Any:
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        raise PlottingUnavailable("plots need matplotlib: pip install 'launch-hil[plots]'") from None
-    return plt
+__all__ = ["PlottingUnavailable", "plot_attitude", "pyplot"]
 
 
 def plot_attitude(runs: Mapping[str, Any], path: Path, title: str) -> None:

@@ -1,4 +1,4 @@
-"""Step and loop metrics of a recorded run (the shared core of `hil rehearse` and `hil review`)."""
+"""Step and loop metrics of a recorded run: the shared core of `hil rehearse` and `hil review`."""
 
 from __future__ import annotations
 
@@ -10,72 +10,149 @@ from logs.recording import RunData
 from logs.step_metrics import StepMetrics, step_metrics
 
 CHANNEL_ANGLE = {"pitch": "theta_rad", "yaw": "psi_rad", "roll": "phi_rad"}
+CHANNEL_DEFLECTION = {"pitch": "delta_theta_rad", "yaw": "delta_psi_rad", "roll": "delta_phi_rad"}
+TIMELINE_KINDS = ("autopilot_connected", "stale_command", "command_timeout", "failsafe_engaged", "failsafe_cleared",
+                  "heartbeat_lost", "heartbeat_recovered", "model_domain_error")
+
+
+def reference(run: RunData) -> tuple[float, float, float] | None:
+    if run.guidance is not None:
+        return run.guidance
+    scenario = run.scenario
+    if scenario is not None:
+        c = scenario["command"]
+        return (c["pitch_rad"], c["yaw_rad"], c["roll_rad"])
+    return None
 
 
 def step_results(run: RunData) -> dict[str, StepMetrics]:
     s = run.states
-    if run.guidance is None or len(s.get("seq", [])) < 2:
+    ref = reference(run)
+    if ref is None or len(s.get("seq", ())) < 2:
         return {}
     order = np.argsort(s["seq"], kind="stable")
     t = s["sim_time_us"][order] * 1e-6
-    return {ch: step_metrics(t, s[field][order], ref)
-            for (ch, field), ref in zip(CHANNEL_ANGLE.items(), run.guidance)}
+    return {ch: step_metrics(t, s[f][order], r) for (ch, f), r in zip(CHANNEL_ANGLE.items(), ref)}
 
 
-def _pcts(values_ns: np.ndarray) -> dict[str, float | None]:
-    if values_ns.size == 0:
+def _pcts(values: np.ndarray, scale: float = 1e-3) -> dict[str, float | None]:
+    """p50/p95/p99/max of values (ns by default), in microseconds."""
+    if values.size == 0:
         return {"p50_us": None, "p95_us": None, "p99_us": None, "max_us": None}
-    p = np.percentile(values_ns, (50, 95, 99, 100)) / 1e3
+    p = np.percentile(values, (50, 95, 99, 100)) * scale
     return {"p50_us": float(p[0]), "p95_us": float(p[1]), "p99_us": float(p[2]), "max_us": float(p[3])}
 
 
-def loop_results(run: RunData) -> dict[str, Any]:
+def latencies_ns(run: RunData) -> np.ndarray:
+    """Per answered sample: command received minus the answered state sent."""
     s, c = run.states, run.commands
+    if not len(s.get("seq", ())) or not len(c.get("state_seq", ())):
+        return np.empty(0, dtype=np.int64)
+    order = np.argsort(s["seq"])
+    seqs, tx = s["seq"][order], s["tx_ns"][order]
+    idx = np.searchsorted(seqs, c["state_seq"])
+    idx = np.clip(idx, 0, len(seqs) - 1)
+    hit = seqs[idx] == c["state_seq"]
+    return c["rx_ns"][hit] - tx[idx[hit]]
+
+
+def stream_period(times_ns: np.ndarray, nominal_ns: float | None = None) -> dict[str, float] | None:
+    """Mean period of a stream and the p99 of its deviation from the nominal (default: median) period."""
+    if times_ns.size < 3:
+        return None
+    period = np.diff(np.sort(times_ns)).astype(float)
+    nominal = float(np.median(period)) if nominal_ns is None else nominal_ns
+    return {"mean_us": float(period.mean()) / 1e3, "nominal_us": nominal / 1e3,
+            "jitter_p99_us": float(np.percentile(np.abs(period - nominal), 99)) / 1e3, "count": int(times_ns.size)}
+
+
+def _rate_hz(run: RunData) -> float | None:
+    scenario = run.scenario
+    try:
+        return float(run.run["rate_hz"]) if "rate_hz" in run.run else float(scenario["run"]["rate_hz"])
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
+def loop_results(run: RunData) -> dict[str, Any]:
+    s, c, st = run.states, run.commands, run.steps
     out: dict[str, Any] = {}
-    if len(s["seq"]) and len(c["state_seq"]):
-        tx_by_seq = dict(zip(s["seq"].tolist(), s["tx_ns"].tolist()))
-        lat = np.array([rx - tx_by_seq[q] for q, rx in zip(c["state_seq"].tolist(), c["rx_ns"].tolist())
-                        if q in tx_by_seq], dtype=np.int64)
-        out["latency"] = {**_pcts(lat), "samples": int(lat.size)}
-        answered = np.unique(c["state_seq"])
-        out["states_sent"] = len(s["seq"])
-        out["states_answered"] = int(answered.size)
-        out["unanswered_states"] = len(set(s["seq"].tolist()) - set(answered.tolist()))
-        out["duplicate_commands"] = int(len(c["state_seq"]) - answered.size)
-        out["out_of_order_commands"] = int(np.sum(np.diff(c["state_seq"]) < 0))
-        compute = c["compute_time_us"].astype(float)
-        out["autopilot_compute_us"] = {"p50": float(np.median(compute)), "p99": float(np.percentile(compute, 99)),
-                                       "max": float(compute.max())}
-    else:
-        out["latency"] = {**_pcts(np.empty(0)), "samples": 0}
-    if len(s["tx_ns"]) > 1:
-        period = np.diff(np.sort(s["tx_ns"]))
-        out["state_period"] = {"mean_us": float(period.mean()) / 1e3, "jitter_p99_us":
-                               float(np.percentile(np.abs(period - np.median(period)), 99)) / 1e3}
-    st = run.steps
-    late = st["late_ns"][st["late_ns"] >= 0] if len(st["late_ns"]) else np.empty(0)
-    out["deadline_misses"] = sum(1 for e in run.events if e.get("kind") == "deadline_miss")
+    lat = latencies_ns(run)
+    out["latency"] = {**_pcts(lat), "samples": int(lat.size)}
+    rate = _rate_hz(run)
+    realtime = run.run.get("mode") == "realtime"
+    nominal = 1e9 / rate if (rate and realtime) else None
+    periods = {"VehicleState (tx)": stream_period(s.get("tx_ns", np.empty(0)), nominal),
+               "SwingCommand (rx)": stream_period(c.get("rx_ns", np.empty(0)), nominal)}
+    for topic, times in sorted(run.stream_times.items()):
+        periods[topic] = stream_period(times)
+    out["stream_periods"] = {k: v for k, v in periods.items() if v is not None}
+    if len(s.get("seq", ())):
+        sent = np.unique(s["seq"])
+        answered = np.unique(c["state_seq"]) if len(c.get("state_seq", ())) else np.empty(0, dtype=np.int64)
+        out["states_sent"] = int(sent.size)
+        out["states_answered"] = int(np.intersect1d(sent, answered).size)
+        out["unanswered_states"] = int(sent.size - out["states_answered"])
+        out["duplicate_commands"] = int(len(c.get("state_seq", ())) - answered.size)
+        out["out_of_order_commands"] = int(np.sum(np.diff(c["state_seq"]) < 0)) if len(c["state_seq"]) else 0
+    if len(c.get("compute_time_us", ())):
+        ct = c["compute_time_us"].astype(float)
+        out["autopilot_compute_us"] = {"p50": float(np.median(ct)), "p99": float(np.percentile(ct, 99)),
+                                       "max": float(ct.max())}
+    out["wire"] = {k: {"received": v.received, "lost": v.lost, "duplicated": v.duplicated,
+                       "out_of_order": v.out_of_order} for k, v in sorted(run.wire_sequence.items())}
+    steps = len(st.get("seq", ()))
+    out["steps"] = steps
+    misses = sum(1 for e in run.events if e.get("kind") == "deadline_miss")
+    out["deadline_misses"] = misses
+    out["deadline_miss_rate"] = misses / steps if steps else None
+    late = st["late_ns"][st["late_ns"] >= 0] if steps else np.empty(0)
     if late.size:
         out["lateness"] = _pcts(late)
-    out["failsafe_steps"] = int(np.sum(st["failsafe"])) if len(st["failsafe"]) else 0
-    out["saturated_steps"] = int(np.sum(st["saturated"])) if len(st["saturated"]) else 0
+    out["failsafe_steps"] = int(np.sum(st["failsafe"])) if steps else 0
+    out["saturation_counts"] = saturation_counts(run)
     rejected: dict[str, int] = {}
+    counts: dict[str, int] = {}
     for e in run.events:
-        if e.get("kind") == "rejected":
-            rejected[e.get("reason", "?")] = rejected.get(e.get("reason", "?"), 0) + 1
-    out["rejected"] = rejected
+        kind = e.get("kind", "?")
+        counts[kind] = counts.get(kind, 0) + 1
+        if kind == "rejected":
+            reason = e.get("reason", "?")
+            rejected[reason] = rejected.get(reason, 0) + 1
+    out["rejected"] = dict(sorted(rejected.items()))
+    out["event_counts"] = dict(sorted(counts.items()))
     return out
 
 
+def saturation_counts(run: RunData) -> dict[str, int]:
+    """Periods each actuator spent at its swing limit (the limit from the scenario metadata)."""
+    st = run.steps
+    scenario = run.scenario
+    if not len(st.get("seq", ())):
+        return {}
+    if scenario is None:
+        return {"any": int(np.sum(st["saturated"]))}
+    limit = float(scenario["actuator"]["swing_limit_rad"])
+    return {ch: int(np.sum(np.abs(st[f]) >= limit * (1 - 1e-12))) for ch, f in CHANNEL_DEFLECTION.items()}
+
+
+def timeline(run: RunData) -> list[dict[str, Any]]:
+    """Watchdog, failsafe and link events with their time since the first state, in seconds."""
+    t0 = int(run.states["tx_ns"].min()) if len(run.states.get("tx_ns", ())) else \
+        (run.events[0]["log_time"] if run.events else 0)
+    return [{"t_s": (e["log_time"] - t0) / 1e9, **{k: v for k, v in e.items() if k != "log_time"}}
+            for e in run.events if e.get("kind") in TIMELINE_KINDS]
+
+
 def run_results(run: RunData) -> dict[str, Any]:
-    """The `hil simulate --json` shape (results keyed by controller) plus loop and events."""
+    """The `hil simulate --json` shape (results keyed by controller) plus loop, events, warnings."""
     controller = run.run.get("label.controller", "autopilot")
     scenario = run.scenario
+    results = step_results(run)
     return {
         "scenario": scenario["name"] if scenario else run.metadata.get("scenario", {}).get("name"),
-        "results": {controller: step_results(run)},
+        "results": {controller: results} if results else {},
         "loop": loop_results(run),
-        "events": {k: sum(1 for e in run.events if e.get("kind") == k)
-                   for k in sorted({e.get("kind", "?") for e in run.events})},
+        "events": timeline(run),
         "warnings": list(run.warnings),
     }
