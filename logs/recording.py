@@ -13,6 +13,7 @@ from array import array
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from operator import itemgetter
 from pathlib import Path
 from typing import Any
 
@@ -63,9 +64,8 @@ class _Columns:
         if len(self._pending) >= BATCH:
             self.flush()
 
-    def _rows(self, docs: list[dict[str, Any]]) -> Iterator[tuple[str, list[Any]]]:
-        for f in self.fields:
-            yield f, [d[f] for d in docs]
+    def _rows(self, docs: list[dict[str, Any]]) -> Iterator[tuple[str, Any]]:
+        return zip(self.fields, zip(*map(itemgetter(*self.fields), docs)))
 
     def flush(self) -> None:
         if not self._pending:
@@ -139,38 +139,52 @@ class RunData:
 
 
 class _Sequences:
-    """Follows MAVLink packet sequence numbers (per system/component) or CAN alive
-    counters (per frame id) of received raw units."""
+    """MAVLink packet sequence numbers (per system/component) and CAN alive counters (per
+    frame id) of the received raw units: collected as (sender, value) pairs while reading,
+    analysed with numpy at the end."""
 
     def __init__(self) -> None:
-        self.last: dict[str, int] = {}
-        self.stats: dict[str, SequenceStats] = {}
+        self.mavlink = bytearray()  # sysid, compid, seq per packet
+        self.can = bytearray()  # can_id (4 bytes LE), counter per frame
 
     def feed(self, encoding: str, unit: bytes) -> None:
-        if encoding == "mavlink2" and len(unit) >= 10 and unit[0] == 0xFD:
-            key, value, modulus = f"mavlink {unit[5]}/{unit[6]}", unit[4], 256
+        if encoding == "mavlink2":
+            if len(unit) >= 10 and unit[0] == 0xFD:
+                self.mavlink += bytes((unit[5], unit[6], unit[4]))
         elif encoding == "can_frame" and len(unit) == 16:
-            key, value, modulus = f"can 0x{int.from_bytes(unit[:4], 'little') & 0x1FFFFFFF:03x}", unit[9] & 0x0F, 16
-        else:
-            return
-        s = self.stats.setdefault(key, SequenceStats())
-        s.received += 1
-        last = self.last.get(key)
-        self.last[key] = value
-        if last is None:
-            return
-        delta = (value - last) % modulus
-        if delta == 0:
-            s.duplicated += 1
-        elif delta > modulus // 2:
-            s.out_of_order += 1
-            self.last[key] = last
-        else:
-            s.lost += delta - 1
+            self.can += unit[0:4] + unit[9:10]
 
+    @staticmethod
+    def _analyse(keys: np.ndarray, values: np.ndarray, modulus: int) -> SequenceStats:
+        s = SequenceStats(received=int(values.size))
+        last = int(values[0])
+        # Sequential (a small state machine): a late unit must not count as a huge gap.
+        for v in values[1:].tolist():
+            delta = (v - last) % modulus
+            if delta == 0:
+                s.duplicated += 1
+            elif delta > modulus // 2:
+                s.out_of_order += 1
+                continue
+            else:
+                s.lost += delta - 1
+            last = v
+        return s
 
-def _iter_complete(f: Any) -> Iterator[tuple[Channel, Message]]:
-    yield from ((c, m) for _, c, m in make_reader(f).iter_messages(log_time_order=False))
+    @property
+    def stats(self) -> dict[str, SequenceStats]:
+        out = {}
+        m = np.frombuffer(bytes(self.mavlink), dtype=np.uint8).reshape(-1, 3)
+        for sysid, compid in {(int(a), int(b)) for a, b in np.unique(m[:, :2], axis=0)} if len(m) else ():
+            sel = (m[:, 0] == sysid) & (m[:, 1] == compid)
+            out[f"mavlink {sysid}/{compid}"] = self._analyse(m[sel, :2], m[sel, 2].astype(np.int64), 256)
+        c = np.frombuffer(bytes(self.can), dtype=np.uint8).reshape(-1, 5)
+        if len(c):
+            ids = c[:, :4].copy().view("<u4").ravel() & 0x1FFFFFFF
+            for can_id in np.unique(ids).tolist():
+                sel = ids == can_id
+                out[f"can 0x{can_id:03x}"] = self._analyse(ids[sel], (c[sel, 4] & 0x0F).astype(np.int64), 16)
+        return out
 
 
 def read_recording(path: str | Path) -> RunData:
@@ -193,68 +207,84 @@ def read_recording(path: str | Path) -> RunData:
         except (McapError, EOFError, ValueError, OSError, AssertionError):
             summary = None
         f.seek(0)
-        if summary is not None:
-            for md in make_reader(f).iter_metadata():
-                run.metadata[md.name] = dict(md.metadata)
-            f.seek(0)
-            _fill(run, _iter_complete(f))
-        else:
+        if summary is None:
             run.complete = False
             run.warnings.append("recording has no summary or index (cut short?): read front to back")
-            _fill(run, _iter_sequential(f, run))
+        # Front to back in both cases: the library's seeking reader decompresses every chunk
+        # before it yields a message in file order, which costs memory in proportion to the file.
+        _fill(run, f)
     _check(run)
     return run
 
 
-def _iter_sequential(f: Any, run: RunData) -> Iterator[tuple[Channel, Message]]:
-    channels: dict[int, Channel] = {}
-    try:
-        for record in StreamReader(f, skip_magic=False).records:
-            if isinstance(record, Channel):
-                channels[record.id] = record
-            elif isinstance(record, Message) and record.channel_id in channels:
-                yield channels[record.channel_id], record
-            elif isinstance(record, Metadata):
-                run.metadata[record.name] = dict(record.metadata)
-    except (McapError, EOFError, ValueError, OSError, KeyError, AssertionError) as exc:
-        run.warnings.append(f"stopped at a damaged or incomplete record ({type(exc).__name__}): "
-                            "data after the last complete chunk is lost")
-
-
-def _fill(run: RunData, messages: Iterator[tuple[Channel, Message]]) -> None:
-    view: int | None = None
+def _fill(run: RunData, f: Any) -> None:
+    """One pass front to back. Each channel gets its handler when its record arrives, so the
+    per-message work is a dict look-up and an append (this loop is most of `hil review`)."""
     states = _Columns(STATE_FIELDS, "tx_ns")
     commands = _Columns(COMMAND_FIELDS, "rx_ns")
     steps = _StepColumns(STEP_FIELDS, "log_time")
     others: dict[str, array] = {}
     seqs = _Sequences()
-    for channel, msg in messages:
-        topic = channel.topic
-        if view is None:  # metadata comes first in both readers
-            view = 1 if run.run.get("role") == "bus-logger" else 0
-        run.topics[topic] += 1
-        run.encodings.setdefault(topic, channel.message_encoding)
+    channels: dict[int, Channel] = {}
+    handlers: dict[int, Any] = {}
+    counts: dict[int, int] = {}
+
+    def handler_for(channel: Channel) -> Any:
+        view = 1 if run.run.get("role") == "bus-logger" else 0  # metadata precedes channels
+        topic, encoding = channel.topic, channel.message_encoding
+        run.encodings.setdefault(topic, encoding)
         if topic == RAW_RX_TOPIC:
-            seqs.feed(channel.message_encoding, msg.data)
-            continue
-        if channel.message_encoding != "json":
-            continue
+            return lambda m: seqs.feed(encoding, m.data)
+        if encoding != "json":
+            return None
         if topic == STATE_TOPICS[view]:
-            states.add(msg.data, msg.log_time)
-        elif topic == COMMAND_TOPIC:
-            commands.add(msg.data, msg.log_time)
-        elif topic == STEP_TOPIC:
-            steps.add(msg.data, msg.log_time)
-        elif topic == EVENT_TOPIC:
-            run.events.append({"log_time": msg.log_time, **json.loads(msg.data)})
-        else:
-            if topic == GUIDANCE_TOPICS[view] and run.guidance is None:
-                d = json.loads(msg.data)
-                run.guidance = (d["pitch_rad"], d["yaw_rad"], d["roll_rad"])
-            others.setdefault(topic, array("q")).append(msg.log_time)
+            return lambda m: states.add(m.data, m.log_time)
+        if topic == COMMAND_TOPIC:
+            return lambda m: commands.add(m.data, m.log_time)
+        if topic == STEP_TOPIC:
+            return lambda m: steps.add(m.data, m.log_time)
+        if topic == EVENT_TOPIC:
+            return lambda m: run.events.append({"log_time": m.log_time, **json.loads(m.data)})
+        times = others.setdefault(topic, array("q"))
+        if topic == GUIDANCE_TOPICS[view]:
+            def guidance(m: Message) -> None:
+                if run.guidance is None:
+                    d = json.loads(m.data)
+                    run.guidance = (d["pitch_rad"], d["yaw_rad"], d["roll_rad"])
+                times.append(m.log_time)
+            return guidance
+        return lambda m: times.append(m.log_time)
+
+    try:
+        for record in StreamReader(f, skip_magic=False).records:
+            if type(record) is Message:
+                cid = record.channel_id
+                h = handlers.get(cid, _UNKNOWN)
+                if h is _UNKNOWN:
+                    continue  # a message before its channel: not a valid MCAP, skip it
+                counts[cid] += 1
+                if h is not None:
+                    h(record)
+            elif isinstance(record, Channel):
+                if record.id not in channels:
+                    channels[record.id] = record
+                    handlers[record.id] = handler_for(record)
+                    counts[record.id] = 0
+            elif isinstance(record, Metadata):
+                run.metadata[record.name] = dict(record.metadata)
+    except (McapError, EOFError, ValueError, OSError, KeyError, AssertionError) as exc:
+        run.complete = False
+        run.warnings.append(f"stopped at a damaged or incomplete record ({type(exc).__name__}): "
+                            "data after the last complete chunk is lost")
+    for cid, n in counts.items():
+        if n:
+            run.topics[channels[cid].topic] += n
     run.states, run.commands, run.steps = states.arrays(), commands.arrays(), steps.arrays()
-    run.stream_times = {t: np.frombuffer(a, dtype=np.int64).copy() for t, a in others.items()}
+    run.stream_times = {t: np.frombuffer(a, dtype=np.int64).copy() for t, a in others.items() if len(a)}
     run.wire_sequence = seqs.stats
+
+
+_UNKNOWN = object()
 
 
 def _check(run: RunData) -> None:
