@@ -77,6 +77,9 @@ def node_parser() -> argparse.ArgumentParser:
     p.add_argument("--can-interface", help="python-can interface (default: python-can config, then socketcan)")
     p.add_argument("--can-channel", help="python-can channel (default: python-can config, then vcan0)")
     p.add_argument("--can-bitrate", type=int)
+    p.add_argument("--fault", action="append", default=[], metavar="DIR:KIND=VALUE",
+                   help="link-layer fault on this end, e.g. tx:delay=2ms, rx:drop=0.1 (repeatable)")
+    p.add_argument("--fault-seed", type=int, default=0)
     p.add_argument("--controller", choices=CONTROLLER_KINDS, default="pd")
     p.add_argument("--config", metavar="FILE", help="TOML with [pd] and [fuzzy] sections (gains, layout)")
     p.add_argument("--stale-after-s", type=float, default=0.5, help="no state for this long: FAILSAFE")
@@ -102,6 +105,8 @@ def node_main(argv: list[str]) -> int:
         link = open_link(Node.AUTOPILOT, LinkConfig(args.transport, args.mavlink, args.signing_key_file,
                                                     args.allow_unsigned, args.can_interface, args.can_channel,
                                                     args.can_bitrate))
+        if args.fault:
+            link.inject_faults(args.fault, args.fault_seed)
     except (ConfigError, SigningKeyError, ValueError) as exc:
         print(f"autopilot: {exc}", file=sys.stderr)
         return EXIT_USAGE

@@ -172,4 +172,5 @@ class AutopilotNode:
             "compute_p99_us": None if c is None else float(np.percentile(c, 99)) / 1e3,
             "compute_max_us": None if c is None else float(c.max()) / 1e3,
             "link": self.link.counters.as_dict(),
+            "faults": self.link.fault_counters,
         }

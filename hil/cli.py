@@ -119,6 +119,19 @@ def cmd_review(args: argparse.Namespace) -> int:
     return review.exit_status(docs)
 
 
+def cmd_faults(args: argparse.Namespace) -> int:
+    from hil.fault_campaign import format_campaign, progress_bar, run_campaign
+
+    rows = run_campaign(args.quick, args.out, None if args.json else progress_bar)
+    print(json.dumps(rows, indent=2, default=str) if args.json else format_campaign(rows))
+    bad = [r["fault"] for r in rows if r["lost_in_recording"] not in (0, None)
+           or (r["failsafe_steps"] and r["recovered"] is False and r["process"] != "kill-plant")]
+    if bad:
+        print(f"hil faults: not clean: {', '.join(bad)}", file=sys.stderr)
+        return 1
+    return 0
+
+
 def cmd_record(args: argparse.Namespace) -> int:
     from hil.bus_logger import record_bus_until_signalled
 
@@ -196,6 +209,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plots", metavar="DIR", help="write PNG figures into DIR")
     p.add_argument("--compare", metavar="OTHER.mcap", help="put another run beside this one, with deltas")
     p.set_defaults(func=cmd_review)
+
+    p = sub.add_parser("faults", help="fault-injection campaign: detection, failsafe, recovery, loss per fault")
+    p.add_argument("--quick", action="store_true", help="fewer faults, shorter runs (about a minute)")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--out", metavar="DIR", help="keep the recordings here")
+    p.set_defaults(func=cmd_faults)
 
     p = sub.add_parser("record", help="log every frame on a CAN bus to MCAP (listen only)")
     p.add_argument("--can-interface")

@@ -39,9 +39,9 @@ STATE_FIELDS = ("seq", "sim_time_us", "phi_rad", "psi_rad", "theta_rad", "w_x_ra
 COMMAND_FIELDS = ("state_seq", "state_time_us", "delta_theta_rad", "delta_psi_rad", "delta_phi_rad",
                   "compute_time_us", "flags")
 STEP_FIELDS = ("seq", "sim_time_us", "delta_theta_rad", "delta_psi_rad", "delta_phi_rad", "failsafe", "saturated",
-               "late_ns")
+               "late_ns", "command_seq")
 _INT_FIELDS = {"seq", "sim_time_us", "state_seq", "state_time_us", "compute_time_us", "flags", "failsafe",
-               "saturated", "late_ns"}
+               "saturated", "late_ns", "command_seq"}
 
 
 class NotARecording(ValueError):
@@ -93,6 +93,7 @@ class _StepColumns(_Columns):
         yield "failsafe", [int(d["failsafe"]) for d in docs]
         yield "saturated", [int(d["saturated"]) for d in docs]
         yield "late_ns", [-1 if d.get("late_ns") is None else d["late_ns"] for d in docs]
+        yield "command_seq", [-1 if d.get("command_seq") is None else d["command_seq"] for d in docs]
 
 
 @dataclass

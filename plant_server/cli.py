@@ -29,6 +29,9 @@ def add_link_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--can-interface", help="python-can interface (default: python-can config, then socketcan)")
     p.add_argument("--can-channel", help="python-can channel (default: python-can config, then vcan0)")
     p.add_argument("--can-bitrate", type=int)
+    p.add_argument("--fault", action="append", default=[], metavar="DIR:KIND=VALUE",
+                   help="link-layer fault, e.g. rx:drop=0.1, tx:delay=2ms+-1ms, rx:stall=0.5@1 (repeatable)")
+    p.add_argument("--fault-seed", type=int, default=None, help="seed of the fault generator")
 
 
 def link_config(args: argparse.Namespace) -> LinkConfig:
@@ -74,6 +77,9 @@ def main(argv: list[str] | None = None) -> int:
                               command_timeout_s=args.command_timeout_s,
                               stale_after_periods=args.stale_after_periods, failsafe=args.failsafe)
         link = open_link(Node.PLANT, link_config(args))
+        faults = [*scenario.faults, *args.fault]
+        if faults:
+            link.inject_faults(faults, scenario.fault_seed if args.fault_seed is None else args.fault_seed)
     except (ScenarioError, SigningKeyError, ValueError) as exc:
         print(f"plant-server: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -95,7 +101,8 @@ def main(argv: list[str] | None = None) -> int:
             "scenario": {"json": json.dumps(scenario.to_dict()), "name": scenario.name, "source": scenario.source},
             "run": {"role": "plant-server", "mode": args.mode, "transport": args.transport,
                     "rate_hz": str(scenario.rate_hz), "duration_s": str(scenario.duration_s),
-                    "failsafe": args.failsafe, "stale_after_periods": str(args.stale_after_periods), **labels},
+                    "failsafe": args.failsafe, "stale_after_periods": str(args.stale_after_periods),
+                    "faults": json.dumps(faults), **labels},
             "versions": versions(),
         }
         recorder = Recorder(args.record, meta)

@@ -45,6 +45,9 @@ class Scenario:
     duration_s: float = 3.0
     rate_hz: float = 1000.0
     physics_substeps: int = 1
+    # Link-layer faults of the plant's link (protocols/faults.py): ("rx:drop=0.1", ...).
+    faults: tuple[str, ...] = ()
+    fault_seed: int = 0
     source: str = field(default="<defaults>", compare=False)
 
     @property
@@ -74,6 +77,7 @@ class Scenario:
             "actuator": {"swing_limit_rad": self.swing_limit_rad},
             "run": {"duration_s": self.duration_s, "rate_hz": self.rate_hz,
                     "physics_substeps": self.physics_substeps},
+            "faults": {"specs": list(self.faults), "seed": self.fault_seed},
         }
 
 
@@ -101,6 +105,7 @@ _SCHEMA: dict[str, dict[str, str]] = {
     "command": {"pitch_rad": "any", "yaw_rad": "any", "roll_rad": "any"},
     "actuator": {"swing_limit_rad": "pos"},
     "run": {"duration_s": "pos", "rate_hz": "pos", "physics_substeps": "int_pos"},
+    "faults": {"specs": "fault_list", "seed": "int"},
 }
 _TOP_LEVEL_STRINGS = ("name", "description")
 
@@ -111,6 +116,21 @@ def _check_value(where: str, kind: str, value: Any) -> Any:
     if kind == "bool":
         if not isinstance(value, bool):
             raise ScenarioError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if kind == "fault_list":
+        from protocols.faults import Fault, FaultSpecError
+
+        if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+            raise ScenarioError(f"{where}: expected a list of fault specs like [\"rx:drop=0.1\"], got {value!r}")
+        try:
+            for spec in value:
+                Fault.parse(spec)
+        except FaultSpecError as exc:
+            raise ScenarioError(f"{where}: {exc}") from None
+        return tuple(value)
+    if kind == "int":
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ScenarioError(f"{where}: expected an integer, got {value!r}")
         return value
     if kind == "int_pos":
         if isinstance(value, bool) or not isinstance(value, int):
@@ -176,6 +196,8 @@ def scenario_from_dict(data: dict[str, Any], source: str = "<dict>") -> Scenario
         duration_s=run.get("duration_s", base.duration_s),
         rate_hz=run.get("rate_hz", base.rate_hz),
         physics_substeps=run.get("physics_substeps", base.physics_substeps),
+        faults=s.get("faults", {}).get("specs", base.faults),
+        fault_seed=s.get("faults", {}).get("seed", base.fault_seed),
         source=source,
     )
 

@@ -362,4 +362,5 @@ class PlantServer:
             "command_timeouts": self.stats.command_timeouts, "stale_commands": self.stats.stale_commands,
             "saturation_counts": dict(self.plant.limiter.saturation_counts),
             "link": self.link.counters.as_dict(),
+            "faults": self.link.fault_counters,
         }

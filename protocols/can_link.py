@@ -77,14 +77,15 @@ class CanLink(Link):
         self.codec.swing_full_scale_rad = full_scale_rad  # sent in PLANT_STATUS
         self.codec.rate_hz = rate_hz
 
-    def _send_internal(self, message: Message) -> list[bytes]:
+    def _encode(self, message: Message) -> list[bytes]:
         if self.monitor:
             raise RuntimeError("a bus monitor does not send")
-        units = self.codec.encode(message)
-        for raw in units:
-            can_id, _, data = unpack_frame(raw)
-            self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
-        return units
+        return self.codec.encode(message)
+
+    def _write(self, raw: bytes) -> None:
+        can_id, _, data = unpack_frame(raw)
+        self.bus.send(can.Message(arbitration_id=can_id & 0x1FFFFFFF, data=data,
+                                  is_extended_id=bool(can_id & CAN_EFF_FLAG)))
 
     def _read(self, timeout_s: float) -> bytes | None:
         msg = self.bus.recv(timeout_s)

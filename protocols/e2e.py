@@ -56,23 +56,26 @@ def frame_crc(data_id: int, payload: bytes) -> int:
 
 @dataclass
 class CounterCheck:
-    """Receiver state of one frame id's alive counter."""
+    """Receiver state of one sender's rolling counter: a CAN frame id's alive counter
+    (modulus 16) or a MAVLink peer's packet sequence (modulus 256, max_jump 128)."""
 
     last: int | None = None
     run_last: int | None = None  # counter of the latest rejected frame
     run_length: int = 0  # rejected frames in a row, each one count after the previous
+    modulus: int = COUNTER_MODULUS
+    max_jump: int = MAX_COUNTER_JUMP
 
     def check(self, counter: int) -> tuple[str | None, int]:
         """(rejection reason or None, frames lost before this one)."""
         if self.last is None:
             self.last = counter
             return None, 0
-        delta = (counter - self.last) % COUNTER_MODULUS
-        if 1 <= delta <= MAX_COUNTER_JUMP:
+        delta = (counter - self.last) % self.modulus
+        if 1 <= delta <= self.max_jump:
             self.last = counter
             self.run_length = 0
             return None, delta - 1
-        if self.run_last is not None and self.run_length and (counter - self.run_last) % COUNTER_MODULUS == 1:
+        if self.run_last is not None and self.run_length and (counter - self.run_last) % self.modulus == 1:
             self.run_length += 1
         else:
             self.run_length = 1

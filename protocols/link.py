@@ -3,9 +3,11 @@
 Like python-can's BusABC, `send` and `recv` are concrete here: the base owns the
 clock (time.monotonic_ns, shared by all processes on a host), counters, value
 checks, rejection accounting, the record of sent states that command echoes are
-resolved against, and the recording tap. An adapter implements four methods:
+resolved against, the recording tap and fault injection (protocols/faults.py). An
+adapter implements five methods:
 
-    _send_internal(message) -> list[bytes]     encode and write; the raw units sent
+    _encode(message) -> list[bytes]             the raw units that carry a message
+    _write(raw)                                 put one unit on the wire
     _read(timeout_s) -> bytes | None            one raw unit from the wire (or None)
     _decode(raw) -> list[Message | Rejection | Ignored]   what that unit completes, or why not
     _close()
@@ -20,6 +22,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from types import TracebackType
 
+from protocols.faults import FaultPath, paths_for
 from protocols.messages import Message, Node, SwingCommand, VehicleState
 from protocols.validate import rejection_reason
 
@@ -142,10 +145,33 @@ class Link(ABC):
         self.max_abs_deflection_rad: float | None = None
         self._pending: deque[Received] = deque()
         self._closed = False
+        self._faults: dict[str, FaultPath] = {}
+
+    def inject_faults(self, specs: list[str] | tuple[str, ...], seed: int = 0) -> None:
+        """Apply link-layer faults (see protocols/faults.py) from now on."""
+        self._faults = paths_for(specs, seed)
+
+    @property
+    def fault_counters(self) -> dict[str, dict[str, int]]:
+        return {d: vars(p.counters).copy() for d, p in self._faults.items()}
+
+    def _release_tx(self) -> None:
+        path = self._faults.get("tx")
+        if path is not None:
+            for unit in path.due(time.monotonic_ns()):
+                self._write(unit)
+
+    def _wake_ns(self) -> int | None:
+        """The next time a held (delayed) unit falls due, if any."""
+        dues = [t for p in self._faults.values() if (t := p.next_due_ns()) is not None]
+        return min(dues) if dues else None
 
     # -- adapter interface -------------------------------------------------------------
     @abstractmethod
-    def _send_internal(self, message: Message) -> list[bytes]: ...
+    def _encode(self, message: Message) -> list[bytes]: ...
+
+    @abstractmethod
+    def _write(self, raw: bytes) -> None: ...
 
     @abstractmethod
     def _read(self, timeout_s: float) -> bytes | None: ...
@@ -166,7 +192,15 @@ class Link(ABC):
         t_ns = self.clock()
         if isinstance(message, VehicleState):
             self.sent_states.add(message)
-        units = self._send_internal(message)
+        units = self._encode(message)
+        path = self._faults.get("tx")
+        if path is None:
+            for raw in units:
+                self._write(raw)
+        else:
+            for raw in units:
+                path.push(raw, t_ns)
+            self._release_tx()
         self.counters.sent[type(message).__name__] += 1
         self.counters.tx_units += len(units)
         if self.tap is not None:
@@ -181,13 +215,25 @@ class Link(ABC):
         if self._pending:
             return self._pending.popleft()
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        rx_faults = self._faults.get("rx")
         while True:
             remaining = 3600.0 if deadline is None else max(0.0, deadline - time.monotonic())
+            if self._faults:
+                self._release_tx()
+                wake = self._wake_ns()
+                if wake is not None:
+                    remaining = min(remaining, max(0.0, (wake - time.monotonic_ns()) / 1e9))
             raw = self._read(remaining)
-            if raw is not None:
-                self._accept(raw, self.clock())
-                if self._pending:
-                    return self._pending.popleft()
+            if rx_faults is None:
+                if raw is not None:
+                    self._accept(raw, self.clock())
+            else:
+                if raw is not None:
+                    rx_faults.push(raw, time.monotonic_ns())
+                for unit in rx_faults.due(time.monotonic_ns()):
+                    self._accept(unit, self.clock())  # received when the faulty path delivers it
+            if self._pending:
+                return self._pending.popleft()
             if deadline is not None and time.monotonic() >= deadline:
                 return None
 

@@ -33,6 +33,7 @@ import time
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from protocols.e2e import CounterCheck
 from protocols.link import Ignored, Rejection
 from protocols.mavlink_signing import SIGNATURE_LEN, SIGNED_FLAG, SignatureVerifier, signing_timestamp_now
 from protocols.messages import (
@@ -112,7 +113,7 @@ class MavlinkCodec:
         self.rate_hz: float | None = None
         self.lockstep = False
         self._states_sent = 0
-        self._last_seq: dict[tuple[int, int], int] = {}
+        self._last_seq: dict[tuple[int, int], CounterCheck] = {}
         self.peer_events: list[tuple[str, str, int]] = []  # (peer, event, n), drained by the link
 
     # -- encoding ------------------------------------------------------------------------
@@ -296,18 +297,21 @@ class MavlinkCodec:
         return SwingCommand(-1, time_usec, c[0] * fs, c[1] * fs, c[2] * fs, compute_us, 0)
 
     def _check_sequence(self, peer: tuple[int, int], seq: int) -> Rejection | None:
-        last = self._last_seq.get(peer)
+        """Per-peer packet sequence: duplicates and late packets refused, gaps counted; a peer
+        that restarted (its sequence advancing from elsewhere) is followed after 3 packets."""
+        check = self._last_seq.get(peer)
+        if check is None:
+            check = self._last_seq[peer] = CounterCheck(modulus=256, max_jump=128)
         name = f"mavlink:{peer[0]}/{peer[1]}"
-        if last is not None:
-            delta = (seq - last) % 256
-            if delta == 0:
-                return Rejection("duplicate", f"{name} seq {seq} again")
-            if delta > 128:
-                self.peer_events.append((name, "out_of_order", 1))
-                return Rejection("out_of_order", f"{name} seq {seq} after {last}")
-            if delta > 1:
-                self.peer_events.append((name, "lost", delta - 1))
-        self._last_seq[peer] = seq
+        last = check.last
+        reason, lost = check.check(seq)
+        if lost:
+            self.peer_events.append((name, "lost", lost))
+        if reason == "repeated_counter":
+            return Rejection("duplicate", f"{name} seq {seq} again")
+        if reason is not None:
+            self.peer_events.append((name, "out_of_order", 1))
+            return Rejection("out_of_order", f"{name} seq {seq} after {last}")
         return None
 
     def _to_message(self, pkt: mavlink2.MAVLink_message) -> Message | Rejection | Ignored:

@@ -38,11 +38,11 @@ class MavlinkLink(Link):
         self.codec.swing_full_scale_rad = full_scale_rad  # scales HIL_ACTUATOR_CONTROLS
         self.codec.rate_hz = rate_hz
 
-    def _send_internal(self, message: Message) -> list[bytes]:
-        units = self.codec.encode(message)
-        for raw in units:
-            self.conn.write(raw)
-        return units
+    def _encode(self, message: Message) -> list[bytes]:
+        return self.codec.encode(message)
+
+    def _write(self, raw: bytes) -> None:
+        self.conn.write(raw)
 
     def _read(self, timeout_s: float) -> bytes | None:
         fd = self.conn.fd

@@ -78,10 +78,11 @@ class MemoryLink(Link):
         """Put raw bytes on this end's incoming wire, as a faulty or hostile peer would."""
         self._inbox.put(raw)
 
-    def _send_internal(self, message: Message) -> list[bytes]:
-        raw = encode_json(message)
+    def _encode(self, message: Message) -> list[bytes]:
+        return [encode_json(message)]
+
+    def _write(self, raw: bytes) -> None:
         self._outbox.put(raw)
-        return [raw]
 
     def _read(self, timeout_s: float) -> bytes | None:
         return self._inbox.get(timeout_s)
