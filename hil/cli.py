@@ -161,6 +161,26 @@ def cmd_bench_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_suite(args: argparse.Namespace) -> int:
+    from hil.bench_suite import format_suite, run_suite
+    from hil.fault_campaign import progress_bar
+
+    doc = run_suite(args.quick, args.out, None if args.json else progress_bar)
+    if args.json:
+        print(json.dumps(doc, indent=2, default=str))
+    else:
+        print(format_suite(doc))
+        print(f"report: {args.out}/report.md, {args.out}/results.json, {len(doc['histograms'])} histograms")
+    return 0
+
+
+def cmd_bench_review(args: argparse.Namespace) -> int:
+    from hil.bench_review import run_review_benchmark
+
+    print(run_review_benchmark(args.minutes))
+    return 0
+
+
 def cmd_bench_loop(args: argparse.Namespace) -> int:
     from hil.bench_loop import format_loop_benchmark, run_loop_benchmark
 
@@ -228,8 +248,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="out/reproduce", help="output folder (default out/reproduce)")
     p.set_defaults(func=cmd_reproduce)
 
-    p = sub.add_parser("bench", help="benchmarks that print figures")
-    bench = p.add_subparsers(dest="bench", required=True)
+    p = sub.add_parser("bench", help="latency/jitter suite (no subcommand) and other benchmarks; figures only")
+    p.add_argument("--quick", action="store_true", help="two rates, short runs: under a minute")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--out", default="out/bench", help="report, JSON and histograms go here (default out/bench)")
+    p.set_defaults(func=cmd_bench_suite)
+    bench = p.add_subparsers(dest="bench", required=False)
     b = bench.add_parser("sim", help="simulated seconds per wall second of the offline loop")
     b.add_argument("--scenario", default="paper-coupled")
     b.add_argument("--controller", choices=CONTROLLER_KINDS, default="fuzzy")
@@ -243,8 +267,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.set_defaults(func=cmd_bench_loop)
     b = bench.add_parser("review", help="hil review on a long recording against the mcap library's iteration")
     b.add_argument("--minutes", type=float, default=60.0, help="length of the generated 1 kHz recording")
-    b.set_defaults(func=lambda a: print(__import__("hil.bench_review").bench_review.run_review_benchmark(a.minutes))
-                   or 0)
+    b.set_defaults(func=cmd_bench_review)
     b = bench.add_parser("codecs", help="encode + decode microseconds per message of each wire mapping")
     b.add_argument("--n", type=int, default=2000, help="messages per timing run")
     b.set_defaults(func=cmd_bench_codecs)

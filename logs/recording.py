@@ -77,9 +77,11 @@ class _Columns:
 
     def arrays(self) -> dict[str, np.ndarray]:
         self.flush()
-        out = {f: np.frombuffer(a, dtype=np.int64 if a.typecode == "q" else np.float64).copy()
+        # Views on the arrays (no copy): the arrays are final once read, and a copy would
+        # double the peak memory of a long review.
+        out = {f: np.frombuffer(a, dtype=np.int64 if a.typecode == "q" else np.float64)
                for f, a in self.cols.items()}
-        out[self.time_name] = np.frombuffer(self.times, dtype=np.int64).copy()
+        out[self.time_name] = np.frombuffer(self.times, dtype=np.int64)
         return out
 
 

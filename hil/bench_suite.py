@@ -1,0 +1,198 @@
+"""`hil bench`: the standard latency/jitter tests of the loop, with their floors.
+
+Loop rates 100, 250, 500 and 1000 Hz, realtime, recording on, over MAVLink/UDP on
+127.0.0.1 (and over CAN where vcan0 exists), each against the floor measured in the same
+run: a raw UDP ping-pong between two Python processes (a raw CAN socket ping-pong on
+vcan0). Plus lockstep throughput at 1 kHz. Writes report.md, results.json and latency
+histograms; timings on a shared machine vary from run to run.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hil.fault_campaign import progress_bar
+from hil.rehearse import Rehearsal, run_rehearsal
+from hil.udp_pingpong import pingpong
+from logs.loop_metrics import latencies_ns
+from logs.recording import read_recording
+from logs.tables import format_table
+
+RATES_HZ = (100.0, 250.0, 500.0, 1000.0)
+
+
+def vcan0() -> bool:
+    try:
+        with socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW) as s:
+            s.bind(("vcan0",))
+        return True
+    except (OSError, AttributeError):
+        return False
+
+
+_CAN_ECHO = """
+import socket, struct, sys
+s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW); s.bind(("vcan0",))
+s.setsockopt(socket.SOL_CAN_RAW, socket.CAN_RAW_FILTER, struct.pack("=II", 0x7A0, 0x7FF))
+print("ready", flush=True)
+for _ in range(int(sys.argv[1])):
+    f = s.recv(16); s.send(struct.pack("=IB3x8s", 0x7A1, 8, f[8:16]))
+"""
+
+
+def can_pingpong(count: int, rate_hz: float) -> np.ndarray:
+    """Raw CAN socket round trips on vcan0 (ids 0x7A0/0x7A1, outside the DBC)."""
+    import struct
+
+    child = subprocess.Popen([sys.executable, "-c", _CAN_ECHO, str(count)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout is not None and child.stdout.readline().strip() == "ready"
+        s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+        s.bind(("vcan0",))
+        s.setsockopt(socket.SOL_CAN_RAW, socket.CAN_RAW_FILTER, struct.pack("=II", 0x7A1, 0x7FF))
+        s.settimeout(5)
+        rtt = np.empty(count, dtype=np.int64)
+        period = round(1e9 / rate_hz)
+        next_t = time.monotonic_ns()
+        for i in range(count):
+            t0 = time.monotonic_ns()
+            s.send(struct.pack("=IB3x8s", 0x7A0, 8, i.to_bytes(8, "little")))
+            s.recv(16)
+            rtt[i] = time.monotonic_ns() - t0
+            next_t += period
+            while time.monotonic_ns() < next_t:
+                time.sleep(max(0.0, (next_t - time.monotonic_ns()) / 1e9 - 100e-6))
+        s.close()
+        return rtt
+    finally:
+        child.wait(10) if child.poll() is None else None
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _run(out_dir: Path, transport: str, mode: str, rate: float, duration: float) -> tuple[dict, np.ndarray]:
+    rec = out_dir / f"{transport}-{mode}-{rate:g}hz.mcap"
+    res = run_rehearsal(Rehearsal("paper-coupled", transport, mode, "fuzzy", str(rec), _free_port(),
+                                  can_interface="socketcan" if transport == "can" else None,
+                                  can_channel="vcan0" if transport == "can" else None,
+                                  duration_s=duration, rate_hz=rate, quiet=True))
+    if res["plant"] is None or res["exit_status"]["plant"] != 0:
+        raise RuntimeError(f"{transport} {mode} {rate:g} Hz failed: {res['exit_status']}")
+    return res, latencies_ns(read_recording(rec))
+
+
+def run_suite(quick: bool = False, out_dir: str = "out/bench", progress: Any = progress_bar) -> dict[str, Any]:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rates = (250.0, 1000.0) if quick else RATES_HZ
+    duration = 2.0 if quick else 5.0
+    transports = ["mavlink"] + (["can"] if vcan0() else [])
+    todo = [(t, r) for t in transports for r in rates]
+    steps = len(todo) + 1
+    rows, hists = [], {}
+    for i, (transport, rate) in enumerate(todo):
+        if progress:
+            progress(i, steps, f"{transport} {rate:g} Hz")
+        n = int(rate * duration)
+        floor = (pingpong(n, rate) if transport == "mavlink" else can_pingpong(n, rate)) / 1e3
+        res, lat = _run(out, transport, "realtime", rate, duration)
+        p = res["plant"]
+        floor_p50 = float(np.percentile(floor, 50))
+        rows.append({"transport": transport, "mode": "realtime", "rate_hz": rate,
+                     "latency_p50_us": p["latency_p50_us"], "latency_p99_us": p["latency_p99_us"],
+                     "latency_max_us": p["latency_max_us"], "jitter_p99_us": p["lateness_p99_us"],
+                     "deadline_miss_rate": p["deadline_misses"] / max(1, p["steps"]),
+                     "on_time_fraction": 1 - p["deadline_misses"] / max(1, p["steps"]),
+                     "achieved_rate_hz": p["achieved_rate_hz"], "floor_p50_us": floor_p50,
+                     "floor_p99_us": float(np.percentile(floor, 99)),
+                     "ratio_to_floor": p["latency_p50_us"] / floor_p50 if floor_p50 else None})
+        hists[f"{transport} {rate:g} Hz"] = (lat / 1e3, floor)
+    if progress:
+        progress(len(todo), steps, "lockstep throughput")
+    res, _ = _run(out, "mavlink", "lockstep", 1000.0, duration)
+    lockstep = {"transport": "mavlink", "mode": "lockstep", "rate_hz": 1000.0,
+                "realtime_factor": res["plant"]["realtime_factor"], "latency_p50_us": res["plant"]["latency_p50_us"]}
+    if progress:
+        progress(steps, steps, "done")
+    doc = {"quick": quick, "duration_s": duration, "transports": transports, "realtime": rows, "lockstep": lockstep,
+           "vcan0": "vcan0" in " ".join(transports) or vcan0(),
+           "note": "CAN rows appear only where vcan0 exists natively (not in the emulated VM: not figures)"}
+    (out / "results.json").write_text(json.dumps(doc, indent=2), encoding="utf-8")
+    (out / "report.md").write_text(report_markdown(doc), encoding="utf-8")
+    doc["histograms"] = [str(p) for p in _histograms(hists, out)]
+    return doc
+
+
+def _table_rows(doc: dict[str, Any]) -> list[list[str]]:
+    def f(v: float | None, d: int = 0) -> str:
+        return "-" if v is None else f"{v:.{d}f}"
+
+    return [[r["transport"], f"{r['rate_hz']:g}", f(r["latency_p50_us"]), f(r["latency_p99_us"]),
+             f(r["latency_max_us"]), f(r["jitter_p99_us"]), f"{100 * r['on_time_fraction']:.2f} %",
+             f(r["achieved_rate_hz"], 1), f(r["floor_p50_us"]), f(r["ratio_to_floor"], 1)] for r in doc["realtime"]]
+
+
+HEADERS = ["transport", "rate [Hz]", "latency p50 [us]", "p99", "max", "jitter p99 [us]", "on time",
+           "achieved [Hz]", "floor p50 [us]", "p50 / floor"]
+
+
+def format_suite(doc: dict[str, Any]) -> str:
+    ls = doc["lockstep"]
+    return (format_table(HEADERS, _table_rows(doc))
+            + f"\nlockstep at 1 kHz: {ls['realtime_factor']:.1f}x real time (latency p50 {ls['latency_p50_us']:.0f} us)"
+            + ("" if "can" in doc["transports"] else "\nCAN: skipped (no vcan0 on this machine)"))
+
+
+def report_markdown(doc: dict[str, Any]) -> str:
+    lines = ["# hil bench report", "", f"Realtime runs of {doc['duration_s']:g} s, recording on, paper-coupled with "
+             "the fuzzy controller. Floor: raw ping-pong between two Python processes on the same transport.", "",
+             "| " + " | ".join(HEADERS) + " |", "|" + "---|" * len(HEADERS)]
+    lines += ["| " + " | ".join(r) + " |" for r in _table_rows(doc)]
+    ls = doc["lockstep"]
+    lines += ["", f"Lockstep at 1 kHz: {ls['realtime_factor']:.1f}x real time.", "",
+              "Targets: latency p50 within 3x the floor; at 1 kHz at least 99.9 % of periods on time on an idle "
+              "machine."]
+    return "\n".join(lines) + "\n"
+
+
+def _histograms(hists: dict[str, tuple[np.ndarray, np.ndarray]], out: Path) -> list[Path]:
+    from logs.plotting import PlottingUnavailable, pyplot
+
+    try:
+        plt = pyplot()
+    except PlottingUnavailable:
+        return []
+    paths = []
+    for name, (lat, floor) in hists.items():
+        fig, ax = plt.subplots(figsize=(8, 4))
+        hi = max(float(lat.max()) if lat.size else 1.0, float(floor.max()))
+        bins = np.logspace(np.log10(max(1.0, min(float(floor.min()), float(lat.min()) if lat.size else 1.0))),
+                           np.log10(hi * 1.01), 60)
+        ax.hist(floor, bins=bins, alpha=0.6, label=f"floor (p50 {np.median(floor):.0f} us)")
+        if lat.size:
+            ax.hist(lat, bins=bins, alpha=0.6, label=f"loop (p50 {np.median(lat):.0f} us)")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("round trip / loop latency [us]")
+        ax.set_ylabel("samples")
+        ax.set_title(f"Latency, {name}, realtime with recording")
+        ax.grid(True, alpha=0.3)
+        ax.legend()
+        fig.tight_layout()
+        path = out / f"latency-{name.replace(' ', '-').lower()}.png"
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        paths.append(path)
+    return paths
