@@ -23,7 +23,7 @@ test: $(STAMP)
 	@$(MAKE) --no-print-directory test-vcan
 
 # The vcan tests: natively where vcan0 exists, else in a VM (tools/vcan-vm), else a loud skip.
-HAS_VCAN0 := $(BIN)/python -c 'import socket; socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).bind(("vcan0",))'
+HAS_VCAN0 := $(BIN)/python -c 'from protocols.can_link import vcan0_available as v; raise SystemExit(not v())'
 test-vcan: $(STAMP)
 	@if $(HAS_VCAN0) 2>/dev/null; then \
 		echo "vcan0 is here: running the vcan tests natively"; \

@@ -65,21 +65,12 @@ def surface_main(argv: list[str]) -> int:
 
 
 def node_parser() -> argparse.ArgumentParser:
-    from protocols.config import TRANSPORTS
+    from protocols.config import add_link_arguments
 
     p = argparse.ArgumentParser(
         prog="autopilot", description="Attitude autopilot node: answers each plant state with swing commands. "
         "`autopilot surface --help` inspects the fuzzy rule surface.")
-    p.add_argument("--transport", choices=TRANSPORTS, default="mavlink")
-    p.add_argument("--mavlink", metavar="URL", help="pymavlink connection string (default udpout:127.0.0.1:14560)")
-    p.add_argument("--signing-key-file", metavar="FILE", help="MAVLink 2 signing key (else $HIL_MAVLINK_KEY)")
-    p.add_argument("--allow-unsigned", action="store_true", help="with a key: accept (and count) unsigned packets")
-    p.add_argument("--can-interface", help="python-can interface (default: python-can config, then socketcan)")
-    p.add_argument("--can-channel", help="python-can channel (default: python-can config, then vcan0)")
-    p.add_argument("--can-bitrate", type=int)
-    p.add_argument("--fault", action="append", default=[], metavar="DIR:KIND=VALUE",
-                   help="link-layer fault on this end, e.g. tx:delay=2ms, rx:drop=0.1 (repeatable)")
-    p.add_argument("--fault-seed", type=int, default=0)
+    add_link_arguments(p, "udpout:127.0.0.1:14560")
     p.add_argument("--controller", choices=CONTROLLER_KINDS, default="pd")
     p.add_argument("--config", metavar="FILE", help="TOML with [pd] and [fuzzy] sections (gains, layout)")
     p.add_argument("--stale-after-s", type=float, default=0.5, help="no state for this long: FAILSAFE")
@@ -95,18 +86,16 @@ def node_main(argv: list[str]) -> int:
 
     from autopilot.config import ConfigError, load_autopilot_config
     from autopilot.node import AutopilotNode, NodeConfig
-    from protocols.config import LinkConfig, open_link
+    from protocols.config import link_config, open_link
     from protocols.mavlink_signing import SigningKeyError
     from protocols.messages import Node
 
     args = node_parser().parse_args(argv)
     try:
         controller = load_autopilot_config(args.config, args.controller)
-        link = open_link(Node.AUTOPILOT, LinkConfig(args.transport, args.mavlink, args.signing_key_file,
-                                                    args.allow_unsigned, args.can_interface, args.can_channel,
-                                                    args.can_bitrate))
+        link = open_link(Node.AUTOPILOT, link_config(args))
         if args.fault:
-            link.inject_faults(args.fault, args.fault_seed)
+            link.inject_faults(args.fault, args.fault_seed or 0)
     except (ConfigError, SigningKeyError, ValueError) as exc:
         print(f"autopilot: {exc}", file=sys.stderr)
         return EXIT_USAGE

@@ -25,17 +25,9 @@ from hil.udp_pingpong import pingpong
 from logs.loop_metrics import latencies_ns
 from logs.recording import read_recording
 from logs.tables import format_table
+from protocols.can_link import vcan0_available as vcan0
 
 RATES_HZ = (100.0, 250.0, 500.0, 1000.0)
-
-
-def vcan0() -> bool:
-    try:
-        with socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW) as s:
-            s.bind(("vcan0",))
-        return True
-    except (OSError, AttributeError):
-        return False
 
 
 _CAN_ECHO = """

@@ -14,35 +14,17 @@ from plant_server.pacing import tune_process
 from plant_server.scenario import ScenarioError, load_scenario
 from plant_server.server import FAILSAFE_POLICIES, MODES, NoAutopilot, PlantServer, ServerConfig
 from plant_server.versions import versions
-from protocols.config import TRANSPORTS, LinkConfig, open_link
+from protocols.config import add_link_arguments, link_config, open_link
 from protocols.mavlink_signing import SigningKeyError
 from protocols.messages import Node
 
 EXIT_FAILED, EXIT_USAGE, EXIT_NO_AUTOPILOT = 1, 2, 3
 
 
-def add_link_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--transport", choices=TRANSPORTS, default="mavlink")
-    p.add_argument("--mavlink", metavar="URL", help="pymavlink connection string (plant default udpin:127.0.0.1:14560)")
-    p.add_argument("--signing-key-file", metavar="FILE", help="MAVLink 2 signing key (else $HIL_MAVLINK_KEY)")
-    p.add_argument("--allow-unsigned", action="store_true", help="with a key: accept (and count) unsigned packets")
-    p.add_argument("--can-interface", help="python-can interface (default: python-can config, then socketcan)")
-    p.add_argument("--can-channel", help="python-can channel (default: python-can config, then vcan0)")
-    p.add_argument("--can-bitrate", type=int)
-    p.add_argument("--fault", action="append", default=[], metavar="DIR:KIND=VALUE",
-                   help="link-layer fault, e.g. rx:drop=0.1, tx:delay=2ms+-1ms, rx:stall=0.5@1 (repeatable)")
-    p.add_argument("--fault-seed", type=int, default=None, help="seed of the fault generator")
-
-
-def link_config(args: argparse.Namespace) -> LinkConfig:
-    return LinkConfig(args.transport, args.mavlink, args.signing_key_file, args.allow_unsigned,
-                      args.can_interface, args.can_channel, args.can_bitrate)
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="plant-server", description="Real-time plant server of the launch-vehicle rig.")
     p.add_argument("--scenario", default="paper-nominal", help="preset name or TOML path")
-    add_link_arguments(p)
+    add_link_arguments(p, "udpin:127.0.0.1:14560")
     p.add_argument("--mode", choices=MODES, default="realtime")
     p.add_argument("--rate-hz", type=float, help="override the scenario's loop rate")
     p.add_argument("--duration-s", type=float, help="override the scenario's duration")

@@ -45,6 +45,18 @@ def bus_config(interface: str | None = None, channel: str | None = None, bitrate
     return config
 
 
+def vcan0_available(channel: str = "vcan0") -> bool:
+    """True where a SocketCAN interface of that name exists (and this process may bind it)."""
+    import socket
+
+    try:
+        with socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW) as s:
+            s.bind((channel,))
+        return True
+    except (OSError, AttributeError):
+        return False
+
+
 def frame_of(msg: can.Message) -> bytes:
     """A python-can message as a SocketCAN can_frame image."""
     can_id = msg.arbitration_id

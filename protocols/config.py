@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 from dataclasses import dataclass
 
 from protocols.link import Link, Tap
@@ -24,6 +25,26 @@ class LinkConfig:
     def __post_init__(self) -> None:
         if self.transport not in TRANSPORTS:
             raise ValueError(f"transport must be one of {TRANSPORTS}, got {self.transport!r}")
+
+
+def add_link_arguments(p: argparse.ArgumentParser, default_url: str) -> None:
+    """The link flags both processes take (they must mean the same on both ends)."""
+    p.add_argument("--transport", choices=TRANSPORTS, default="mavlink")
+    p.add_argument("--mavlink", metavar="URL", help=f"pymavlink connection string (default {default_url})")
+    p.add_argument("--signing-key-file", metavar="FILE", help="MAVLink 2 signing key (else $HIL_MAVLINK_KEY)")
+    p.add_argument("--allow-unsigned", action="store_true", help="with a key: accept (and count) unsigned packets")
+    p.add_argument("--can-interface", help="python-can interface (default: python-can config, then socketcan)")
+    p.add_argument("--can-channel", help="python-can channel (default: python-can config, then vcan0)")
+    p.add_argument("--can-bitrate", type=int)
+    p.add_argument("--fault", action="append", default=[], metavar="DIR:KIND=VALUE",
+                   help="link-layer fault on this end, e.g. rx:drop=0.1, tx:delay=2ms+-1ms, rx:stall=0.5@1 "
+                   "(repeatable; see protocols/faults.py)")
+    p.add_argument("--fault-seed", type=int, default=None, help="seed of the fault generator")
+
+
+def link_config(args: argparse.Namespace) -> LinkConfig:
+    return LinkConfig(args.transport, args.mavlink, args.signing_key_file, args.allow_unsigned,
+                      args.can_interface, args.can_channel, args.can_bitrate)
 
 
 def open_link(role: Node | None, config: LinkConfig, tap: Tap | None = None) -> Link:

@@ -21,21 +21,13 @@ import pytest
 
 from hil.rehearse import Rehearsal, run_rehearsal
 from logs.recording import read_recording
+from protocols.can_link import vcan0_available
 
 REPO = Path(__file__).resolve().parents[2]
 
 
-def _vcan0() -> bool:
-    try:
-        with socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW) as s:
-            s.bind(("vcan0",))
-        return True
-    except (OSError, AttributeError):
-        return False
-
-
 pytestmark = [
-    pytest.mark.skipif(not _vcan0(), reason="no SocketCAN vcan0 here: `make test-vcan` runs these in a VM"),
+    pytest.mark.skipif(not vcan0_available(), reason="no SocketCAN vcan0 here: `make test-vcan` runs these in a VM"),
     pytest.mark.timeout(900),
 ]
 # DBC quantisation (docs/wire-contract.md): step metrics of CAN and MAVLink runs agree to
