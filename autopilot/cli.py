@@ -54,6 +54,9 @@ def surface_main(argv: list[str]) -> int:
             for pt in points:
                 print(f"F({pt['e']:g}, {pt['de']:g}) = {pt['u']:.6g}")
     try:
+        for target in (args.csv, args.png):
+            if target:
+                Path(target).parent.mkdir(parents=True, exist_ok=True)
         if args.csv:
             write_csv(layout, Path(args.csv))
         if args.png:

@@ -15,6 +15,7 @@ __all__ = ["PlottingUnavailable", "plot_attitude", "pyplot"]
 def plot_attitude(runs: Mapping[str, Any], path: Path, title: str) -> None:
     """One panel per channel: angle against its reference for each named Trajectory."""
     plt = pyplot()
+    path.parent.mkdir(parents=True, exist_ok=True)
     fig, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
     for ax, channel in zip(axes, ("pitch", "yaw", "roll")):
         for label, tr in runs.items():
