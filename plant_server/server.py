@@ -188,7 +188,8 @@ class PlantServer:
             if tx is not None:
                 lat = got.rx_time_ns - tx
                 self.stats.latency_ns.append(lat)
-                self._status_latency.append(lat)
+                if self.log is not None:  # only the status line drains this
+                    self._status_latency.append(lat)
             self._latched = _Latched(msg, got.rx_time_ns)
             return msg
         if isinstance(msg, Heartbeat) and msg.node is Node.AUTOPILOT:
