@@ -65,7 +65,12 @@ def can_pingpong(count: int, rate_hz: float) -> np.ndarray:
         s.close()
         return rtt
     finally:
-        child.wait(10) if child.poll() is None else None
+        if child.poll() is None:
+            try:
+                child.wait(10)
+            except subprocess.TimeoutExpired:
+                child.kill()
+                child.wait()
 
 
 def _free_port() -> int:
@@ -90,7 +95,8 @@ def run_suite(quick: bool = False, out_dir: str = "out/bench", progress: Any = p
     out.mkdir(parents=True, exist_ok=True)
     rates = (250.0, 1000.0) if quick else RATES_HZ
     duration = 2.0 if quick else 5.0
-    transports = ["mavlink"] + (["can"] if vcan0() else [])
+    has_vcan0 = vcan0()
+    transports = ["mavlink"] + (["can"] if has_vcan0 else [])
     todo = [(t, r) for t in transports for r in rates]
     steps = len(todo) + 1
     rows, hists = [], {}
@@ -119,7 +125,7 @@ def run_suite(quick: bool = False, out_dir: str = "out/bench", progress: Any = p
     if progress:
         progress(steps, steps, "done")
     doc = {"quick": quick, "duration_s": duration, "transports": transports, "realtime": rows, "lockstep": lockstep,
-           "vcan0": "vcan0" in " ".join(transports) or vcan0(),
+           "vcan0": has_vcan0,
            "note": "CAN rows appear only where vcan0 exists natively (not in the emulated VM: not figures)"}
     (out / "results.json").write_text(json.dumps(doc, indent=2), encoding="utf-8")
     (out / "report.md").write_text(report_markdown(doc), encoding="utf-8")
