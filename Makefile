@@ -27,10 +27,10 @@ HAS_VCAN0 := $(BIN)/python -c 'from protocols.can_link import vcan0_available as
 test-vcan: $(STAMP)
 	@if $(HAS_VCAN0) 2>/dev/null; then \
 		echo "vcan0 is here: running the vcan tests natively"; \
-		$(BIN)/pytest -p no:cacheprovider tests/vcan; \
+		$(BIN)/pytest -p no:cacheprovider --color=no tests/vcan; \
 	elif command -v qemu-system-x86_64 >/dev/null 2>&1 || [ "$$(id -u)" = 0 ]; then \
 		echo "no SocketCAN here: running the vcan tests in a VM (tools/vcan-vm, a few minutes)"; \
-		tools/vcan-vm $(BIN)/pytest -p no:cacheprovider tests/vcan; \
+		tools/vcan-vm $(BIN)/pytest -p no:cacheprovider --color=no tests/vcan; \
 	else \
 		echo "*******************************************************************************"; \
 		echo "*** SKIPPED the vcan tests: no vcan0 and no qemu to make one.                ***"; \
