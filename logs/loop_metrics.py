@@ -15,6 +15,15 @@ TIMELINE_KINDS = ("autopilot_connected", "stale_command", "command_timeout", "fa
                   "heartbeat_lost", "heartbeat_recovered", "model_domain_error")
 
 
+def _unique(a: np.ndarray) -> np.ndarray:
+    """Sorted unique values by sorting: numpy 2's hash-based np.unique took a second per
+    call on an hour of 1 kHz samples, ten times a sort."""
+    if a.size == 0:
+        return a
+    s = np.sort(a)
+    return s[np.concatenate(([True], s[1:] != s[:-1]))]
+
+
 def reference(run: RunData) -> tuple[float, float, float] | None:
     if run.guidance is not None:
         return run.guidance
@@ -88,10 +97,10 @@ def loop_results(run: RunData) -> dict[str, Any]:
         periods[topic] = stream_period(times)
     out["stream_periods"] = {k: v for k, v in periods.items() if v is not None}
     if len(s.get("seq", ())):
-        sent = np.unique(s["seq"])
-        answered = np.unique(c["state_seq"]) if len(c.get("state_seq", ())) else np.empty(0, dtype=np.int64)
+        sent = _unique(s["seq"])
+        answered = _unique(c["state_seq"]) if len(c.get("state_seq", ())) else np.empty(0, dtype=np.int64)
         out["states_sent"] = int(sent.size)
-        out["states_answered"] = int(np.intersect1d(sent, answered).size)
+        out["states_answered"] = int(np.intersect1d(sent, answered, assume_unique=True).size)
         out["unanswered_states"] = int(sent.size - out["states_answered"])
         out["duplicate_commands"] = int(len(c.get("state_seq", ())) - answered.size)
         out["out_of_order_commands"] = int(np.sum(np.diff(c["state_seq"]) < 0)) if len(c["state_seq"]) else 0

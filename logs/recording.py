@@ -158,8 +158,14 @@ class _Sequences:
             self.can += unit[0:4] + unit[9:10]
 
     @staticmethod
-    def _analyse(keys: np.ndarray, values: np.ndarray, modulus: int) -> SequenceStats:
+    def _analyse(values: np.ndarray, modulus: int) -> SequenceStats:
         s = SequenceStats(received=int(values.size))
+        if values.size < 2:
+            return s
+        delta = np.diff(values) % modulus
+        if np.all((delta >= 1) & (delta <= modulus // 2)):  # the usual case: forward only
+            s.lost = int(np.sum(delta - 1))
+            return s
         last = int(values[0])
         # Sequential (a small state machine): a late unit must not count as a huge gap.
         for v in values[1:].tolist():
@@ -178,15 +184,17 @@ class _Sequences:
     def stats(self) -> dict[str, SequenceStats]:
         out = {}
         m = np.frombuffer(bytes(self.mavlink), dtype=np.uint8).reshape(-1, 3)
-        for sysid, compid in {(int(a), int(b)) for a, b in np.unique(m[:, :2], axis=0)} if len(m) else ():
-            sel = (m[:, 0] == sysid) & (m[:, 1] == compid)
-            out[f"mavlink {sysid}/{compid}"] = self._analyse(m[sel, :2], m[sel, 2].astype(np.int64), 256)
+        if len(m):
+            sender = m[:, 0].astype(np.int64) * 256 + m[:, 1]
+            for key in sorted(set(sender.tolist())):
+                sel = sender == key
+                out[f"mavlink {key // 256}/{key % 256}"] = self._analyse(m[sel, 2].astype(np.int64), 256)
         c = np.frombuffer(bytes(self.can), dtype=np.uint8).reshape(-1, 5)
         if len(c):
             ids = c[:, :4].copy().view("<u4").ravel() & 0x1FFFFFFF
-            for can_id in np.unique(ids).tolist():
+            for can_id in sorted(set(ids.tolist())):
                 sel = ids == can_id
-                out[f"can 0x{can_id:03x}"] = self._analyse(ids[sel], (c[sel, 4] & 0x0F).astype(np.int64), 16)
+                out[f"can 0x{can_id:03x}"] = self._analyse((c[sel, 4] & 0x0F).astype(np.int64), 16)
         return out
 
 
@@ -229,45 +237,54 @@ def _fill(run: RunData, f: Any) -> None:
     others: dict[str, array] = {}
     seqs = _Sequences()
     channels: dict[int, Channel] = {}
-    handlers: dict[int, Any] = {}
+    handlers: dict[int, tuple[int, Any]] = {}
     counts: dict[int, int] = {}
 
-    def handler_for(channel: Channel) -> Any:
+    # Handlers by kind, dispatched inline: a Python call per message costs ~0.15 us,
+    # which over the millions of messages of an hour is seconds.
+    COUNT, RAW, COLUMNS, EVENT, GUIDANCE, TIMES = range(6)
+
+    def handler_for(channel: Channel) -> tuple[int, Any]:
         view = 1 if run.run.get("role") == "bus-logger" else 0  # metadata precedes channels
         topic, encoding = channel.topic, channel.message_encoding
         run.encodings.setdefault(topic, encoding)
         if topic == RAW_RX_TOPIC:
-            return lambda m: seqs.feed(encoding, m.data)
+            return RAW, encoding
         if encoding != "json":
-            return None
+            return COUNT, None
         if topic == STATE_TOPICS[view]:
-            return lambda m: states.add(m.data, m.log_time)
+            return COLUMNS, states
         if topic == COMMAND_TOPIC:
-            return lambda m: commands.add(m.data, m.log_time)
+            return COLUMNS, commands
         if topic == STEP_TOPIC:
-            return lambda m: steps.add(m.data, m.log_time)
+            return COLUMNS, steps
         if topic == EVENT_TOPIC:
-            return lambda m: run.events.append({"log_time": m.log_time, **json.loads(m.data)})
+            return EVENT, None
         times = others.setdefault(topic, array("q"))
-        if topic == GUIDANCE_TOPICS[view]:
-            def guidance(m: Message) -> None:
-                if run.guidance is None:
-                    d = json.loads(m.data)
-                    run.guidance = (d["pitch_rad"], d["yaw_rad"], d["roll_rad"])
-                times.append(m.log_time)
-            return guidance
-        return lambda m: times.append(m.log_time)
+        return (GUIDANCE if topic == GUIDANCE_TOPICS[view] else TIMES), times
 
     try:
         for record in StreamReader(f, skip_magic=False).records:
             if type(record) is Message:
                 cid = record.channel_id
-                h = handlers.get(cid, _UNKNOWN)
-                if h is _UNKNOWN:
+                h = handlers.get(cid)
+                if h is None:
                     continue  # a message before its channel: not a valid MCAP, skip it
                 counts[cid] += 1
-                if h is not None:
-                    h(record)
+                kind, target = h
+                if kind == COLUMNS:
+                    target.add(record.data, record.log_time)
+                elif kind == RAW:
+                    seqs.feed(target, record.data)
+                elif kind == TIMES:
+                    target.append(record.log_time)
+                elif kind == EVENT:
+                    run.events.append({"log_time": record.log_time, **json.loads(record.data)})
+                elif kind == GUIDANCE:
+                    if run.guidance is None:
+                        d = json.loads(record.data)
+                        run.guidance = (d["pitch_rad"], d["yaw_rad"], d["roll_rad"])
+                    target.append(record.log_time)
             elif isinstance(record, Channel):
                 if record.id not in channels:
                     channels[record.id] = record
@@ -286,8 +303,6 @@ def _fill(run: RunData, f: Any) -> None:
     run.stream_times = {t: np.frombuffer(a, dtype=np.int64).copy() for t, a in others.items() if len(a)}
     run.wire_sequence = seqs.stats
 
-
-_UNKNOWN = object()
 
 
 def _check(run: RunData) -> None:
