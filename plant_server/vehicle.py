@@ -140,7 +140,9 @@ def build_rhs(model: VehicleModel) -> Callable[[State, Command], State]:
             return (wx, wy, wz, dwx, dwy, dwz)
         sf, cf = sin(phi), cos(phi)
         if earth:
-            # w_r = w - L_bl w_E (paper eqs. 31-32), L_bl = R_x(phi) R_y(psi) R_z(theta).
+            # w_r = w - L_bl w_E (paper eqs. 31-32), L_bl = R_x(phi) R_y(psi) R_z(theta):
+            # launch_to_body_matrix inlined (calling it cost 25 % of the loop);
+            # tests/test_vehicle.py checks the two agree.
             sp, cp = sin(psi), cos(psi)
             st, ct = sin(theta), cos(theta)
             wx -= cp * ct * ex + cp * st * ey - sp * ez

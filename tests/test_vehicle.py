@@ -157,3 +157,18 @@ def test_plant_time_has_no_drift():
     for _ in range(3000):
         plant.step((0.0, 0.0, 0.0))
     assert plant.time_s == 3.0
+
+
+def test_inlined_earth_rate_correction_is_launch_to_body_matrix():
+    """rhs inlines L_bl for speed; it must be the same L_bl that matches scipy above."""
+    big = CouplingConfig(kinematic=True, earth_rotation=True)
+    model = VehicleModel(VehicleParams(), big)
+    bare = VehicleModel(VehicleParams(), CouplingConfig(kinematic=True))
+    e = np.array(model.earth_rate_launch)
+    rng = np.random.default_rng(4)
+    for _ in range(50):
+        phi, psi, theta = rng.uniform(-1.2, 1.2, 3)
+        w = rng.uniform(-3, 3, 3)
+        w_rel = w - np.array(launch_to_body_matrix(phi, psi, theta)) @ e
+        expected = bare.rhs((phi, psi, theta, *w_rel), (0.0, 0.0, 0.0))[:3]
+        np.testing.assert_allclose(model.rhs((phi, psi, theta, *w), (0.0, 0.0, 0.0))[:3], expected, atol=1e-15)
