@@ -14,8 +14,9 @@ import time
 from pathlib import Path
 
 from logs.recorder import McapSink
+from protocols.link import WireRecord
 from protocols.mavlink_codec import MavlinkCodec
-from protocols.messages import Node, SwingCommand, VehicleState
+from protocols.messages import Guidance, Node, SwingCommand, VehicleState
 
 # The library's fastest way through every message (its seeking reader is slower, and in
 # file order holds every decompressed chunk at once).
@@ -52,17 +53,15 @@ def generate(path: Path, minutes: float, rate_hz: float = 1000.0) -> int:
     sink.handle(("meta", {"scenario": {"json": json.dumps(scenario), "name": "bench"},
                           "run": {"role": "plant-server", "mode": "realtime", "transport": "mavlink",
                                   "rate_hz": str(rate_hz), "label.controller": "pd"}}))
-    sink.handle(("w", "tx", 0, "mavlink", (b"",), (("m", "Guidance", (1.0, 0.0, 0.0)),)))
+    sink.wire(WireRecord("tx", 0, "mavlink", (b"",), (Guidance(1.0, 0.0, 0.0),)))
     period_ns = round(1e9 / rate_hz)
     for k in range(n):
         t = 10**9 + k * period_ns
         theta = 1.0 - 0.9 ** (k / 100)
         state = VehicleState(k, k * 1000, 0.0, 0.0, theta, 0.0, 0.0, 0.01)
         cmd = SwingCommand(k, k * 1000, 0.85, 0.0, 0.0, 4, 0)
-        sink.handle(("w", "tx", t, "mavlink", tuple(plant.encode(state)),
-                     (("m", "VehicleState", tuple(getattr(state, f) for f in state.__slots__)),)))
-        sink.handle(("w", "rx", t + 150_000, "mavlink", tuple(ap.encode(cmd)),
-                     (("m", "SwingCommand", tuple(getattr(cmd, f) for f in cmd.__slots__)),)))
+        sink.wire(WireRecord("tx", t, "mavlink", tuple(plant.encode(state)), (state,)))
+        sink.wire(WireRecord("rx", t + 150_000, "mavlink", tuple(ap.encode(cmd)), (cmd,)))
         sink.json("/plant/step", t + 900_000, {"seq": k, "sim_time_us": k * 1000, "applied_rad": [0.85, 0.0, 0.0],
                                                 "command_seq": k, "failsafe": False, "saturated": False,
                                                 "late_ns": 1000})

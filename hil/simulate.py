@@ -81,8 +81,9 @@ def record_offline(tr: Trajectory, scenario: Scenario, controller: str, path: Pa
 
     from logs.recorder import McapSink
     from plant_server.versions import versions
+    from protocols.link import WireRecord
     from protocols.memory import encode_json
-    from protocols.messages import Guidance, SwingCommand, VehicleState
+    from protocols.messages import Guidance, Message, SwingCommand, VehicleState
 
     period_ns = round(1e9 / scenario.rate_hz)
     sink = McapSink(path, flush_interval_s=0.5)
@@ -95,10 +96,8 @@ def record_offline(tr: Trajectory, scenario: Scenario, controller: str, path: Pa
         "versions": versions(),
     }))
 
-    def wire(direction: str, t_ns: int, message: object) -> None:
-        values = tuple(getattr(message, f) for f in message.__slots__)  # type: ignore[attr-defined]
-        sink.handle(("w", direction, t_ns, "memory", (encode_json(message),),  # type: ignore[arg-type]
-                     (("m", type(message).__name__, values),)))
+    def wire(direction: str, t_ns: int, message: Message) -> None:
+        sink.wire(WireRecord(direction, t_ns, "memory", (encode_json(message),), (message,)))
 
     wire("tx", 0, Guidance(*tr.reference))
     commanded = tr.command if tr.commanded is None else tr.commanded

@@ -63,6 +63,11 @@ def _items(record: WireRecord) -> tuple[tuple[Any, ...], ...]:
     return tuple(out)
 
 
+def _wire_tuple(record: WireRecord) -> tuple[Any, ...]:
+    """The picklable form a wire record travels in to the recorder process."""
+    return ("w", record.direction, record.time_ns, record.transport, record.units, _items(record))
+
+
 class Recorder:
     """The loop's end: cheap calls that hand records to the recorder process.
 
@@ -109,7 +114,7 @@ class Recorder:
             self._buffer.clear()
 
     def tap(self, record: WireRecord) -> None:
-        self._send(("w", record.direction, record.time_ns, record.transport, record.units, _items(record)))
+        self._send(_wire_tuple(record))
 
     def event(self, time_ns: int, kind: str, **fields: Any) -> None:
         self._send(("j", "/events", time_ns, {"kind": kind, **fields}))
@@ -173,6 +178,10 @@ class McapSink:
         self._sequence[cid] = seq + 1
         self._writer.add_message(cid, log_time=time_ns, data=data, publish_time=time_ns, sequence=seq)
         self.messages += 1
+
+    def wire(self, record: WireRecord) -> None:
+        """Write a wire record directly, in-process (offline runs, generated recordings)."""
+        self.handle(_wire_tuple(record))
 
     def handle(self, rec: tuple[Any, ...]) -> None:
         kind = rec[0]

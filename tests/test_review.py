@@ -13,6 +13,7 @@ from mcap.writer import Writer
 from hil.cli import main as hil_main
 from hil.review import EXIT_FOREIGN, EXIT_PARTIAL, EXIT_UNREADABLE
 from logs.recorder import McapSink
+from protocols.link import WireRecord
 from protocols.memory import encode_json
 from protocols.messages import Guidance, SwingCommand, VehicleState
 
@@ -30,8 +31,7 @@ def synthetic(path: Path, theta, psi, tx_ns, rx_ns, *, scenario=True, mode="real
     sink.handle(("meta", meta))
 
     def wire(direction, t, m):
-        sink.handle(("w", direction, int(t), "memory", (encode_json(m),),
-                     (("m", type(m).__name__, tuple(getattr(m, f) for f in m.__slots__)),)))
+        sink.wire(WireRecord(direction, int(t), "memory", (encode_json(m),), (m,)))
 
     if guidance is not None:
         wire("tx", tx_ns[0] - 1000, Guidance(*guidance))
