@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.processes import python_module, start, stop
+from hil.processes import python_module, start, stop, wait_until_ready
 from logs.loop_metrics import run_results
 from logs.recording import read_recording
 from logs.tables import format_table
@@ -77,8 +77,7 @@ def run_case(case: FaultCase, rec: Path, rate_hz: float, duration_s: float, stal
         "--mavlink", f"udpout:127.0.0.1:{port}", "--quiet", "--max-runtime-s", str(duration_s * 10 + 60),
         *[a for f in case.autopilot_faults for a in ("--fault", f)]])
     plant = start(plant_argv)
-    while not ready.exists() and plant.poll() is None:
-        time.sleep(0.02)
+    wait_until_ready(plant, ready)
     procs = [start(ap_argv)]
     try:
         if case.process == "kill-autopilot":
@@ -155,7 +154,8 @@ def judge(case: FaultCase, rec: Path, plant_summary: dict | None, plant_status: 
 
 
 def run_campaign(quick: bool = False, out_dir: str | None = None, progress: Any = None) -> list[dict[str, Any]]:
-    rate, duration = (200.0, 3.0) if quick else (250.0, 4.0)
+    # The restarted autopilot needs ~1 s to come up; shorter runs could end before it does.
+    rate, duration = (200.0, 4.0) if quick else (250.0, 4.0)
     rows = []
     with tempfile.TemporaryDirectory(prefix="hil-faults-") as tmp:
         base = Path(out_dir) if out_dir else Path(tmp)

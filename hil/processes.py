@@ -6,7 +6,9 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from collections.abc import Sequence
+from pathlib import Path
 
 
 def python_module(module: str, args: Sequence[str]) -> list[str]:
@@ -17,6 +19,17 @@ def python_module(module: str, args: Sequence[str]) -> list[str]:
 def start(argv: list[str], **kwargs: object) -> subprocess.Popen:
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     return subprocess.Popen(argv, env=env, **kwargs)  # type: ignore[call-overload]
+
+
+def wait_until_ready(proc: subprocess.Popen, ready_file: Path, timeout_s: float = 60.0) -> bool:
+    """Wait for a plant-server started with --ready-file to say it listens; False if it
+    exited or the timeout passed first."""
+    deadline = time.monotonic() + timeout_s
+    while not ready_file.exists():
+        if proc.poll() is not None or time.monotonic() > deadline:
+            return False
+        time.sleep(0.02)
+    return True
 
 
 def stop(proc: subprocess.Popen, grace_s: float = 5.0) -> int:

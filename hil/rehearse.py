@@ -5,12 +5,11 @@ from __future__ import annotations
 import json
 import subprocess
 import tempfile
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from hil.processes import python_module, start, stop
+from hil.processes import python_module, start, stop, wait_until_ready
 from logs.loop_metrics import run_results
 from logs.recording import read_recording
 from plant_server.scenario import load_scenario
@@ -77,9 +76,7 @@ def run_rehearsal(r: Rehearsal) -> dict[str, Any]:
             *(["--quiet"] if r.quiet else []), *r.autopilot_args])
         plant = start(plant_argv)
         # Start the autopilot once the plant listens, or its first messages go nowhere.
-        deadline = time.monotonic() + STARTUP_MARGIN_S
-        while not ready.exists() and plant.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.02)
+        wait_until_ready(plant, ready, STARTUP_MARGIN_S)
         autopilot = start(ap_argv)
         try:
             plant_status = plant.wait(timeout=duration * 20 + STARTUP_MARGIN_S)

@@ -105,9 +105,7 @@ class CanLink(Link):
 
     def _decode(self, raw: bytes) -> list[Message | Rejection | Ignored]:
         items = self.codec.decode(raw)
-        for peer, event, n in self.codec.peer_events:
-            self.counters.peer_event(peer, event, n)
-        self.codec.peer_events.clear()
+        self.counters.take_peer_events(self.codec.peer_events)
         out: list[Message | Rejection | Ignored] = []
         for item in items:
             if isinstance(item, SwingCommand):

@@ -89,6 +89,12 @@ class LinkCounters:
     def peer_event(self, peer: str, event: str, n: int = 1) -> None:
         self.peers.setdefault(peer, Counter())[event] += n
 
+    def take_peer_events(self, events: list[tuple[str, str, int]]) -> None:
+        """Count a codec's (peer, event, n) list and empty it."""
+        for peer, event, n in events:
+            self.peer_event(peer, event, n)
+        events.clear()
+
     def as_dict(self) -> dict[str, object]:
         return {
             "sent": dict(self.sent), "received": dict(self.received), "rejected": dict(self.rejected),
