@@ -8,7 +8,7 @@
 | Guidance           | SET_ATTITUDE_TARGET: q in the same convention, rates/thrust ignored   |
 | SwingCommand       | HIL_ACTUATOR_CONTROLS: time_usec echoes the state, controls[0..2] =   |
 |                    | delta_theta, delta_psi, delta_phi / full scale; controls[15] =         |
-|                    | compute time [s]; flags bit 0 = lockstep (as the spec defines)         |
+|                    | compute time [s]; flags 0 (the autopilot does not know the plant's mode) |
 | Heartbeat          | HEARTBEAT: plant MAV_TYPE_ROCKET, autopilot MAV_TYPE_ONBOARD_CONTROLLER;|
 |                    | custom_mode = Mode, system_status from Mode and Health                 |
 | PlantAnnouncement  | DEBUG_VECT "HIL_CFG": x = swing full scale [rad], y = rate [Hz]        |
@@ -56,7 +56,6 @@ COMPONENT_ID = 1
 ANNOUNCE_NAME = b"HIL_CFG"
 # Ignore body rates (bits 0-2) and thrust (bit 6): only the attitude is a reference.
 ATTITUDE_ONLY_TYPE_MASK = 0b0100_0111
-LOCKSTEP_FLAG = 1
 COMPUTE_TIME_CHANNEL = 15
 
 _MAV_TYPE = {Node.PLANT: mavlink2.MAV_TYPE_ROCKET, Node.AUTOPILOT: mavlink2.MAV_TYPE_ONBOARD_CONTROLLER}
@@ -111,7 +110,6 @@ class MavlinkCodec:
         # The plant sets its own; the autopilot learns them from the plant's announcement.
         self.swing_full_scale_rad: float | None = None
         self.rate_hz: float | None = None
-        self.lockstep = False
         self._states_sent = 0
         self._last_seq: dict[tuple[int, int], CounterCheck] = {}
         self.peer_events: list[tuple[str, str, int]] = []  # (peer, event, n), drained by the link
@@ -166,7 +164,7 @@ class MavlinkCodec:
             controls[1] = message.delta_psi_rad / fs
             controls[2] = message.delta_phi_rad / fs
             controls[COMPUTE_TIME_CHANNEL] = message.compute_time_us * 1e-6
-            flags = LOCKSTEP_FLAG if self.lockstep else 0
+            flags = 0  # the spec's lockstep bit: the autopilot cannot know the plant's mode
             if fast:  # wire order: time_usec, flags, controls[16], mode
                 return [self._pack_fast(m.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS, message.state_time_us, flags,
                                         *controls, m.MAV_MODE_FLAG_HIL_ENABLED)]
