@@ -68,6 +68,7 @@ def surface_main(argv: list[str]) -> int:
 
 
 def node_parser() -> argparse.ArgumentParser:
+    from protocols.cli_types import positive_float
     from protocols.config import add_link_arguments
 
     p = argparse.ArgumentParser(
@@ -76,8 +77,8 @@ def node_parser() -> argparse.ArgumentParser:
     add_link_arguments(p, "udpout:127.0.0.1:14560")
     p.add_argument("--controller", choices=CONTROLLER_KINDS, default="pd")
     p.add_argument("--config", metavar="FILE", help="TOML with [pd] and [fuzzy] sections (gains, layout)")
-    p.add_argument("--stale-after-s", type=float, default=0.5, help="no state for this long: FAILSAFE")
-    p.add_argument("--max-runtime-s", type=float, help="exit after this long in any case")
+    p.add_argument("--stale-after-s", type=positive_float, default=0.5, help="no state for this long: FAILSAFE")
+    p.add_argument("--max-runtime-s", type=positive_float, help="exit after this long in any case")
     p.add_argument("--keep-running", action="store_true", help="do not exit when the plant reports STOPPED")
     p.add_argument("--summary-json", metavar="FILE", help="write the run summary as JSON")
     p.add_argument("--quiet", action="store_true")

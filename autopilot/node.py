@@ -9,6 +9,7 @@ restarts its controllers bumplessly and reports RUNNING again.
 
 from __future__ import annotations
 
+import math
 import time
 from array import array
 from dataclasses import dataclass, field
@@ -44,6 +45,7 @@ class NodeConfig:
 class NodeStats:
     answered: int = 0
     clipped: int = 0
+    non_finite: int = 0  # controller outputs that were not numbers: never sent
     failsafe_engaged: int = 0
     compute_ns: array = field(default_factory=lambda: array("q"))
 
@@ -99,9 +101,17 @@ class AutopilotNode:
             dt = 1.0 / self.rate_hz if self.rate_hz else 1e-3
         t0 = time.perf_counter_ns()
         deltas = self.autopilot(self.reference, angles, dt)
+        compute_ns = time.perf_counter_ns() - t0
+        self._last_state = state
+        if not all(math.isfinite(d) for d in deltas):
+            # max/min would turn a NaN into full deflection; send nothing and let the
+            # plant's watchdog see a missing answer instead.
+            self.stats.non_finite += 1
+            if self.stats.non_finite == 1:
+                self._say(f"controller output {deltas} is not finite: state {state.seq} left unanswered")
+            return
         fs = self.full_scale_rad
         clipped = [max(-fs, min(fs, d)) for d in deltas]
-        compute_ns = time.perf_counter_ns() - t0
         flags = CommandFlags.NONE
         if clipped != list(deltas):
             flags |= CommandFlags.CLIPPED
@@ -110,7 +120,6 @@ class AutopilotNode:
                                     compute_ns // 1000, int(flags)))
         self.stats.answered += 1
         self.stats.compute_ns.append(compute_ns)
-        self._last_state = state
 
     def _watchdog(self, now: float) -> None:
         if self.mode is Mode.RUNNING and now - self._last_state_mono > self.config.stale_after_s:
@@ -167,6 +176,7 @@ class AutopilotNode:
             "controller": self.controller_config.controller,
             "answered": self.stats.answered,
             "clipped": self.stats.clipped,
+            "non_finite": self.stats.non_finite,
             "failsafe_engaged": self.stats.failsafe_engaged,
             "compute_p50_us": None if c is None else float(np.percentile(c, 50)) / 1e3,
             "compute_p99_us": None if c is None else float(np.percentile(c, 99)) / 1e3,

@@ -18,6 +18,10 @@ from plant_server.versions import versions
 from protocols.can_link import CanLink
 
 
+class RecordingFailed(RuntimeError):
+    pass
+
+
 def record_bus(interface: str | None, channel: str | None, out: str, duration_s: float | None = None,
                summary_json: str | None = None, should_stop: Callable[[], str | None] | None = None,
                ready: Callable[[], None] | None = None) -> dict[str, Any]:
@@ -40,16 +44,21 @@ def record_bus(interface: str | None, channel: str | None, out: str, duration_s:
                 break
             link.recv(0.05)
             recorder.commit()
+            if recorder.failed:
+                stopped_by = "recording failed"
+                break
     finally:
         link.close()
         recorder.close()
     summary = {"frames": link.counters.rx_units, "messages": link.counters.as_dict()["received"],
                "rejected": dict(link.counters.rejected), "recording": out,
-               "stopped_by": stopped_by}
+               "stopped_by": stopped_by, "recording_failed": recorder.failed, "dropped": recorder.dropped}
     if summary_json:
         with open(summary_json, "w", encoding="utf-8") as fh:
             json.dump(summary, fh, indent=2)
     print(f"hil record: {summary['frames']} frames, rejected {summary['rejected'] or 0}", file=sys.stderr)
+    if recorder.failed:
+        raise RecordingFailed(recorder.failed)
     return summary
 
 

@@ -10,6 +10,7 @@ from pathlib import Path
 from autopilot.attitude import CONTROLLER_KINDS, AutopilotConfig
 from logs.tables import format_metrics
 from plant_server.scenario import ScenarioError, load_scenario
+from protocols.cli_types import port_number, positive_float, positive_int
 
 EXIT_USAGE = 2
 
@@ -133,7 +134,7 @@ def cmd_faults(args: argparse.Namespace) -> int:
 
 
 def cmd_record(args: argparse.Namespace) -> int:
-    from hil.bus_logger import record_bus_until_signalled
+    from hil.bus_logger import RecordingFailed, record_bus_until_signalled
 
     try:
         record_bus_until_signalled(args.can_interface, args.can_channel, args.out, args.duration_s,
@@ -141,6 +142,9 @@ def cmd_record(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"hil record: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    except RecordingFailed as exc:
+        print(f"hil record: recording failed: {exc}", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -215,11 +219,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=["realtime", "lockstep"], default="realtime")
     p.add_argument("--controller", choices=CONTROLLER_KINDS, default="pd")
     p.add_argument("--out", metavar="FILE.mcap", help="recording (default out/SCENARIO-CONTROLLER-TRANSPORT-MODE.mcap)")
-    p.add_argument("--port", type=int, default=14560, help="MAVLink UDP port on 127.0.0.1 (default 14560)")
+    p.add_argument("--port", type=port_number, default=14560, help="MAVLink UDP port on 127.0.0.1 (default 14560)")
     p.add_argument("--can-interface", help="python-can interface for both nodes (default socketcan)")
     p.add_argument("--can-channel", help="CAN channel (default vcan0)")
-    p.add_argument("--duration-s", type=float)
-    p.add_argument("--rate-hz", type=float)
+    p.add_argument("--duration-s", type=positive_float)
+    p.add_argument("--rate-hz", type=positive_float)
     p.add_argument("--json", action="store_true", help="print one JSON object (hil simulate --json shape + loop)")
     p.set_defaults(func=cmd_rehearse)
 
@@ -240,7 +244,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--can-interface")
     p.add_argument("--can-channel")
     p.add_argument("--out", required=True, metavar="FILE.mcap")
-    p.add_argument("--duration-s", type=float, help="stop after this long (default: until SIGINT/SIGTERM)")
+    p.add_argument("--duration-s", type=positive_float, help="stop after this long (default: until SIGINT/SIGTERM)")
     p.add_argument("--summary-json", metavar="FILE")
     p.set_defaults(func=cmd_record)
 
@@ -257,19 +261,19 @@ def build_parser() -> argparse.ArgumentParser:
     b = bench.add_parser("sim", help="simulated seconds per wall second of the offline loop")
     b.add_argument("--scenario", default="paper-coupled")
     b.add_argument("--controller", choices=CONTROLLER_KINDS, default="fuzzy")
-    b.add_argument("--sim-seconds", type=float, default=10.0)
+    b.add_argument("--sim-seconds", type=positive_float, default=10.0)
     b.add_argument("--profile", action="store_true", help="also print where the time goes")
     b.set_defaults(func=cmd_bench_sim)
     b = bench.add_parser("loop", help="two-process loop latency, jitter and speed against a raw UDP floor")
-    b.add_argument("--duration-s", type=float, default=5.0)
-    b.add_argument("--rate-hz", type=float, default=1000.0)
+    b.add_argument("--duration-s", type=positive_float, default=5.0)
+    b.add_argument("--rate-hz", type=positive_float, default=1000.0)
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=cmd_bench_loop)
     b = bench.add_parser("review", help="hil review on a long recording against the mcap library's iteration")
-    b.add_argument("--minutes", type=float, default=60.0, help="length of the generated 1 kHz recording")
+    b.add_argument("--minutes", type=positive_float, default=60.0, help="length of the generated 1 kHz recording")
     b.set_defaults(func=cmd_bench_review)
     b = bench.add_parser("codecs", help="encode + decode microseconds per message of each wire mapping")
-    b.add_argument("--n", type=int, default=2000, help="messages per timing run")
+    b.add_argument("--n", type=positive_int, default=2000, help="messages per timing run")
     b.set_defaults(func=cmd_bench_codecs)
     return parser
 

@@ -116,7 +116,7 @@ def judge(case: FaultCase, rec: Path, plant_summary: dict | None, plant_status: 
         for key in ("lost", "duplicated", "out_of_order"):
             if w[key]:
                 detection[f"wire {key} ({sender})"] = w[key]
-    for kind in ("stale_command", "command_timeout", "failsafe_engaged", "heartbeat_lost"):
+    for kind in ("watchdog_stale", "command_timeout", "failsafe_engaged", "heartbeat_lost"):
         if loop["event_counts"].get(kind):
             detection[kind] = loop["event_counts"][kind]
     if loop.get("unanswered_states"):
@@ -130,9 +130,11 @@ def judge(case: FaultCase, rec: Path, plant_summary: dict | None, plant_status: 
         cleared = [e["log_time"] for e in run.events if e["kind"] == "failsafe_cleared"]
         c = run.commands
         returned = c["rx_ns"][c["state_seq"] >= seqs[first]] if len(c["state_seq"]) else np.empty(0)
-        if cleared and returned.size:
+        back_ns = int(returned.min()) if returned.size else None
+        after = [t for t in cleared if back_ns is not None and t >= back_ns]
+        if after:
             # from the first command received after the outage to the step that cleared the failsafe
-            recovered_s = max(0.0, (cleared[-1] - int(returned.min())) / 1e9)
+            recovered_s = (after[0] - back_ns) / 1e9
     lost_in_recording = None
     if plant_summary is not None:
         link = plant_summary["link"]

@@ -7,6 +7,16 @@ process dies, even by SIGKILL, the pipe closes and the recorder still finishes t
 file with its summary and indexes; if the recorder itself is killed, the file stays
 readable up to the last chunk it flushed (every `flush_interval_s`, with fsync).
 
+The loop never waits for the recorder: the pipe is non-blocking, and what it does not
+take stays in a backlog in the loop process, written on later commits, whole records
+only ever (a partial write leaves the rest of the record queued, never torn). A
+backlog beyond MAX_BACKLOG_BYTES (about a minute of 1 kHz traffic) drops new records
+whole and counts them (`dropped`, a `recorder_overflow` event once it drains). A
+recorder that died sets `failed`; the plant then ends its run with a non-zero exit.
+`close()` hands over the backlog and waits for the file, each within a timeout.
+The recorder runs in its own session, so a Ctrl-C in the terminal never reaches it
+before it ignores SIGINT.
+
 Channels (log_time = send or receive time, CLOCK_MONOTONIC ns; see the "clock" metadata):
   /raw/tx, /raw/rx       every wire unit as it crossed the wire (message encoding
                           "mavlink2", "can_frame" or "json"; no schema)
@@ -39,6 +49,10 @@ PROFILE = "launch-hil"
 FRAME = struct.Struct("<I")
 PIPE_BYTES = 1 << 20  # Linux F_SETPIPE_SZ: a second of 1 kHz traffic fits in the pipe
 F_SETPIPE_SZ = 1031
+MAX_BACKLOG_BYTES = 64 << 20
+COMPACT_BYTES = 1 << 20
+# Test and bench hook: the recorder process sleeps this long per batch (a slow disk).
+SLOW_ENV = "HIL_RECORDER_TEST_DELAY_S"
 
 
 def clock_metadata() -> dict[str, str]:
@@ -79,39 +93,76 @@ class Recorder:
     AUTO_COMMIT_BYTES = 64 * 1024
 
     def __init__(self, path: str | Path, metadata: dict[str, dict[str, str]] | None = None,
-                 flush_interval_s: float = 0.5) -> None:
+                 flush_interval_s: float = 0.5, max_backlog_bytes: int = MAX_BACKLOG_BYTES) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._proc = subprocess.Popen(
             [sys.executable, "-m", "logs.recorder", str(self.path), str(flush_interval_s)],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, bufsize=0)
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, bufsize=0, start_new_session=True)
         assert self._proc.stdin is not None
         self._pipe = self._proc.stdin
+        self._fd = self._pipe.fileno()
         try:
             import fcntl
 
-            fcntl.fcntl(self._pipe.fileno(), F_SETPIPE_SZ, PIPE_BYTES)
+            fcntl.fcntl(self._fd, F_SETPIPE_SZ, PIPE_BYTES)
         except (ImportError, OSError):
-            pass  # the default pipe size only means the loop may wait sooner on a slow disk
-        self.written = 0
+            pass  # the default pipe size only means a backlog forms sooner on a slow disk
+        os.set_blocking(self._fd, False)
+        self.max_backlog_bytes = max_backlog_bytes
+        self.written = 0  # records accepted for the file
+        self.dropped = 0  # records refused because the backlog was full
+        self._dropped_reported = 0
+        self.failed: str | None = None
         self._buffer = bytearray()
+        self._offset = 0  # bytes of _buffer already in the pipe
         self._closed = False
         self._send(("meta", {"clock": clock_metadata(), **(metadata or {})}))
         self.commit()
 
+    @property
+    def backlog_bytes(self) -> int:
+        return len(self._buffer) - self._offset
+
     def _send(self, obj: object) -> None:
+        if self.failed is not None:
+            return
         data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+        if self.backlog_bytes + len(data) > self.max_backlog_bytes:
+            self.dropped += 1
+            return
         self._buffer += FRAME.pack(len(data))
         self._buffer += data
         self.written += 1
-        if len(self._buffer) > self.AUTO_COMMIT_BYTES:
+        if self.backlog_bytes > self.AUTO_COMMIT_BYTES:
             self.commit()
 
     def commit(self) -> None:
-        """Write everything buffered to the recorder process."""
-        if self._buffer:
-            self._pipe.write(self._buffer)
+        """Hand the pipe what it takes now, without waiting."""
+        if self._offset >= len(self._buffer) or self.failed is not None:
+            return
+        try:
+            with memoryview(self._buffer) as view:
+                n = os.write(self._fd, view[self._offset:])
+        except BlockingIOError:
+            n = 0
+        except (BrokenPipeError, OSError) as exc:
+            status = self._proc.poll()
+            self.failed = (f"recorder process for {self.path} exited (status {status})" if status is not None
+                           else f"cannot write to the recorder: {exc}")
             self._buffer.clear()
+            self._offset = 0
+            return
+        self._offset += n
+        if self._offset >= len(self._buffer):
+            self._buffer.clear()
+            self._offset = 0
+            if self.dropped > self._dropped_reported:  # the backlog drained: say what it cost
+                lost, self._dropped_reported = self.dropped - self._dropped_reported, self.dropped
+                self.event(time.monotonic_ns(), "recorder_overflow", detail=f"{lost} records dropped")
+        elif self._offset > COMPACT_BYTES:
+            del self._buffer[:self._offset]
+            self._offset = 0
 
     def tap(self, record: WireRecord) -> None:
         self._send(_wire_tuple(record))
@@ -122,20 +173,38 @@ class Recorder:
     def step(self, time_ns: int, data: dict[str, Any]) -> None:
         self._send(("j", "/plant/step", time_ns, data))
 
-    def close(self) -> None:
-        """Hand over the last records and wait for the summary and indexes to be written."""
+    def close(self, timeout_s: float = 120.0) -> None:
+        """Hand over the backlog and wait for the summary and indexes to be written.
+
+        Never raises and never waits past timeout_s: a recorder that fails or hangs
+        leaves `failed` set (and is killed, its file readable to its last chunk).
+        """
         if self._closed:
             return
         self._closed = True
-        self.commit()
-        self._pipe.close()
-        assert self._proc.stdout is not None
-        out = self._proc.stdout.read()
-        self._proc.stdout.close()
-        self._proc.wait(timeout=120)
+        deadline = time.monotonic() + timeout_s
+        while self.backlog_bytes and self.failed is None:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                self.failed = f"recorder did not take the last {self.backlog_bytes} bytes within {timeout_s:g} s"
+                break
+            select.select([], [self._fd], [], min(left, 0.5))
+            self.commit()
+        try:
+            self._pipe.close()
+        except OSError:
+            pass
+        self._proc.stdin = None  # closed above; communicate() must not flush it
+        try:
+            out, _ = self._proc.communicate(timeout=max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            out, _ = self._proc.communicate()
+            self.failed = self.failed or f"recorder did not finish {self.path} within {timeout_s:g} s: killed"
         if self._proc.returncode != 0:
-            raise RuntimeError(f"recorder for {self.path} failed (status {self._proc.returncode})")
-        self.written = int(out.decode().strip() or self.written)
+            self.failed = self.failed or f"recorder for {self.path} failed (status {self._proc.returncode})"
+        elif self.failed is None:
+            self.written = int((out or b"").decode().strip() or self.written)
 
     def __enter__(self) -> Recorder:
         return self
@@ -234,6 +303,7 @@ def serve(path: Path, flush_interval_s: float, stream: IO[bytes]) -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     sink = McapSink(path, flush_interval_s)
+    slow_s = float(os.environ.get(SLOW_ENV, "0") or 0)
     next_flush = time.monotonic() + flush_interval_s
     fd = stream.fileno()
     pending = bytearray()
@@ -241,8 +311,8 @@ def serve(path: Path, flush_interval_s: float, stream: IO[bytes]) -> int:
     while not eof:
         ready, _, _ = select.select([fd], [], [], max(0.0, next_flush - time.monotonic()))
         if ready:
-            time.sleep(BATCH_S)
-            chunk = os.read(fd, PIPE_BYTES)
+            time.sleep(BATCH_S + slow_s)
+            chunk = os.read(fd, PIPE_BYTES if not slow_s else 16 * 1024)
             eof = not chunk
             pending += chunk
             pos = 0

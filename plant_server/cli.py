@@ -14,28 +14,36 @@ from plant_server.pacing import tune_process
 from plant_server.scenario import ScenarioError, load_scenario
 from plant_server.server import FAILSAFE_POLICIES, MODES, NoAutopilot, PlantServer, ServerConfig
 from plant_server.versions import versions
+from protocols.cli_types import nonneg_int, positive_float, positive_int, rt_priority
 from protocols.config import add_link_arguments, link_config, open_link
 from protocols.mavlink_signing import SigningKeyError
 from protocols.messages import Node
+from protocols.peer_binding import parse_address
 
-EXIT_FAILED, EXIT_USAGE, EXIT_NO_AUTOPILOT = 1, 2, 3
+# 4: the run finished but did not test the autopilot (loop never closed, mostly failsafe,
+# recording failed): its summary's "warnings" say why.
+EXIT_FAILED, EXIT_USAGE, EXIT_NO_AUTOPILOT, EXIT_DEGRADED = 1, 2, 3, 4
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="plant-server", description="Real-time plant server of the launch-vehicle rig.")
     p.add_argument("--scenario", default="paper-nominal", help="preset name or TOML path")
     add_link_arguments(p, "udpin:127.0.0.1:14560")
+    p.add_argument("--autopilot-sysid", type=positive_int, metavar="ID",
+                   help="MAVLink: obey only the autopilot with this system id (default: the first heartbeat's)")
+    p.add_argument("--autopilot-address", metavar="HOST:PORT",
+                   help="MAVLink UDP: obey only the autopilot sending from this address (no re-binding)")
     p.add_argument("--mode", choices=MODES, default="realtime")
-    p.add_argument("--rate-hz", type=float, help="override the scenario's loop rate")
-    p.add_argument("--duration-s", type=float, help="override the scenario's duration")
+    p.add_argument("--rate-hz", type=positive_float, help="override the scenario's loop rate")
+    p.add_argument("--duration-s", type=positive_float, help="override the scenario's duration")
     p.add_argument("--record", metavar="FILE.mcap", help="record all traffic to this MCAP file")
     p.add_argument("--failsafe", choices=FAILSAFE_POLICIES, default="hold",
                    help="on stale commands: hold the last valid command, or neutral (zero swing)")
-    p.add_argument("--stale-after-periods", type=int, default=5, help="realtime: command age that counts as stale")
-    p.add_argument("--command-timeout-s", type=float, default=1.0, help="lockstep: wait per command")
-    p.add_argument("--wait-s", type=float, default=30.0, help="wait this long for the autopilot's heartbeat")
-    p.add_argument("--sched-fifo", type=int, metavar="PRIO", help="run SCHED_FIFO at this priority if permitted")
-    p.add_argument("--cpu", type=int, help="pin to this CPU")
+    p.add_argument("--stale-after-periods", type=nonneg_int, default=5, help="realtime: command age that counts as stale")
+    p.add_argument("--command-timeout-s", type=positive_float, default=1.0, help="lockstep: wait per command")
+    p.add_argument("--wait-s", type=positive_float, default=30.0, help="wait this long for the autopilot's heartbeat")
+    p.add_argument("--sched-fifo", type=rt_priority, metavar="PRIO", help="run SCHED_FIFO at this priority if permitted")
+    p.add_argument("--cpu", type=nonneg_int, help="pin to this CPU")
     p.add_argument("--freeze-gc", action="store_true", help="freeze and disable the garbage collector for the run")
     p.add_argument("--summary-json", metavar="FILE", help="also write the run summary as JSON")
     p.add_argument("--label", action="append", default=[], metavar="KEY=VALUE",
@@ -50,15 +58,16 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         scenario = load_scenario(args.scenario)
-        if args.rate_hz is not None or args.duration_s is not None:
-            scenario = replace(scenario, rate_hz=args.rate_hz or scenario.rate_hz,
-                               duration_s=args.duration_s or scenario.duration_s)
-            if not (scenario.rate_hz > 0 and scenario.duration_s > 0):
-                raise ScenarioError("--rate-hz and --duration-s must be positive")
+        if args.rate_hz is not None:
+            scenario = replace(scenario, rate_hz=args.rate_hz)
+        if args.duration_s is not None:
+            scenario = replace(scenario, duration_s=args.duration_s)
         config = ServerConfig(mode=args.mode, wait_for_autopilot_s=args.wait_s,
                               command_timeout_s=args.command_timeout_s,
                               stale_after_periods=args.stale_after_periods, failsafe=args.failsafe)
-        link = open_link(Node.PLANT, link_config(args))
+        address = None if args.autopilot_address is None else parse_address(args.autopilot_address)
+        link = open_link(Node.PLANT, replace(link_config(args), peer_system_id=args.autopilot_sysid,
+                                             peer_address=address))
         faults = [*scenario.faults, *args.fault]
         if faults:
             link.inject_faults(faults, scenario.fault_seed if args.fault_seed is None else args.fault_seed)
@@ -104,6 +113,8 @@ def main(argv: list[str] | None = None) -> int:
         summary = server.run()
         if summary["outcome"].startswith("diverged"):
             status = EXIT_FAILED
+        elif summary["warnings"]:
+            status = EXIT_DEGRADED
     except NoAutopilot as exc:
         print(f"plant-server: {exc}", file=sys.stderr)
         summary, status = {"outcome": str(exc)}, EXIT_NO_AUTOPILOT
@@ -112,7 +123,12 @@ def main(argv: list[str] | None = None) -> int:
         if recorder is not None:
             recorder.close()
     if recorder is not None:
-        summary["recording"] = {"path": str(recorder.path), "messages": recorder.written}
+        summary["recording"] = {"path": str(recorder.path), "messages": recorder.written,
+                                "dropped": recorder.dropped, "failed": recorder.failed}
+        if recorder.failed and not any("recording failed" in w for w in summary.get("warnings", [])):
+            summary.setdefault("warnings", []).append(f"recording failed: {recorder.failed}")
+        if recorder.failed and status == 0:
+            status = EXIT_DEGRADED
     text = json.dumps(summary, indent=2, default=str)
     if args.summary_json:
         Path(args.summary_json).write_text(text, encoding="utf-8")
@@ -136,12 +152,14 @@ def format_summary(s: dict) -> str:
         f" over {s['latency_samples']} samples",
         f"  deadline misses {s['deadline_misses']}, overruns {s['overruns']}, lateness p99 {us(s['lateness_p99_us'])}",
         f"  failsafe engaged {s['failsafe_engaged']}x ({s['failsafe_steps']} steps), command timeouts "
-        f"{s['command_timeouts']}, stale commands {s['stale_commands']}",
+        f"{s['command_timeouts']}, watchdog stale {s['watchdog_stale']}, late commands discarded "
+        f"{s['late_commands']}",
         f"  sent {sum(link['sent'].values())}, received {sum(link['received'].values())}, "
         f"rejected {dict(link['rejected']) or 0}, saturation {s['saturation_counts']}",
     ]
     if "recording" in s:
         lines.append(f"  recording {s['recording']['path']} ({s['recording']['messages']} messages)")
+    lines += [f"plant-server: WARNING: {w}" for w in s.get("warnings", [])]
     return "\n".join(lines)
 
 

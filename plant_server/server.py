@@ -10,10 +10,15 @@ Modes:
             by the deadline is applied (zero-order hold). Misses, overruns and period
             lateness are counted and recorded.
 
-Watchdog: a command is stale when the newest one answers a state more than
-`stale_after_periods` old (realtime) or did not come in time (lockstep). The failsafe
-then applies, `hold` (the last valid command) or `neutral` (zero swing), from the next
-step on; it clears as soon as a fresh command arrives. Both edges are events.
+Watchdog: the command is stale when the newest one answers a state more than
+`stale_after_periods` old (realtime: event `watchdog_stale`) or did not come in time
+(lockstep: `command_timeout`). The failsafe then applies, `hold` (the last valid
+command) or `neutral` (zero swing), from the next step on; it clears as soon as a
+fresh command arrives. Both edges are events. A command that arrives answering an
+older state than one already applied is discarded (`late_command`), never applied.
+
+A stop (signal) ends the run at once: in lockstep no step is taken for the state
+whose answer was awaited, and no timeout or failsafe is recorded for it.
 """
 
 from __future__ import annotations
@@ -72,6 +77,13 @@ class NoAutopilot(RuntimeError):
     pass
 
 
+# Recorded but not printed: those that can come once a period (summed on the status line)
+# and the end record (the summary says it).
+_UNPRINTED_EVENTS = frozenset({"rejected", "deadline_miss", "late_command", "watchdog_stale", "run_end"})
+# A run that spent more than this share of its steps in failsafe did not test the autopilot.
+FAILSAFE_WARN_SHARE = 0.5
+
+
 @dataclass
 class _Latched:
     command: SwingCommand
@@ -85,7 +97,8 @@ class RunStats:
     failsafe_engaged: int = 0
     failsafe_steps: int = 0
     command_timeouts: int = 0
-    stale_commands: int = 0  # arrived answering an older state than one already applied
+    late_commands: int = 0  # arrived answering an older state than one already applied: discarded
+    watchdog_stale: int = 0  # realtime: the newest command was too old; failsafe engaged
 
 
 def percentiles_us(samples_ns: Any, qs: tuple[float, ...] = (50, 99)) -> list[float | None]:
@@ -126,7 +139,7 @@ class PlantServer:
     def _event(self, kind: str, **fields: Any) -> None:
         if self.recorder is not None:
             self.recorder.event(time.monotonic_ns(), kind, **fields)
-        if self.log is not None and kind not in ("rejected", "deadline_miss"):
+        if self.log is not None and kind not in _UNPRINTED_EVENTS:
             detail = " ".join(f"{k}={v}" for k, v in fields.items())
             print(f"plant-server: {kind} {detail}".rstrip(), file=self.log, flush=True)
 
@@ -134,6 +147,8 @@ class PlantServer:
         self.stop_requested = why
 
     def _send_announcements(self) -> None:
+        # Heartbeat first: the autopilot binds to the plant on it, then takes what follows.
+        self.link.send(Heartbeat(Node.PLANT, self.mode, Health.DEGRADED if self._failsafe else Health.OK))
         self.link.send(PlantAnnouncement(self.scenario.swing_limit_rad, self.scenario.rate_hz))
         self.link.send(self.guidance)
 
@@ -167,7 +182,8 @@ class PlantServer:
         lat = "-" if p50 is None else f"{p50:.0f}/{p99:.0f} us"
         print(f"plant-server: t={self.plant.time_s:7.3f} s step {self.plant.step_index:7d} "
               f"rate {rate:8.1f} Hz misses {misses} latency p50/p99 {lat} "
-              f"rejected {self.link.counters.rejected_total} failsafe {'ON' if self._failsafe else 'off'}",
+              f"rejected {self.link.counters.rejected_total} late {self.stats.late_commands} "
+              f"stale {self.stats.watchdog_stale} failsafe {'ON' if self._failsafe else 'off'}",
               file=self.log, flush=True)
 
     # -- receiving ---------------------------------------------------------------------
@@ -180,8 +196,8 @@ class PlantServer:
         if isinstance(msg, SwingCommand):
             latched = self._latched
             if latched is not None and msg.state_seq <= latched.command.state_seq:
-                self.stats.stale_commands += 1
-                self._event("stale_command", seq=self.plant.step_index,
+                self.stats.late_commands += 1
+                self._event("late_command", seq=self.plant.step_index,
                             detail=f"answers state {msg.state_seq}, already applied {latched.command.state_seq}")
                 return None
             tx = self._state_tx_ns.pop(msg.state_seq, None)
@@ -205,9 +221,12 @@ class PlantServer:
         self.mode = Mode.WAITING
         deadline = time.monotonic() + self.config.wait_for_autopilot_s
         while self._autopilot_seen_ns is None:
-            if self.stop_requested or time.monotonic() > deadline:
+            if self.stop_requested:
+                raise NoAutopilot(f"stopped by {self.stop_requested} while waiting for the autopilot")
+            if time.monotonic() > deadline:
+                heard = self.link.unbound_report()
                 raise NoAutopilot(f"no autopilot heartbeat within {self.config.wait_for_autopilot_s:g} s "
-                                  f"on {self.link.transport}")
+                                  f"on {self.link.transport}" + (f"; {heard}" if heard else ""))
             self._handle_one(0.1)
         self._event("autopilot_connected")
         self._send_announcements()
@@ -225,7 +244,7 @@ class PlantServer:
                              int(flags))
         t = self.link.send(state)
         if self.recorder is not None:
-            self.recorder.commit()  # now, while the autopilot computes its answer
+            self.recorder.commit()  # now, while the autopilot computes its answer (never blocks)
         self._state_tx_ns[k] = t
         if len(self._state_tx_ns) > 4096:
             self._state_tx_ns.pop(next(iter(self._state_tx_ns)))
@@ -266,7 +285,9 @@ class PlantServer:
             if cmd is not None and cmd.state_seq == k:
                 self._step(k, *self._command_for_step(k, True), None)
                 return
-            if time.monotonic() >= deadline or self.stop_requested:
+            if self.stop_requested:
+                return  # a stop is not a lost command
+            if time.monotonic() >= deadline:
                 break
         if not self._failsafe:
             self.stats.command_timeouts += 1
@@ -289,7 +310,8 @@ class PlantServer:
         age = None if latched is None else k - latched.command.state_seq
         fresh = age is not None and age <= self.config.stale_after_periods
         if age is not None and not fresh and not self._failsafe:
-            self._event("stale_command", seq=k, detail=f"newest command answers state {k - age}")
+            self.stats.watchdog_stale += 1
+            self._event("watchdog_stale", seq=k, detail=f"newest command answers state {k - age}")
         self._step(k, *self._command_for_step(k, fresh), late)
 
     def run(self) -> dict[str, Any]:
@@ -307,6 +329,9 @@ class PlantServer:
             for i in range(n):
                 if self.stop_requested:
                     outcome = f"stopped by {self.stop_requested}"
+                    break
+                if self.recorder is not None and self.recorder.failed:
+                    outcome = f"recording failed: {self.recorder.failed}"
                     break
                 k = self._publish()
                 if self.config.mode == "lockstep":
@@ -330,7 +355,11 @@ class PlantServer:
         for _ in range(3):
             self.link.send(Heartbeat(Node.PLANT, Mode.STOPPED, Health.OK))
         self._drain()
-        return self.summary(outcome, wall)
+        summary = self.summary(outcome, wall)
+        # The review tells a finished run from a killed one by this record.
+        self._event("run_end", seq=self.plant.step_index, detail=outcome, steps=self.stats.steps,
+                    planned_steps=n)
+        return summary
 
     def _drain(self) -> None:
         """Keep receiving (and so recording) until the autopilot says it stopped, so the
@@ -360,8 +389,28 @@ class PlantServer:
             "latency_p50_us": p50, "latency_p99_us": p99, "latency_max_us": pmax,
             "latency_samples": len(self.stats.latency_ns),
             "failsafe_engaged": self.stats.failsafe_engaged, "failsafe_steps": self.stats.failsafe_steps,
-            "command_timeouts": self.stats.command_timeouts, "stale_commands": self.stats.stale_commands,
+            "command_timeouts": self.stats.command_timeouts, "late_commands": self.stats.late_commands,
+            "watchdog_stale": self.stats.watchdog_stale,
+            "non_finite_commands": dict(self.plant.limiter.non_finite_counts),
             "saturation_counts": dict(self.plant.limiter.saturation_counts),
             "link": self.link.counters.as_dict(),
             "faults": self.link.fault_counters,
+            "warnings": self.warnings(),
         }
+
+    def warnings(self) -> list[str]:
+        """What makes this run unfit to judge the autopilot by; the CLI exits non-zero on any."""
+        out = []
+        steps = self.stats.steps
+        if steps and not self.stats.latency_ns:
+            c = self.link.counters
+            out.append(f"the loop never closed: no command answered any of {steps} states "
+                       f"(received {c.received_total}, rejected {dict(c.rejected) or 0})")
+        if steps and self.stats.failsafe_steps > FAILSAFE_WARN_SHARE * steps:
+            out.append(f"{self.stats.failsafe_steps} of {steps} steps "
+                       f"({100 * self.stats.failsafe_steps / steps:.0f} %) flown in failsafe")
+        if self.recorder is not None and self.recorder.failed:
+            out.append(f"recording failed: {self.recorder.failed}")
+        if self.recorder is not None and self.recorder.dropped:
+            out.append(f"recorder fell behind: {self.recorder.dropped} records dropped")
+        return out

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from dataclasses import dataclass
 
+from protocols.cli_types import positive_int
 from protocols.link import Link, Tap
 from protocols.mavlink_signing import load_key
 from protocols.messages import Node
@@ -21,6 +22,9 @@ class LinkConfig:
     can_interface: str | None = None  # None: python-can config, then socketcan
     can_channel: str | None = None  # None: python-can config, then vcan0
     can_bitrate: int | None = None
+    # MAVLink, plant side: obey only this autopilot (else the first whose heartbeat arrives).
+    peer_system_id: int | None = None
+    peer_address: tuple[str, int] | None = None
 
     def __post_init__(self) -> None:
         if self.transport not in TRANSPORTS:
@@ -35,7 +39,7 @@ def add_link_arguments(p: argparse.ArgumentParser, default_url: str) -> None:
     p.add_argument("--allow-unsigned", action="store_true", help="with a key: accept (and count) unsigned packets")
     p.add_argument("--can-interface", help="python-can interface (default: python-can config, then socketcan)")
     p.add_argument("--can-channel", help="python-can channel (default: python-can config, then vcan0)")
-    p.add_argument("--can-bitrate", type=int)
+    p.add_argument("--can-bitrate", type=positive_int)
     p.add_argument("--fault", action="append", default=[], metavar="DIR:KIND=VALUE",
                    help="link-layer fault on this end, e.g. rx:drop=0.1, tx:delay=2ms+-1ms, rx:stall=0.5@1 "
                    "(repeatable; see protocols/faults.py)")
@@ -56,7 +60,8 @@ def open_link(role: Node | None, config: LinkConfig, tap: Tap | None = None) -> 
             raise ValueError("a listen-only monitor is available on CAN only")
         key = load_key(config.signing_key_file)
         return MavlinkLink(role, config.mavlink_url, tap=tap, signing_key=key,
-                           require_signed=not config.allow_unsigned)
+                           require_signed=not config.allow_unsigned, peer_system_id=config.peer_system_id,
+                           peer_address=config.peer_address)
     from protocols.can_link import CanLink
 
     return CanLink(role, tap=tap, interface=config.can_interface, channel=config.can_channel,

@@ -17,6 +17,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from fastcrc.crc8 import autosar as _crc8_autosar
+
+# The parameters fastcrc implements as crc8.autosar (tests/test_can.py checks them bitwise).
 CRC8_POLY = 0x2F
 CRC8_INIT = 0xFF
 CRC8_XOR_OUT = 0xFF
@@ -29,24 +32,9 @@ MAX_COUNTER_JUMP = 7
 RESYNC_AFTER_REJECTIONS = 3
 
 
-def _table() -> tuple[int, ...]:
-    out = []
-    for byte in range(256):
-        crc = byte
-        for _ in range(8):
-            crc = ((crc << 1) ^ CRC8_POLY) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
-        out.append(crc)
-    return tuple(out)
-
-
-_TABLE = _table()
-
-
-def crc8_autosar(data: bytes, init: int = CRC8_INIT) -> int:
-    crc = init
-    for b in data:
-        crc = _TABLE[crc ^ b]
-    return crc ^ CRC8_XOR_OUT
+def crc8_autosar(data: bytes) -> int:
+    """CRC-8/AUTOSAR of `data` (check value 0xDF over b"123456789")."""
+    return _crc8_autosar(data)
 
 
 def frame_crc(data_id: int, payload: bytes) -> int:

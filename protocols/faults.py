@@ -22,7 +22,7 @@ import re
 from dataclasses import dataclass, field
 
 KINDS = ("drop", "delay", "duplicate", "reorder", "corrupt", "stall")
-_DURATION = re.compile(r"^([0-9.]+(?:e-?[0-9]+)?)(us|ms|s)?$")
+_DURATION = re.compile(r"^((?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:e-?[0-9]+)?)(us|ms|s)?$")
 _SCALE = {"us": 1e-6, "ms": 1e-3, "s": 1.0, None: 1.0}
 
 

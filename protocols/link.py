@@ -256,7 +256,10 @@ class Link(ABC):
                 checked.append(item)
                 continue
             if not isinstance(item, Rejection):
-                reason = rejection_reason(item, self.max_abs_deflection_rad)
+                try:
+                    reason = rejection_reason(item, self.max_abs_deflection_rad)
+                except (TypeError, ValueError, OverflowError):  # a decoder let a mistyped field through
+                    reason = "malformed"
                 if reason is None and isinstance(item, SwingCommand) and self.role is not Node.AUTOPILOT \
                         and self.sent_states.by_time(item.state_time_us) is None:
                     reason = "unknown_state_echo"  # answers no state sent (or, monitoring, seen) recently
@@ -272,6 +275,10 @@ class Link(ABC):
                 self._pending.append(Received(item, rx_ns, raw))
         if self.tap is not None:
             self.tap(WireRecord("rx", rx_ns, self.transport, (raw,), tuple(checked)))
+
+    def unbound_report(self) -> str:
+        """What this end heard from would-be peers and refused (for a "no peer" message)."""
+        return ""
 
     def resolve_echo(self, seq: int | None, time_us: int | None,
                      seq_modulus: int | None = None) -> tuple[int, int] | None:

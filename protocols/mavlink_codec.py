@@ -27,6 +27,7 @@ unusual, goes through pymavlink. tests/test_mavlink.py checks the two agree.
 
 from __future__ import annotations
 
+import hashlib
 import math
 import struct
 import time
@@ -36,6 +37,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from protocols.e2e import CounterCheck
 from protocols.link import Ignored, Rejection
 from protocols.mavlink_signing import SIGNATURE_LEN, SIGNED_FLAG, SignatureVerifier, signing_timestamp_now
+from protocols.peer_binding import Address, Peer, PeerBinding
 from protocols.messages import (
     Counters,
     Guidance,
@@ -65,6 +67,13 @@ _STATUS_OF_MODE = {Mode.INIT: mavlink2.MAV_STATE_BOOT, Mode.WAITING: mavlink2.MA
                    Mode.RUNNING: mavlink2.MAV_STATE_ACTIVE, Mode.FAILSAFE: mavlink2.MAV_STATE_CRITICAL,
                    Mode.STOPPED: mavlink2.MAV_STATE_POWEROFF}
 _HEALTH_OF_STATUS = {mavlink2.MAV_STATE_CRITICAL: Health.DEGRADED, mavlink2.MAV_STATE_EMERGENCY: Health.FAULT}
+# A heartbeat of another MAV_TYPE than the contract's carries no Mode in custom_mode;
+# its system_status says as much as it can.
+_MODE_OF_STATUS = {mavlink2.MAV_STATE_UNINIT: Mode.INIT, mavlink2.MAV_STATE_BOOT: Mode.INIT,
+                   mavlink2.MAV_STATE_CALIBRATING: Mode.INIT, mavlink2.MAV_STATE_STANDBY: Mode.WAITING,
+                   mavlink2.MAV_STATE_ACTIVE: Mode.RUNNING, mavlink2.MAV_STATE_CRITICAL: Mode.FAILSAFE,
+                   mavlink2.MAV_STATE_EMERGENCY: Mode.FAILSAFE, mavlink2.MAV_STATE_POWEROFF: Mode.STOPPED,
+                   mavlink2.MAV_STATE_FLIGHT_TERMINATION: Mode.STOPPED}
 _BAD_DATA_REASONS = (("Bad prefix", "garbage"), ("invalid MAVLink CRC", "bad_crc"),
                      ("invalid MAVLink message length", "wrong_length"), ("invalid incompat_flags", "bad_header"),
                      ("Invalid signature", "bad_signature"))
@@ -90,6 +99,8 @@ def _new_mavlink(system_id: int, component_id: int) -> mavlink2.MAVLink:
 class MavlinkCodec:
     """Encodes messages to MAVLink 2 packets and decodes packets back, for one end of the link."""
 
+    use_fast_path = True  # False: pymavlink packs everything (the tests compare the two)
+
     def __init__(self, role: Node, system_id: int | None = None, component_id: int = COMPONENT_ID,
                  signing_key: bytes | None = None, require_signed: bool = True, link_id: int = 0,
                  attitude_every: int = 20) -> None:
@@ -113,20 +124,32 @@ class MavlinkCodec:
         self._states_sent = 0
         self._last_seq: dict[tuple[int, int], CounterCheck] = {}
         self.peer_events: list[tuple[str, str, int]] = []  # (peer, event, n), drained by the link
+        # Set by the link: who may be obeyed, and the address the unit being decoded came from.
+        self.binding: PeerBinding | None = None
+        self.rx_address: Address = None
 
     # -- encoding ------------------------------------------------------------------------
     def _pack_fast(self, msgid: int, *values: object) -> bytes:
-        """The loop-rate messages, packed as pymavlink packs them (unsigned links only)."""
+        """The loop-rate messages, packed (and signed) as pymavlink packs and signs them."""
         unpacker, crc_extra = _FAST[msgid]
         payload = unpacker.pack(*values)
         end = len(payload)
         while end > 1 and payload[end - 1] == 0:  # MAVLink 2 drops trailing zeros, keeps one byte
             end -= 1
-        seq = self._encoder.seq
-        self._encoder.seq = (seq + 1) % 256
-        head = _HEADER.pack(0xFD, end, 0, 0, seq, self.system_id, self._component_id, msgid & 0xFFFF)
+        enc = self._encoder
+        seq = enc.seq
+        enc.seq = (seq + 1) % 256
+        signing = enc.signing
+        flags = SIGNED_FLAG if signing.sign_outgoing else 0
+        head = _HEADER.pack(0xFD, end, flags, 0, seq, self.system_id, self._component_id, msgid & 0xFFFF)
         body = head + bytes((msgid >> 16,)) + payload[:end]
-        return body + _x25(body[1:] + bytes((crc_extra,))).to_bytes(2, "little")
+        packet = body + _x25(body[1:] + bytes((crc_extra,))).to_bytes(2, "little")
+        if not flags:
+            return packet
+        # MAVLink 2 signature: link id, 48-bit timestamp, sha256(key + all before it)[:6].
+        packet += bytes((signing.link_id,)) + signing.timestamp.to_bytes(6, "little")
+        signing.timestamp += 1
+        return packet + hashlib.sha256(signing.secret_key + packet).digest()[:6]
 
     def _pack(self, msg: mavlink2.MAVLink_message) -> bytes:
         raw = msg.pack(self._encoder)
@@ -138,7 +161,7 @@ class MavlinkCodec:
 
     def encode(self, message: Message) -> list[bytes]:
         m = mavlink2
-        fast = self.verifier is None  # signing: let pymavlink sign
+        fast = self.use_fast_path
         if isinstance(message, VehicleState):
             q = euler_to_quaternion(message.phi_rad, message.psi_rad, message.theta_rad)
             if fast:
@@ -246,7 +269,11 @@ class MavlinkCodec:
         problem = self._check_sequence(peer, header.seq)
         if problem is not None:
             return problem
-        return self._to_message(pkt)
+        item = self._to_message(pkt)
+        if self.binding is None or isinstance(item, (Rejection, Ignored)):
+            return item
+        mav_type = pkt.type if isinstance(pkt, mavlink2.MAVLink_heartbeat_message) else None
+        return self.binding.admit(Peer(*peer, self.rx_address), item, mav_type) or item
 
     def _fast(self, raw: bytes) -> Message | Rejection | Ignored:
         """One whole, framed HIL_STATE_QUATERNION or HIL_ACTUATOR_CONTROLS packet."""
@@ -268,8 +295,12 @@ class MavlinkCodec:
         v = unpacker.unpack_from(payload)
         if msgid == mavlink2.MAVLINK_MSG_ID_HIL_STATE_QUATERNION:
             # time_usec, q[4], rollspeed, pitchspeed, yawspeed, ...
-            return self._state(v[0], v[1:5], v[5], v[6], v[7])
-        return self._command(v[0], v[2:18])  # time_usec, flags, controls[16], mode
+            item = self._state(v[0], v[1:5], v[5], v[6], v[7])
+        else:
+            item = self._command(v[0], v[2:18])  # time_usec, flags, controls[16], mode
+        if self.binding is None or isinstance(item, Rejection):
+            return item
+        return self.binding.admit(Peer(sysid, compid, self.rx_address), item) or item
 
     def _state(self, time_usec: int, q: tuple[float, ...] | list[float], rollspeed: float, pitchspeed: float,
                yawspeed: float) -> Message | Rejection:
@@ -326,13 +357,20 @@ class MavlinkCodec:
             return Guidance(pitch, yaw, roll)
         if kind == "HEARTBEAT":
             node = _NODE_OF_TYPE.get(pkt.type)
-            if node is None:
+            if self.role is Node.PLANT:
+                # Any heartbeat may be an autopilot's (a plain pymavlink one says MAV_TYPE_GENERIC):
+                # the binding decides which one is obeyed.
+                node = Node.AUTOPILOT
+            elif node is not Node.PLANT:
                 return Ignored(f"HEARTBEAT from MAV_TYPE {pkt.type}")
+            health = _HEALTH_OF_STATUS.get(pkt.system_status, Health.OK)
+            if pkt.type != _MAV_TYPE[node]:
+                return Heartbeat(node, _MODE_OF_STATUS.get(pkt.system_status, Mode.RUNNING), health)
             try:
                 mode = Mode(pkt.custom_mode)
             except ValueError:
                 return Rejection("out_of_range", f"custom_mode {pkt.custom_mode}")
-            return Heartbeat(node, mode, _HEALTH_OF_STATUS.get(pkt.system_status, Health.OK))
+            return Heartbeat(node, mode, health)
         if kind == "DEBUG_VECT" and pkt.name.encode() == ANNOUNCE_NAME:
             return PlantAnnouncement(float(pkt.x), float(pkt.y))
         if kind == "SYS_STATUS":

@@ -1,8 +1,16 @@
-"""MAVLink adapter: pymavlink connection strings for transport, MavlinkCodec for bytes."""
+"""MAVLink adapter: pymavlink connection strings for transport, MavlinkCodec for bytes.
+
+On UDP this adapter reads and writes the socket itself rather than through pymavlink:
+it needs each datagram's source address for the peer binding (protocols/peer_binding.py),
+and pymavlink's `udpin` sends every packet to every address that ever wrote to the port,
+where the plant's states must go to the bound autopilot only.
+"""
 
 from __future__ import annotations
 
+import errno
 import select
+import socket
 from dataclasses import replace
 
 from pymavlink import mavutil
@@ -10,6 +18,7 @@ from pymavlink import mavutil
 from protocols.link import Ignored, Link, Rejection, Tap
 from protocols.mavlink_codec import MavlinkCodec
 from protocols.messages import Message, Node, PlantAnnouncement, SwingCommand
+from protocols.peer_binding import Address, PeerBinding
 from protocols.validate import rejection_reason
 
 DEFAULT_URL = {Node.PLANT: "udpin:127.0.0.1:14560", Node.AUTOPILOT: "udpout:127.0.0.1:14560"}
@@ -21,7 +30,8 @@ class MavlinkLink(Link):
 
     def __init__(self, role: Node, url: str | None = None, *, tap: Tap | None = None,
                  signing_key: bytes | None = None, require_signed: bool = True,
-                 system_id: int | None = None, attitude_every: int = 20) -> None:
+                 system_id: int | None = None, attitude_every: int = 20,
+                 peer_system_id: int | None = None, peer_address: tuple[str, int] | None = None) -> None:
         super().__init__(role, tap)
         self.url = DEFAULT_URL[role] if url is None else url
         self.codec = MavlinkCodec(role, system_id, signing_key=signing_key, require_signed=require_signed,
@@ -32,6 +42,15 @@ class MavlinkLink(Link):
         except Exception as exc:  # pymavlink raises a zoo of types for bad URLs
             raise ValueError(f"cannot open MAVLink connection {self.url!r}: {exc}") from exc
         self._datagram = isinstance(self.conn, mavutil.mavudp)
+        self._server = self._datagram and self.conn.udp_server
+        self._socket: socket.socket | None = self.conn.port if self._datagram else None
+        if self._datagram and not self._server and peer_address is None:
+            host, port = self.conn.destination_addr
+            peer_address = (socket.gethostbyname(host), port)  # udpout: only that address answers
+        self.binding = PeerBinding(self.codec.system_id, peer_system_id, peer_address)
+        self.codec.binding = self.binding
+        self.unsent_no_peer = 0  # units the plant had for an autopilot before one was bound
+        self._rx_address: Address = None
 
     def announce(self, full_scale_rad: float, rate_hz: float) -> None:
         super().announce(full_scale_rad, rate_hz)
@@ -42,7 +61,17 @@ class MavlinkLink(Link):
         return self.codec.encode(message)
 
     def _write(self, raw: bytes) -> None:
-        self.conn.write(raw)
+        if not self._server:
+            self.conn.write(raw)
+            return
+        peer = self.binding.peer
+        if peer is None or peer.address is None:
+            self.unsent_no_peer += 1
+            return
+        try:
+            self._socket.sendto(raw, peer.address)
+        except OSError:
+            pass  # as pymavlink: a full buffer or a vanished peer loses the datagram, the watchdogs see it
 
     def _read(self, timeout_s: float) -> bytes | None:
         fd = self.conn.fd
@@ -50,10 +79,23 @@ class MavlinkLink(Link):
             ready, _, _ = select.select([fd], [], [], timeout_s)
             if not ready:
                 return None
-        data = self.conn.recv(READ_BYTES)
-        return bytes(data) if data else None
+        if self._socket is None:
+            data = self.conn.recv(READ_BYTES)
+            return bytes(data) if data else None
+        try:
+            data, address = self._socket.recvfrom(READ_BYTES)
+        except OSError as exc:
+            if exc.errno in (errno.EAGAIN, errno.EWOULDBLOCK, errno.ECONNREFUSED):
+                return None
+            raise
+        self._rx_address: Address = (address[0], address[1])
+        return data or None
+
+    def unbound_report(self) -> str:
+        return self.binding.report()
 
     def _decode(self, raw: bytes) -> list[Message | Rejection | Ignored]:
+        self.codec.rx_address = self._rx_address
         items = self.codec.decode_datagram(raw) if self._datagram else self.codec.decode_stream(raw)
         self.counters.take_peer_events(self.codec.peer_events)
         out: list[Message | Rejection | Ignored] = []

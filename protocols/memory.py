@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 import threading
 from collections import deque
-from dataclasses import asdict
+from dataclasses import asdict, fields
 
 from protocols.link import Link, Rejection, Tap
 from protocols.messages import MESSAGE_TYPES, Health, Message, Mode, Node
@@ -17,6 +17,25 @@ from protocols.messages import MESSAGE_TYPES, Health, Message, Mode, Node
 _TYPES = {t.__name__: t for t in MESSAGE_TYPES}
 _ENUM_FIELDS = {"node": Node, "mode": Mode, "health": Health}
 MAX_UNIT_BYTES = 4096
+# Field types as JSON carries them: an int where the message has an int, any number
+# (not a bool) where it has a float. Checked before construction, so a mistyped unit
+# is a rejection here and not a TypeError later in the value checks.
+_FIELD_KINDS = {t.__name__: {f.name: f.type for f in fields(t)} for t in MESSAGE_TYPES}
+
+
+def _field_problem(name: str, doc: dict) -> str | None:
+    kinds = _FIELD_KINDS[name]
+    for key, value in doc.items():
+        kind = kinds.get(key)
+        if kind is None:
+            return f"{name} has no field {key!r}"
+        if isinstance(value, bool) or not isinstance(value, int if kind in ("int", "Node", "Mode", "Health")
+                                                    else (int, float)):
+            return f"{name}.{key}: {type(value).__name__} {value!r} where {kind} is expected"
+    missing = [k for k in kinds if k not in doc and k not in ("flags", "compute_time_us")]
+    if missing:
+        return f"{name} lacks {', '.join(missing)}"
+    return None
 
 
 def encode_json(message: Message) -> bytes:
@@ -32,9 +51,13 @@ def decode_json(raw: bytes) -> Message | Rejection:
         return Rejection("malformed", str(exc))
     if not isinstance(doc, dict):
         return Rejection("malformed", "not an object")
-    cls = _TYPES.get(doc.pop("type", None))
+    name = doc.pop("type", None)
+    cls = _TYPES.get(name) if isinstance(name, str) else None
     if cls is None:
         return Rejection("unknown_type", repr(doc)[:80])
+    problem = _field_problem(name, doc)
+    if problem is not None:
+        return Rejection("malformed", problem)
     try:
         for key, enum in _ENUM_FIELDS.items():
             if key in doc:

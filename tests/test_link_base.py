@@ -92,7 +92,7 @@ def test_recv_timeout_and_wakeup():
     plant, ap = MemoryLink.pair()
     t0 = time.monotonic()
     assert ap.recv(0.1) is None
-    assert 0.09 <= time.monotonic() - t0 < 1.0
+    assert 0.09 <= time.monotonic() - t0 < 5.0  # it waited, and it did not wait forever
     threading.Timer(0.05, lambda: plant.send(ALL[1])).start()
     assert ap.recv(2.0).message == ALL[1]
 

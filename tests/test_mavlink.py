@@ -266,6 +266,8 @@ def test_links_over_udp_loopback_count_and_reject(free_udp_port):
         plant.announce(FULL_SCALE, 1000.0)
         ap.send(Heartbeat(Node.AUTOPILOT, Mode.WAITING, Health.OK))
         assert isinstance(plant.recv(5.0).message, Heartbeat)
+        plant.send(Heartbeat(Node.PLANT, Mode.WAITING, Health.OK))  # the autopilot binds on it
+        assert isinstance(ap.recv(5.0).message, Heartbeat)
         plant.send(PlantAnnouncement(FULL_SCALE, 1000.0))
         assert isinstance(ap.recv(5.0).message, PlantAnnouncement)
         t_sent = plant.send(VehicleState(4, 4000, 0, 0, 0.5, 0, 0, 0))

@@ -163,7 +163,7 @@ def test_autopilot_killed_then_restarted_failsafe_and_recovery(procs, tmp_path, 
     assert recovered and steps[-1]["command_seq"] is not None, "loop did not recover"
     run = read_recording(rec)
     kinds = [e["kind"] for e in run.events]
-    assert kinds.index("stale_command") < kinds.index("failsafe_engaged") < kinds.index("failsafe_cleared")
+    assert kinds.index("watchdog_stale") < kinds.index("failsafe_engaged") < kinds.index("failsafe_cleared")
     s = json.loads(summary.read_text())
     assert s["failsafe_engaged"] >= 1 and s["steps"] == 1200
     assert np.all(np.isfinite(run.states["theta_rad"]))
