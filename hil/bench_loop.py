@@ -2,24 +2,18 @@
 
 from __future__ import annotations
 
-import socket
 from typing import Any
 
 import numpy as np
 
+from hil.processes import free_udp_port
 from hil.rehearse import Rehearsal, run_rehearsal
 from hil.udp_pingpong import pingpong
 from logs.tables import format_table
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _run(mode: str, record: bool, duration_s: float, rate_hz: float, out: str) -> dict[str, Any]:
-    res = run_rehearsal(Rehearsal("paper-coupled", "mavlink", mode, "fuzzy", out, _free_port(),
+    res = run_rehearsal(Rehearsal("paper-coupled", "mavlink", mode, "fuzzy", out, free_udp_port(),
                                   duration_s=duration_s, rate_hz=rate_hz, quiet=True, record=record))
     if res["exit_status"]["plant"] != 0 or res["plant"] is None:
         raise RuntimeError(f"{mode} run failed: {res['exit_status']}")

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.fault_campaign import progress_bar
+from hil.processes import free_udp_port
 from hil.rehearse import Rehearsal, run_rehearsal
 from hil.udp_pingpong import pingpong
 from logs.loop_metrics import latencies_ns
@@ -73,15 +73,9 @@ def can_pingpong(count: int, rate_hz: float) -> np.ndarray:
                 child.wait()
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _run(out_dir: Path, transport: str, mode: str, rate: float, duration: float) -> tuple[dict, np.ndarray]:
     rec = out_dir / f"{transport}-{mode}-{rate:g}hz.mcap"
-    res = run_rehearsal(Rehearsal("paper-coupled", transport, mode, "fuzzy", str(rec), _free_port(),
+    res = run_rehearsal(Rehearsal("paper-coupled", transport, mode, "fuzzy", str(rec), free_udp_port(),
                                   can_interface="socketcan" if transport == "can" else None,
                                   can_channel="vcan0" if transport == "can" else None,
                                   duration_s=duration, rate_hz=rate, quiet=True))
@@ -90,7 +84,7 @@ def _run(out_dir: Path, transport: str, mode: str, rate: float, duration: float)
     return res, latencies_ns(read_recording(rec))
 
 
-def run_suite(quick: bool = False, out_dir: str = "out/bench", progress: Any = progress_bar) -> dict[str, Any]:
+def run_suite(quick: bool = False, out_dir: str = "out/bench", progress: Any = None) -> dict[str, Any]:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rates = (250.0, 1000.0) if quick else RATES_HZ

@@ -61,7 +61,8 @@ def cmd_rehearse(args: argparse.Namespace) -> int:
     from hil.rehearse import Rehearsal, run_rehearsal
 
     r = Rehearsal(args.scenario, args.transport, args.mode, args.controller, args.out, args.port,
-                  args.can_interface, args.can_channel, args.duration_s, args.rate_hz, quiet=args.json)
+                  args.can_interface, args.can_channel, args.duration_s, args.rate_hz, quiet=args.json,
+                  signing=not args.no_signing)
     results = run_rehearsal(r)
     status = results["exit_status"]
     if args.json:
@@ -121,9 +122,10 @@ def cmd_review(args: argparse.Namespace) -> int:
 
 
 def cmd_faults(args: argparse.Namespace) -> int:
-    from hil.fault_campaign import format_campaign, progress_bar, run_campaign
+    from hil.fault_campaign import format_campaign, run_campaign
+    from hil.progress import ProgressBar
 
-    rows = run_campaign(args.quick, args.out, None if args.json else progress_bar)
+    rows = run_campaign(args.quick, args.out, None if args.json else ProgressBar(), signing=not args.no_signing)
     print(json.dumps(rows, indent=2, default=str) if args.json else format_campaign(rows))
     bad = [r["fault"] for r in rows if r["lost_in_recording"] not in (0, None)
            or (r["failsafe_steps"] and r["recovered"] is False and r["process"] != "kill-plant")]
@@ -167,9 +169,9 @@ def cmd_bench_sim(args: argparse.Namespace) -> int:
 
 def cmd_bench_suite(args: argparse.Namespace) -> int:
     from hil.bench_suite import format_suite, run_suite
-    from hil.fault_campaign import progress_bar
+    from hil.progress import ProgressBar
 
-    doc = run_suite(args.quick, args.out, None if args.json else progress_bar)
+    doc = run_suite(args.quick, args.out, None if args.json else ProgressBar())
     if args.json:
         print(json.dumps(doc, indent=2, default=str))
     else:
@@ -225,6 +227,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration-s", type=positive_float)
     p.add_argument("--rate-hz", type=positive_float)
     p.add_argument("--json", action="store_true", help="print one JSON object (hil simulate --json shape + loop)")
+    p.add_argument("--no-signing", action="store_true",
+                   help="MAVLink: do not sign the link (default: signed with a fresh key handed to both processes)")
     p.set_defaults(func=cmd_rehearse)
 
     p = sub.add_parser("review", help="metrics, loop figures, events and plots from a recording alone")
@@ -238,6 +242,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="fewer faults, shorter runs (about a minute)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--out", metavar="DIR", help="keep the recordings here")
+    p.add_argument("--no-signing", action="store_true", help="do not sign the MAVLink link (default: signed)")
     p.set_defaults(func=cmd_faults)
 
     p = sub.add_parser("record", help="log every frame on a CAN bus to MCAP (listen only)")

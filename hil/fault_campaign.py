@@ -10,9 +10,7 @@ from __future__ import annotations
 
 import json
 import signal
-import socket
 import subprocess
-import sys
 import tempfile
 import time
 from dataclasses import dataclass
@@ -21,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.processes import python_module, start, stop, wait_until_ready
+from hil.processes import free_udp_port, python_module, session_signing_env, start, stop, wait_until_ready
 from logs.loop_metrics import run_results
 from logs.recording import read_recording
 from logs.tables import format_table
@@ -58,14 +56,10 @@ def cases(quick: bool) -> list[FaultCase]:
     return out
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def run_case(case: FaultCase, rec: Path, rate_hz: float, duration_s: float, stale_after: int) -> dict[str, Any]:
-    port = _free_port()
+def run_case(case: FaultCase, rec: Path, rate_hz: float, duration_s: float, stale_after: int,
+             signing: bool = True) -> dict[str, Any]:
+    port = free_udp_port()
+    env = session_signing_env(signing)
     summary = rec.with_suffix(".plant.json")
     ready = rec.with_suffix(".ready")
     plant_argv = python_module("plant_server.cli", [
@@ -76,16 +70,16 @@ def run_case(case: FaultCase, rec: Path, rate_hz: float, duration_s: float, stal
     ap_argv = python_module("autopilot.cli", [
         "--mavlink", f"udpout:127.0.0.1:{port}", "--quiet", "--max-runtime-s", str(duration_s * 10 + 60),
         *[a for f in case.autopilot_faults for a in ("--fault", f)]])
-    plant = start(plant_argv)
+    plant = start(plant_argv, env)
     wait_until_ready(plant, ready)
-    procs = [start(ap_argv)]
+    procs = [start(ap_argv, env)]
     try:
         if case.process == "kill-autopilot":
             time.sleep(1.5)
             procs[0].send_signal(signal.SIGKILL)
             procs[0].wait(10)
             time.sleep(0.5)
-            procs.append(start(ap_argv))
+            procs.append(start(ap_argv, env))
         elif case.process == "kill-plant":
             time.sleep(1.5)
             plant.send_signal(signal.SIGKILL)
@@ -155,7 +149,8 @@ def judge(case: FaultCase, rec: Path, plant_summary: dict | None, plant_status: 
     }
 
 
-def run_campaign(quick: bool = False, out_dir: str | None = None, progress: Any = None) -> list[dict[str, Any]]:
+def run_campaign(quick: bool = False, out_dir: str | None = None, progress: Any = None,
+                 signing: bool = True) -> list[dict[str, Any]]:
     # The restarted autopilot needs ~1 s to come up; shorter runs could end before it does.
     rate, duration = (200.0, 4.0) if quick else (250.0, 4.0)
     rows = []
@@ -166,7 +161,7 @@ def run_campaign(quick: bool = False, out_dir: str | None = None, progress: Any 
         for i, case in enumerate(todo):
             if progress:
                 progress(i, len(todo), case.name)
-            rows.append(run_case(case, base / f"fault-{i:02d}.mcap", rate, duration, 5))
+            rows.append(run_case(case, base / f"fault-{i:02d}.mcap", rate, duration, 5, signing))
         if progress:
             progress(len(todo), len(todo), "done")
     baseline = rows[0]["pitch"]
@@ -197,12 +192,3 @@ def format_campaign(rows: list[dict[str, Any]]) -> str:
         ])
     return format_table(["fault", "detected by", "failsafe after [periods]", "recovered", "lost in recording",
                          "d sse / d overshoot"], table)
-
-
-def progress_bar(i: int, n: int, label: str) -> None:
-    width = 30
-    filled = int(width * i / n) if n else width
-    sys.stderr.write(f"\r[{'#' * filled}{'.' * (width - filled)}] {i}/{n} {label[:40]:<40}")
-    if i == n:
-        sys.stderr.write("\n")
-    sys.stderr.flush()

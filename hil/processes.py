@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import os
+import secrets
 import signal
+import socket
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+
+from protocols.mavlink_signing import KEY_ENV
 
 
 def python_module(module: str, args: Sequence[str]) -> list[str]:
@@ -16,9 +20,22 @@ def python_module(module: str, args: Sequence[str]) -> list[str]:
     return [sys.executable, "-m", module, *args]
 
 
-def start(argv: list[str], **kwargs: object) -> subprocess.Popen:
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+def start(argv: list[str], extra_env: Mapping[str, str] | None = None, **kwargs: object) -> subprocess.Popen:
+    env = dict(os.environ, PYTHONUNBUFFERED="1", **(extra_env or {}))
     return subprocess.Popen(argv, env=env, **kwargs)  # type: ignore[call-overload]
+
+
+def free_udp_port() -> int:
+    """A UDP port on 127.0.0.1 that nothing holds right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def session_signing_env(signing: bool) -> dict[str, str]:
+    """A fresh MAVLink signing key for one run's two processes, through the environment
+    (never the command line, which `ps` shows); empty when signing is off."""
+    return {KEY_ENV: secrets.token_hex(32)} if signing else {}
 
 
 def wait_until_ready(proc: subprocess.Popen, ready_file: Path, timeout_s: float = 60.0) -> bool:

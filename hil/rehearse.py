@@ -9,7 +9,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from hil.processes import python_module, start, stop, wait_until_ready
+from hil.processes import python_module, session_signing_env, start, stop, wait_until_ready
 from logs.loop_metrics import run_results
 from logs.recording import read_recording
 from plant_server.scenario import load_scenario
@@ -34,6 +34,7 @@ class Rehearsal:
     autopilot_args: tuple[str, ...] = ()
     quiet: bool = False
     record: bool = True
+    signing: bool = True  # MAVLink: sign the link with a fresh key for this run
 
     def out_path(self) -> Path:
         if self.out:
@@ -74,10 +75,11 @@ def run_rehearsal(r: Rehearsal) -> dict[str, Any]:
             *_link_args(r, "autopilot"), "--controller", r.controller, "--summary-json", str(ap_summary),
             "--max-runtime-s", str(duration * 20 + STARTUP_MARGIN_S),
             *(["--quiet"] if r.quiet else []), *r.autopilot_args])
-        plant = start(plant_argv)
+        env = session_signing_env(r.signing and r.transport == "mavlink")
+        plant = start(plant_argv, env)
         # Start the autopilot once the plant listens, or its first messages go nowhere.
         wait_until_ready(plant, ready, STARTUP_MARGIN_S)
-        autopilot = start(ap_argv)
+        autopilot = start(ap_argv, env)
         try:
             plant_status = plant.wait(timeout=duration * 20 + STARTUP_MARGIN_S)
         except subprocess.TimeoutExpired:
@@ -97,6 +99,7 @@ def run_rehearsal(r: Rehearsal) -> dict[str, Any]:
     else:
         results = {"results": {}, "warnings": ["no recording"]}
     results["recording"] = str(out)
+    results["signed"] = r.signing and r.transport == "mavlink"
     results["plant"] = summaries["plant"]
     results["autopilot"] = summaries["autopilot"]
     results["exit_status"] = {"plant": plant_status, "autopilot": ap_status}

@@ -11,8 +11,8 @@ from logs.step_metrics import StepMetrics, step_metrics
 
 CHANNEL_ANGLE = {"pitch": "theta_rad", "yaw": "psi_rad", "roll": "phi_rad"}
 CHANNEL_DEFLECTION = {"pitch": "delta_theta_rad", "yaw": "delta_psi_rad", "roll": "delta_phi_rad"}
-TIMELINE_KINDS = ("autopilot_connected", "watchdog_stale", "late_command", "command_timeout", "failsafe_engaged", "failsafe_cleared",
-                  "heartbeat_lost", "heartbeat_recovered", "model_domain_error")
+TIMELINE_KINDS = ("autopilot_connected", "watchdog_stale", "late_command", "command_timeout", "failsafe_engaged",
+                  "failsafe_cleared", "heartbeat_lost", "heartbeat_recovered", "model_domain_error")
 
 
 def _unique(a: np.ndarray) -> np.ndarray:

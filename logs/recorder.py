@@ -28,6 +28,7 @@ Metadata records: "clock", then whatever the caller gives ("scenario", "run", "v
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import pickle
@@ -190,10 +191,8 @@ class Recorder:
                 break
             select.select([], [self._fd], [], min(left, 0.5))
             self.commit()
-        try:
+        with contextlib.suppress(OSError):
             self._pipe.close()
-        except OSError:
-            pass
         self._proc.stdin = None  # closed above; communicate() must not flush it
         try:
             out, _ = self._proc.communicate(timeout=max(0.1, deadline - time.monotonic()))

@@ -11,7 +11,8 @@ from logs.plotting import pyplot
 from logs.recording import RunData
 
 EVENT_STYLE = {"failsafe_engaged": ("tab:red", "-"), "failsafe_cleared": ("tab:green", "-"),
-               "watchdog_stale": ("tab:orange", ":"), "late_command": ("tab:olive", ":"), "command_timeout": ("tab:orange", "--"),
+               "watchdog_stale": ("tab:orange", ":"), "late_command": ("tab:olive", ":"),
+               "command_timeout": ("tab:orange", "--"),
                "heartbeat_lost": ("tab:purple", "--"), "heartbeat_recovered": ("tab:purple", ":"),
                "model_domain_error": ("black", "-"), "autopilot_connected": ("tab:gray", ":")}
 

@@ -43,7 +43,8 @@ EVENT_SCHEMA: dict[str, Any] = {
     "title": "Event",
     "type": "object",
     "properties": {
-        "kind": {"type": "string", "description": "e.g. rejected, watchdog_stale, late_command, failsafe_engaged, deadline_miss, run_end"},
+        "kind": {"type": "string",
+                 "description": "e.g. rejected, watchdog_stale, late_command, failsafe_engaged, run_end"},
         "detail": {"type": "string"},
         "seq": {"type": ["integer", "null"], "description": "plant step the event belongs to, if any"},
         "reason": {"type": ["string", "null"]},

@@ -30,7 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", default="paper-nominal", help="preset name or TOML path")
     add_link_arguments(p, "udpin:127.0.0.1:14560")
     p.add_argument("--autopilot-sysid", type=positive_int, metavar="ID",
-                   help="MAVLink: obey only the autopilot with this system id (default: the first heartbeat's)")
+                   help="MAVLink: obey only this autopilot system id (default: the first heartbeat's)")
     p.add_argument("--autopilot-address", metavar="HOST:PORT",
                    help="MAVLink UDP: obey only the autopilot sending from this address (no re-binding)")
     p.add_argument("--mode", choices=MODES, default="realtime")
@@ -39,10 +39,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--record", metavar="FILE.mcap", help="record all traffic to this MCAP file")
     p.add_argument("--failsafe", choices=FAILSAFE_POLICIES, default="hold",
                    help="on stale commands: hold the last valid command, or neutral (zero swing)")
-    p.add_argument("--stale-after-periods", type=nonneg_int, default=5, help="realtime: command age that counts as stale")
+    p.add_argument("--stale-after-periods", type=nonneg_int, default=5,
+                   help="realtime: command age that counts as stale")
     p.add_argument("--command-timeout-s", type=positive_float, default=1.0, help="lockstep: wait per command")
     p.add_argument("--wait-s", type=positive_float, default=30.0, help="wait this long for the autopilot's heartbeat")
-    p.add_argument("--sched-fifo", type=rt_priority, metavar="PRIO", help="run SCHED_FIFO at this priority if permitted")
+    p.add_argument("--sched-fifo", type=rt_priority, metavar="PRIO", help="SCHED_FIFO at this priority if permitted")
     p.add_argument("--cpu", type=nonneg_int, help="pin to this CPU")
     p.add_argument("--freeze-gc", action="store_true", help="freeze and disable the garbage collector for the run")
     p.add_argument("--summary-json", metavar="FILE", help="also write the run summary as JSON")

@@ -37,7 +37,6 @@ from pymavlink.dialects.v20 import common as mavlink2
 from protocols.e2e import CounterCheck
 from protocols.link import Ignored, Rejection
 from protocols.mavlink_signing import SIGNATURE_LEN, SIGNED_FLAG, SignatureVerifier, signing_timestamp_now
-from protocols.peer_binding import Address, Peer, PeerBinding
 from protocols.messages import (
     Counters,
     Guidance,
@@ -51,6 +50,7 @@ from protocols.messages import (
     SwingCommand,
     VehicleState,
 )
+from protocols.peer_binding import Address, Peer, PeerBinding
 from protocols.quaternion import euler_to_quaternion, quaternion_to_euler
 
 DEFAULT_SYSTEM_ID = {Node.PLANT: 1, Node.AUTOPILOT: 2}

@@ -8,6 +8,7 @@ where the plant's states must go to the bound autopilot only.
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import select
 import socket
@@ -68,10 +69,9 @@ class MavlinkLink(Link):
         if peer is None or peer.address is None:
             self.unsent_no_peer += 1
             return
-        try:
+        # As pymavlink: a full buffer or a vanished peer loses the datagram; the watchdogs see it.
+        with contextlib.suppress(OSError):
             self._socket.sendto(raw, peer.address)
-        except OSError:
-            pass  # as pymavlink: a full buffer or a vanished peer loses the datagram, the watchdogs see it
 
     def _read(self, timeout_s: float) -> bytes | None:
         fd = self.conn.fd

@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -19,6 +18,7 @@ from pathlib import Path
 import cantools
 import pytest
 
+from hil.processes import free_udp_port
 from hil.rehearse import Rehearsal, run_rehearsal
 from logs.recording import read_recording
 from protocols.can_link import vcan0_available
@@ -35,12 +35,6 @@ pytestmark = [
 METRIC_TOLERANCE = 5e-3
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _can(tmp_path, name, **kw):
     return run_rehearsal(Rehearsal(transport="can", can_interface="socketcan", can_channel="vcan0",
                                    out=str(tmp_path / f"{name}.mcap"), quiet=True, **kw))
@@ -50,7 +44,7 @@ def _can(tmp_path, name, **kw):
 def test_can_lockstep_metrics_match_mavlink_lockstep(tmp_path, scenario):
     can_res = _can(tmp_path, "can", scenario=scenario, mode="lockstep", controller="pd")
     mav_res = run_rehearsal(Rehearsal(scenario, "mavlink", "lockstep", "pd", str(tmp_path / "mav.mcap"),
-                                      _free_port(), quiet=True))
+                                      free_udp_port(), quiet=True))
     assert can_res["exit_status"]["plant"] == 0 and mav_res["exit_status"]["plant"] == 0
     assert can_res["loop"]["rejected"] == {} and can_res["loop"]["states_answered"] == 3001
     for channel, metrics in mav_res["results"]["pd"].items():
