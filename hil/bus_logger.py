@@ -47,6 +47,12 @@ def record_bus(interface: str | None, channel: str | None, out: str, duration_s:
             if recorder.failed:
                 stopped_by = "recording failed"
                 break
+        # A clean stop loses nothing already on the bus: drain the socket until it is quiet.
+        units = -1
+        while units != link.counters.rx_units and not recorder.failed:
+            units = link.counters.rx_units
+            link.recv(0.05)
+            recorder.commit()
     finally:
         link.close()
         recorder.close()

@@ -285,11 +285,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from plant_server.vehicle import ModelDomainError
+
     try:
         return args.func(args)
     except ScenarioError as exc:
         print(f"hil: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    except ModelDomainError as exc:
+        print(f"hil {args.command}: the model diverged: {exc}", file=sys.stderr)
+        return 1
     except BrokenPipeError:
         return 0
 

@@ -49,31 +49,58 @@ class NotARecording(ValueError):
 
 
 class _Columns:
-    """JSON documents in, typed column arrays out, a batch at a time."""
+    """JSON documents in, typed column arrays out, a batch at a time.
+
+    A document that does not parse, lacks a field or holds a value of the wrong type is
+    dropped with its time and counted in `rejected`; the rest of the batch is kept.
+    """
 
     def __init__(self, fields: tuple[str, ...], time_name: str) -> None:
         self.fields = fields
         self.time_name = time_name
         self.cols = {f: array("q" if f in _INT_FIELDS else "d") for f in fields}
         self.times = array("q")
+        self.rejected = 0
         self._pending: list[bytes] = []
+        self._pending_times: list[int] = []
 
     def add(self, data: bytes, log_time: int) -> None:
         self._pending.append(data)
-        self.times.append(log_time)
+        self._pending_times.append(log_time)
         if len(self._pending) >= BATCH:
             self.flush()
 
     def _rows(self, docs: list[dict[str, Any]]) -> Iterator[tuple[str, Any]]:
         return zip(self.fields, zip(*map(itemgetter(*self.fields), docs)))
 
+    def _extend(self, docs: list[Any]) -> None:
+        """Append a batch, all or nothing (typed arrays refuse a wrong type before changing)."""
+        columns = list(self._rows(docs))
+        typed = [(self.cols[f], array(self.cols[f].typecode, values)) for f, values in columns]
+        for col, values in typed:
+            col.extend(values)
+
     def flush(self) -> None:
         if not self._pending:
             return
-        docs = json.loads(b"[" + b",".join(self._pending) + b"]")  # one parse per batch: 2x faster
-        self._pending.clear()
-        for f, values in self._rows(docs):
-            self.cols[f].extend(values)
+        pending, times = self._pending, self._pending_times
+        self._pending, self._pending_times = [], []
+        try:
+            self._extend(json.loads(b"[" + b",".join(pending) + b"]"))  # one parse per batch: 2x faster
+            self.times.extend(times)
+            return
+        except (ValueError, KeyError, TypeError, IndexError, OverflowError):
+            pass
+        for data, t in zip(pending, times):  # a bad document in the batch: one at a time
+            try:
+                doc = json.loads(data)
+                if not isinstance(doc, dict):
+                    raise TypeError("not an object")
+                self._extend([doc])
+            except (ValueError, KeyError, TypeError, IndexError, OverflowError):
+                self.rejected += 1
+                continue
+            self.times.append(t)
 
     def arrays(self) -> dict[str, np.ndarray]:
         self.flush()
@@ -88,6 +115,8 @@ class _Columns:
 class _StepColumns(_Columns):
     def _rows(self, docs: list[dict[str, Any]]) -> Iterator[tuple[str, list[Any]]]:
         applied = [d["applied_rad"] for d in docs]
+        if any(len(a) != 3 for a in applied):
+            raise ValueError("applied_rad is not three deflections")
         for i, f in enumerate(("delta_theta_rad", "delta_psi_rad", "delta_phi_rad")):
             yield f, [a[i] for a in applied]
         for f in ("seq", "sim_time_us"):
@@ -121,6 +150,7 @@ class RunData:
     guidance: tuple[float, float, float] | None = None
     events: list[dict[str, Any]] = field(default_factory=list)
     wire_sequence: dict[str, SequenceStats] = field(default_factory=dict)  # per sender, from raw rx units
+    rejected_records: Counter[str] = field(default_factory=Counter)  # per topic: documents that did not parse
     complete: bool = True
     warnings: list[str] = field(default_factory=list)
 
@@ -135,6 +165,13 @@ class RunData:
     @property
     def run(self) -> dict[str, str]:
         return self.metadata.get("run", {})
+
+    @property
+    def planned_steps(self) -> int | None:
+        try:
+            return round(float(self.run["duration_s"]) * float(self.run["rate_hz"]))
+        except (KeyError, ValueError):
+            return None
 
     @property
     def is_rig_recording(self) -> bool:
@@ -279,11 +316,20 @@ def _fill(run: RunData, f: Any) -> None:
                 elif kind == TIMES:
                     target.append(record.log_time)
                 elif kind == EVENT:
-                    run.events.append({"log_time": record.log_time, **json.loads(record.data)})
+                    event = _document(record.data)
+                    if event is None or not isinstance(event.get("kind"), str):
+                        run.rejected_records[EVENT_TOPIC] += 1
+                    else:
+                        run.events.append({**event, "log_time": record.log_time})
                 elif kind == GUIDANCE:
                     if run.guidance is None:
-                        d = json.loads(record.data)
-                        run.guidance = (d["pitch_rad"], d["yaw_rad"], d["roll_rad"])
+                        d = _document(record.data)
+                        ref = None if d is None else tuple(d.get(k) for k in ("pitch_rad", "yaw_rad", "roll_rad"))
+                        if ref is None or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                  for v in ref):
+                            run.rejected_records[channels[cid].topic] += 1
+                        else:
+                            run.guidance = ref  # type: ignore[assignment]
                     target.append(record.log_time)
             elif isinstance(record, Channel):
                 if record.id not in channels:
@@ -292,7 +338,7 @@ def _fill(run: RunData, f: Any) -> None:
                     counts[record.id] = 0
             elif isinstance(record, Metadata):
                 run.metadata[record.name] = dict(record.metadata)
-    except (McapError, EOFError, ValueError, OSError, KeyError, AssertionError) as exc:
+    except (McapError, EOFError, ValueError, OSError, AssertionError) as exc:
         run.complete = False
         run.warnings.append(f"stopped at a damaged or incomplete record ({type(exc).__name__}): "
                             "data after the last complete chunk is lost")
@@ -300,9 +346,20 @@ def _fill(run: RunData, f: Any) -> None:
         if n:
             run.topics[channels[cid].topic] += n
     run.states, run.commands, run.steps = states.arrays(), commands.arrays(), steps.arrays()
+    for topic, cols in ((STATE_TOPICS[0], states), (COMMAND_TOPIC, commands), (STEP_TOPIC, steps)):
+        if cols.rejected:
+            run.rejected_records[topic] += cols.rejected
     run.stream_times = {t: np.frombuffer(a, dtype=np.int64).copy() for t, a in others.items() if len(a)}
     run.wire_sequence = seqs.stats
 
+
+
+def _document(data: bytes) -> dict[str, Any] | None:
+    try:
+        doc = json.loads(data)
+    except ValueError:
+        return None
+    return doc if isinstance(doc, dict) else None
 
 
 def _check(run: RunData) -> None:
@@ -316,3 +373,16 @@ def _check(run: RunData) -> None:
         run.warnings.append("no scenario metadata: the reference comes from the recorded guidance only")
     if len(run.states.get("seq", ())) and run.guidance is None:
         run.warnings.append("no guidance recorded: step metrics need the reference")
+    for topic, n in sorted(run.rejected_records.items()):
+        run.warnings.append(f"{n} malformed message{'s' if n > 1 else ''} on {topic} skipped (not JSON, "
+                            "a field missing or of the wrong type)")
+    if run.run.get("role") == "plant-server" and run.is_rig_recording:
+        steps = len(run.steps.get("seq", ()))
+        planned = run.planned_steps
+        end = next((e for e in reversed(run.events) if e.get("kind") == "run_end"), None)
+        of = "" if planned is None else f" of {planned} planned"
+        if end is None:
+            run.warnings.append(f"the run ended early: no stop record from the plant (killed?); "
+                                f"{steps}{of} steps recorded")
+        elif planned is not None and steps < planned:
+            run.warnings.append(f"the run ended early ({end.get('detail', '?')}): {steps}{of} steps")

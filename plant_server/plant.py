@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from plant_server.actuator import SwingLimiter
-from plant_server.vehicle import ZERO_STATE, Command, State, VehicleModel, advance
+from plant_server.vehicle import ZERO_STATE, Command, ModelDomainError, State, VehicleModel, advance
 
 
 @dataclass
@@ -38,6 +38,13 @@ class Plant:
     def step(self, command: Command) -> State:
         """Apply `command` (saturated) for one control period and return the new state."""
         self.applied = self.limiter(command)
-        self.state = advance(self.model, self.state, self.applied, self.period_s, self.substeps)
+        try:
+            self.state = advance(self.model, self.state, self.applied, self.period_s, self.substeps)
+        except ModelDomainError as exc:
+            s = self.state
+            raise ModelDomainError(
+                f"{exc}, in the period from t = {self.time_s:.4f} s (step {self.step_index}) with state "
+                f"phi/psi/theta {s[0]:.4f}/{s[1]:.4f}/{s[2]:.4f} rad, w_x/w_y/w_z {s[3]:.4f}/{s[4]:.4f}/{s[5]:.4f} "
+                f"rad/s, swing {self.applied[0]:.4g}/{self.applied[1]:.4g}/{self.applied[2]:.4g} rad") from None
         self.step_index += 1
         return self.state

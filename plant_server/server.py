@@ -37,6 +37,7 @@ from plant_server.scenario import Scenario
 from plant_server.vehicle import ModelDomainError
 from protocols.link import Link
 from protocols.messages import (
+    CommandFlags,
     Counters,
     Guidance,
     Health,
@@ -99,6 +100,7 @@ class RunStats:
     command_timeouts: int = 0
     late_commands: int = 0  # arrived answering an older state than one already applied: discarded
     watchdog_stale: int = 0  # realtime: the newest command was too old; failsafe engaged
+    clipped_commands: int = 0  # applied commands the autopilot flagged as clipped to full scale (CAN)
 
 
 def percentiles_us(samples_ns: Any, qs: tuple[float, ...] = (50, 99)) -> list[float | None]:
@@ -257,6 +259,8 @@ class PlantServer:
                 self._event("failsafe_cleared", seq=k)
             cmd = self._latched.command
             self._last_valid = cmd.deltas_rad
+            if cmd.flags & CommandFlags.CLIPPED:
+                self.stats.clipped_commands += 1
             return cmd.deltas_rad, cmd.state_seq
         if not self._failsafe:
             self._failsafe = True
@@ -268,8 +272,9 @@ class PlantServer:
     def _step(self, k: int, command: tuple[float, float, float], command_seq: int | None,
               late_ns: int | None) -> None:
         before = dict(self.plant.limiter.saturation_counts)
+        clipped_before = self.stats.clipped_commands
         self.plant.step(command)
-        saturated = self.plant.limiter.saturation_counts != before
+        saturated = self.plant.limiter.saturation_counts != before or self.stats.clipped_commands != clipped_before
         self.stats.steps += 1
         if self.recorder is not None:
             self.recorder.step(time.monotonic_ns(), {
@@ -393,6 +398,7 @@ class PlantServer:
             "watchdog_stale": self.stats.watchdog_stale,
             "non_finite_commands": dict(self.plant.limiter.non_finite_counts),
             "saturation_counts": dict(self.plant.limiter.saturation_counts),
+            "clipped_commands": self.stats.clipped_commands,
             "link": self.link.counters.as_dict(),
             "faults": self.link.fault_counters,
             "warnings": self.warnings(),

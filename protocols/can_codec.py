@@ -84,6 +84,7 @@ class CanCodec:
         self._by_name = {m.name: m for m in self.db.messages}
         self._by_id = {m.frame_id: m for m in self.db.messages}
         self._ranges = {m.name: {s.name: (s.minimum, s.maximum) for s in m.signals} for m in self.db.messages}
+        self._deflection_step = self._by_name["AP_SWING_A"].get_signal_by_name("DeltaTheta").scale
         self._tx_counter: dict[int, int] = {}
         self._rx_counter: dict[int, CounterCheck] = {}
         self._partial: dict[str, _Partial | None] = {"state": None, "command": None}
@@ -138,13 +139,16 @@ class CanCodec:
             ], message.flags, StateFlags.CLIPPED)
         if isinstance(message, SwingCommand):
             seq = message.state_seq % SEQ_MODULUS
+            d = [self.quantise_deflection(v) for v in message.deltas_rad]
             return self._sample([
-                ("AP_SWING_A", {"Seq": seq, "DeltaTheta": message.delta_theta_rad, "DeltaPsi": message.delta_psi_rad}),
-                ("AP_SWING_B", {"Seq": seq, "DeltaPhi": message.delta_phi_rad, "ComputeTime": message.compute_time_us}),
+                ("AP_SWING_A", {"Seq": seq, "DeltaTheta": d[0], "DeltaPsi": d[1]}),
+                ("AP_SWING_B", {"Seq": seq, "DeltaPhi": d[2], "ComputeTime": message.compute_time_us}),
             ], message.flags, CommandFlags.CLIPPED)
         if isinstance(message, Guidance):
             signals = {"PitchRef": message.pitch_rad, "YawRef": message.yaw_rad, "RollRef": message.roll_rad}
-            self._clip("PLANT_GUIDANCE", signals)
+            if self._clip("PLANT_GUIDANCE", signals):
+                # A clipped reference would be a different command, silently: refuse to send it.
+                raise ValueError(f"guidance {message.as_tuple()} rad does not fit PLANT_GUIDANCE's range")
             return [self._frame("PLANT_GUIDANCE", signals)]
         if isinstance(message, Heartbeat):
             signals: dict[str, Any] = {"Mode": int(message.mode), "Health": int(message.health)}
@@ -163,6 +167,17 @@ class CanCodec:
                 "TxCount": message.tx_count & 0xFFFF, "RxCount": message.rx_count & 0xFFFF,
                 "RejectedCount": message.rejected_count & 0xFFFF})]
         raise TypeError(f"no CAN mapping for {type(message).__name__}")
+
+    def quantise_deflection(self, rad: float) -> float:
+        """The wire value of a deflection: nearest step, but toward zero where the nearest step
+        lies beyond the announced full scale, so a saturated command (exactly full scale) never
+        goes out larger than the plant accepts."""
+        step = self._deflection_step
+        q = round(rad / step) * step
+        fs = self.swing_full_scale_rad
+        if fs is not None and abs(q) > fs >= abs(rad):
+            q = math.trunc(rad / step) * step
+        return q
 
     # -- decoding ------------------------------------------------------------------------
     def decode(self, raw: bytes) -> list[Message | Rejection | Ignored]:

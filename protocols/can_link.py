@@ -8,6 +8,7 @@ config files), then this rig's defaults, socketcan on vcan0.
 from __future__ import annotations
 
 import os
+import struct
 from dataclasses import replace
 from typing import Any
 
@@ -85,6 +86,8 @@ class CanLink(Link):
             raise ValueError(f"cannot open CAN bus {self.config}: {exc}") from exc
 
     def announce(self, full_scale_rad: float, rate_hz: float) -> None:
+        # PLANT_STATUS carries the full scale as a float32: enforce what the autopilot is told.
+        full_scale_rad = float(struct.unpack("<f", struct.pack("<f", full_scale_rad))[0])
         super().announce(full_scale_rad, rate_hz)
         self.codec.swing_full_scale_rad = full_scale_rad  # sent in PLANT_STATUS
         self.codec.rate_hz = rate_hz

@@ -77,3 +77,22 @@ _CHECKS: dict[type, Callable[[Any, float | None], str | None]] = {
 def rejection_reason(message: Message, max_abs_deflection_rad: float | None = None) -> str | None:
     """None if the message is acceptable, else a short reason ("non_finite", "out_of_range")."""
     return _CHECKS[type(message)](message, max_abs_deflection_rad)
+
+
+def guidance_problem(transport: str, pitch_rad: float, yaw_rad: float, roll_rad: float) -> tuple[str, str] | None:
+    """(key, why) if the transport cannot carry these reference angles as themselves.
+
+    MAVLink carries attitude as a quaternion: Euler angles come back unique only with the
+    middle angle (yaw here) inside (-pi/2, pi/2) and the others inside [-pi, pi]; a yaw of
+    2.0 rad returns as roll pi, yaw 1.14, pitch -2.14. CAN states wrap angles to [-pi, pi),
+    so a reference beyond that could never be reached on the wire.
+    """
+    limits = {"pitch_rad": math.pi, "yaw_rad": math.pi / 2 if transport == "mavlink" else math.pi,
+              "roll_rad": math.pi}
+    for key, value in (("pitch_rad", pitch_rad), ("yaw_rad", yaw_rad), ("roll_rad", roll_rad)):
+        limit = limits[key]
+        strict = transport == "mavlink" and key == "yaw_rad"
+        if abs(value) > limit or (strict and abs(value) >= limit):
+            span = f"within (-{limit:.4f}, {limit:.4f})" if strict else f"within [-{limit:.4f}, {limit:.4f}]"
+            return key, f"{value:g} rad cannot travel on {transport} as itself: it must be {span}"
+    return None

@@ -199,6 +199,10 @@ def test_sigkill_of_the_plant_leaves_a_finished_recording(procs, tmp_path, free_
         time.sleep(0.2)
     assert run is not None and run.complete
     assert len(run.states["seq"]) > 100 and np.all(np.diff(np.sort(run.states["seq"])) == 1)
+    # A finished file, but not a finished run: the review says so and exits "partial".
+    review = subprocess.run([sys.executable, "-m", "hil.cli", "review", str(rec)], cwd=REPO, capture_output=True,
+                            text=True, timeout=60)
+    assert review.returncode == 3 and "ended early" in review.stdout, review.stdout + review.stderr
 
 
 def test_recording_cut_by_sigkill_of_everything_is_readable_to_its_last_chunk(procs, tmp_path, free_udp_port):

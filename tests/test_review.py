@@ -13,6 +13,8 @@ from mcap.writer import Writer
 from hil.cli import main as hil_main
 from hil.review import EXIT_FOREIGN, EXIT_PARTIAL, EXIT_UNREADABLE
 from logs.recorder import McapSink
+from logs.recording import read_recording
+from logs.schemas import MESSAGE_SCHEMAS
 from protocols.link import WireRecord
 from protocols.memory import encode_json
 from protocols.messages import Guidance, SwingCommand, VehicleState
@@ -21,7 +23,8 @@ SCENARIO = {"name": "synthetic", "command": {"pitch_rad": 1.0, "yaw_rad": 0.5, "
             "actuator": {"swing_limit_rad": 400.0}, "run": {"rate_hz": 1000.0, "duration_s": 3.0}}
 
 
-def synthetic(path: Path, theta, psi, tx_ns, rx_ns, *, scenario=True, mode="realtime", guidance=(1.0, 0.5, 0.0)):
+def synthetic(path: Path, theta, psi, tx_ns, rx_ns, *, scenario=True, mode="realtime", guidance=(1.0, 0.5, 0.0),
+              end=True):
     """A recording in the rig's format with exactly the given states and timings."""
     sink = McapSink(path, 0.5)
     meta = {"run": {"role": "plant-server", "mode": mode, "transport": "mavlink", "rate_hz": "1000.0",
@@ -42,6 +45,9 @@ def synthetic(path: Path, theta, psi, tx_ns, rx_ns, *, scenario=True, mode="real
         sink.json("/plant/step", tx + 500_000, {"seq": k, "sim_time_us": k * 1000, "applied_rad": [1.0, 0.0, 0.0],
                                                 "command_seq": k, "failsafe": False, "saturated": False,
                                                 "late_ns": 0})
+    if end:  # the plant's stop record, which a finished run has
+        sink.json("/events", int(tx_ns[-1]) + 1_000_000, {"kind": "run_end", "detail": "completed",
+                                                         "steps": len(theta), "planned_steps": len(theta)})
     sink.finish()
     return path
 
@@ -221,3 +227,40 @@ def test_human_output_is_tables(known, capsys):
     assert hil_main(["review", str(known[0])]) == 0
     out = capsys.readouterr().out
     assert "loop latency [us]" in out and "pitch" in out and "events: none" in out
+
+
+def test_a_malformed_document_is_a_counted_rejection_and_reading_goes_on(tmp_path, capsys):
+    """Inside a valid chunk: one state that is not JSON, one that lacks a field, one with a
+    string where a number belongs. Each is skipped and counted; every other sample is read."""
+    n = 200
+    path = tmp_path / "bad.mcap"
+    sink = McapSink(path, 0.5)
+    sink.handle(("meta", {"run": {"role": "plant-server", "rate_hz": "1000.0", "label.controller": "pd"},
+                          "scenario": {"json": json.dumps(SCENARIO), "name": "synthetic"}}))
+    sink.wire(WireRecord("tx", 1, "memory", (b"{}",), (Guidance(1.0, 0.0, 0.0),)))
+    cid = sink._channel("/tx/VehicleState", "json", "VehicleState", MESSAGE_SCHEMAS["VehicleState"])
+    good = dict(seq=0, sim_time_us=0, phi_rad=0.0, psi_rad=0.0, theta_rad=0.5, w_x_rad_s=0.0, w_y_rad_s=0.0,
+                w_z_rad_s=0.0, flags=0)
+    bad = {50: b"{not json", 51: json.dumps({k: v for k, v in good.items() if k != "theta_rad"}).encode(),
+           52: json.dumps({**good, "theta_rad": "x"}).encode()}
+    for k in range(n):
+        sink._add(cid, 10**9 + k * 10**6, bad.get(k, json.dumps({**good, "seq": k, "sim_time_us": k * 1000}).encode()))
+    sink.json("/events", 10**9, {"no_kind": 1})
+    sink.json("/events", 10**9 + n * 10**6, {"kind": "run_end", "detail": "completed"})
+    sink.finish()
+    status, doc = review_json(capsys, path)
+    assert status == EXIT_PARTIAL
+    run = read_recording(path)
+    assert run.complete and len(run.states["seq"]) == n - 3 and len(run.states["tx_ns"]) == n - 3
+    assert sorted(set(range(n)) - set(run.states["seq"].tolist())) == [50, 51, 52]
+    assert run.rejected_records == {"/tx/VehicleState": 3, "/events": 1}
+    assert any("3 malformed messages on /tx/VehicleState" in w for w in doc["warnings"])
+    assert not any("chunk" in w for w in doc["warnings"])
+
+
+def test_a_plant_recording_without_its_stop_record_reviews_as_partial(tmp_path, capsys):
+    t = np.arange(100) * 1e-3
+    tx = 10**12 + np.arange(100) * 1_000_000
+    path = synthetic(tmp_path / "killed.mcap", np.ones_like(t), np.zeros_like(t), tx, tx + 1000, end=False)
+    status, doc = review_json(capsys, path)
+    assert status == EXIT_PARTIAL and any("ended early" in w for w in doc["warnings"])

@@ -123,3 +123,59 @@ def test_bus_logger_sees_every_frame_both_nodes_sent(tmp_path):
     run = read_recording(out)
     assert run.complete and run.topics["/raw/rx"] == sent
     assert len(run.states["seq"]) == 501 and len(run.commands["state_seq"]) == 501  # decoded, echoes resolved
+
+
+@pytest.mark.parametrize("controller", ["pd", "fuzzy"])
+def test_can_commands_at_full_scale_are_never_rejected(controller):
+    """realistic-gimbal saturates (0.1745 rad): a full deflection rounded to the DBC's 2^-10 rad
+    step would be 0.1748 rad, beyond the limit; quantised toward zero it is accepted, and the
+    saturation is counted, not the commands rejected."""
+    scenario = replace(load_scenario("realistic-gimbal"), duration_s=0.5)
+    channel = f"hil-{uuid.uuid4().hex[:8]}"
+    with CanLink(Node.PLANT, interface="virtual", channel=channel) as plant_link, \
+            CanLink(Node.AUTOPILOT, interface="virtual", channel=channel) as ap_link:
+        _, res = run_pair(scenario, plant_link, ap_link, controller)
+    plant = res["plant"]
+    assert plant["outcome"] == "completed" and plant["warnings"] == []
+    assert plant["link"]["rejected"] == {} and plant["failsafe_steps"] == 0
+    assert res["ap"]["clipped"] > 0  # the autopilot did ask for more than full scale
+    assert plant["clipped_commands"] == res["ap"]["clipped"]  # and the plant counted each one it applied
+
+
+def test_can_quantisation_never_exceeds_the_announced_full_scale():
+    from protocols.can_codec import CanCodec
+
+    codec = CanCodec(Node.AUTOPILOT)
+    step = 2.0**-10
+    for fs in (0.1745, 0.2, 0.3 + step / 2, 1.0, 400.0):
+        codec.swing_full_scale_rad = fs
+        for v in np.linspace(-fs, fs, 2001):
+            q = codec.quantise_deflection(float(v))
+            assert abs(q) <= fs and abs(q - v) < step  # within one step, never beyond full scale
+            assert abs(round(q / step) * step - q) < 1e-15  # on the wire's grid
+        assert codec.quantise_deflection(0.1) == round(0.1 / step) * step  # inside: nearest step, as before
+
+
+def test_a_loop_that_never_closes_says_so_and_the_cli_exits_non_zero():
+    """The issue's CAN run: every command rejected, every step in failsafe, exit 0 and no warning.
+    Reproduced on the memory link with an autopilot that answers out of range."""
+    scenario = replace(load_scenario("realistic-gimbal"), duration_s=0.2)
+    plant_link, ap_link = MemoryLink.pair()
+    ap_link.max_abs_deflection_rad = None
+    node = AutopilotNode(ap_link, AutopilotConfig("pd"), NodeConfig(max_runtime_s=30))
+    node.full_scale_rad = 10.0  # believes in a larger full scale than the plant announces
+    original = node._answer
+
+    def answer(state):
+        node.full_scale_rad = 10.0
+        original(state)
+
+    node._answer = answer
+    t = threading.Thread(target=node.run, daemon=True)
+    t.start()
+    server = PlantServer(scenario, plant_link, ServerConfig(mode="lockstep", command_timeout_s=0.05))
+    summary = server.run()
+    t.join(30)
+    assert summary["link"]["rejected"].get("out_of_range", 0) > 0
+    assert any("never closed" in w for w in summary["warnings"])
+    assert any("flown in failsafe" in w for w in summary["warnings"])

@@ -8,6 +8,7 @@ software emulation Python runs ~50x slower, so timings here are never performanc
 from __future__ import annotations
 
 import json
+import select
 import shutil
 import signal
 import subprocess
@@ -18,7 +19,7 @@ from pathlib import Path
 import cantools
 import pytest
 
-from hil.processes import free_udp_port
+from hil.processes import free_udp_port, wait_until_ready
 from hil.rehearse import Rehearsal, run_rehearsal
 from logs.recording import read_recording
 from protocols.can_link import vcan0_available
@@ -69,8 +70,7 @@ def test_bus_logger_process_sees_every_frame_both_nodes_sent(tmp_path):
     logger, summary = _start_logger(tmp_path)
     try:
         res = _can(tmp_path, "run", scenario="paper-coupled", mode="lockstep", controller="fuzzy", duration_s=0.5)
-        time.sleep(2.0)  # let the logger drain its socket
-    finally:
+    finally:  # on SIGINT the logger drains its socket before it finishes the file
         logger.send_signal(signal.SIGINT)
         logger.wait(120)
     frames = json.loads(summary.read_text())["frames"]
@@ -78,6 +78,19 @@ def test_bus_logger_process_sees_every_frame_both_nodes_sent(tmp_path):
     assert frames == sent
     run = read_recording(tmp_path / "bus.mcap")
     assert run.complete and run.topics["/raw/rx"] == sent
+
+
+PROBE_ID = 0x7A0  # outside the DBC: tells a candump that it is listening, then filtered out
+
+
+def _wait_listening(read_lines, timeout_s: float = 60.0) -> None:
+    """Send probe frames until candump has printed one (its readiness signal), within a timeout."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        subprocess.run(["cansend", "vcan0", f"{PROBE_ID:03X}#00"], check=True, timeout=30)
+        if any(ident == PROBE_ID for ident, _ in _parse_candump(read_lines(0.2))):
+            return
+    raise AssertionError(f"candump did not start listening within {timeout_s} s")
 
 
 def _parse_candump(text: str) -> list[tuple[int, bytes]]:
@@ -93,16 +106,23 @@ def _parse_candump(text: str) -> list[tuple[int, bytes]]:
 @pytest.mark.skipif(shutil.which("candump") is None, reason="needs can-utils (candump, cansend)")
 def test_candump_log_decodes_with_cantools_and_the_project_dbc(tmp_path):
     log = tmp_path / "candump.log"
+
+    def dumped() -> list[tuple[int, bytes]]:
+        return [f for f in _parse_candump(log.read_text()) if f[0] != PROBE_ID]
+
     with log.open("w") as fh:  # -d: candump reports frames the kernel dropped for it
         dump = subprocess.Popen(["stdbuf", "-oL", "candump", "-L", "-d", "vcan0"], stdout=fh, text=True)
-        time.sleep(1.0)
         try:
+            _wait_listening(lambda wait_s: (time.sleep(wait_s), log.read_text())[1])
             res = _can(tmp_path, "run", scenario="paper-nominal", mode="lockstep", controller="pd", duration_s=0.5)
-            time.sleep(3.0)
+            sent = res["plant"]["link"]["tx_units"] + res["autopilot"]["link"]["tx_units"]
+            deadline = time.monotonic() + 60
+            while len(dumped()) < sent and time.monotonic() < deadline:
+                time.sleep(0.1)  # candump writes what it has read; bounded by the deadline
         finally:
             dump.send_signal(signal.SIGINT)
             dump.wait(60)
-    frames = _parse_candump(log.read_text())
+    frames = dumped()
     db = cantools.database.load_file(str(REPO / "protocols" / "hil.dbc"), strict=True)
     decoded = [db.decode_message(ident, data) for ident, data in frames]  # raises on anything foreign
     assert len(decoded) == res["plant"]["link"]["tx_units"] + res["autopilot"]["link"]["tx_units"]
@@ -119,16 +139,26 @@ def test_injected_bad_frames_are_rejected_counted_and_recorded(tmp_path, free_ru
                               "socketcan", "--can-channel", "vcan0", "--mode", "lockstep", "--duration-s",
                               str(free_run_seconds), "--record", str(rec), "--summary-json", str(summary),
                               "--ready-file", str(ready), "--quiet"], cwd=REPO)
-    while not ready.exists():
-        time.sleep(0.05)
+    assert wait_until_ready(plant, ready, 60), "plant-server did not come up"
     # Catch the autopilot's first counters frame (0x1E1) as it goes by, to replay it.
-    catch = subprocess.Popen(["candump", "-L", "-n", "1", "vcan0,1E1:7FF"], stdout=subprocess.PIPE, text=True)
-    time.sleep(0.3)
+    catch = subprocess.Popen(["stdbuf", "-oL", "candump", "-L", f"vcan0,1E1:7FF,{PROBE_ID:03X}:7FF"],
+                             stdout=subprocess.PIPE, text=True)
+
+    def lines(wait_s: float) -> str:
+        ready_now, _, _ = select.select([catch.stdout], [], [], wait_s)
+        return catch.stdout.readline() if ready_now else ""
+
+    _wait_listening(lines)
     ap = subprocess.Popen([sys.executable, "-m", "autopilot.cli", "--transport", "can", "--can-interface",
                            "socketcan", "--can-channel", "vcan0", "--quiet"], cwd=REPO)
     try:
-        out, _ = catch.communicate(timeout=120)
-        [(ident, data)] = _parse_candump(out)
+        deadline = time.monotonic() + 120
+        caught: list[tuple[int, bytes]] = []
+        while not caught and time.monotonic() < deadline:
+            caught = [f for f in _parse_candump(lines(1.0)) if f[0] == 0x1E1]
+        catch.kill()
+        catch.wait(30)
+        [(ident, data)] = caught[:1]
         frame = data.hex().upper()
         flipped = bytearray(data)
         flipped[7] ^= 0x10
@@ -161,3 +191,12 @@ def test_realtime_run_over_vcan_completes(tmp_path):
                rate_hz=50.0)
     assert res["exit_status"]["plant"] == 0
     assert res["plant"]["outcome"] == "completed" and res["plant"]["steps"] == 100
+
+
+def test_saturating_can_commands_are_accepted_and_counted(tmp_path):
+    """realistic-gimbal drives the swing to its 0.1745 rad stop: nothing may be rejected
+    out_of_range (the DBC's rounding once made every full deflection 0.1748 rad)."""
+    res = _can(tmp_path, "sat", scenario="realistic-gimbal", mode="lockstep", controller="pd", duration_s=1.0)
+    assert res["exit_status"] == {"plant": 0, "autopilot": 0}, res.get("warnings")
+    assert res["plant"]["link"]["rejected"] == {} and res["plant"]["failsafe_steps"] == 0
+    assert res["plant"]["clipped_commands"] > 0 and res["autopilot"]["clipped"] > 0
