@@ -60,8 +60,11 @@ def _measure(plant: Codec, autopilot: Codec, n: int) -> tuple[float, float]:
 
 def run_codec_benchmark(n: int = 2000) -> str:
     rows = []
+    key = bytes(range(32))
     for transport, plant, autopilot in (
         ("mavlink", MavlinkCodec(Node.PLANT, attitude_every=0), MavlinkCodec(Node.AUTOPILOT)),
+        ("mavlink signed", MavlinkCodec(Node.PLANT, attitude_every=0, signing_key=key),
+         MavlinkCodec(Node.AUTOPILOT, signing_key=key)),
         ("can", CanCodec(Node.PLANT), CanCodec(Node.AUTOPILOT)),
     ):
         t_state, t_cmd = _measure(plant, autopilot, n)
@@ -71,4 +74,38 @@ def run_codec_benchmark(n: int = 2000) -> str:
     t_json = _time_us(lambda: decode_json(encode_json(msg)), n)
     rows.append(["memory", "state", f"{t_json:.1f}", f"{100 * t_json / PERIOD_US:.1f} %"])
     table = format_table(["transport", "message", "encode+decode [us]", "of a 1 kHz period"], rows)
-    return f"codec cost per message (best of 5 x {n}, this machine):\n{table}"
+    return f"codec cost per message (best of 5 x {n}, this machine):\n{table}\n\n{recorder_commit_figures()}"
+
+
+def recorder_commit_figures(records: int = 5_000) -> str:
+    """What the loop pays per commit to the recorder, with a recorder that keeps up and with
+    one slowed to fall behind (HIL_RECORDER_TEST_DELAY_S): the pipe is non-blocking, so a slow
+    recorder grows a backlog, never the step time."""
+    import os
+    import tempfile
+
+    import numpy as np
+
+    from logs.recorder import SLOW_ENV, Recorder
+
+    lines = ["recorder commit per record, one 200-byte event each (the loop's cost):"]
+    with tempfile.TemporaryDirectory() as tmp:
+        for label, delay in (("recorder keeping up", ""), ("recorder slowed, falling behind", "0.2")):
+            old = os.environ.get(SLOW_ENV)
+            os.environ[SLOW_ENV] = delay
+            try:
+                rec = Recorder(os.path.join(tmp, f"r{delay or 0}.mcap"))
+            finally:
+                os.environ.pop(SLOW_ENV) if old is None else os.environ.__setitem__(SLOW_ENV, old)
+            cost = np.empty(records)
+            for i in range(records):
+                rec.event(i, "bench", detail="b" * 160)
+                t0 = time.perf_counter_ns()
+                rec.commit()
+                cost[i] = time.perf_counter_ns() - t0
+            backlog = rec.backlog_bytes
+            rec.close()
+            p50, p99, worst = np.percentile(cost, (50, 99, 100)) / 1e3
+            lines.append(f"  {label:32s} p50 {p50:6.1f} us  p99 {p99:6.1f} us  max {worst:7.1f} us  "
+                         f"backlog at the end {backlog / 1e6:.1f} MB, dropped {rec.dropped}")
+    return "\n".join(lines)

@@ -4,11 +4,10 @@ from __future__ import annotations
 
 from typing import Any
 
-import numpy as np
-
 from hil.processes import free_udp_port
 from hil.rehearse import Rehearsal, run_rehearsal
 from hil.udp_pingpong import pingpong
+from logs.percentiles import percentiles_us
 from logs.tables import format_table
 
 
@@ -21,21 +20,21 @@ def _run(mode: str, record: bool, duration_s: float, rate_hz: float, out: str) -
 
 
 def run_loop_benchmark(duration_s: float = 5.0, rate_hz: float = 1000.0, out_dir: str = "out/bench") -> dict:
-    floor = pingpong(count=int(duration_s * rate_hz), rate_hz=rate_hz) / 1e3
+    floor_ns = pingpong(count=int(duration_s * rate_hz), rate_hz=rate_hz)
     runs = {
         "realtime, recording": _run("realtime", True, duration_s, rate_hz, f"{out_dir}/realtime.mcap"),
         "realtime, no recording": _run("realtime", False, duration_s, rate_hz, f"{out_dir}/unused.mcap"),
         "lockstep, recording": _run("lockstep", True, duration_s, rate_hz, f"{out_dir}/lockstep.mcap"),
         "lockstep, no recording": _run("lockstep", False, duration_s, rate_hz, f"{out_dir}/unused.mcap"),
     }
-    floor_p50 = float(np.percentile(floor, 50))
+    floor_p50, floor_p99, floor_max = percentiles_us(floor_ns, (50, 99, 100))
     rt = runs["realtime, recording"]
     ls, ls_bare = runs["lockstep, recording"], runs["lockstep, no recording"]
     step_cost = ls["wall_time_s"] / ls["steps"]
     bare_cost = ls_bare["wall_time_s"] / ls_bare["steps"]
     return {
         "rate_hz": rate_hz,
-        "floor_rtt_us": {"p50": floor_p50, "p99": float(np.percentile(floor, 99)), "max": float(floor.max())},
+        "floor_rtt_us": {"p50": floor_p50, "p99": floor_p99, "max": floor_max},
         "runs": runs,
         "latency_over_floor": rt["latency_p50_us"] / floor_p50,
         "deadline_miss_rate": rt["deadline_misses"] / max(1, rt["steps"]),

@@ -23,6 +23,7 @@ from hil.processes import free_udp_port
 from hil.rehearse import Rehearsal, run_rehearsal
 from hil.udp_pingpong import pingpong
 from logs.loop_metrics import latencies_ns
+from logs.percentiles import percentiles_us
 from logs.recording import read_recording
 from logs.tables import format_table
 from protocols.can_link import vcan0_available as vcan0
@@ -98,17 +99,18 @@ def run_suite(quick: bool = False, out_dir: str = "out/bench", progress: Any = N
         if progress:
             progress(i, steps, f"{transport} {rate:g} Hz")
         n = int(rate * duration)
-        floor = (pingpong(n, rate) if transport == "mavlink" else can_pingpong(n, rate)) / 1e3
+        floor_ns = pingpong(n, rate) if transport == "mavlink" else can_pingpong(n, rate)
+        floor = floor_ns / 1e3
+        floor_p50, floor_p99 = percentiles_us(floor_ns)
         res, lat = _run(out, transport, "realtime", rate, duration)
         p = res["plant"]
-        floor_p50 = float(np.percentile(floor, 50))
         rows.append({"transport": transport, "mode": "realtime", "rate_hz": rate,
                      "latency_p50_us": p["latency_p50_us"], "latency_p99_us": p["latency_p99_us"],
                      "latency_max_us": p["latency_max_us"], "jitter_p99_us": p["lateness_p99_us"],
                      "deadline_miss_rate": p["deadline_misses"] / max(1, p["steps"]),
                      "on_time_fraction": 1 - p["deadline_misses"] / max(1, p["steps"]),
                      "achieved_rate_hz": p["achieved_rate_hz"], "floor_p50_us": floor_p50,
-                     "floor_p99_us": float(np.percentile(floor, 99)),
+                     "floor_p99_us": floor_p99,
                      "ratio_to_floor": p["latency_p50_us"] / floor_p50 if floor_p50 else None})
         hists[f"{transport} {rate:g} Hz"] = (lat / 1e3, floor)
     if progress:

@@ -135,6 +135,18 @@ def cmd_faults(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_fuzz(args: argparse.Namespace) -> int:
+    from hil.fuzz import format_fuzz, run_fuzz
+
+    doc = run_fuzz(args.units, args.seed)
+    print(json.dumps(doc, indent=2) if args.json else format_fuzz(doc))
+    escaped = {name: d["exceptions"] for name, d in doc.items() if d["exceptions"]}
+    if escaped:
+        print(f"hil fuzz: exceptions escaped the decoders: {escaped}", file=sys.stderr)
+        return 1
+    return 0
+
+
 def cmd_record(args: argparse.Namespace) -> int:
     from hil.bus_logger import RecordingFailed, record_bus_until_signalled
 
@@ -244,6 +256,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="DIR", help="keep the recordings here")
     p.add_argument("--no-signing", action="store_true", help="do not sign the MAVLink link (default: signed)")
     p.set_defaults(func=cmd_faults)
+
+    p = sub.add_parser("fuzz", help="every decoder against mutated units: accepted, rejected, escaped exceptions")
+    p.add_argument("--units", type=positive_int, default=100_000, help="units per decoder (default 100000)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_fuzz)
 
     p = sub.add_parser("record", help="log every frame on a CAN bus to MCAP (listen only)")
     p.add_argument("--can-interface")

@@ -6,6 +6,7 @@ from typing import Any
 
 import numpy as np
 
+from logs.percentiles import percentiles_us
 from logs.recording import RunData
 from logs.step_metrics import StepMetrics, step_metrics
 
@@ -44,12 +45,9 @@ def step_results(run: RunData) -> dict[str, StepMetrics]:
     return {ch: step_metrics(t, s[f][order], r) for (ch, f), r in zip(CHANNEL_ANGLE.items(), ref)}
 
 
-def _pcts(values: np.ndarray, scale: float = 1e-3) -> dict[str, float | None]:
-    """p50/p95/p99/max of values (ns by default), in microseconds."""
-    if values.size == 0:
-        return {"p50_us": None, "p95_us": None, "p99_us": None, "max_us": None}
-    p = np.percentile(values, (50, 95, 99, 100)) * scale
-    return {"p50_us": float(p[0]), "p95_us": float(p[1]), "p99_us": float(p[2]), "max_us": float(p[3])}
+def _pcts(values_ns: np.ndarray) -> dict[str, float | None]:
+    """p50/p95/p99/max of nanosecond values, in microseconds."""
+    return dict(zip(("p50_us", "p95_us", "p99_us", "max_us"), percentiles_us(values_ns, (50, 95, 99, 100))))
 
 
 def latencies_ns(run: RunData) -> np.ndarray:

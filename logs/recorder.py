@@ -311,7 +311,7 @@ def serve(path: Path, flush_interval_s: float, stream: IO[bytes]) -> int:
         ready, _, _ = select.select([fd], [], [], max(0.0, next_flush - time.monotonic()))
         if ready:
             time.sleep(BATCH_S + slow_s)
-            chunk = os.read(fd, PIPE_BYTES if not slow_s else 16 * 1024)
+            chunk = os.read(fd, PIPE_BYTES if not slow_s else 64 * 1024)
             eof = not chunk
             pending += chunk
             pos = 0

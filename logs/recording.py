@@ -23,6 +23,10 @@ from mcap.reader import make_reader
 from mcap.records import Channel, Message, Metadata
 from mcap.stream_reader import StreamReader
 
+from protocols.can_codec import ALIVE_COUNTER_MASK, CAN_ID_MASK
+from protocols.can_codec import counter_fields as can_counter_fields
+from protocols.mavlink_codec import sequence_fields as mavlink_sequence_fields
+
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 # The plant's view; a bus logger (`hil record`) receives everything, so its states,
 # guidance and commands are all on /rx/.
@@ -189,10 +193,13 @@ class _Sequences:
 
     def feed(self, encoding: str, unit: bytes) -> None:
         if encoding == "mavlink2":
-            if len(unit) >= 10 and unit[0] == 0xFD:
-                self.mavlink += bytes((unit[5], unit[6], unit[4]))
-        elif encoding == "can_frame" and len(unit) == 16:
-            self.can += unit[0:4] + unit[9:10]
+            fields = mavlink_sequence_fields(unit)
+            if fields is not None:
+                self.mavlink += fields
+        elif encoding == "can_frame":
+            fields = can_counter_fields(unit)
+            if fields is not None:
+                self.can += fields
 
     @staticmethod
     def _analyse(values: np.ndarray, modulus: int) -> SequenceStats:
@@ -228,10 +235,11 @@ class _Sequences:
                 out[f"mavlink {key // 256}/{key % 256}"] = self._analyse(m[sel, 2].astype(np.int64), 256)
         c = np.frombuffer(bytes(self.can), dtype=np.uint8).reshape(-1, 5)
         if len(c):
-            ids = c[:, :4].copy().view("<u4").ravel() & 0x1FFFFFFF
+            ids = c[:, :4].copy().view("<u4").ravel() & CAN_ID_MASK
             for can_id in sorted(set(ids.tolist())):
                 sel = ids == can_id
-                out[f"can 0x{can_id:03x}"] = self._analyse((c[sel, 4] & 0x0F).astype(np.int64), 16)
+                out[f"can 0x{can_id:03x}"] = self._analyse((c[sel, 4] & ALIVE_COUNTER_MASK).astype(np.int64),
+                                                            ALIVE_COUNTER_MASK + 1)
         return out
 
 

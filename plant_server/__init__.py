@@ -1,1 +1,1 @@
-"""Plant side of the rig: the vehicle model and (later) the real-time plant server."""
+"""Plant side of the rig: the vehicle model, the plant core and the real-time plant server."""

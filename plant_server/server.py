@@ -28,8 +28,7 @@ from array import array
 from dataclasses import dataclass, field
 from typing import Any, TextIO
 
-import numpy as np
-
+from logs.percentiles import percentiles_us
 from logs.recorder import Recorder
 from plant_server.pacing import RealtimePacer
 from plant_server.plant import Plant
@@ -51,6 +50,7 @@ from protocols.messages import (
 )
 
 MODES = ("realtime", "lockstep")
+STOP_POLL_S = 0.1
 FAILSAFE_POLICIES = ("hold", "neutral")
 
 
@@ -101,13 +101,6 @@ class RunStats:
     late_commands: int = 0  # arrived answering an older state than one already applied: discarded
     watchdog_stale: int = 0  # realtime: the newest command was too old; failsafe engaged
     clipped_commands: int = 0  # applied commands the autopilot flagged as clipped to full scale (CAN)
-
-
-def percentiles_us(samples_ns: Any, qs: tuple[float, ...] = (50, 99)) -> list[float | None]:
-    if len(samples_ns) == 0:
-        return [None for _ in qs]
-    arr = np.frombuffer(samples_ns, dtype=np.int64) if isinstance(samples_ns, array) else np.asarray(samples_ns)
-    return [float(v) / 1e3 for v in np.percentile(arr, qs)]
 
 
 class PlantServer:
@@ -286,7 +279,8 @@ class PlantServer:
         timeout = self.period_s if self._failsafe else self.config.command_timeout_s
         deadline = time.monotonic() + timeout
         while True:
-            cmd = self._handle_one(max(0.0, deadline - time.monotonic()))
+            # In slices: a stop must not wait out a long command timeout.
+            cmd = self._handle_one(min(STOP_POLL_S, max(0.0, deadline - time.monotonic())))
             if cmd is not None and cmd.state_seq == k:
                 self._step(k, *self._command_for_step(k, True), None)
                 return

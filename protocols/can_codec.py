@@ -58,6 +58,16 @@ def unpack_frame(raw: bytes) -> tuple[int, int, bytes]:
     return can_id, length, data[: min(length, 8)]
 
 
+CAN_ID_MASK = 0x1FFFFFFF
+ALIVE_COUNTER_MASK = 0x0F
+
+
+def counter_fields(unit: bytes) -> bytes | None:
+    """The can_id (4 bytes, little endian, flags included) and the byte holding the alive
+    counter (data byte 1, low nibble) of a can_frame image; None if the unit is not one."""
+    return unit[0:4] + unit[9:10] if len(unit) == CAN_FRAME.size else None
+
+
 def wrap_angle(rad: float) -> float:
     """Into [-pi, pi): Euler angles are periodic, the wire's range is not."""
     return (rad + math.pi) % (2.0 * math.pi) - math.pi

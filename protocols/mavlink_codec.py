@@ -86,6 +86,12 @@ _FAST = {
 _HEADER = struct.Struct("<BBBBBBBH")  # magic, len, incompat, compat, seq, sysid, compid, msgid low 16 bits
 
 
+def sequence_fields(unit: bytes) -> bytes | None:
+    """System id, component id and packet sequence of a MAVLink 2 packet, as three bytes
+    (None if the unit is not one): what a review needs to count loss per sender."""
+    return bytes((unit[5], unit[6], unit[4])) if len(unit) >= 10 and unit[0] == 0xFD else None
+
+
 def _x25(data: bytes) -> int:
     return mavlink2.x25crc(data).crc
 

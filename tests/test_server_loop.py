@@ -113,10 +113,7 @@ def test_bus_logger_sees_every_frame_both_nodes_sent(tmp_path):
     with CanLink(Node.PLANT, interface="virtual", channel=channel) as plant_link, \
             CanLink(Node.AUTOPILOT, interface="virtual", channel=channel) as ap_link:
         _, res = run_pair(scenario, plant_link, ap_link, "fuzzy")
-        import time
-
-        time.sleep(0.3)  # let the logger drain the bus
-        done.set()
+        done.set()  # the logger drains the bus before it stops
         t.join(30)
     sent = res["plant"]["link"]["tx_units"] + res["ap"]["link"]["tx_units"]
     assert logger["frames"] == sent and logger["rejected"] == {}
