@@ -392,5 +392,6 @@ def _check(run: RunData) -> None:
         if end is None:
             run.warnings.append(f"the run ended early: no stop record from the plant (killed?); "
                                 f"{steps}{of} steps recorded")
-        elif planned is not None and steps < planned:
+        elif planned is not None and steps < planned and not str(end.get("detail", "")).startswith("stopped by"):
+            # A stop on request (SIGINT/SIGTERM) is a clean end; a failure is not.
             run.warnings.append(f"the run ended early ({end.get('detail', '?')}): {steps}{of} steps")

@@ -100,8 +100,11 @@ def test_detection_mechanisms(campaign):
 
     assert any(k.startswith("wire lost") for k in by("command path: drop 5 %"))
     assert by("state path: drop 5 %").get("unanswered states", 0) > 0
-    assert by("command path: duplicate 5 %").get("rejected duplicate", 0) > 0
-    assert by("command path: reorder 5 %").get("rejected out_of_order", 0) > 0
+    # On a signed link (the default) a repeated packet repeats its signature timestamp: a replay.
+    dup = by("command path: duplicate 5 %")
+    assert dup.get("rejected duplicate", 0) + dup.get("rejected replay", 0) > 0
+    reorder = by("command path: reorder 5 %")
+    assert reorder.get("rejected out_of_order", 0) + reorder.get("rejected replay", 0) > 0
     assert by("command path: corrupt 5 %").get("rejected bad_crc", 0) > 0
     for name in ("command path: stall 0.5 s", "state path: stall 0.5 s", "autopilot killed, restarted"):
         assert by(name).get("failsafe_engaged", 0) >= 1, name
