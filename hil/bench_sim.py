@@ -13,6 +13,13 @@ from hil.simulate import simulate
 from plant_server.scenario import load_scenario
 
 TARGET_REALTIME_FACTOR = 100.0
+# The target is the paper's model; the realism path (servo states integrated with the
+# vehicle, staged coefficients, sensors) is printed beside it for what it costs.
+TARGETED = "paper-coupled"
+
+
+def run_sim_benchmarks(scenarios: list[str], controller: str, sim_seconds: float, profile: bool = False) -> str:
+    return "\n\n".join(run_sim_benchmark(s, controller, sim_seconds, profile) for s in scenarios)
 
 
 def run_sim_benchmark(scenario_name: str, controller: str, sim_seconds: float, profile: bool = False) -> str:
@@ -25,13 +32,14 @@ def run_sim_benchmark(scenario_name: str, controller: str, sim_seconds: float, p
         simulate(scenario, config)
         best = min(best, time.perf_counter() - start)
     factor = sim_seconds / best
+    targeted = scenario.name == TARGETED
     lines = [
         f"offline loop: {scenario.name}, {controller}, {scenario.rate_hz:g} Hz x {scenario.physics_substeps} "
         f"RK4 substep(s), {sim_seconds:g} simulated s",
-        f"best of 3: {best:.3f} s wall -> {factor:.0f}x real time "
-        f"({1e6 * best / scenario.steps:.1f} us per control period; target >= {TARGET_REALTIME_FACTOR:.0f}x)",
+        f"best of 3: {best:.3f} s wall -> {factor:.0f}x real time ({1e6 * best / scenario.steps:.1f} us per control "
+        "period; " + (f"target >= {TARGET_REALTIME_FACTOR:.0f}x)" if targeted else "no target: the realism path)"),
     ]
-    if profile or factor < TARGET_REALTIME_FACTOR:
+    if profile or (targeted and factor < TARGET_REALTIME_FACTOR):
         prof = cProfile.Profile()
         prof.enable()
         simulate(scenario, config)

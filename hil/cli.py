@@ -40,7 +40,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
             written.append(record_offline(tr, scenario, c, path))
     if args.json:
         doc = {"scenario": scenario.name, "results": results,
-               "saturation_counts": {c: tr.saturation_counts for c, tr in runs.items()}}
+               "saturation_counts": {c: tr.saturation_counts for c, tr in runs.items()},
+               "time_in_limits_s": {c: tr.limit_time_s() for c, tr in runs.items()}}
         print(json.dumps(doc, indent=2, allow_nan=False))
     else:
         print(f"scenario {scenario.name}: {scenario.rate_hz:g} Hz, {scenario.duration_s:g} s, "
@@ -50,6 +51,10 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         for c, tr in runs.items():
             if any(tr.saturation_counts.values()):
                 print(f"{c}: actuator saturated (periods per channel): {tr.saturation_counts}")
+            limits = tr.limit_time_s()
+            if any(v["rate_limit_s"] for v in limits.values()):
+                print(f"{c}: time in rate limit / position limit [s]: " + ", ".join(
+                    f"{ch} {v['rate_limit_s']:.3f} / {v['position_limit_s']:.3f}" for ch, v in limits.items()))
         if args.plot:
             print(f"plot written to {args.plot}")
         for path in written:
@@ -172,10 +177,21 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_bench_sim(args: argparse.Namespace) -> int:
-    from hil.bench_sim import run_sim_benchmark
+def cmd_realism(args: argparse.Namespace) -> int:
+    from hil.realism_study import write_study
 
-    print(run_sim_benchmark(args.scenario, args.controller, args.sim_seconds, profile=args.profile))
+    paths = write_study(Path(args.out))
+    print(Path(paths["markdown"]).read_text(encoding="utf-8"))
+    for kind, path in paths.items():
+        print(f"{kind}: {path}")
+    return 0
+
+
+def cmd_bench_sim(args: argparse.Namespace) -> int:
+    from hil.bench_sim import run_sim_benchmarks
+
+    print(run_sim_benchmarks(args.scenario or ["paper-coupled", "realistic-flight"], args.controller, args.sim_seconds,
+                             profile=args.profile))
     return 0
 
 
@@ -275,6 +291,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="out/reproduce", help="output folder (default out/reproduce)")
     p.set_defaults(func=cmd_reproduce)
 
+    p = sub.add_parser("realism", help="what each realism effect (servo, sensors, disturbance, schedule) does to "
+                       "PD and fuzzy: table, JSON and figure")
+    p.add_argument("--out", default="out/realism", help="output folder (default out/realism)")
+    p.set_defaults(func=cmd_realism)
+
     p = sub.add_parser("bench", help="latency/jitter suite (no subcommand) and other benchmarks; figures only")
     p.add_argument("--quick", action="store_true", help="two rates, short runs: under a minute")
     p.add_argument("--json", action="store_true")
@@ -282,7 +303,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_bench_suite)
     bench = p.add_subparsers(dest="bench", required=False)
     b = bench.add_parser("sim", help="simulated seconds per wall second of the offline loop")
-    b.add_argument("--scenario", default="paper-coupled")
+    b.add_argument("--scenario", action="append", help="repeatable (default: paper-coupled and realistic-flight)")
     b.add_argument("--controller", choices=CONTROLLER_KINDS, default="fuzzy")
     b.add_argument("--sim-seconds", type=positive_float, default=10.0)
     b.add_argument("--profile", action="store_true", help="also print where the time goes")

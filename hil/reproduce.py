@@ -14,8 +14,9 @@ from autopilot.pd import PAPER_KD_S, PAPER_KP
 from hil.plots import pyplot
 from hil.simulate import Trajectory, simulate
 from logs.tables import format_table
+from plant_server.actuator import ActuatorConfig
 from plant_server.scenario import Scenario, load_scenario
-from plant_server.vehicle import VehicleParams
+from plant_server.vehicle import ModelDomainError, VehicleParams
 
 PAPER_TABLE_II = {
     ("pd", "nominal"): {"sse": 0.134, "overshoot": 0.223},
@@ -27,6 +28,7 @@ SAMPLING_RATES_HZ = (100, 250, 500, 1000, 2000, 5000, 20000)
 COUPLING_COMMANDS_RAD = ((0.0, 0.0), (0.25, 0.25), (0.5, 0.0), (0.5, 0.5), (0.75, 0.0), (0.75, 0.5),
                          (1.0, 0.0), (1.0, 0.5), (0.5, 1.0))
 IX_OVER_IC = (0.0, 0.02, 0.1, 0.3)
+ACTUATOR_LAG_MS = tuple(range(0, 21, 2))
 UNLIMITED_SWING_RAD = 1e9
 
 
@@ -40,8 +42,6 @@ def _pitch(tr: Trajectory) -> dict[str, Any]:
 
 
 def _try_pitch(scenario: Scenario, config: AutopilotConfig) -> dict[str, Any] | str:
-    from plant_server.vehicle import ModelDomainError
-
     try:
         return _pitch(simulate(scenario, config))
     except ModelDomainError:
@@ -88,6 +88,19 @@ def run_studies() -> dict[str, Any]:
     earth_effect = {c: float(abs(simulate(no_earth, cfg).angle("pitch") - runs[(c, "coupled")].angle("pitch")).max())
                     for c, cfg in (("pd", pd), ("fuzzy", fuzzy))}
     peak_over_command = {f"{c}/{case}": float(tr.angle("pitch").max() - 1.0) for (c, case), tr in runs.items()}
+    lag = {}
+    for tau_ms in ACTUATOR_LAG_MS:  # a hypothesis for the PD's 0.223 / 0.487: an unstated actuator lag
+        lag[str(tau_ms)] = {}
+        for case, sc in (("nominal", nominal), ("coupled", coupled)):
+            lagged = sc if tau_ms == 0 else replace(sc, actuator=ActuatorConfig(
+                servo="first_order", servo_time_constant_s=tau_ms / 1000))
+            try:
+                tr = simulate(lagged, pd)
+            except ModelDomainError:
+                lag[str(tau_ms)][case] = "diverged"
+                continue
+            lag[str(tau_ms)][case] = {"overshoot": _pitch(tr)["overshoot"],
+                                      "peak_minus_command": float(tr.angle("pitch").max() - 1.0)}
     return {
         "table_ii": table,
         "overshoot_as_peak_minus_command": peak_over_command,
@@ -99,6 +112,7 @@ def run_studies() -> dict[str, Any]:
         "coupled_yaw_roll_commands_rad": commands,
         "coupled_ix_over_ic": inertia,
         "earth_rotation_max_pitch_change_rad": earth_effect,
+        "pd_first_order_actuator_lag_ms": lag,
         "_runs": runs,
     }
 
@@ -147,6 +161,16 @@ def markdown(studies: dict[str, Any]) -> str:
     out += ["", "## Coupled case: unstated I_x/I_c (yaw 0.75, roll 0.5 rad)", ""]
     out += _md(["I_x/I_c", "PD overshoot", "fuzzy overshoot", "PD sse", "fuzzy sse"],
                [[k, *cells(v)] for k, v in studies["coupled_ix_over_ic"].items()])
+    out += ["", "## Hypothesis: an unstated first-order actuator lag (classical PD)", ""]
+
+    def lag_cells(v: Any) -> list[str]:
+        return ["diverged", "diverged"] if isinstance(v, str) else [_f(v["overshoot"]), _f(v["peak_minus_command"])]
+
+    out += _md(["tau [ms]", "nominal (peak-final)/cmd", "nominal (peak-cmd)/cmd", "coupled (peak-final)/cmd",
+                "coupled (peak-cmd)/cmd"],
+               [[k, *lag_cells(v["nominal"]), *lag_cells(v["coupled"])]
+                for k, v in studies["pd_first_order_actuator_lag_ms"].items()])
+    out += ["", "The paper: 0.223 nominal, 0.487 coupled.", ""]
     e = studies["earth_rotation_max_pitch_change_rad"]
     out += ["", f"Earth rotation, paper-coupled: max |pitch change| = {e['pd']:.2e} rad (PD), "
             f"{e['fuzzy']:.2e} rad (fuzzy).", ""]

@@ -86,6 +86,10 @@ def format_loop(loop: dict[str, Any]) -> str:
     sat = loop.get("saturation_counts", {})
     rows.append(["failsafe steps / saturated", f"{loop.get('failsafe_steps', 0)} / "
                  + (", ".join(f"{k} {v}" for k, v in sat.items()) or "-")])
+    limits = loop.get("time_in_limits_s", {})
+    if any(v["rate_limit_s"] or v["position_limit_s"] for v in limits.values()):
+        rows.append(["time in rate / position limit [s]", ", ".join(
+            f"{ch} {v['rate_limit_s']:.3f} / {v['position_limit_s']:.3f}" for ch, v in limits.items())])
     rows.append(["rejected", ", ".join(f"{k} {v}" for k, v in loop.get("rejected", {}).items()) or "0"])
     return format_table(["loop", "value"], rows)
 
@@ -107,6 +111,7 @@ def format_review(doc: dict[str, Any]) -> str:
             f"{'' if rec['complete'] else ' (INCOMPLETE recording)'}")
     parts = [head]
     if doc["results"]:
+        parts.append(f"step metrics on the {doc.get('metrics_on', 'sent states')}:")
         parts.append(format_metrics(doc["results"]))
     parts += [format_loop(doc["loop"]), format_events(doc["events"])]
     parts += [f"warning: {w}" for w in doc["warnings"]]

@@ -15,7 +15,6 @@ import numpy as np
 
 from autopilot.attitude import AttitudeAutopilot, AutopilotConfig
 from logs.step_metrics import StepMetrics, step_metrics
-from plant_server.plant import Plant
 from plant_server.scenario import Scenario
 
 CHANNEL_NAMES = ("pitch", "yaw", "roll")
@@ -26,20 +25,35 @@ class Trajectory:
     """Sampled run: row k is the state at t_k and the command computed from it."""
 
     t_s: np.ndarray  # (n,)
-    state: np.ndarray  # (n, 6): phi, psi, theta, w_x, w_y, w_z
-    command: np.ndarray  # (n, 3): delta_theta, delta_psi, delta_phi as applied (saturated)
+    state: np.ndarray  # (n, 6): phi, psi, theta, w_x, w_y, w_z (true)
+    command: np.ndarray  # (n, 3): delta_theta, delta_psi, delta_phi achieved (after the actuator)
     reference: tuple[float, float, float]  # pitch, yaw, roll
     saturation_counts: dict[str, int]
-    commanded: np.ndarray | None = None  # (n, 3): what the autopilot asked for, before saturation
+    commanded: np.ndarray | None = None  # (n, 3): what the autopilot asked for, before the actuator
+    measured: np.ndarray | None = None  # (n, 6): what the autopilot saw (None: the true state)
+    rate_limited: np.ndarray | None = None  # (n, 3) bool: the rate limit acted in period k
+    position_limited: np.ndarray | None = None  # (n, 3) bool: the position limit acted in period k
+    rate_limit_counts: dict[str, int] | None = None
 
     def angle(self, channel: str) -> np.ndarray:
         return self.state[:, {"pitch": 2, "yaw": 1, "roll": 0}[channel]]
 
     def metrics(self) -> dict[str, StepMetrics]:
+        """Step metrics on the true attitude (what the vehicle did, not what was measured)."""
         return {
             ch: step_metrics(self.t_s, self.angle(ch), ref)
             for ch, ref in zip(CHANNEL_NAMES, self.reference)
         }
+
+    def limit_time_s(self) -> dict[str, dict[str, float]]:
+        """Time each channel spent in its rate limit and its position limit."""
+        dt = float(self.t_s[1] - self.t_s[0]) if len(self.t_s) > 1 else 0.0
+        out = {}
+        for i, ch in enumerate(CHANNEL_NAMES):
+            rate = 0.0 if self.rate_limited is None else float(self.rate_limited[:, i].sum()) * dt
+            pos = float(self.position_limited[:, i].sum()) * dt if self.position_limited is not None else 0.0
+            out[ch] = {"rate_limit_s": rate, "position_limit_s": pos}
+        return out
 
 
 def simulate(scenario: Scenario, config: AutopilotConfig, delay_steps: int = 0) -> Trajectory:
@@ -48,29 +62,43 @@ def simulate(scenario: Scenario, config: AutopilotConfig, delay_steps: int = 0) 
     `delay_steps` > 0 applies each command that many periods after the state it
     answers (zero command before), to show what a late command does to the loop.
     """
-    plant = Plant(scenario.model, scenario.rate_hz, scenario.swing_limit_rad, scenario.physics_substeps)
+    plant = scenario.plant()
     autopilot = AttitudeAutopilot(config)
     ref = scenario.command.as_tuple()
     n = scenario.steps + 1
     states: list[tuple[float, ...]] = []
+    measured: list[tuple[float, ...]] = []
     commands: list[tuple[float, float, float]] = []
     commanded: list[tuple[float, float, float]] = []
+    rate_limited: list[list[bool]] = []
+    position_limited: list[list[bool]] = []
     dt = plant.period_s
+    limit = scenario.swing_limit_rad
     pending: deque[tuple[float, float, float]] = deque([(0.0, 0.0, 0.0)] * delay_steps)
     for k in range(n):
-        s = plant.state
-        states.append(s)
-        pending.append(autopilot(ref, (s[2], s[1], s[0]), dt))
+        states.append(plant.state)
+        m = plant.measure()
+        measured.append(m)
+        pending.append(autopilot(ref, (m[2], m[1], m[0]), dt))
         u = pending.popleft()
         commanded.append(u)
+        if not plant.paper:
+            # As the autopilot node does, to the full scale the plant announces: a servo
+            # driven by the unclamped command (the PD's 357 rad kick) would not be the rig's.
+            u = (min(limit, max(-limit, u[0])), min(limit, max(-limit, u[1])), min(limit, max(-limit, u[2])))
         if k + 1 < n:
             plant.step(u)
             commands.append(plant.applied)
-        else:
+            rate, position = plant.limits_active
+        else:  # the last sample's answer is never applied: show where it would leave the nozzle
             commands.append(plant.limiter(u))
+            rate, position = [False] * 3, [False] * 3
+        rate_limited.append(rate)
+        position_limited.append(position)
     t = np.arange(n) * dt
-    return Trajectory(t, np.array(states), np.array(commands), ref, dict(plant.limiter.saturation_counts),
-                      np.array(commanded))
+    return Trajectory(t, np.array(states), np.array(commands), ref, plant.saturation_counts, np.array(commanded),
+                      np.array(measured) if scenario.sensors.enabled else None, np.array(rate_limited),
+                      np.array(position_limited), plant.rate_limit_counts)
 
 
 def record_offline(tr: Trajectory, scenario: Scenario, controller: str, path: Path) -> Path:
@@ -80,6 +108,7 @@ def record_offline(tr: Trajectory, scenario: Scenario, controller: str, path: Pa
     import json
 
     from logs.recorder import McapSink
+    from logs.schemas import TRUE_STATE_TOPIC
     from plant_server.versions import versions
     from protocols.link import WireRecord
     from protocols.memory import encode_json
@@ -102,18 +131,26 @@ def record_offline(tr: Trajectory, scenario: Scenario, controller: str, path: Pa
     wire("tx", 0, Guidance(*tr.reference))
     commanded = tr.command if tr.commanded is None else tr.commanded
     n = len(tr.t_s)
+    sent = tr.state if tr.measured is None else tr.measured
     for k in range(n):
         t_ns = k * period_ns
         t_us = round(k * 1e6 / scenario.rate_hz)
-        x = tr.state[k]
-        wire("tx", t_ns, VehicleState(k, t_us, *map(float, x), 0))
+        wire("tx", t_ns, VehicleState(k, t_us, *map(float, sent[k]), 0))
+        if tr.measured is not None:
+            x = tr.state[k]
+            sink.json(TRUE_STATE_TOPIC, t_ns, {"seq": k, "sim_time_us": t_us, **dict(zip(
+                ("phi_rad", "psi_rad", "theta_rad", "w_x_rad_s", "w_y_rad_s", "w_z_rad_s"), map(float, x))),
+                "flags": 0})
         c = commanded[k]
         wire("rx", t_ns, SwingCommand(k, t_us, float(c[0]), float(c[1]), float(c[2]), 0, 0))
         if k + 1 < n:
             a = tr.command[k]
+            rate = [False] * 3 if tr.rate_limited is None else [bool(v) for v in tr.rate_limited[k]]
+            position = [bool(v) for v in (np.abs(a) >= scenario.swing_limit_rad)] if tr.position_limited is None \
+                else [bool(v) for v in tr.position_limited[k]]
             sink.json("/plant/step", t_ns, {"seq": k, "sim_time_us": t_us, "applied_rad": [float(v) for v in a],
-                                            "command_seq": k, "failsafe": False,
-                                            "saturated": bool(np.any(np.abs(a) >= scenario.swing_limit_rad)),
-                                            "late_ns": None})
+                                            "commanded_rad": [float(v) for v in c], "command_seq": k,
+                                            "failsafe": False, "saturated": any(position), "rate_limited": rate,
+                                            "position_limited": position, "late_ns": None})
     sink.finish()
     return path

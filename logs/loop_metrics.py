@@ -36,7 +36,7 @@ def reference(run: RunData) -> tuple[float, float, float] | None:
 
 
 def step_results(run: RunData) -> dict[str, StepMetrics]:
-    s = run.states
+    s, _ = run.judged_states
     ref = reference(run)
     if ref is None or len(s.get("seq", ())) < 2:
         return {}
@@ -118,6 +118,7 @@ def loop_results(run: RunData) -> dict[str, Any]:
         out["lateness"] = _pcts(late)
     out["failsafe_steps"] = int(np.sum(st["failsafe"])) if steps else 0
     out["saturation_counts"] = saturation_counts(run)
+    out["time_in_limits_s"] = time_in_limits_s(run)
     rejected: dict[str, int] = {}
     counts: dict[str, int] = {}
     for e in run.events:
@@ -143,6 +144,20 @@ def saturation_counts(run: RunData) -> dict[str, int]:
     return {ch: int(np.sum(np.abs(st[f]) >= limit * (1 - 1e-12))) for ch, f in CHANNEL_DEFLECTION.items()}
 
 
+def time_in_limits_s(run: RunData) -> dict[str, dict[str, float]]:
+    """Per channel: seconds of the run during which the servo's rate limit and the position
+    limit acted (from the plant's per-period flags)."""
+    st = run.steps
+    if not len(st.get("seq", ())):
+        return {}
+    rate = float(run.run.get("rate_hz", 0) or 0) or None
+    period = 1.0 / rate if rate else (float(np.median(np.diff(st["sim_time_us"]))) * 1e-6 if len(st["seq"]) > 1
+                                      else 0.0)
+    return {ch: {"rate_limit_s": float(np.sum(st[f"rate_limited_{ch}"])) * period,
+                 "position_limit_s": float(np.sum(st[f"position_limited_{ch}"])) * period}
+            for ch in ("pitch", "yaw", "roll")}
+
+
 def timeline(run: RunData) -> list[dict[str, Any]]:
     """Watchdog, failsafe and link events with their time since the first state, in seconds."""
     t0 = int(run.states["tx_ns"].min()) if len(run.states.get("tx_ns", ())) else \
@@ -158,6 +173,7 @@ def run_results(run: RunData) -> dict[str, Any]:
     results = step_results(run)
     return {
         "scenario": scenario["name"] if scenario else run.metadata.get("scenario", {}).get("name"),
+        "metrics_on": run.judged_states[1],
         "results": {controller: results} if results else {},
         "loop": loop_results(run),
         "events": timeline(run),

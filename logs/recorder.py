@@ -42,7 +42,7 @@ from typing import IO, Any
 
 from mcap.writer import CompressionType, Writer
 
-from logs.schemas import EVENT_SCHEMA, MESSAGE_SCHEMAS, STEP_SCHEMA, schema_bytes
+from logs.schemas import EVENT_SCHEMA, MESSAGE_SCHEMAS, STEP_SCHEMA, TRUE_STATE_TOPIC, schema_bytes
 from protocols.link import Ignored, Rejection, WireRecord
 
 RAW_ENCODING = {"mavlink": "mavlink2", "can": "can_frame", "memory": "json"}
@@ -174,6 +174,9 @@ class Recorder:
     def step(self, time_ns: int, data: dict[str, Any]) -> None:
         self._send(("j", "/plant/step", time_ns, data))
 
+    def true_state(self, time_ns: int, data: dict[str, Any]) -> None:
+        self._send(("j", TRUE_STATE_TOPIC, time_ns, data))
+
     def close(self, timeout_s: float = 120.0) -> None:
         """Hand over the backlog and wait for the summary and indexes to be written.
 
@@ -275,7 +278,12 @@ class McapSink:
             self.flush()
 
     def json(self, topic: str, time_ns: int, data: dict[str, Any]) -> None:
-        schema, name = (EVENT_SCHEMA, "Event") if topic == "/events" else (STEP_SCHEMA, "PlantStep")
+        if topic == "/events":
+            schema, name = EVENT_SCHEMA, "Event"
+        elif topic == TRUE_STATE_TOPIC:
+            schema, name = MESSAGE_SCHEMAS["VehicleState"], "VehicleState"
+        else:
+            schema, name = STEP_SCHEMA, "PlantStep"
         cid = self._channel(topic, "json", name, schema)
         self._add(cid, time_ns, json.dumps(data, allow_nan=True).encode())
 

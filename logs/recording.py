@@ -42,10 +42,12 @@ STATE_FIELDS = ("seq", "sim_time_us", "phi_rad", "psi_rad", "theta_rad", "w_x_ra
                 "flags")
 COMMAND_FIELDS = ("state_seq", "state_time_us", "delta_theta_rad", "delta_psi_rad", "delta_phi_rad",
                   "compute_time_us", "flags")
+LIMIT_FIELDS = tuple(f"{kind}_{ch}" for kind in ("rate_limited", "position_limited") for ch in ("pitch", "yaw", "roll"))
 STEP_FIELDS = ("seq", "sim_time_us", "delta_theta_rad", "delta_psi_rad", "delta_phi_rad", "failsafe", "saturated",
-               "late_ns", "command_seq")
+               "late_ns", "command_seq", *LIMIT_FIELDS)
 _INT_FIELDS = {"seq", "sim_time_us", "state_seq", "state_time_us", "compute_time_us", "flags", "failsafe",
-               "saturated", "late_ns", "command_seq"}
+               "saturated", "late_ns", "command_seq", *LIMIT_FIELDS}
+TRUE_STATE_TOPIC = "/plant/true_state"
 
 
 class NotARecording(ValueError):
@@ -129,6 +131,12 @@ class _StepColumns(_Columns):
         yield "saturated", [int(d["saturated"]) for d in docs]
         yield "late_ns", [-1 if d.get("late_ns") is None else d["late_ns"] for d in docs]
         yield "command_seq", [-1 if d.get("command_seq") is None else d["command_seq"] for d in docs]
+        for kind in ("rate_limited", "position_limited"):  # recordings from before the servo model lack them
+            flags = [d.get(kind) or (False, False, False) for d in docs]
+            if any(len(f) != 3 for f in flags):
+                raise ValueError(f"{kind} is not three flags")
+            for i, ch in enumerate(("pitch", "yaw", "roll")):
+                yield f"{kind}_{ch}", [int(f[i]) for f in flags]
 
 
 @dataclass
@@ -150,6 +158,7 @@ class RunData:
     states: dict[str, np.ndarray] = field(default_factory=dict)  # STATE_FIELDS + tx_ns
     commands: dict[str, np.ndarray] = field(default_factory=dict)  # COMMAND_FIELDS + rx_ns
     steps: dict[str, np.ndarray] = field(default_factory=dict)  # STEP_FIELDS + log_time
+    true_states: dict[str, np.ndarray] = field(default_factory=dict)  # STATE_FIELDS + log_time, with a sensor model
     stream_times: dict[str, np.ndarray] = field(default_factory=dict)  # other decoded topics: log times
     guidance: tuple[float, float, float] | None = None
     events: list[dict[str, Any]] = field(default_factory=list)
@@ -180,6 +189,14 @@ class RunData:
     @property
     def is_rig_recording(self) -> bool:
         return any(t in self.topics for t in (*STATE_TOPICS, COMMAND_TOPIC, STEP_TOPIC))
+
+    @property
+    def judged_states(self) -> tuple[dict[str, np.ndarray], str]:
+        """The states the step metrics are computed on, and which they are: the plant's true
+        state where a sensor model made what was sent differ from it."""
+        if len(self.true_states.get("seq", ())):
+            return self.true_states, "true attitude (/plant/true_state); the autopilot saw measured states"
+        return self.states, "sent states (= the true attitude: no sensor model)"
 
 
 class _Sequences:
@@ -279,6 +296,7 @@ def _fill(run: RunData, f: Any) -> None:
     states = _Columns(STATE_FIELDS, "tx_ns")
     commands = _Columns(COMMAND_FIELDS, "rx_ns")
     steps = _StepColumns(STEP_FIELDS, "log_time")
+    true_states = _Columns(STATE_FIELDS, "log_time")
     others: dict[str, array] = {}
     seqs = _Sequences()
     channels: dict[int, Channel] = {}
@@ -303,6 +321,8 @@ def _fill(run: RunData, f: Any) -> None:
             return COLUMNS, commands
         if topic == STEP_TOPIC:
             return COLUMNS, steps
+        if topic == TRUE_STATE_TOPIC:
+            return COLUMNS, true_states
         if topic == EVENT_TOPIC:
             return EVENT, None
         times = others.setdefault(topic, array("q"))
@@ -354,7 +374,9 @@ def _fill(run: RunData, f: Any) -> None:
         if n:
             run.topics[channels[cid].topic] += n
     run.states, run.commands, run.steps = states.arrays(), commands.arrays(), steps.arrays()
-    for topic, cols in ((STATE_TOPICS[0], states), (COMMAND_TOPIC, commands), (STEP_TOPIC, steps)):
+    run.true_states = true_states.arrays()
+    for topic, cols in ((STATE_TOPICS[0], states), (COMMAND_TOPIC, commands), (STEP_TOPIC, steps),
+                        (TRUE_STATE_TOPIC, true_states)):
         if cols.rejected:
             run.rejected_records[topic] += cols.rejected
     run.stream_times = {t: np.frombuffer(a, dtype=np.int64).copy() for t, a in others.items() if len(a)}

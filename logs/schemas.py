@@ -60,7 +60,14 @@ STEP_SCHEMA: dict[str, Any] = {
         "seq": {"type": "integer"},
         "sim_time_us": {"type": "integer"},
         "applied_rad": {"type": "array", "items": {"type": "number"},
-                        "description": "delta_theta, delta_psi, delta_phi as applied (after saturation/failsafe)"},
+                        "description": "delta_theta, delta_psi, delta_phi achieved at the end of the period "
+                                       "(after failsafe, servo and limits)"},
+        "commanded_rad": {"type": "array", "items": {"type": "number"},
+                          "description": "the command the plant was given for the period (before the actuator)"},
+        "rate_limited": {"type": "array", "items": {"type": "boolean"},
+                         "description": "per channel: the servo's rate limit acted during the period"},
+        "position_limited": {"type": "array", "items": {"type": "boolean"},
+                             "description": "per channel: the position limit (swing limit) acted during the period"},
         "command_seq": {"type": ["integer", "null"], "description": "seq of the state the applied command answered"},
         "failsafe": {"type": "boolean"},
         "saturated": {"type": "boolean"},
@@ -72,3 +79,7 @@ STEP_SCHEMA: dict[str, Any] = {
 
 def schema_bytes(schema: dict[str, Any]) -> bytes:
     return json.dumps(schema, separators=(",", ":")).encode()
+
+
+# The plant's true state, recorded beside the measured one it sends when a sensor model is on.
+TRUE_STATE_TOPIC = "/plant/true_state"

@@ -1,15 +1,35 @@
-"""The plant core: vehicle state, sim time, actuator limits. Stepping only, no I/O.
+"""The plant core: vehicle state, sim time, actuators, sensors, disturbances and the
+coefficient schedule. Stepping only, no I/O, no clocks.
 
 The offline simulator and the plant server both drive one of these, one control
 period at a time, so what is tested offline is what runs against the autopilot.
+
+With every realism effect off (the paper presets) a step is exactly the frozen model's
+`advance` under the clipped command. Otherwise each RK4 stage sees the coefficients and
+disturbances of its own instant, and a dynamic servo's states are integrated with the
+vehicle's, so the nozzle moves within the period.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, field
 
-from plant_server.actuator import SwingLimiter
-from plant_server.vehicle import ZERO_STATE, Command, ModelDomainError, State, VehicleModel, advance
+from plant_server.actuator import ActuatorConfig, Servos, SwingLimiter
+from plant_server.disturbance import Disturbance, DisturbanceConfig
+from plant_server.schedule import CoefficientSchedule
+from plant_server.sensors import SensorConfig, Sensors
+from plant_server.vehicle import (
+    ZERO_STATE,
+    Command,
+    ModelDomainError,
+    Rhs,
+    State,
+    VehicleModel,
+    advance,
+    check_domain,
+    rk4_step_staged,
+)
 
 
 @dataclass
@@ -20,26 +40,67 @@ class Plant:
     substeps: int = 1
     state: State = ZERO_STATE
     step_index: int = 0
+    actuator: ActuatorConfig | None = None  # None: ideal, at swing_limit_rad
+    sensors: SensorConfig = field(default_factory=SensorConfig)
+    disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
+    schedule: CoefficientSchedule | None = None
 
     def __post_init__(self) -> None:
         if not self.rate_hz > 0:
             raise ValueError(f"rate_hz must be positive, got {self.rate_hz!r}")
         if self.substeps < 1:
             raise ValueError(f"substeps must be >= 1, got {self.substeps!r}")
-        self.limiter = SwingLimiter(self.swing_limit_rad)
+        if self.actuator is None:
+            self.actuator = ActuatorConfig(swing_limit_rad=self.swing_limit_rad)
+        self.limiter = SwingLimiter(self.actuator.swing_limit_rad)
         self.period_s = 1.0 / self.rate_hz
-        self.applied: Command = (0.0, 0.0, 0.0)
+        self.applied: Command = (0.0, 0.0, 0.0)  # achieved deflection at the end of the last period
+        self.commanded: Command = (0.0, 0.0, 0.0)  # what the last step was asked for
+        self.paper = self.actuator.is_paper and not self.disturbance.active and self.schedule is None
+        self.servos = Servos(self.actuator)
+        self._finite = SwingLimiter(math.inf)  # the general path's guard against NaN and inf
+        self._disturbance = Disturbance(self.disturbance, self.rate_hz) if self.disturbance.active else None
+        self._sensors = Sensors(self.sensors, self.rate_hz, self.state) if self.sensors.enabled else None
 
     @property
     def time_s(self) -> float:
         # Derived from the index so time never drifts by accumulated rounding.
         return self.step_index * self.period_s
 
+    @property
+    def saturation_counts(self) -> dict[str, int]:
+        """Periods each channel spent at its position limit."""
+        return dict(self.limiter.saturation_counts if self.paper else self.servos.position_limited_periods)
+
+    @property
+    def rate_limit_counts(self) -> dict[str, int]:
+        return dict(self.servos.rate_limited_periods)
+
+    @property
+    def non_finite_counts(self) -> dict[str, int]:
+        return dict((self.limiter if self.paper else self._finite).non_finite_counts)
+
+    @property
+    def limits_active(self) -> tuple[list[bool], list[bool]]:
+        """(rate limited, position limited) per channel during the last period."""
+        if self.paper:
+            lim = self.limiter.limit_rad
+            return [False] * 3, [abs(a) >= lim for a in self.applied]
+        return list(self.servos.rate_limited), list(self.servos.position_limited)
+
+    def measure(self) -> State:
+        """What the autopilot receives for the current sample (call once per sample)."""
+        return self.state if self._sensors is None else self._sensors.measure(self.state)
+
     def step(self, command: Command) -> State:
-        """Apply `command` (saturated) for one control period and return the new state."""
-        self.applied = self.limiter(command)
+        """Apply `command` for one control period and return the new (true) state."""
+        self.commanded = command
         try:
-            self.state = advance(self.model, self.state, self.applied, self.period_s, self.substeps)
+            if self.paper:
+                self.applied = self.limiter(command)
+                self.state = advance(self.model, self.state, self.applied, self.period_s, self.substeps)
+            else:
+                self._step_general(command)
         except ModelDomainError as exc:
             s = self.state
             raise ModelDomainError(
@@ -48,3 +109,67 @@ class Plant:
                 f"rad/s, swing {self.applied[0]:.4g}/{self.applied[1]:.4g}/{self.applied[2]:.4g} rad") from None
         self.step_index += 1
         return self.state
+
+    # -- the general path -----------------------------------------------------------------
+    def _args_at(self, t_s: float) -> tuple[float, ...]:
+        """The rhs's extra arguments at run time t: coefficients, then accelerations."""
+        p = self.model.params
+        coeffs = (p.pitch_stiffness_per_s2, p.pitch_damping_per_s, p.pitch_control_per_s2, p.roll_damping_per_s,
+                  p.roll_control_per_s2) if self.schedule is None else self.schedule.coefficients(p, t_s)
+        acc = (0.0, 0.0, 0.0) if self._disturbance is None else self._disturbance.body_accelerations(t_s)
+        return coeffs + acc
+
+    def _step_general(self, command: Command) -> None:
+        rhs = self.model.rhs
+        servos = self.servos
+        cmd = servos.delayed(self._finite(command))
+        servos.begin_period()
+        h = self.period_s / self.substeps
+        t = self.time_s
+        state = self.state
+        if self.actuator.servo == "ideal":
+            deflection = servos.ideal_step(cmd, self.period_s)
+            for i in range(self.substeps):
+                t0 = t + i * h
+                state = rk4_step_staged(rhs, state, deflection, h, self._args_at(t0), self._args_at(t0 + 0.5 * h),
+                                        self._args_at(t0 + h))
+        else:
+            pos, vel = list(servos.position_rad), list(servos.velocity_rad_s)
+            for i in range(self.substeps):
+                state, pos, vel = _rk4_with_servos(rhs, servos, t + i * h, state, pos, vel, cmd, h, self._args_at)
+            servos.position_rad, servos.velocity_rad_s = pos, vel
+            deflection = servos.achieved(pos)
+        servos.end_period()
+        if self._disturbance is not None:
+            self._disturbance.advance()
+        check_domain(state)
+        self.state = state
+        self.applied = deflection
+
+
+def _rk4_with_servos(rhs: Rhs, servos: Servos, t: float, x: State, pos: list[float], vel: list[float],
+                     cmd: Command, h: float, args_at: object) -> tuple[State, list[float], list[float]]:
+    """One RK4 step of the vehicle and the servos together (12 states)."""
+
+    def f(tk: float, xk: tuple[float, ...], pk: tuple[float, ...], vk: tuple[float, ...]):
+        dx = rhs(xk, servos.achieved(pk), *args_at(tk))  # type: ignore[operator]
+        dp, dv = servos.derivative(pk, vk, cmd)
+        return dx, dp, dv
+
+    def shift(a: tuple[float, ...] | list[float], k: tuple[float, ...] | list[float], s: float) -> tuple[float, ...]:
+        return tuple(ai + s * ki for ai, ki in zip(a, k))
+
+    h2 = 0.5 * h
+    k1 = f(t, x, tuple(pos), tuple(vel))
+    k2 = f(t + h2, shift(x, k1[0], h2), shift(pos, k1[1], h2), shift(vel, k1[2], h2))
+    k3 = f(t + h2, shift(x, k2[0], h2), shift(pos, k2[1], h2), shift(vel, k2[2], h2))
+    k4 = f(t + h, shift(x, k3[0], h), shift(pos, k3[1], h), shift(vel, k3[2], h))
+    h6 = h / 6.0
+
+    def combine(a: tuple[float, ...] | list[float], j: int) -> list[float]:
+        return [ai + h6 * (p + 2.0 * (q + r) + s) for ai, p, q, r, s in zip(a, k1[j], k2[j], k3[j], k4[j])]
+
+    new_x = combine(x, 0)
+    new_pos, new_vel = combine(pos, 1), combine(vel, 2)
+    servos.constrain(new_pos, new_vel)
+    return (new_x[0], new_x[1], new_x[2], new_x[3], new_x[4], new_x[5]), new_pos, new_vel

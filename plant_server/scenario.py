@@ -10,10 +10,18 @@ import math
 import tomllib
 from dataclasses import dataclass, field, replace
 from importlib import resources
+from itertools import pairwise
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
+from plant_server.actuator import SERVO_KINDS, ActuatorConfig
+from plant_server.disturbance import AXES, AxisDisturbance, DisturbanceConfig
+from plant_server.schedule import POSITIVE, SCHEDULED, CoefficientSchedule
+from plant_server.sensors import ATTITUDE_SOURCES, SensorConfig
 from plant_server.vehicle import CouplingConfig, VehicleModel, VehicleParams
+
+if TYPE_CHECKING:
+    from plant_server.plant import Plant
 
 
 class ScenarioError(ValueError):
@@ -48,11 +56,29 @@ class Scenario:
     # Link-layer faults of the plant's link (protocols/faults.py): ("rx:drop=0.1", ...).
     faults: tuple[str, ...] = ()
     fault_seed: int = 0
+    # Realism (docs/realism.md), each off by default: servo dynamics and limits (the
+    # swing limit above is their position limit), sensors, disturbances, a schedule.
+    actuator: ActuatorConfig = ActuatorConfig()
+    sensors: SensorConfig = SensorConfig()
+    disturbance: DisturbanceConfig = DisturbanceConfig()
+    schedule: CoefficientSchedule | None = None
     source: str = field(default="<defaults>", compare=False)
 
     @property
     def model(self) -> VehicleModel:
         return VehicleModel(self.vehicle, self.coupling)
+
+    @property
+    def actuator_config(self) -> ActuatorConfig:
+        return replace(self.actuator, swing_limit_rad=self.swing_limit_rad)
+
+    def plant(self) -> Plant:
+        """A fresh plant core for this scenario (the offline simulator and the server use it)."""
+        from plant_server.plant import Plant
+
+        return Plant(self.model, self.rate_hz, self.swing_limit_rad, self.physics_substeps,
+                     actuator=self.actuator_config, sensors=self.sensors, disturbance=self.disturbance,
+                     schedule=self.schedule)
 
     @property
     def steps(self) -> int:
@@ -64,7 +90,11 @@ class Scenario:
         return {
             "name": self.name,
             "description": self.description,
-            "vehicle": {k: getattr(self.vehicle, k) for k in _FLOAT_KEYS["vehicle"]},
+            "vehicle": {**{k: getattr(self.vehicle, k) for k in _FLOAT_KEYS["vehicle"]},
+                        **({"schedule": {"time_s": list(self.schedule.time_s),
+                                         "start_time_s": self.schedule.start_time_s,
+                                         **{k: list(v) for k, v in self.schedule.values.items()}}}
+                           if self.schedule else {})},
             "coupling": {
                 "inertia": c.inertia,
                 "kinematic": c.kinematic,
@@ -74,7 +104,12 @@ class Scenario:
             },
             "command": {"pitch_rad": self.command.pitch_rad, "yaw_rad": self.command.yaw_rad,
                         "roll_rad": self.command.roll_rad},
-            "actuator": {"swing_limit_rad": self.swing_limit_rad},
+            "actuator": {k: v for k, v in vars(self.actuator_config).items() if v is not None},
+            **({"sensors": {k: v for k, v in vars(self.sensors).items() if k != "enabled"}}
+               if self.sensors.enabled else {}),
+            "disturbance": {"seed": self.disturbance.seed, **{
+                f"{axis}_{k}": v for axis in AXES for k, v in vars(getattr(self.disturbance, axis)).items()
+                if v != getattr(AxisDisturbance(), k)}},
             "run": {"duration_s": self.duration_s, "rate_hz": self.rate_hz,
                     "physics_substeps": self.physics_substeps},
             "faults": {"specs": list(self.faults), "seed": self.fault_seed},
@@ -103,7 +138,16 @@ _SCHEMA: dict[str, dict[str, str]] = {
         "launch_latitude_deg": "lat",
     },
     "command": {"pitch_rad": "any", "yaw_rad": "any", "roll_rad": "any"},
-    "actuator": {"swing_limit_rad": "pos"},
+    "actuator": {"swing_limit_rad": "pos", "servo": "servo_kind", "servo_time_constant_s": "pos",
+                 "servo_natural_frequency_rad_s": "pos", "servo_damping_ratio": "pos", "rate_limit_rad_s": "pos",
+                 "dead_band_rad": "nonneg", "delay_periods": "int_nonneg"},
+    "sensors": {"seed": "int", "gyro_noise_density_rad_s_per_rthz": "nonneg", "gyro_bias_rad_s": "any",
+                "gyro_bias_walk_rad_s_per_rts": "nonneg", "rate_quantization_rad_s": "nonneg",
+                "attitude": "attitude_kind", "attitude_noise_rad": "nonneg", "delay_periods": "int_nonneg"},
+    "disturbance": {"seed": "int", **{f"{axis}_{key}": kind for axis in AXES for key, kind in (
+        ("step_rad_s2", "any"), ("step_time_s", "nonneg"), ("ramp_rad_s3", "any"), ("ramp_start_s", "nonneg"),
+        ("gust_amplitude_rad_s2", "any"), ("gust_start_s", "nonneg"), ("gust_duration_s", "nonneg"),
+        ("turbulence_rms_rad_s2", "nonneg"), ("turbulence_time_constant_s", "pos"))}},
     "run": {"duration_s": "pos", "rate_hz": "pos", "physics_substeps": "int_pos"},
     "faults": {"specs": "fault_list", "seed": "int"},
 }
@@ -131,6 +175,15 @@ def _check_value(where: str, kind: str, value: Any) -> Any:
     if kind == "int":
         if isinstance(value, bool) or not isinstance(value, int):
             raise ScenarioError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if kind in ("servo_kind", "attitude_kind"):
+        allowed = SERVO_KINDS if kind == "servo_kind" else ATTITUDE_SOURCES
+        if value not in allowed:
+            raise ScenarioError(f"{where}: expected one of {', '.join(allowed)}, got {value!r}")
+        return value
+    if kind == "int_nonneg":
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+            raise ScenarioError(f"{where}: expected an integer >= 0, got {value!r}")
         return value
     if kind == "int_pos":
         if isinstance(value, bool) or not isinstance(value, int):
@@ -167,11 +220,39 @@ def _validated(data: dict[str, Any], source: str) -> dict[str, dict[str, Any]]:
         section = {}
         for sub, subvalue in value.items():
             where = f"{source}: [{key}] {sub}"
+            if key == "vehicle" and sub == "schedule":
+                section[sub] = _schedule(f"{source}: [vehicle.schedule]", subvalue)
+                continue
             if sub not in _SCHEMA[key]:
                 raise ScenarioError(f"{where}: unknown key (expected one of {', '.join(_SCHEMA[key])})")
             section[sub] = _check_value(where, _SCHEMA[key][sub], subvalue)
         out[key] = section
     return out
+
+
+def _schedule(where: str, table: Any) -> CoefficientSchedule:
+    if not isinstance(table, dict):
+        raise ScenarioError(f"{where}: expected a table of equal-length lists")
+    times = table.get("time_s")
+    if not isinstance(times, list) or not times:
+        raise ScenarioError(f"{where} time_s: expected a non-empty list of flight times")
+    times_f = [_check_value(f"{where} time_s", "any", t) for t in times]
+    if any(b <= a for a, b in pairwise(times_f)):
+        raise ScenarioError(f"{where} time_s: times must be strictly increasing, got {times}")
+    values = {}
+    for key, column in table.items():
+        if key in ("time_s", "start_time_s"):
+            continue
+        if key not in SCHEDULED:
+            raise ScenarioError(f"{where} {key}: not a scheduled coefficient (expected one of {', '.join(SCHEDULED)})")
+        if not isinstance(column, list) or len(column) != len(times):
+            raise ScenarioError(f"{where} {key}: expected a list of {len(times)} numbers, one per time_s")
+        col = [_check_value(f"{where} {key}", "pos" if key in POSITIVE else "any", v) for v in column]
+        values[key] = tuple(col)
+    start = _check_value(f"{where} start_time_s", "any", table.get("start_time_s", times_f[0]))
+    if not times_f[0] <= start <= times_f[-1]:
+        raise ScenarioError(f"{where} start_time_s: {start} is off the table [{times_f[0]}, {times_f[-1]}]")
+    return CoefficientSchedule(tuple(times_f), values, start)
 
 
 def scenario_from_dict(data: dict[str, Any], source: str = "<dict>") -> Scenario:
@@ -186,10 +267,20 @@ def scenario_from_dict(data: dict[str, Any], source: str = "<dict>") -> Scenario
         coupling = replace(coupling, launch_latitude_rad=math.radians(coupling_in.pop("launch_latitude_deg")))
     coupling = replace(coupling, **coupling_in)
     run = s.get("run", {})
+    vehicle = dict(s.get("vehicle", {}))
+    schedule = vehicle.pop("schedule", None)
+    actuator = {k: v for k, v in s.get("actuator", {}).items() if k != "swing_limit_rad"}
+    dist = s.get("disturbance", {})
+    axes = {axis: AxisDisturbance(**{k[len(axis) + 1:]: v for k, v in dist.items() if k.startswith(axis + "_")})
+            for axis in AXES}
     return Scenario(
         name=data.get("name", Path(source).stem if source.endswith(".toml") else base.name),
         description=data.get("description", ""),
-        vehicle=replace(base.vehicle, **s.get("vehicle", {})),
+        vehicle=replace(base.vehicle, **vehicle),
+        actuator=replace(base.actuator, **actuator),
+        sensors=SensorConfig(enabled=True, **s["sensors"]) if "sensors" in s else base.sensors,
+        disturbance=DisturbanceConfig(seed=dist.get("seed", 0), **axes),
+        schedule=schedule,
         coupling=coupling,
         command=replace(base.command, **s.get("command", {})),
         swing_limit_rad=s.get("actuator", {}).get("swing_limit_rad", base.swing_limit_rad),

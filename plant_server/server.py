@@ -31,7 +31,6 @@ from typing import Any, TextIO
 from logs.percentiles import percentiles_us
 from logs.recorder import Recorder
 from plant_server.pacing import RealtimePacer
-from plant_server.plant import Plant
 from plant_server.scenario import Scenario
 from plant_server.vehicle import ModelDomainError
 from protocols.link import Link
@@ -111,7 +110,7 @@ class PlantServer:
         self.config = config
         self.recorder = recorder
         self.log = log
-        self.plant = Plant(scenario.model, scenario.rate_hz, scenario.swing_limit_rad, scenario.physics_substeps)
+        self.plant = scenario.plant()
         self.period_s = self.plant.period_s
         self.guidance = Guidance(*scenario.command.as_tuple())
         self.stats = RunStats()
@@ -229,14 +228,19 @@ class PlantServer:
     # -- stepping ----------------------------------------------------------------------
     def _publish(self) -> int:
         k = self.plant.step_index
-        s = self.plant.state
+        t_us = round(k * 1e6 / self.scenario.rate_hz)
+        s = self.plant.measure()  # what the autopilot's sensors give it (the true state without a model)
         flags = StateFlags.LOCKSTEP if self.config.mode == "lockstep" else StateFlags.NONE
         if self._failsafe:
             flags |= StateFlags.FAILSAFE
-        if any(abs(a) >= self.plant.limiter.limit_rad for a in self.plant.applied):
+        if any(self.plant.limits_active[1]):
             flags |= StateFlags.SATURATED
-        state = VehicleState(k, round(k * 1e6 / self.scenario.rate_hz), s[0], s[1], s[2], s[3], s[4], s[5],
-                             int(flags))
+        state = VehicleState(k, t_us, s[0], s[1], s[2], s[3], s[4], s[5], int(flags))
+        if self.recorder is not None and self.scenario.sensors.enabled:
+            x = self.plant.state
+            self.recorder.true_state(time.monotonic_ns(), {
+                "seq": k, "sim_time_us": t_us, "phi_rad": x[0], "psi_rad": x[1], "theta_rad": x[2],
+                "w_x_rad_s": x[3], "w_y_rad_s": x[4], "w_z_rad_s": x[5], "flags": 0})
         t = self.link.send(state)
         if self.recorder is not None:
             self.recorder.commit()  # now, while the autopilot computes its answer (never blocks)
@@ -264,16 +268,17 @@ class PlantServer:
 
     def _step(self, k: int, command: tuple[float, float, float], command_seq: int | None,
               late_ns: int | None) -> None:
-        before = dict(self.plant.limiter.saturation_counts)
         clipped_before = self.stats.clipped_commands
         self.plant.step(command)
-        saturated = self.plant.limiter.saturation_counts != before or self.stats.clipped_commands != clipped_before
+        rate_limited, position_limited = self.plant.limits_active
+        saturated = any(position_limited) or self.stats.clipped_commands != clipped_before
         self.stats.steps += 1
         if self.recorder is not None:
             self.recorder.step(time.monotonic_ns(), {
                 "seq": k, "sim_time_us": round(k * 1e6 / self.scenario.rate_hz),
-                "applied_rad": list(self.plant.applied), "command_seq": command_seq,
-                "failsafe": self._failsafe, "saturated": saturated, "late_ns": late_ns})
+                "applied_rad": list(self.plant.applied), "commanded_rad": list(command), "command_seq": command_seq,
+                "failsafe": self._failsafe, "saturated": saturated, "rate_limited": rate_limited,
+                "position_limited": position_limited, "late_ns": late_ns})
 
     def _lockstep_period(self, k: int) -> None:
         timeout = self.period_s if self._failsafe else self.config.command_timeout_s
@@ -390,8 +395,9 @@ class PlantServer:
             "failsafe_engaged": self.stats.failsafe_engaged, "failsafe_steps": self.stats.failsafe_steps,
             "command_timeouts": self.stats.command_timeouts, "late_commands": self.stats.late_commands,
             "watchdog_stale": self.stats.watchdog_stale,
-            "non_finite_commands": dict(self.plant.limiter.non_finite_counts),
-            "saturation_counts": dict(self.plant.limiter.saturation_counts),
+            "non_finite_commands": self.plant.non_finite_counts,
+            "saturation_counts": self.plant.saturation_counts,
+            "rate_limit_counts": self.plant.rate_limit_counts,
             "clipped_commands": self.stats.clipped_commands,
             "link": self.link.counters.as_dict(),
             "faults": self.link.fault_counters,

@@ -105,11 +105,15 @@ class VehicleModel:
         return earth_rate_launch_frame(self.coupling.launch_azimuth_rad, self.coupling.launch_latitude_rad)
 
     @cached_property
-    def rhs(self) -> Callable[[State, Command], State]:
+    def rhs(self) -> Rhs:
         return build_rhs(self)
 
 
-def build_rhs(model: VehicleModel) -> Callable[[State, Command], State]:
+# rhs(state, command[, a0, a1, b, r1, rb, acc_x, acc_y, acc_z]) -> d state / dt
+Rhs = Callable[..., State]
+
+
+def build_rhs(model: VehicleModel) -> Rhs:
     """The time derivative of the state under a held swing-angle command.
 
     Built once per model with every coefficient bound as a local: this runs four
@@ -125,13 +129,17 @@ def build_rhs(model: VehicleModel) -> Callable[[State, Command], State]:
     earth = bool(ex or ey or ez)
     sin, cos, tan = math.sin, math.cos, math.tan
 
-    def rhs(state: State, command: Command) -> State:
+    # The coefficients are defaults so a schedule can pass the ones of the moment (and a
+    # disturbance its accelerations) while the frozen model pays nothing for them.
+    def rhs(state: State, command: Command, a0: float = a0, a1: float = a1, b: float = b, r1: float = r1,
+            rb: float = rb, acc_x: float = 0.0, acc_y: float = 0.0, acc_z: float = 0.0) -> State:
         phi, psi, theta, wx, wy, wz = state
         d_theta, d_psi, d_phi = command
-        # Moment per unit inertia (paper eqs. 1-3 collapsed to the transfer functions).
-        dwx = -r1 * wx + rb * d_phi
-        dwy = -a0 * psi - a1 * wy + b * d_psi
-        dwz = -a0 * theta - a1 * wz + b * d_theta
+        # Moment per unit inertia (paper eqs. 1-3 collapsed to the transfer functions),
+        # plus any disturbing angular acceleration about each body axis.
+        dwx = -r1 * wx + rb * d_phi + acc_x
+        dwy = -a0 * psi - a1 * wy + b * d_psi + acc_y
+        dwz = -a0 * theta - a1 * wz + b * d_theta + acc_z
         if inertia:
             # Euler's equations with I = diag(I_x, I_c, I_c) (paper eqs. 26-28).
             dwy += k * wx * wz
@@ -169,14 +177,23 @@ def check_domain(state: State) -> None:
         )
 
 
-def rk4_step(rhs: Callable[[State, Command], State], state: State, command: Command, dt_s: float) -> State:
+def rk4_step(rhs: Rhs, state: State, command: Command, dt_s: float) -> State:
     """One classical fixed-step RK4 step with the command held (zero-order hold)."""
+    return rk4_step_staged(rhs, state, command, dt_s, (), (), ())
+
+
+def rk4_step_staged(rhs: Rhs, state: State, command: Command, dt_s: float, start: tuple[float, ...],
+                    middle: tuple[float, ...], end: tuple[float, ...]) -> State:
+    """RK4 with the rhs's extra arguments (scheduled coefficients, disturbing accelerations)
+    given at the beginning, middle and end of the step."""
     h, h2 = dt_s, 0.5 * dt_s
     x0, x1, x2, x3, x4, x5 = state
-    a = rhs(state, command)
-    b = rhs((x0 + h2 * a[0], x1 + h2 * a[1], x2 + h2 * a[2], x3 + h2 * a[3], x4 + h2 * a[4], x5 + h2 * a[5]), command)
-    c = rhs((x0 + h2 * b[0], x1 + h2 * b[1], x2 + h2 * b[2], x3 + h2 * b[3], x4 + h2 * b[4], x5 + h2 * b[5]), command)
-    d = rhs((x0 + h * c[0], x1 + h * c[1], x2 + h * c[2], x3 + h * c[3], x4 + h * c[4], x5 + h * c[5]), command)
+    a = rhs(state, command, *start)
+    b = rhs((x0 + h2 * a[0], x1 + h2 * a[1], x2 + h2 * a[2], x3 + h2 * a[3], x4 + h2 * a[4], x5 + h2 * a[5]), command,
+            *middle)
+    c = rhs((x0 + h2 * b[0], x1 + h2 * b[1], x2 + h2 * b[2], x3 + h2 * b[3], x4 + h2 * b[4], x5 + h2 * b[5]), command,
+            *middle)
+    d = rhs((x0 + h * c[0], x1 + h * c[1], x2 + h * c[2], x3 + h * c[3], x4 + h * c[4], x5 + h * c[5]), command, *end)
     h6 = h / 6.0
     return (
         x0 + h6 * (a[0] + 2.0 * (b[0] + c[0]) + d[0]),
@@ -196,6 +213,27 @@ def advance(model: VehicleModel, state: State, command: Command, period_s: float
     rhs = model.rhs
     h = period_s / substeps
     for _ in range(substeps):
-        state = rk4_step(rhs, state, command, h)
+        state = _rk4_frozen(rhs, state, command, h)
     check_domain(state)
     return state
+
+
+def _rk4_frozen(rhs: Rhs, state: State, command: Command, dt_s: float) -> State:
+    """rk4_step_staged with no extra arguments, spelled out: the paper's loop runs this
+    once a period, and passing empty argument tuples cost it 5 % (hil bench sim).
+    tests/test_vehicle.py checks the two give the same bits."""
+    h, h2 = dt_s, 0.5 * dt_s
+    x0, x1, x2, x3, x4, x5 = state
+    a = rhs(state, command)
+    b = rhs((x0 + h2 * a[0], x1 + h2 * a[1], x2 + h2 * a[2], x3 + h2 * a[3], x4 + h2 * a[4], x5 + h2 * a[5]), command)
+    c = rhs((x0 + h2 * b[0], x1 + h2 * b[1], x2 + h2 * b[2], x3 + h2 * b[3], x4 + h2 * b[4], x5 + h2 * b[5]), command)
+    d = rhs((x0 + h * c[0], x1 + h * c[1], x2 + h * c[2], x3 + h * c[3], x4 + h * c[4], x5 + h * c[5]), command)
+    h6 = h / 6.0
+    return (
+        x0 + h6 * (a[0] + 2.0 * (b[0] + c[0]) + d[0]),
+        x1 + h6 * (a[1] + 2.0 * (b[1] + c[1]) + d[1]),
+        x2 + h6 * (a[2] + 2.0 * (b[2] + c[2]) + d[2]),
+        x3 + h6 * (a[3] + 2.0 * (b[3] + c[3]) + d[3]),
+        x4 + h6 * (a[4] + 2.0 * (b[4] + c[4]) + d[4]),
+        x5 + h6 * (a[5] + 2.0 * (b[5] + c[5]) + d[5]),
+    )
