@@ -50,14 +50,18 @@ def spawn(procs, module: str, *args: str, **kw) -> subprocess.Popen:
 FLOAT32_PITCH_TOLERANCE_RAD = 1e-4
 
 
-@pytest.mark.parametrize(("scenario", "controller"), [("paper-nominal", "pd"), ("paper-coupled", "fuzzy")])
+@pytest.mark.parametrize(("scenario", "controller"), [("paper-nominal", "pd"), ("paper-coupled", "fuzzy"),
+                                                      ("realistic-flight", "pd")])
 def test_lockstep_mavlink_reproduces_offline_simulation(tmp_path, free_udp_port, scenario, controller):
+    """The same scenario offline and through the two-process rig: equal within the wire's
+    float32 (with realism: the same servo, sensor noise streams, gust and schedule)."""
     out = tmp_path / "run.mcap"
     res = run_rehearsal(Rehearsal(scenario, "mavlink", "lockstep", controller, str(out), free_udp_port, quiet=True))
     assert res["exit_status"] == {"plant": 0, "autopilot": 0}
     run = read_recording(out)
     offline = simulate(load_scenario(scenario), AutopilotConfig(controller))
-    theta = run.states["theta_rad"][np.argsort(run.states["seq"])]
+    judged, _ = run.judged_states  # the true attitude where a sensor model is on
+    theta = judged["theta_rad"][np.argsort(judged["seq"])]
     assert theta.shape == offline.angle("pitch").shape
     assert np.max(np.abs(theta - offline.angle("pitch"))) < FLOAT32_PITCH_TOLERANCE_RAD
     assert np.max(np.abs(theta - offline.angle("pitch"))) > 0.0  # the wire really was in the loop
