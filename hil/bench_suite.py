@@ -74,12 +74,13 @@ def can_pingpong(count: int, rate_hz: float) -> np.ndarray:
                 child.wait()
 
 
-def _run(out_dir: Path, transport: str, mode: str, rate: float, duration: float) -> tuple[dict, np.ndarray]:
-    rec = out_dir / f"{transport}-{mode}-{rate:g}hz.mcap"
+def _run(out_dir: Path, transport: str, mode: str, rate: float, duration: float, name: str = "",
+         **outputs: str) -> tuple[dict, np.ndarray]:
+    rec = out_dir / f"{transport}-{mode}-{rate:g}hz{name}.mcap"
     res = run_rehearsal(Rehearsal("paper-coupled", transport, mode, "fuzzy", str(rec), free_udp_port(),
                                   can_interface="socketcan" if transport == "can" else None,
                                   can_channel="vcan0" if transport == "can" else None,
-                                  duration_s=duration, rate_hz=rate, quiet=True))
+                                  duration_s=duration, rate_hz=rate, quiet=True, **outputs))
     if res["plant"] is None or res["exit_status"]["plant"] != 0:
         raise RuntimeError(f"{transport} {mode} {rate:g} Hz failed: {res['exit_status']}")
     return res, latencies_ns(read_recording(rec))
@@ -119,14 +120,71 @@ def run_suite(quick: bool = False, out_dir: str = "out/bench", progress: Any = N
     lockstep = {"transport": "mavlink", "mode": "lockstep", "rate_hz": 1000.0,
                 "realtime_factor": res["plant"]["realtime_factor"], "latency_p50_us": res["plant"]["latency_p50_us"]}
     if progress:
-        progress(steps, steps, "done")
+        progress(steps, steps + 1, "live view and ground-station stream")
+    outputs = output_rows(out, duration)
+    if progress:
+        progress(steps + 1, steps + 1, "done")
     doc = {"quick": quick, "duration_s": duration, "transports": transports, "realtime": rows, "lockstep": lockstep,
+           "outputs": outputs,
            "vcan0": has_vcan0,
            "note": "CAN rows appear only where vcan0 exists natively (not in the emulated VM: not figures)"}
     (out / "results.json").write_text(json.dumps(doc, indent=2), encoding="utf-8")
     (out / "report.md").write_text(report_markdown(doc), encoding="utf-8")
     doc["histograms"] = [str(p) for p in _histograms(hists, out)]
     return doc
+
+
+def output_rows(out: Path, duration: float) -> list[dict[str, Any]]:
+    """What the live view (with one subscribed viewer) and the ground-station stream cost the
+    loop: 1 kHz MAVLink realtime with recording, beside two runs without (their difference is
+    the run-to-run noise the others are judged against)."""
+    import socket
+    import threading
+
+    from hil.live_viewer import CountingViewer
+
+    rows = []
+    for label in ("without (run A)", "live view, 1 viewer", "ground-station stream", "without (run B)"):
+        extra: dict[str, str] = {}
+        viewer = sink = None
+        if label.startswith("live"):
+            with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+                s.bind(("127.0.0.1", 0))
+                port = s.getsockname()[1]
+            extra["live"] = f"127.0.0.1:{port}"
+            viewer = CountingViewer(f"ws://127.0.0.1:{port}")
+            viewer.start()
+        elif label.startswith("ground"):
+            sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            sink.bind(("127.0.0.1", 0))
+            sink.settimeout(0.2)
+            extra["gcs"] = f"udpout:127.0.0.1:{sink.getsockname()[1]}"
+            received = [0]
+
+            def drain(sock: socket.socket = sink, got: list[int] = received) -> None:
+                while True:
+                    try:
+                        sock.recv(4096)
+                        got[0] += 1
+                    except TimeoutError:
+                        continue
+                    except OSError:
+                        return
+
+            threading.Thread(target=drain, daemon=True).start()
+        try:
+            res, _ = _run(out, "mavlink", "realtime", 1000.0, duration, f"-{len(rows)}", **extra)
+        finally:
+            if viewer is not None:
+                viewer.stop()
+            if sink is not None:
+                sink.close()
+        p = res["plant"]
+        rows.append({"run": label, "latency_p50_us": p["latency_p50_us"], "latency_p99_us": p["latency_p99_us"],
+                     "on_time_fraction": 1 - p["deadline_misses"] / max(1, p["steps"]),
+                     "viewer_messages": None if viewer is None else viewer.messages,
+                     "gcs_datagrams": received[0] if sink is not None else None})
+    return rows
 
 
 def _table_rows(doc: dict[str, Any]) -> list[list[str]]:
@@ -142,11 +200,23 @@ HEADERS = ["transport", "rate [Hz]", "latency p50 [us]", "p99", "max", "jitter p
            "achieved [Hz]", "floor p50 [us]", "p50 / floor"]
 
 
+OUTPUT_HEADERS = ["1 kHz MAVLink, recording", "latency p50 [us]", "p99 [us]", "on time", "viewer msgs",
+                  "gcs datagrams"]
+
+
+def _output_table_rows(doc: dict[str, Any]) -> list[list[str]]:
+    return [[r["run"], f"{r['latency_p50_us']:.0f}", f"{r['latency_p99_us']:.0f}",
+             f"{100 * r['on_time_fraction']:.2f} %", "-" if r["viewer_messages"] is None else str(r["viewer_messages"]),
+             "-" if r["gcs_datagrams"] is None else str(r["gcs_datagrams"])] for r in doc.get("outputs", [])]
+
+
 def format_suite(doc: dict[str, Any]) -> str:
     ls = doc["lockstep"]
     return (format_table(HEADERS, _table_rows(doc))
             + f"\nlockstep at 1 kHz: {ls['realtime_factor']:.1f}x real time (latency p50 {ls['latency_p50_us']:.0f} us)"
-            + ("" if "can" in doc["transports"] else "\nCAN: skipped (no vcan0 on this machine)"))
+            + ("" if "can" in doc["transports"] else "\nCAN: skipped (no vcan0 on this machine)")
+            + ("\n\nlive outputs (served by the recorder process):\n"
+               + format_table(OUTPUT_HEADERS, _output_table_rows(doc)) if doc.get("outputs") else ""))
 
 
 def report_markdown(doc: dict[str, Any]) -> str:
@@ -155,7 +225,12 @@ def report_markdown(doc: dict[str, Any]) -> str:
              "| " + " | ".join(HEADERS) + " |", "|" + "---|" * len(HEADERS)]
     lines += ["| " + " | ".join(r) + " |" for r in _table_rows(doc)]
     ls = doc["lockstep"]
-    lines += ["", f"Lockstep at 1 kHz: {ls['realtime_factor']:.1f}x real time.", "",
+    lines += ["", f"Lockstep at 1 kHz: {ls['realtime_factor']:.1f}x real time.", ""]
+    if doc.get("outputs"):
+        lines += ["Live outputs, same run (the two runs without give the run-to-run noise):", "",
+                  "| " + " | ".join(OUTPUT_HEADERS) + " |", "|" + "---|" * len(OUTPUT_HEADERS)]
+        lines += ["| " + " | ".join(r) + " |" for r in _output_table_rows(doc)] + [""]
+    lines += [
               "Targets: latency p50 within 3x the floor; at 1 kHz at least 99.9 % of periods on time on an idle "
               "machine."]
     return "\n".join(lines) + "\n"

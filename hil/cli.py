@@ -67,7 +67,7 @@ def cmd_rehearse(args: argparse.Namespace) -> int:
 
     r = Rehearsal(args.scenario, args.transport, args.mode, args.controller, args.out, args.port,
                   args.can_interface, args.can_channel, args.duration_s, args.rate_hz, quiet=args.json,
-                  signing=not args.no_signing)
+                  signing=not args.no_signing, live=args.live, gcs=args.gcs)
     results = run_rehearsal(r)
     status = results["exit_status"]
     if args.json:
@@ -257,6 +257,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object (hil simulate --json shape + loop)")
     p.add_argument("--no-signing", action="store_true",
                    help="MAVLink: do not sign the link (default: signed with a fresh key handed to both processes)")
+    p.add_argument("--live", metavar="[HOST:]PORT", nargs="?", const="127.0.0.1:8765",
+                   help="watch it in Foxglove: Open connection, ws://127.0.0.1:8765 (default port 8765)")
+    p.add_argument("--gcs", metavar="URL", help="read-only MAVLink ground-station stream, e.g. udpout:127.0.0.1:14550")
     p.set_defaults(func=cmd_rehearse)
 
     p = sub.add_parser("review", help="metrics, loop figures, events and plots from a recording alone")

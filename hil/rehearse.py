@@ -36,6 +36,8 @@ class Rehearsal:
     quiet: bool = False
     record: bool = True
     signing: bool = True  # MAVLink: sign the link with a fresh key for this run
+    live: str | None = None  # [HOST:]PORT of a Foxglove live view
+    gcs: str | None = None  # read-only ground-station stream (pymavlink connection string)
 
     def out_path(self) -> Path:
         if self.out:
@@ -71,6 +73,7 @@ def run_rehearsal(r: Rehearsal) -> dict[str, Any]:
         plant_argv = python_module("plant_server.cli", [
             "--scenario", r.scenario, *_link_args(r, "plant"), "--mode", r.mode,
             *(["--record", str(out)] if r.record else []),
+            *(["--live", r.live] if r.live else []), *(["--gcs", r.gcs] if r.gcs else []),
             "--summary-json", str(plant_summary), "--label", f"controller={r.controller}", "--ready-file", str(ready),
             *(["--duration-s", str(r.duration_s)] if r.duration_s else []),
             *(["--rate-hz", str(r.rate_hz)] if r.rate_hz else []),

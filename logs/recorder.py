@@ -83,6 +83,10 @@ def _wire_tuple(record: WireRecord) -> tuple[Any, ...]:
     return ("w", record.direction, record.time_ns, record.transport, record.units, _items(record))
 
 
+class OutputsUnavailable(RuntimeError):
+    """The live view or the ground-station link could not be started."""
+
+
 class Recorder:
     """The loop's end: cheap calls that hand records to the recorder process.
 
@@ -94,11 +98,16 @@ class Recorder:
     AUTO_COMMIT_BYTES = 64 * 1024
 
     def __init__(self, path: str | Path, metadata: dict[str, dict[str, str]] | None = None,
-                 flush_interval_s: float = 0.5, max_backlog_bytes: int = MAX_BACKLOG_BYTES) -> None:
+                 flush_interval_s: float = 0.5, max_backlog_bytes: int = MAX_BACKLOG_BYTES,
+                 live: str | None = None, gcs: str | None = None, gcs_rate_hz: float = 25.0) -> None:
+        """live: [HOST:]PORT of a Foxglove WebSocket view; gcs: a pymavlink connection string
+        for a read-only ground-station stream. Both are served by the recorder process."""
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        extra = [*(["--live", live] if live else []), *(["--gcs", gcs, "--gcs-rate-hz", str(gcs_rate_hz)] if gcs
+                                                       else [])]
         self._proc = subprocess.Popen(
-            [sys.executable, "-m", "logs.recorder", str(self.path), str(flush_interval_s)],
+            [sys.executable, "-m", "logs.recorder", str(self.path), str(flush_interval_s), *extra],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, bufsize=0, start_new_session=True)
         assert self._proc.stdin is not None
         self._pipe = self._proc.stdin
@@ -118,9 +127,21 @@ class Recorder:
         self._buffer = bytearray()
         self._offset = 0  # bytes of _buffer already in the pipe
         self._closed = False
+        self.outputs = self._await_outputs() if extra else ""
         self._send(("meta", {"clock": clock_metadata(), **(metadata or {})}))
         self.commit()
 
+    def _await_outputs(self, timeout_s: float = 30.0) -> str:
+        """The recorder process says on its first line whether its live outputs are up."""
+        assert self._proc.stdout is not None
+        ready, _, _ = select.select([self._proc.stdout], [], [], timeout_s)
+        line = self._proc.stdout.readline().decode(errors="replace").strip() if ready else ""
+        if not line.startswith("ready"):
+            self._proc.kill()
+            self._proc.wait(10)
+            self._closed = True
+            raise OutputsUnavailable(line.removeprefix("error ") or f"recorder outputs not up within {timeout_s:g} s")
+        return line.removeprefix("ready").strip()
     @property
     def backlog_bytes(self) -> int:
         return len(self._buffer) - self._offset
@@ -206,7 +227,8 @@ class Recorder:
         if self._proc.returncode != 0:
             self.failed = self.failed or f"recorder for {self.path} failed (status {self._proc.returncode})"
         elif self.failed is None:
-            self.written = int((out or b"").decode().strip() or self.written)
+            lines = (out or b"").decode().split()
+            self.written = int(lines[-1]) if lines else self.written
 
     def __enter__(self) -> Recorder:
         return self
@@ -218,7 +240,9 @@ class Recorder:
 class McapSink:
     """The recorder process's end: records in, MCAP out."""
 
-    def __init__(self, path: Path, flush_interval_s: float) -> None:
+    def __init__(self, path: Path, flush_interval_s: float, live: Any = None, gcs: Any = None) -> None:
+        self.live = live  # logs.live.LiveView, or None
+        self.gcs = gcs  # protocols.gcs_stream.GcsStream, or None
         self._file = path.open("wb")
         self._writer = Writer(self._file, chunk_size=512 * 1024, compression=CompressionType.ZSTD)
         self._writer.start(profile=PROFILE, library="launch-hil recorder")
@@ -267,9 +291,15 @@ class McapSink:
                                                    "direction": direction, "raw_hex": units[0].hex() if units else ""})
                 else:
                     name, values = item[1], item[2]
-                    cid = self._channel(f"/{direction}/{name}", "json", name, MESSAGE_SCHEMAS[name])
+                    topic = f"/{direction}/{name}"
+                    cid = self._channel(topic, "json", name, MESSAGE_SCHEMAS[name])
                     doc = dict(zip(self._fields[name], values))
-                    self._add(cid, time_ns, json.dumps(doc, allow_nan=True).encode())
+                    data = json.dumps(doc, allow_nan=True).encode()
+                    self._add(cid, time_ns, data)
+                    if self.live is not None:
+                        self.live.publish(topic, name, MESSAGE_SCHEMAS[name], data, time_ns)
+                    if self.gcs is not None and name == "VehicleState" and direction == "tx":
+                        self.gcs.on_state(*values[1:8])
         elif kind == "j":
             self.json(rec[1], rec[2], rec[3])
         elif kind == "meta":
@@ -285,7 +315,12 @@ class McapSink:
         else:
             schema, name = STEP_SCHEMA, "PlantStep"
         cid = self._channel(topic, "json", name, schema)
-        self._add(cid, time_ns, json.dumps(data, allow_nan=True).encode())
+        raw = json.dumps(data, allow_nan=True).encode()
+        self._add(cid, time_ns, raw)
+        if self.live is not None:
+            self.live.publish(topic, name, schema, raw, time_ns)
+        if self.gcs is not None and topic == "/events" and data.get("kind") != "rejected":
+            self.gcs.on_event(str(data.get("kind")), str(data.get("detail", "")))
 
     def flush(self) -> None:
         self._writer.flush()
@@ -293,6 +328,10 @@ class McapSink:
         os.fsync(self._file.fileno())
 
     def finish(self) -> None:
+        if self.gcs is not None:
+            self._writer.add_metadata("gcs", {k: str(v) for k, v in self.gcs.counters().items()})
+        if self.live is not None:
+            self._writer.add_metadata("live", {"published": str(self.live.published)})
         self._writer.finish()
         self._file.flush()
         os.fsync(self._file.fileno())
@@ -302,21 +341,26 @@ class McapSink:
 BATCH_S = 0.01  # wake at most 100 times a second: each wake-up takes a core from the loop
 
 
-def serve(path: Path, flush_interval_s: float, stream: IO[bytes]) -> int:
+def serve(path: Path, flush_interval_s: float, stream: IO[bytes], live: Any = None, gcs: Any = None) -> int:
     """Recorder process main loop: until the pipe closes (clean stop or a dead loop)."""
     import signal
 
     # The loop process owns the run; a Ctrl-C to the process group must not cut the file.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    sink = McapSink(path, flush_interval_s)
+    sink = McapSink(path, flush_interval_s, live, gcs)
     slow_s = float(os.environ.get(SLOW_ENV, "0") or 0)
     next_flush = time.monotonic() + flush_interval_s
     fd = stream.fileno()
     pending = bytearray()
     eof = False
+    # With a ground-station link, wake at least every 0.1 s for its heartbeat and input.
+    wake_s = 0.1 if gcs is not None else None
     while not eof:
-        ready, _, _ = select.select([fd], [], [], max(0.0, next_flush - time.monotonic()))
+        wait = max(0.0, next_flush - time.monotonic())
+        ready, _, _ = select.select([fd], [], [], wait if wake_s is None else min(wait, wake_s))
+        if gcs is not None:
+            gcs.poll()
         if ready:
             time.sleep(BATCH_S + slow_s)
             chunk = os.read(fd, PIPE_BYTES if not slow_s else 64 * 1024)
@@ -338,8 +382,37 @@ def serve(path: Path, flush_interval_s: float, stream: IO[bytes]) -> int:
 
 
 def main() -> int:
-    path, interval = Path(sys.argv[1]), float(sys.argv[2])
-    count = serve(path, interval, sys.stdin.buffer)
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m logs.recorder")
+    p.add_argument("path", type=Path)
+    p.add_argument("flush_interval_s", type=float)
+    p.add_argument("--live", metavar="[HOST:]PORT")
+    p.add_argument("--gcs", metavar="URL")
+    p.add_argument("--gcs-rate-hz", type=float, default=25.0)
+    args = p.parse_args()
+    live = gcs = None
+    if args.live or args.gcs:
+        try:
+            if args.live:
+                from logs.live import LiveView, parse_endpoint
+
+                live = LiveView(*parse_endpoint(args.live))
+            if args.gcs:
+                from protocols.gcs_stream import GcsStream
+
+                gcs = GcsStream(args.gcs, args.gcs_rate_hz)
+        except (RuntimeError, ValueError) as exc:
+            print(f"error {exc}", flush=True)
+            return 2
+        print(f"ready {'' if live is None else f'ws://{live.host}:{live.port}'}", flush=True)
+    try:
+        count = serve(args.path, args.flush_interval_s, sys.stdin.buffer, live, gcs)
+    finally:
+        if live is not None:
+            live.close()
+        if gcs is not None:
+            gcs.close()
     print(count, flush=True)
     return 0
 

@@ -9,7 +9,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from logs.recorder import Recorder
+from logs.recorder import OutputsUnavailable, Recorder
 from plant_server.pacing import tune_process
 from plant_server.scenario import ScenarioError, load_scenario
 from plant_server.server import FAILSAFE_POLICIES, MODES, NoAutopilot, PlantServer, ServerConfig
@@ -38,6 +38,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate-hz", type=positive_float, help="override the scenario's loop rate")
     p.add_argument("--duration-s", type=positive_float, help="override the scenario's duration")
     p.add_argument("--record", metavar="FILE.mcap", help="record all traffic to this MCAP file")
+    p.add_argument("--live", metavar="[HOST:]PORT", nargs="?", const="127.0.0.1:8765",
+                   help="serve the run live over the Foxglove WebSocket protocol (default 127.0.0.1:8765; "
+                   "needs --record and the [live] extra)")
+    p.add_argument("--gcs", metavar="URL", help="read-only MAVLink stream for ground stations, e.g. "
+                   "udpout:127.0.0.1:14550 (needs --record)")
+    p.add_argument("--gcs-rate-hz", type=positive_float, default=25.0, help="ATTITUDE rate of --gcs (default 25)")
     p.add_argument("--failsafe", choices=FAILSAFE_POLICIES, default="hold",
                    help="on stale commands: hold the last valid command, or neutral (zero swing)")
     p.add_argument("--stale-after-periods", type=nonneg_int, default=5,
@@ -92,6 +98,10 @@ def main(argv: list[str] | None = None) -> int:
             return EXIT_USAGE
         labels[f"label.{key}"] = value
     recorder = None
+    if (args.live or args.gcs) and not args.record:
+        print("plant-server: --live and --gcs are served from the recording: give --record FILE.mcap too",
+              file=sys.stderr)
+        return EXIT_USAGE
     if args.record:
         meta = {
             "scenario": {"json": json.dumps(scenario.to_dict()), "name": scenario.name, "source": scenario.source},
@@ -101,7 +111,16 @@ def main(argv: list[str] | None = None) -> int:
                     "faults": json.dumps(faults), **labels},
             "versions": versions(),
         }
-        recorder = Recorder(args.record, meta)
+        try:
+            recorder = Recorder(args.record, meta, live=args.live, gcs=args.gcs, gcs_rate_hz=args.gcs_rate_hz)
+        except OutputsUnavailable as exc:
+            print(f"plant-server: {exc}", file=sys.stderr)
+            link.close()
+            return EXIT_USAGE
+        if recorder.outputs and not args.quiet:
+            print(f"plant-server: live view on {recorder.outputs}", file=sys.stderr)
+        if args.gcs and not args.quiet:
+            print(f"plant-server: ground-station stream on {args.gcs} (read-only)", file=sys.stderr)
         link.tap = recorder.tap
     log = None if args.quiet else sys.stderr
     server = PlantServer(scenario, link, config, recorder, log)
