@@ -294,6 +294,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="out/reproduce", help="output folder (default out/reproduce)")
     p.set_defaults(func=cmd_reproduce)
 
+    from hil.campaign_cli import add_parser as add_campaign
+
+    add_campaign(sub)
+
     p = sub.add_parser("realism", help="what each realism effect (servo, sensors, disturbance, schedule) does to "
                        "PD and fuzzy: table, JSON and figure")
     p.add_argument("--out", default="out/realism", help="output folder (default out/realism)")

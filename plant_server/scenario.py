@@ -293,6 +293,30 @@ def scenario_from_dict(data: dict[str, Any], source: str = "<dict>") -> Scenario
     )
 
 
+def to_toml(data: dict[str, Any]) -> str:
+    """A scenario dict (Scenario.to_dict()) as a TOML file that load_scenario reads back."""
+    import json as _json
+
+    def value(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return _json.dumps(v)
+        if isinstance(v, (list, tuple)):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        return repr(v)
+
+    lines = [f"{k} = {value(data[k])}" for k in _TOP_LEVEL_STRINGS if k in data]
+    for section, table in data.items():
+        if not isinstance(table, dict) or not table:
+            continue
+        nested = {k: v for k, v in table.items() if isinstance(v, dict)}
+        lines += ["", f"[{section}]"] + [f"{k} = {value(v)}" for k, v in table.items() if not isinstance(v, dict)]
+        for name, sub in nested.items():
+            lines += ["", f"[{section}.{name}]"] + [f"{k} = {value(v)}" for k, v in sub.items()]
+    return "\n".join(lines) + "\n"
+
+
 def preset_names() -> list[str]:
     root = resources.files(PRESET_PACKAGE)
     return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".toml"))
