@@ -5,7 +5,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: rehearse test test-vcan lint simulate reproduce bench clean
+.PHONY: rehearse test test-vcan lint simulate reproduce bench campaign clean
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "need Python 3.11 or newer, found " + sys.version.split()[0])'
@@ -37,6 +37,10 @@ test-vcan: $(STAMP)
 		echo "*** apt-get install qemu-system-x86 busybox-static kmod cpio can-utils        ***"; \
 		echo "*******************************************************************************"; \
 	fi
+
+# The second main job: a 10,000-case dispersion campaign, PD against fuzzy (about 30 s here).
+campaign: $(STAMP)
+	$(BIN)/hil campaign run campaigns/coupled-dispersions.toml --out out/campaigns/coupled-dispersions-$$(date +%Y%m%d-%H%M%S)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

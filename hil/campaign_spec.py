@@ -141,6 +141,10 @@ class CampaignSpec:
 
 
 def _base_value(flat: dict[str, Any], name: str) -> Any:
+    if name.startswith("autopilot.pd."):
+        return getattr(PDGains(), name.removeprefix("autopilot.pd."))
+    if name.startswith("autopilot.fuzzy."):
+        return 1.0  # the scales multiply the default layout
     node: Any = flat
     for part in name.split("."):
         if not isinstance(node, dict) or part not in node:

@@ -223,6 +223,13 @@ def cmd_bench_loop(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_campaign(args: argparse.Namespace) -> int:
+    from hil.bench_campaign import run_campaign_benchmark
+
+    print(run_campaign_benchmark(args.batch, campaign_runs=args.runs, workers=args.workers))
+    return 0
+
+
 def cmd_bench_codecs(args: argparse.Namespace) -> int:
     from hil.bench_codecs import run_codec_benchmark
 
@@ -323,6 +330,12 @@ def build_parser() -> argparse.ArgumentParser:
     b = bench.add_parser("review", help="hil review on a long recording against the mcap library's iteration")
     b.add_argument("--minutes", type=positive_float, default=60.0, help="length of the generated 1 kHz recording")
     b.set_defaults(func=cmd_bench_review)
+    b = bench.add_parser("campaign", help="cases per second, scalar loop against the batch engine; a 10,000-case "
+                         "campaign's wall time")
+    b.add_argument("--batch", type=positive_int, default=2048, help="lanes per batch (default 2048)")
+    b.add_argument("--runs", type=int, default=10_000, help="cases of the campaign run (0: skip it)")
+    b.add_argument("--workers", type=positive_int)
+    b.set_defaults(func=cmd_bench_campaign)
     b = bench.add_parser("codecs", help="encode + decode microseconds per message of each wire mapping")
     b.add_argument("--n", type=positive_int, default=2000, help="messages per timing run")
     b.set_defaults(func=cmd_bench_codecs)

@@ -1,0 +1,281 @@
+"""Dispersion campaigns: the batch engine lane by lane against `hil simulate`, the draws, the
+spec's errors, the engines, resume, retries, reruns; statistics against scipy."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from scipy import stats
+
+from autopilot.attitude import AutopilotConfig
+from hil.batch_simulate import simulate_batch
+from hil.campaign_report import spearman, wilson
+from hil.campaign_spec import load_spec
+from hil.cli import main as hil_main
+from hil.simulate import simulate
+from plant_server.scenario import load_scenario
+
+REPO = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.timeout(300)
+
+REALISM_SCENARIO = """
+name = "batch-realism"
+[coupling]
+inertia = true
+kinematic = true
+earth_rotation = true
+[command]
+pitch_rad = 0.1
+yaw_rad = 0.05
+roll_rad = 0.03
+[actuator]
+swing_limit_rad = 0.1745
+servo = "first_order"
+servo_time_constant_s = 0.01
+rate_limit_rad_s = 10.0
+dead_band_rad = 0.0002
+delay_periods = 1
+[sensors]
+seed = 3
+gyro_noise_density_rad_s_per_rthz = 1e-4
+gyro_bias_rad_s = 1e-4
+gyro_bias_walk_rad_s_per_rts = 1e-5
+rate_quantization_rad_s = 1e-5
+attitude = "reference"
+attitude_noise_rad = 1e-5
+delay_periods = 1
+[disturbance]
+seed = 4
+pitch_gust_amplitude_rad_s2 = 0.3
+pitch_gust_start_s = 0.3
+pitch_gust_duration_s = 0.2
+yaw_turbulence_rms_rad_s2 = 0.05
+[vehicle.schedule]
+time_s = [30.0, 38.0, 46.0]
+pitch_stiffness_per_s2 = [35.0, 40.91, 44.0]
+pitch_control_per_s2 = [44.0, 48.35, 50.0]
+start_time_s = 38.0
+[run]
+duration_s = 1.0
+"""
+
+REALISM_SPEC = """
+name = "realism-dispersions"
+scenario = "base.toml"
+controllers = ["pd"]
+runs = 200
+seed = 11
+batch_size = 64
+[dispersions]
+"vehicle.pitch_control_per_s2" = { normal = { mean_pct = 0, sd_pct = 10 } }
+"vehicle.ix_over_ic" = { uniform = [0.0, 0.1] }
+"command.yaw_rad" = { uniform = [-0.1, 0.1] }
+"actuator.servo_time_constant_s" = { uniform = [0.002, 0.02] }
+"actuator.rate_limit_rad_s" = { uniform = [5.0, 20.0] }
+"sensors.seed" = { integers = [0, 1000] }
+"sensors.gyro_noise_density_rad_s_per_rthz" = { uniform = [0.0, 3e-4] }
+"disturbance.seed" = { integers = [0, 1000] }
+"disturbance.pitch_gust_amplitude_rad_s2" = { uniform = [0.0, 1.0] }
+"vehicle.schedule.start_time_s" = { uniform = [32.0, 44.0] }
+"autopilot.pd.kp" = { normal = { mean_pct = 0, sd_pct = 5 } }
+[requirements]
+"pitch.overshoot" = { max = 0.35 }
+"""
+
+SMALL_SPEC = """
+name = "small"
+scenario = "small.toml"
+controllers = ["pd", "fuzzy"]
+runs = 40
+seed = 5
+batch_size = 8
+[dispersions]
+"vehicle.pitch_control_per_s2" = { normal = { mean_pct = 0, sd_pct = 10 } }
+"command.yaw_rad" = { uniform = [-0.5, 0.5] }
+"command.roll_rad" = { truncnormal = { mean = 0, sd = 0.3, low = -0.4, high = 0.4 } }
+[requirements]
+"pitch.overshoot" = { max = 0.35 }
+"pitch.settling_time_s" = { max = 0.6 }
+"""
+
+
+@pytest.fixture
+def realism_spec(tmp_path):
+    (tmp_path / "base.toml").write_text(REALISM_SCENARIO)
+    (tmp_path / "spec.toml").write_text(REALISM_SPEC)
+    return load_spec(tmp_path / "spec.toml")
+
+
+@pytest.fixture
+def small(tmp_path):
+    (tmp_path / "small.toml").write_text('[coupling]\ninertia = true\nkinematic = true\n[command]\nyaw_rad = 0.3\n'
+                                         '[run]\nduration_s = 0.6\n')
+    (tmp_path / "small-spec.toml").write_text(SMALL_SPEC)
+    return tmp_path / "small-spec.toml"
+
+
+def _lanes_against_scalar(spec, cases, controller):
+    scenarios, configs = [], []
+    for c in cases:
+        s, cfg = spec.case(spec.draws(c), controller)
+        scenarios.append(s)
+        configs.append(cfg)
+    run = simulate_batch(scenarios, configs, keep_trajectories=True)
+    worst = 0.0
+    for lane, (s, cfg) in enumerate(zip(scenarios, configs)):
+        scalar = simulate(s, cfg)
+        worst = max(worst, float(np.max(np.abs(run.angles[:, lane, :] - scalar.state[:, :3]))))
+        for ch, m in scalar.metrics().items():
+            for name, value in m.items():
+                got = run.metrics[lane][f"{ch}.{name}"]
+                assert (got is None) == (value is None) and (value is None or abs(got - value) <= 1e-9), (ch, name)
+    return worst
+
+
+def test_200_dispersed_cases_with_every_realism_feature_equal_hil_simulate_lane_by_lane(realism_spec):
+    from plant_server.batch import structure_of
+
+    cases = list(range(200))
+    shapes = {structure_of(realism_spec.case(realism_spec.draws(c), "pd")[0]) for c in cases}
+    assert len(shapes) == 1  # one batch of 200 lanes, each with its own numbers and noise streams
+    assert _lanes_against_scalar(realism_spec, cases, "pd") <= 1e-9
+
+
+def test_fuzzy_lanes_equal_hil_simulate_on_the_coupled_case(small):
+    spec = load_spec(small, runs=60)
+    assert _lanes_against_scalar(spec, list(range(60)), "fuzzy") <= 1e-9
+
+
+def test_draws_are_reproducible_and_independent(tmp_path, small):
+    spec = load_spec(small)
+    assert spec.draws(7) == spec.draws(7) and spec.draws(7) != spec.draws(8)
+    text = small.read_text()
+    more = tmp_path / "more.toml"
+    more.write_text(text.replace('[requirements]', '"vehicle.ix_over_ic" = { uniform = [0.0, 0.1] }\n[requirements]'))
+    wider = load_spec(more, runs=5000)
+    for case in (0, 3, 39):
+        a, b = spec.draws(case), wider.draws(case)
+        assert {k: a[k] for k in a} == {k: b[k] for k in a}  # a new parameter and more runs move nothing
+    roll = [spec.draws(c)["command.roll_rad"] for c in range(40)]
+    assert all(-0.4 <= r <= 0.4 for r in roll)
+
+
+@pytest.mark.parametrize(("edit", "message"), [
+    (('"command.yaw_rad"', '"command.yaw_deg"'), r"\[dispersions\] command.yaw_deg: not a dispersible key"),
+    (("uniform = [-0.5, 0.5]", "uniform = [0.5, -0.5]"), r"command.yaw_rad: uniform needs low < high"),
+    (("sd_pct = 10", "sd_pct = -10"), r"pitch_control_per_s2: a standard deviation cannot be negative"),
+    (('"pitch.overshoot"', '"pitch.wobble"'), r"\[requirements\] pitch.wobble: unknown metric"),
+    (("runs = 40", "runs = 0"), r"runs: expected an integer >= 1"),
+    (("seed = 5", "seeds = 5"), r"seeds: unknown key"),
+    (("mean = 0, sd = 0.3, low", "mean = 9, sd = 0.3, low"), r"so far outside"),
+])
+def test_a_bad_spec_is_one_line_naming_file_and_key_and_exit_2(tmp_path, small, capsys, edit, message):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(small.read_text().replace(*edit))
+    assert hil_main(["campaign", "run", str(bad), "--out", str(tmp_path / "never")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "bad.toml" in err and len(err.splitlines()) == 1
+    import re
+
+    assert re.search(message, err), err
+    assert not (tmp_path / "never").exists()  # nothing ran
+
+
+def test_a_campaign_writes_cases_summary_and_report(tmp_path, small, capsys):
+    out = tmp_path / "run"
+    assert hil_main(["campaign", "run", str(small), "--out", str(out), "--workers", "2", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    table = pq.read_table(out / "cases.parquet")
+    assert table.num_rows == 80 and table["case"].to_pylist()[:4] == [0, 0, 1, 1]
+    for column in ("case", "controller", "vehicle.pitch_control_per_s2", "command.yaw_rad", "pitch.sse",
+                   "pitch.overshoot", "pitch.overshoot_rel_final", "pitch.settling_time_s", "swing.peak_rad",
+                   "pitch.rate_limit_s", "failed", "error"):
+        assert column in table.column_names, column
+    fuzzy = summary["per_controller"]["fuzzy"]["requirements"]["pitch.overshoot"]
+    assert fuzzy["cases"] == 40 and 0 <= fuzzy["pass_rate"] <= 1
+    assert fuzzy["wilson95"][0] <= fuzzy["pass_rate"] <= fuzzy["wilson95"][1]
+    assert summary["seed"] == 5 and "dispersions" in summary
+    report = (out / "report.md").read_text()
+    assert "Wilson" in report and "Spearman" in report and "Worst cases" in report
+    assert list(out.glob("hist-*.png")) and (out / "scatter-strongest.png").exists()
+    assert hil_main(["campaign", "show", str(out)]) == 0
+    assert "pitch.overshoot" in capsys.readouterr().out
+    # the exact rerun of one case, in the scalar simulator
+    row = next(r for r in table.to_pylist() if r["case"] == 17 and r["controller"] == "fuzzy")
+    assert hil_main(["campaign", "rerun", str(out), "17", "--controller", "fuzzy", "--json",
+                     "--out", str(tmp_path / "case17.mcap")]) == 0
+    again = json.loads(capsys.readouterr().out)["results"]["fuzzy"]["pitch"]
+    for name in ("sse", "overshoot", "settling_time_s"):
+        assert abs(again[name] - row[f"pitch.{name}"]) <= 1e-9
+    assert hil_main(["review", str(tmp_path / "case17.mcap"), "--json"]) == 0
+    capsys.readouterr()
+    assert hil_main(["campaign", "scenario", str(out), "17"]) == 0
+    toml = tmp_path / "case17.toml"
+    toml.write_text(capsys.readouterr().out)
+    tr = simulate(load_scenario(str(toml)), AutopilotConfig("fuzzy"))
+    assert abs(tr.metrics()["pitch"]["overshoot"] - row["pitch.overshoot"]) <= 1e-9
+
+
+def test_a_failing_batch_is_retried_and_reported(tmp_path, small, monkeypatch, capsys):
+    from hil.campaign import FAIL_ONCE_ENV
+
+    monkeypatch.setenv(FAIL_ONCE_ENV, "pd-000-00001")
+    out = tmp_path / "retry"
+    assert hil_main(["campaign", "run", str(small), "--out", str(out), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["retried_batches"] == ["pd-000-00001"] and summary["failed_batches"] == {}
+    assert pq.read_table(out / "cases.parquet").num_rows == 80
+
+
+def test_an_interrupted_campaign_resumes_with_only_what_is_missing(tmp_path, small, capsys):
+    full = tmp_path / "full"
+    assert hil_main(["campaign", "run", str(small), "--out", str(full), "--json"]) == 0
+    capsys.readouterr()
+    out = tmp_path / "cut"
+    proc = subprocess.Popen([sys.executable, "-m", "hil.cli", "campaign", "run", str(small), "--out", str(out),
+                             "--workers", "1", "--json"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 120
+    while not list((out / "batches").glob("*.parquet")) and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.05)  # readiness: the first finished batch on disk
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    done = {p.name for p in (out / "batches").glob("*.parquet")}
+    total = len(json.loads((out / "campaign.json").read_text())["batches"])
+    if proc.returncode == 0:
+        pytest.skip("the campaign finished before the interrupt landed")
+    assert proc.returncode == 130 and b"resume" in err and 0 < len(done) < total
+    assert hil_main(["campaign", "resume", str(out), "--json"]) == 0
+    assert f"{total - len(done)} of {total} batches to run" in capsys.readouterr().err
+    assert {p.name for p in (out / "batches").glob("*.parquet")} >= done
+    assert pq.read_table(out / "cases.parquet").equals(pq.read_table(full / "cases.parquet"))
+
+
+def test_the_ray_engine_equals_the_local_engine_bit_for_bit(tmp_path, small, capsys):
+    ray = pytest.importorskip("ray", reason="Ray is the [cluster] extra; make test installs it")
+    local, remote = tmp_path / "local", tmp_path / "ray"
+    assert hil_main(["campaign", "run", str(small), "--out", str(local), "--json"]) == 0
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        assert hil_main(["campaign", "run", str(small), "--out", str(remote), "--engine", "ray", "--json"]) == 0
+    finally:
+        ray.shutdown()
+    capsys.readouterr()
+    assert pq.read_table(remote / "cases.parquet").equals(pq.read_table(local / "cases.parquet"))
+
+
+def test_wilson_interval_and_spearman_against_scipy():
+    for passes, n in ((0, 10), (7, 10), (95, 100), (100, 100), (1234, 5000)):
+        ref = stats.binomtest(passes, n).proportion_ci(confidence_level=0.95, method="wilson")
+        assert wilson(passes, n) == pytest.approx((ref.low, ref.high), abs=1e-12)
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=300)
+    y = np.round(x + rng.normal(size=300), 1)  # with ties
+    assert spearman(x, y) == pytest.approx(stats.spearmanr(x, y).statistic, abs=1e-12)
