@@ -224,8 +224,9 @@ def _execute_ray(spec: CampaignSpec, todo: list[Batch], out: Path, columns: list
     if not ray.is_initialized():
         if address:
             ray.init(address=address, log_to_driver=False)
-        else:  # no cluster: a local Ray on this machine's cores
-            ray.init(num_cpus=workers or os.cpu_count(), include_dashboard=False, log_to_driver=False)
+        else:  # no cluster: a local Ray on this machine's cores, on loopback only
+            ray.init(num_cpus=workers or os.cpu_count(), include_dashboard=False, log_to_driver=False,
+                     _node_ip_address="127.0.0.1")
     remote = ray.remote(max_retries=2, retry_exceptions=True)(_ray_batch)
     spec_ref = ray.put(spec)
     refs = {remote.remote(spec_ref, b, marker, os.environ.get(FAIL_ONCE_ENV)): b for b in todo}

@@ -64,7 +64,9 @@ def _engine_args(p: argparse.ArgumentParser) -> None:
 
 def _finish(out: Path, spec: Any, batches: list, report: dict[str, Any], engine: str, as_json: bool) -> int:
     table = collect(out, spec, batches)
-    info = {"engine": engine, "wall_s": report.get("wall_s"), "cases_per_s":
+    from plant_server.versions import versions
+
+    info = {"engine": engine, "versions": versions(), "wall_s": report.get("wall_s"), "cases_per_s":
             (report["cases"] / report["wall_s"]) if report.get("wall_s") else None,
             "failed_batches": report["failed"], "retried_batches": report["retried"]}
     summary = summarise(table, spec, info)

@@ -143,7 +143,8 @@ def judge(case: FaultCase, rec: Path, plant_summary: dict | None, plant_status: 
         "failsafe_steps": int(failsafe.sum()), "recovered_after_s": recovered_s,
         "recovered": bool(failsafe.any() and not failsafe[-1]) if failsafe.any() else None,
         "lost_in_recording": lost_in_recording,
-        "latency_p50_us": loop["latency"]["p50_us"],
+        "latency_p50_us": loop["latency"]["p50_us"], "latency_max_us": loop["latency"]["max_us"],
+        "step_lateness_max_us": (loop.get("lateness") or {}).get("max_us"),
         "pitch": {k: metrics.get(k) for k in ("sse", "overshoot")},
         "plant_faults_applied": (plant_summary or {}).get("faults"),
     }

@@ -262,7 +262,7 @@ def test_the_ray_engine_equals_the_local_engine_bit_for_bit(tmp_path, small, cap
     ray = pytest.importorskip("ray", reason="Ray is the [cluster] extra; make test installs it")
     local, remote = tmp_path / "local", tmp_path / "ray"
     assert hil_main(["campaign", "run", str(small), "--out", str(local), "--json"]) == 0
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, _node_ip_address="127.0.0.1")
     try:
         assert hil_main(["campaign", "run", str(small), "--out", str(remote), "--engine", "ray", "--json"]) == 0
     finally:
@@ -279,3 +279,13 @@ def test_wilson_interval_and_spearman_against_scipy():
     x = rng.normal(size=300)
     y = np.round(x + rng.normal(size=300), 1)  # with ties
     assert spearman(x, y) == pytest.approx(stats.spearmanr(x, y).statistic, abs=1e-12)
+
+
+def test_the_worst_cases_re_flown_through_the_rig_agree_with_offline(tmp_path, small, capsys):
+    out = tmp_path / "hil"
+    assert hil_main(["campaign", "run", str(small), "--runs", "10", "--out", str(out), "--hil-worst", "1"]) == 0
+    rows = json.loads((out / "hil-worst.json").read_text())
+    assert rows and all(r["agree"] is not False and r["exit_status"]["plant"] == 0 for r in rows)
+    assert {r["controller"] for r in rows} == {"pd", "fuzzy"}
+    assert any(r["metric"] == "pitch.overshoot" and r["wire"] is not None for r in rows)
+    assert "versions" in json.loads((out / "summary.json").read_text())

@@ -90,7 +90,12 @@ def test_every_fault_is_detected_counted_and_nothing_is_lost(campaign):
             assert row["plant_status"] == 0, name
         if name != "none (baseline)":
             assert row["detected_by"], f"{name} went unnoticed"
-    assert campaign["none (baseline)"]["detected_by"] == {}
+    base = campaign["none (baseline)"]
+    # Without a fault nothing fires, unless this 2-core machine itself stalled a process for
+    # longer than the watchdog's window (5 periods at 250 Hz = 20 ms), which the run shows.
+    stalled = max(base["latency_max_us"] or 0, base["step_lateness_max_us"] or 0) >= 5 * 4000
+    assert base["detected_by"] == {} or (stalled and set(base["detected_by"]) <= {
+        "watchdog_stale", "failsafe_engaged", "unanswered states"}), base
 
 
 @pytest.mark.timeout(600)
