@@ -37,15 +37,6 @@ def free_tcp_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture
-def procs():
-    started: list[subprocess.Popen] = []
-    yield started
-    for p in started:
-        if p.poll() is None:
-            p.kill()
-            p.wait(10)
-
 
 def start_plant(procs, tmp_path, port, *args):
     ready = tmp_path / "ready"

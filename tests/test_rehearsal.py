@@ -28,15 +28,6 @@ REPO = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.timeout(120)
 
 
-@pytest.fixture
-def procs():
-    started: list[subprocess.Popen] = []
-    yield started
-    for p in started:
-        if p.poll() is None:
-            p.kill()
-            p.wait(10)
-
 
 def spawn(procs, module: str, *args: str, **kw) -> subprocess.Popen:
     p = subprocess.Popen([sys.executable, "-m", module, *args], cwd=REPO, **kw)
