@@ -68,7 +68,7 @@ def surface_main(argv: list[str]) -> int:
 
 
 def node_parser() -> argparse.ArgumentParser:
-    from protocols.cli_types import positive_float
+    from protocols.cli_types import nonneg_int, positive_float, rt_priority
     from protocols.config import add_link_arguments
 
     p = argparse.ArgumentParser(
@@ -82,6 +82,9 @@ def node_parser() -> argparse.ArgumentParser:
     p.add_argument("--keep-running", action="store_true", help="do not exit when the plant reports STOPPED")
     p.add_argument("--summary-json", metavar="FILE", help="write the run summary as JSON")
     p.add_argument("--quiet", action="store_true")
+    p.add_argument("--sched-fifo", type=rt_priority, metavar="PRIO", help="SCHED_FIFO at this priority if permitted")
+    p.add_argument("--cpu", type=nonneg_int, help="pin to this CPU")
+    p.add_argument("--freeze-gc", action="store_true", help="freeze and disable the garbage collector for the run")
     return p
 
 
@@ -103,6 +106,11 @@ def node_main(argv: list[str]) -> int:
     except (ConfigError, SigningKeyError, ValueError) as exc:
         print(f"autopilot: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    from protocols.process_tuning import tune_process
+
+    for note in tune_process(args.sched_fifo, args.cpu, args.freeze_gc):
+        if not args.quiet:
+            print(f"autopilot: {note}", file=sys.stderr)
     node = AutopilotNode(link, controller, NodeConfig(stale_after_s=args.stale_after_s,
                                                       exit_on_plant_stop=not args.keep_running,
                                                       max_runtime_s=args.max_runtime_s),

@@ -74,15 +74,25 @@ def can_pingpong(count: int, rate_hz: float) -> np.ndarray:
                 child.wait()
 
 
+# The loop is timed on the coupled case flown by the classical PD: stable at every rate the
+# suite runs (the fuzzy PD is not at 100 Hz on this case; docs/paper-reproduction.md).
+BENCH_SCENARIO, BENCH_CONTROLLER = "paper-coupled", "pd"
+
+
+class RowFailed(RuntimeError):
+    pass
+
+
 def _run(out_dir: Path, transport: str, mode: str, rate: float, duration: float, name: str = "",
-         **outputs: str) -> tuple[dict, np.ndarray]:
-    rec = out_dir / f"{transport}-{mode}-{rate:g}hz{name}.mcap"
-    res = run_rehearsal(Rehearsal("paper-coupled", transport, mode, "fuzzy", str(rec), free_udp_port(),
+         rt: Any = None, **outputs: str) -> tuple[dict, np.ndarray]:
+    rec = out_dir / f"{transport}-{mode}-{rate:g}hz{name}{'-rt' if rt else ''}.mcap"
+    res = run_rehearsal(Rehearsal(BENCH_SCENARIO, transport, mode, BENCH_CONTROLLER, str(rec), free_udp_port(),
                                   can_interface="socketcan" if transport == "can" else None,
                                   can_channel="vcan0" if transport == "can" else None,
-                                  duration_s=duration, rate_hz=rate, quiet=True, **outputs))
+                                  duration_s=duration, rate_hz=rate, quiet=True, rt=rt, **outputs))
     if res["plant"] is None or res["exit_status"]["plant"] != 0:
-        raise RuntimeError(f"{transport} {mode} {rate:g} Hz failed: {res['exit_status']}")
+        outcome = (res["plant"] or {}).get("outcome", "no summary")
+        raise RowFailed(f"plant exited {res['exit_status']['plant']}: {outcome}")
     return res, latencies_ns(read_recording(rec))
 
 
@@ -91,21 +101,32 @@ def run_suite(quick: bool = False, out_dir: str = "out/bench", progress: Any = N
     out.mkdir(parents=True, exist_ok=True)
     rates = (250.0, 1000.0) if quick else RATES_HZ
     duration = 2.0 if quick else 5.0
+    from protocols.process_tuning import RtPlan, rt_permitted
+
     has_vcan0 = vcan0()
     transports = ["mavlink"] + (["can"] if has_vcan0 else [])
-    todo = [(t, r) for t in transports for r in rates]
+    permitted, why = rt_permitted()
+    plans = [None, RtPlan()] if permitted else [None]
+    todo = [(t, r, plan) for t in transports for r in rates for plan in plans]
     steps = len(todo) + 1
     rows, hists = [], {}
-    for i, (transport, rate) in enumerate(todo):
+    for i, (transport, rate, plan) in enumerate(todo):
         if progress:
-            progress(i, steps, f"{transport} {rate:g} Hz")
+            progress(i, steps, f"{transport} {rate:g} Hz{' --rt' if plan else ''}")
         n = int(rate * duration)
-        floor_ns = pingpong(n, rate) if transport == "mavlink" else can_pingpong(n, rate)
+        floor_ns = pingpong(n, rate, plan) if transport == "mavlink" else can_pingpong(n, rate)
         floor = floor_ns / 1e3
         floor_p50, floor_p99 = percentiles_us(floor_ns)
-        res, lat = _run(out, transport, "realtime", rate, duration)
+        try:
+            res, lat = _run(out, transport, "realtime", rate, duration, rt=plan)
+        except RowFailed as exc:  # a result, not a crash of the suite
+            rows.append({"transport": transport, "mode": "realtime", "rate_hz": rate, "rt": plan is not None,
+                         "failed": str(exc), "floor_p50_us": floor_p50, "floor_p99_us": floor_p99})
+            continue
         p = res["plant"]
-        rows.append({"transport": transport, "mode": "realtime", "rate_hz": rate,
+        rows.append({"transport": transport, "mode": "realtime", "rate_hz": rate, "rt": plan is not None,
+                     "failed": None,
+                     "lateness_p99_us": p["lateness_p99_us"],
                      "latency_p50_us": p["latency_p50_us"], "latency_p99_us": p["latency_p99_us"],
                      "latency_max_us": p["latency_max_us"], "jitter_p99_us": p["lateness_p99_us"],
                      "deadline_miss_rate": p["deadline_misses"] / max(1, p["steps"]),
@@ -113,19 +134,23 @@ def run_suite(quick: bool = False, out_dir: str = "out/bench", progress: Any = N
                      "achieved_rate_hz": p["achieved_rate_hz"], "floor_p50_us": floor_p50,
                      "floor_p99_us": floor_p99,
                      "ratio_to_floor": p["latency_p50_us"] / floor_p50 if floor_p50 else None})
-        hists[f"{transport} {rate:g} Hz"] = (lat / 1e3, floor)
+        hists[f"{transport} {rate:g} Hz{' rt' if plan else ''}"] = (lat / 1e3, floor)
     if progress:
         progress(len(todo), steps, "lockstep throughput")
-    res, _ = _run(out, "mavlink", "lockstep", 1000.0, duration)
-    lockstep = {"transport": "mavlink", "mode": "lockstep", "rate_hz": 1000.0,
-                "realtime_factor": res["plant"]["realtime_factor"], "latency_p50_us": res["plant"]["latency_p50_us"]}
+    lockstep = []
+    for plan in plans:
+        res, _ = _run(out, "mavlink", "lockstep", 1000.0, duration, rt=plan)
+        lockstep.append({"transport": "mavlink", "mode": "lockstep", "rate_hz": 1000.0, "rt": plan is not None,
+                         "realtime_factor": res["plant"]["realtime_factor"],
+                         "latency_p50_us": res["plant"]["latency_p50_us"]})
     if progress:
         progress(steps, steps + 1, "live view and ground-station stream")
     outputs = output_rows(out, duration)
     if progress:
         progress(steps + 1, steps + 1, "done")
     doc = {"quick": quick, "duration_s": duration, "transports": transports, "realtime": rows, "lockstep": lockstep,
-           "outputs": outputs,
+           "outputs": outputs, "rt_permitted": permitted, "rt_note": why, "scenario": BENCH_SCENARIO,
+           "controller": BENCH_CONTROLLER,
            "vcan0": has_vcan0,
            "note": "CAN rows appear only where vcan0 exists natively (not in the emulated VM: not figures)"}
     (out / "results.json").write_text(json.dumps(doc, indent=2), encoding="utf-8")
@@ -191,12 +216,19 @@ def _table_rows(doc: dict[str, Any]) -> list[list[str]]:
     def f(v: float | None, d: int = 0) -> str:
         return "-" if v is None else f"{v:.{d}f}"
 
-    return [[r["transport"], f"{r['rate_hz']:g}", f(r["latency_p50_us"]), f(r["latency_p99_us"]),
-             f(r["latency_max_us"]), f(r["jitter_p99_us"]), f"{100 * r['on_time_fraction']:.2f} %",
-             f(r["achieved_rate_hz"], 1), f(r["floor_p50_us"]), f(r["ratio_to_floor"], 1)] for r in doc["realtime"]]
+    rows = []
+    for r in doc["realtime"]:
+        head = [r["transport"], f"{r['rate_hz']:g}", "yes" if r["rt"] else "no"]
+        if r.get("failed"):
+            rows.append([*head, f"FAILED: {r['failed']}"[:60], "", "", "", "", "", f(r["floor_p50_us"]), ""])
+            continue
+        rows.append([*head, f(r["latency_p50_us"]), f(r["latency_p99_us"]), f(r["latency_max_us"]),
+                     f(r["lateness_p99_us"]), f"{100 * r['on_time_fraction']:.2f} %", f(r["achieved_rate_hz"], 1),
+                     f(r["floor_p50_us"]), f(r["ratio_to_floor"], 1)])
+    return rows
 
 
-HEADERS = ["transport", "rate [Hz]", "latency p50 [us]", "p99", "max", "jitter p99 [us]", "on time",
+HEADERS = ["transport", "rate [Hz]", "rt", "latency p50 [us]", "p99", "max", "lateness p99 [us]", "on time",
            "achieved [Hz]", "floor p50 [us]", "p50 / floor"]
 
 
@@ -210,10 +242,15 @@ def _output_table_rows(doc: dict[str, Any]) -> list[list[str]]:
              "-" if r["gcs_datagrams"] is None else str(r["gcs_datagrams"])] for r in doc.get("outputs", [])]
 
 
+def _lockstep_text(doc: dict[str, Any]) -> str:
+    return "; ".join(f"{ls['realtime_factor']:.1f}x real time{' with --rt' if ls['rt'] else ''} "
+                     f"(latency p50 {ls['latency_p50_us']:.0f} us)" for ls in doc["lockstep"])
+
+
 def format_suite(doc: dict[str, Any]) -> str:
-    ls = doc["lockstep"]
-    return (format_table(HEADERS, _table_rows(doc))
-            + f"\nlockstep at 1 kHz: {ls['realtime_factor']:.1f}x real time (latency p50 {ls['latency_p50_us']:.0f} us)"
+    return (f"{doc['scenario']}, {doc['controller']}; real-time settings: {doc['rt_note']}\n"
+            + format_table(HEADERS, _table_rows(doc))
+            + f"\nlockstep at 1 kHz: {_lockstep_text(doc)}"
             + ("" if "can" in doc["transports"] else "\nCAN: skipped (no vcan0 on this machine)")
             + ("\n\nlive outputs (served by the recorder process):\n"
                + format_table(OUTPUT_HEADERS, _output_table_rows(doc)) if doc.get("outputs") else ""))
@@ -221,11 +258,11 @@ def format_suite(doc: dict[str, Any]) -> str:
 
 def report_markdown(doc: dict[str, Any]) -> str:
     lines = ["# hil bench report", "", f"Realtime runs of {doc['duration_s']:g} s, recording on, paper-coupled with "
-             "the fuzzy controller. Floor: raw ping-pong between two Python processes on the same transport.", "",
+             "the classical PD (stable at every rate). Floor: raw ping-pong between two Python processes on the same "
+             "transport, with the same real-time settings as the row.", "",
              "| " + " | ".join(HEADERS) + " |", "|" + "---|" * len(HEADERS)]
     lines += ["| " + " | ".join(r) + " |" for r in _table_rows(doc)]
-    ls = doc["lockstep"]
-    lines += ["", f"Lockstep at 1 kHz: {ls['realtime_factor']:.1f}x real time.", ""]
+    lines += ["", f"Lockstep at 1 kHz: {_lockstep_text(doc)}.", ""]
     if doc.get("outputs"):
         lines += ["Live outputs, same run (the two runs without give the run-to-run noise):", "",
                   "| " + " | ".join(OUTPUT_HEADERS) + " |", "|" + "---|" * len(OUTPUT_HEADERS)]

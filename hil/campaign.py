@@ -167,7 +167,13 @@ def execute(spec: CampaignSpec, batches: list[Batch], out: Path, engine: str = "
     start = time.monotonic()
     try:
         if engine == "ray":
-            _execute_ray(spec, todo, out, columns, workers, address, marker, report, bar)
+            import contextlib
+            import sys
+
+            # Ray prints its own notices (a task retried, a worker lost) on the driver's stdout,
+            # which belongs to --json's document: send them to stderr.
+            with contextlib.redirect_stdout(sys.stderr):
+                _execute_ray(spec, todo, out, columns, workers, address, marker, report, bar)
         else:
             _execute_local(spec, todo, out, columns, workers, marker, report, bar)
     except KeyboardInterrupt:

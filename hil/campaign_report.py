@@ -90,10 +90,9 @@ def summarise(table: Any, spec: CampaignSpec, run_info: dict[str, Any]) -> dict[
             rate = passes / n if n else 0.0
             doc["requirements"][metric] = {"passes": passes, "cases": n, "pass_rate": rate, "wilson95": [low, high],
                                            "runs_for_1pct": runs_needed(rate)}
-        for key in numeric:
+        for key in numeric:  # every dispersed parameter against every metric (summary.json)
             x = _column(table, key, mask)
-            doc["sensitivity"][key] = {m: spearman(x, _column(table, m, mask)) for m in
-                                       sorted({*spec.requirements, "pitch.overshoot", "pitch.sse"})}
+            doc["sensitivity"][key] = {m: spearman(x, _column(table, m, mask)) for m in METRICS}
         out["per_controller"][c] = doc
     out["worst"] = worst_cases(table, spec)
     return out
@@ -181,7 +180,8 @@ def write_report(out: Path, table: Any, spec: CampaignSpec, summary: dict[str, A
         sens = doc["sensitivity"]
         if not sens:
             continue
-        metrics = sorted(next(iter(sens.values())))
+        # the report shows the requirements' metrics and pitch's; summary.json holds all of them
+        metrics = sorted({*spec.requirements, "pitch.sse", "pitch.overshoot", "pitch.settling_time_s"})
         md += [f"{c}:", "", "| parameter | " + " | ".join(f"`{m}`" for m in metrics) + " |",
                "|---|" + "---|" * len(metrics)]
         md += [f"| `{k}` | " + " | ".join(_f(v[m], 3) for m in metrics) + " |" for k, v in sens.items()]

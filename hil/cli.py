@@ -64,10 +64,24 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 def cmd_rehearse(args: argparse.Namespace) -> int:
     from hil.rehearse import Rehearsal, run_rehearsal
+    from protocols.process_tuning import RtPlan, rt_permitted
 
+    rt = None
+    if args.rt != "off":
+        ok, why = rt_permitted()
+        if ok:
+            rt = RtPlan()
+            print(f"hil rehearse: real-time scheduling ON: SCHED_FIFO plant {rt.plant_priority} > autopilot "
+                  f"{rt.autopilot_priority} > recorder {rt.recorder_priority}; plant and autopilot on CPU "
+                  f"{rt.plant_cpu}, recorder on CPU {rt.recorder_cpu}; garbage collector frozen", file=sys.stderr)
+        elif args.rt == "on":
+            print(f"hil rehearse: --rt: {why}", file=sys.stderr)
+            return EXIT_USAGE
+        else:
+            print(f"hil rehearse: real-time scheduling off: {why}", file=sys.stderr)
     r = Rehearsal(args.scenario, args.transport, args.mode, args.controller, args.out, args.port,
                   args.can_interface, args.can_channel, args.duration_s, args.rate_hz, quiet=args.json,
-                  signing=not args.no_signing, live=args.live, gcs=args.gcs)
+                  signing=not args.no_signing, live=args.live, gcs=args.gcs, rt=rt)
     results = run_rehearsal(r)
     status = results["exit_status"]
     if args.json:
@@ -267,6 +281,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--live", metavar="[HOST:]PORT", nargs="?", const="127.0.0.1:8765",
                    help="watch it in Foxglove: Open connection, ws://127.0.0.1:8765 (default port 8765)")
     p.add_argument("--gcs", metavar="URL", help="read-only MAVLink ground-station stream, e.g. udpout:127.0.0.1:14550")
+    p.add_argument("--rt", choices=["on", "auto", "off"], nargs="?", const="on", default="off",
+                   help="SCHED_FIFO (plant > autopilot > recorder), CPU placement and a frozen GC for every process; "
+                   "auto: where permitted (make rehearse)")
     p.set_defaults(func=cmd_rehearse)
 
     p = sub.add_parser("review", help="metrics, loop figures, events and plots from a recording alone")

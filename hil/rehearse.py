@@ -13,6 +13,7 @@ from hil.processes import python_module, session_signing_env, start, stop, wait_
 from logs.loop_metrics import run_results
 from logs.recording import read_recording
 from plant_server.scenario import ScenarioError, load_scenario
+from protocols.process_tuning import RtPlan
 from protocols.validate import guidance_problem
 
 DEFAULT_PORT = 14560
@@ -38,6 +39,7 @@ class Rehearsal:
     signing: bool = True  # MAVLink: sign the link with a fresh key for this run
     live: str | None = None  # [HOST:]PORT of a Foxglove live view
     gcs: str | None = None  # read-only ground-station stream (pymavlink connection string)
+    rt: RtPlan | None = None  # SCHED_FIFO, CPU placement and frozen GC for every process
 
     def out_path(self) -> Path:
         if self.out:
@@ -77,11 +79,11 @@ def run_rehearsal(r: Rehearsal) -> dict[str, Any]:
             "--summary-json", str(plant_summary), "--label", f"controller={r.controller}", "--ready-file", str(ready),
             *(["--duration-s", str(r.duration_s)] if r.duration_s else []),
             *(["--rate-hz", str(r.rate_hz)] if r.rate_hz else []),
-            *(["--quiet"] if r.quiet else []), *r.plant_args])
+            *(["--quiet"] if r.quiet else []), *(r.rt.plant_args() if r.rt else []), *r.plant_args])
         ap_argv = python_module("autopilot.cli", [
             *_link_args(r, "autopilot"), "--controller", r.controller, "--summary-json", str(ap_summary),
             "--max-runtime-s", str(duration * 20 + STARTUP_MARGIN_S),
-            *(["--quiet"] if r.quiet else []), *r.autopilot_args])
+            *(["--quiet"] if r.quiet else []), *(r.rt.autopilot_args() if r.rt else []), *r.autopilot_args])
         env = session_signing_env(r.signing and r.transport == "mavlink")
         plant = start(plant_argv, env)
         # Start the autopilot once the plant listens, or its first messages go nowhere.
@@ -107,6 +109,7 @@ def run_rehearsal(r: Rehearsal) -> dict[str, Any]:
         results = {"results": {}, "warnings": ["no recording"]}
     results["recording"] = str(out)
     results["signed"] = r.signing and r.transport == "mavlink"
+    results["rt"] = r.rt is not None
     results["plant"] = summaries["plant"]
     results["autopilot"] = summaries["autopilot"]
     results["exit_status"] = {"plant": plant_status, "autopilot": ap_status}

@@ -65,6 +65,10 @@ def run_studies() -> dict[str, Any]:
         # Unlimited swing: the preset's 400 rad would clip the kick kd/dt above 1 kHz.
         sc = replace(nominal, rate_hz=float(rate), swing_limit_rad=UNLIMITED_SWING_RAD)
         rates[str(rate)] = {"pd": _pitch(simulate(sc, pd)), "fuzzy": _pitch(simulate(sc, fuzzy))}
+    rates_coupled = {}
+    for rate in SAMPLING_RATES_HZ[:4]:  # as the rig runs it: the preset's 400 rad swing limit
+        sc = replace(coupled, rate_hz=float(rate))
+        rates_coupled[str(rate)] = {"pd": _try_pitch(sc, pd), "fuzzy": _try_pitch(sc, fuzzy)}
     delay = {str(d): {"pd": _pitch(simulate(nominal, pd, delay_steps=d)),
                       "fuzzy": _pitch(simulate(nominal, fuzzy, delay_steps=d))} for d in (0, 1, 2)}
     layouts = {
@@ -107,6 +111,7 @@ def run_studies() -> dict[str, Any]:
         "pd_closed_form_sse": pd_closed_form_sse(),
         "pd_gains": {"kp": PAPER_KP, "kd_s": PAPER_KD_S},
         "sampling_rate_hz": rates,
+        "sampling_rate_hz_coupled": rates_coupled,
         "command_delay_steps_at_1khz": delay,
         "fuzzy_layout": layout_study,
         "coupled_yaw_roll_commands_rad": commands,
@@ -141,6 +146,14 @@ def markdown(studies: dict[str, Any]) -> str:
     out += _md(["rate [Hz]", "PD sse", "PD overshoot", "fuzzy sse", "fuzzy overshoot"],
                [[r, _f(v["pd"]["sse"]), _f(v["pd"]["overshoot"]), _f(v["fuzzy"]["sse"]), _f(v["fuzzy"]["overshoot"])]
                 for r, v in studies["sampling_rate_hz"].items()])
+    out += ["", "## Sampling rate, coupled case (paper-coupled, its 400 rad swing limit)", ""]
+
+    def rate_cells(v: Any) -> list[str]:
+        return [c for k in ("pd", "fuzzy") for c in (["diverged", "diverged"] if isinstance(v[k], str) else
+                                                    [_f(v[k]["sse"]), _f(v[k]["overshoot"])])]
+
+    out += _md(["rate [Hz]", "PD sse", "PD overshoot", "fuzzy sse", "fuzzy overshoot"],
+               [[r, *rate_cells(v)] for r, v in studies["sampling_rate_hz_coupled"].items()])
     out += ["", "## Command delay at 1 kHz (paper-nominal)", ""]
     out += _md(["delay [periods]", "PD sse", "PD overshoot", "fuzzy sse", "fuzzy overshoot"],
                [[d, _f(v["pd"]["sse"]), _f(v["pd"]["overshoot"]), _f(v["fuzzy"]["sse"]), _f(v["fuzzy"]["overshoot"])]

@@ -14,6 +14,8 @@ import time
 
 import numpy as np
 
+from protocols.process_tuning import RtPlan, tune_process
+
 PAYLOAD = struct.Struct("<Q52x")  # 60 bytes, the size of a HIL_STATE_QUATERNION packet
 
 
@@ -27,13 +29,17 @@ def echo(port: int, count: int) -> None:
             s.sendto(data, addr)
 
 
-def pingpong(count: int = 5000, rate_hz: float = 1000.0) -> np.ndarray:
-    """Round-trip times (ns) of `count` pings paced at `rate_hz`."""
+def pingpong(count: int = 5000, rate_hz: float = 1000.0, rt: RtPlan | None = None) -> np.ndarray:
+    """Round-trip times (ns) of `count` pings paced at `rate_hz`; with `rt`, the two ends get
+    the plant's and the autopilot's settings (priority, CPU)."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
-    child = subprocess.Popen([sys.executable, "-m", "hil.udp_pingpong", str(port), str(count)],
+    tuning = [] if rt is None else [str(rt.autopilot_priority),
+                                    str(-1 if rt.autopilot_cpu is None else rt.autopilot_cpu)]
+    child = subprocess.Popen([sys.executable, "-m", "hil.udp_pingpong", str(port), str(count), *tuning],
                              stdout=subprocess.PIPE, text=True)
+    restore = _tune_self(rt)
     try:
         assert child.stdout is not None and child.stdout.readline().strip() == "ready"
         rtt = np.empty(count, dtype=np.int64)
@@ -52,10 +58,33 @@ def pingpong(count: int = 5000, rate_hz: float = 1000.0) -> np.ndarray:
         child.wait(10)
         return rtt
     finally:
+        restore()
         if child.poll() is None:
             child.kill()
             child.wait()
 
 
+def _tune_self(rt: RtPlan | None):
+    """Give this (the bench's) process the plant's settings for the ping-pong, undone after."""
+    import os
+
+    if rt is None:
+        return lambda: None
+    policy, param, cpus = os.sched_getscheduler(0), os.sched_getparam(0), os.sched_getaffinity(0)
+    tune_process(rt.plant_priority, rt.plant_cpu, False)
+
+    def undo() -> None:
+        try:
+            os.sched_setscheduler(0, policy, param)
+            os.sched_setaffinity(0, cpus)
+        except OSError:
+            pass
+
+    return undo
+
+
 if __name__ == "__main__":
+    if len(sys.argv) > 3:  # the echo end takes the autopilot's settings
+        cpu = int(sys.argv[4])
+        tune_process(int(sys.argv[3]), None if cpu < 0 else cpu, True)
     echo(int(sys.argv[1]), int(sys.argv[2]))

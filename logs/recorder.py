@@ -99,15 +99,18 @@ class Recorder:
 
     def __init__(self, path: str | Path, metadata: dict[str, dict[str, str]] | None = None,
                  flush_interval_s: float = 0.5, max_backlog_bytes: int = MAX_BACKLOG_BYTES,
-                 live: str | None = None, gcs: str | None = None, gcs_rate_hz: float = 25.0) -> None:
+                 live: str | None = None, gcs: str | None = None, gcs_rate_hz: float = 25.0,
+                 sched_fifo: int | None = None, cpu: int | None = None) -> None:
         """live: [HOST:]PORT of a Foxglove WebSocket view; gcs: a pymavlink connection string
         for a read-only ground-station stream. Both are served by the recorder process."""
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         extra = [*(["--live", live] if live else []), *(["--gcs", gcs, "--gcs-rate-hz", str(gcs_rate_hz)] if gcs
                                                        else [])]
+        tuning = [*(["--sched-fifo", str(sched_fifo)] if sched_fifo else []), *(["--cpu", str(cpu)] if cpu is not None
+                                                                               else [])]
         self._proc = subprocess.Popen(
-            [sys.executable, "-m", "logs.recorder", str(self.path), str(flush_interval_s), *extra],
+            [sys.executable, "-m", "logs.recorder", str(self.path), str(flush_interval_s), *extra, *tuning],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, bufsize=0, start_new_session=True)
         assert self._proc.stdin is not None
         self._pipe = self._proc.stdin
@@ -390,7 +393,14 @@ def main() -> int:
     p.add_argument("--live", metavar="[HOST:]PORT")
     p.add_argument("--gcs", metavar="URL")
     p.add_argument("--gcs-rate-hz", type=float, default=25.0)
+    p.add_argument("--sched-fifo", type=int)
+    p.add_argument("--cpu", type=int)
     args = p.parse_args()
+    if args.sched_fifo or args.cpu is not None:
+        from protocols.process_tuning import tune_process
+
+        for note in tune_process(args.sched_fifo, args.cpu, False):
+            print(f"recorder: {note}", file=sys.stderr)
     live = gcs = None
     if args.live or args.gcs:
         try:

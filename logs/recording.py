@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import orjson
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.records import Channel, Message, Metadata
@@ -92,14 +93,14 @@ class _Columns:
         pending, times = self._pending, self._pending_times
         self._pending, self._pending_times = [], []
         try:
-            self._extend(json.loads(b"[" + b",".join(pending) + b"]"))  # one parse per batch: 2x faster
+            self._extend(_loads(b"[" + b",".join(pending) + b"]"))  # one parse per batch: 2x faster
             self.times.extend(times)
             return
         except (ValueError, KeyError, TypeError, IndexError, OverflowError):
             pass
         for data, t in zip(pending, times):  # a bad document in the batch: one at a time
             try:
-                doc = json.loads(data)
+                doc = _loads(data)
                 if not isinstance(doc, dict):
                     raise TypeError("not an object")
                 self._extend([doc])
@@ -384,9 +385,19 @@ def _fill(run: RunData, f: Any) -> None:
 
 
 
+def _loads(data: bytes) -> Any:
+    """orjson (measured: the review's JSON decoding in a third of the stdlib's time), with the
+    stdlib for what orjson refuses by the standard: the NaN and Infinity tokens that
+    json.dumps(allow_nan=True) writes."""
+    try:
+        return orjson.loads(data)
+    except orjson.JSONDecodeError:
+        return json.loads(data)
+
+
 def _document(data: bytes) -> dict[str, Any] | None:
     try:
-        doc = json.loads(data)
+        doc = _loads(data)
     except ValueError:
         return None
     return doc if isinstance(doc, dict) else None

@@ -10,7 +10,6 @@ from dataclasses import replace
 from pathlib import Path
 
 from logs.recorder import OutputsUnavailable, Recorder
-from plant_server.pacing import tune_process
 from plant_server.scenario import ScenarioError, load_scenario
 from plant_server.server import FAILSAFE_POLICIES, MODES, NoAutopilot, PlantServer, ServerConfig
 from plant_server.versions import versions
@@ -19,6 +18,7 @@ from protocols.config import add_link_arguments, link_config, open_link
 from protocols.mavlink_signing import SigningKeyError
 from protocols.messages import Node
 from protocols.peer_binding import parse_address
+from protocols.process_tuning import tune_process
 from protocols.validate import guidance_problem
 
 # 4: the run finished but did not test the autopilot (loop never closed, mostly failsafe,
@@ -53,6 +53,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sched-fifo", type=rt_priority, metavar="PRIO", help="SCHED_FIFO at this priority if permitted")
     p.add_argument("--cpu", type=nonneg_int, help="pin to this CPU")
     p.add_argument("--freeze-gc", action="store_true", help="freeze and disable the garbage collector for the run")
+    p.add_argument("--recorder-sched-fifo", type=rt_priority, metavar="PRIO", help="the recorder process's priority")
+    p.add_argument("--recorder-cpu", type=nonneg_int, help="pin the recorder process to this CPU")
     p.add_argument("--summary-json", metavar="FILE", help="also write the run summary as JSON")
     p.add_argument("--label", action="append", default=[], metavar="KEY=VALUE",
                    help="recorded in the run metadata (e.g. controller=fuzzy); repeatable")
@@ -112,7 +114,8 @@ def main(argv: list[str] | None = None) -> int:
             "versions": versions(),
         }
         try:
-            recorder = Recorder(args.record, meta, live=args.live, gcs=args.gcs, gcs_rate_hz=args.gcs_rate_hz)
+            recorder = Recorder(args.record, meta, live=args.live, gcs=args.gcs, gcs_rate_hz=args.gcs_rate_hz,
+                                sched_fifo=args.recorder_sched_fifo, cpu=args.recorder_cpu)
         except OutputsUnavailable as exc:
             print(f"plant-server: {exc}", file=sys.stderr)
             link.close()

@@ -8,8 +8,6 @@ tens of microseconds.
 
 from __future__ import annotations
 
-import gc
-import os
 import time
 from array import array
 from dataclasses import dataclass, field
@@ -63,27 +61,3 @@ class RealtimePacer:
         else:
             self.deadline_ns += self.period_ns
         return late
-
-
-def tune_process(realtime_priority: int | None, cpu: int | None, freeze_gc: bool) -> list[str]:
-    """Optional real-time settings; returns one line per setting saying what happened."""
-    notes = []
-    if cpu is not None:
-        try:
-            os.sched_setaffinity(0, {cpu})
-            notes.append(f"pinned to CPU {cpu}")
-        except (OSError, AttributeError) as exc:
-            notes.append(f"could not pin to CPU {cpu}: {exc}")
-    if realtime_priority is not None:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(realtime_priority))
-            notes.append(f"SCHED_FIFO priority {realtime_priority}")
-        except (OSError, AttributeError) as exc:
-            notes.append(f"SCHED_FIFO not permitted ({exc}); running SCHED_OTHER "
-                         "(needs root or CAP_SYS_NICE / an rtprio limit)")
-    if freeze_gc:
-        gc.collect()
-        gc.freeze()
-        gc.disable()
-        notes.append("garbage collector frozen and disabled for the run")
-    return notes

@@ -15,8 +15,12 @@ def test_bench_quick_writes_report_json_and_histograms(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "latency p50" in out and "lockstep at 1 kHz" in out
     doc = json.loads((tmp_path / "results.json").read_text())
-    assert [r["rate_hz"] for r in doc["realtime"] if r["transport"] == "mavlink"] == [250.0, 1000.0]
+    assert [r["rate_hz"] for r in doc["realtime"] if r["transport"] == "mavlink" and not r["rt"]] == [250.0, 1000.0]
+    if doc["rt_permitted"]:  # the same rows again with the real-time settings, in the same run
+        assert [r["rate_hz"] for r in doc["realtime"] if r["rt"]] == [250.0, 1000.0]
+        assert [ls["rt"] for ls in doc["lockstep"]] == [False, True]
     for r in doc["realtime"]:
+        assert r["failed"] is None, r  # PD on the coupled case is stable at every rate
         assert r["floor_p50_us"] > 0 and r["latency_p50_us"] > 0 and 0 <= r["on_time_fraction"] <= 1
     assert (tmp_path / "report.md").read_text().startswith("# hil bench report")
     assert len(list(tmp_path.glob("latency-*.png"))) == len(doc["realtime"])

@@ -271,6 +271,22 @@ def test_the_ray_engine_equals_the_local_engine_bit_for_bit(tmp_path, small, cap
     assert pq.read_table(remote / "cases.parquet").equals(pq.read_table(local / "cases.parquet"))
 
 
+def test_a_failing_batch_is_retried_by_ray_and_reported(tmp_path, small, monkeypatch, capsys):
+    ray = pytest.importorskip("ray", reason="Ray is the [cluster] extra; make test installs it")
+    from hil.campaign import FAIL_ONCE_ENV
+
+    monkeypatch.setenv(FAIL_ONCE_ENV, "fuzzy-000-00002")
+    out = tmp_path / "ray-retry"
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, _node_ip_address="127.0.0.1")
+    try:
+        assert hil_main(["campaign", "run", str(small), "--out", str(out), "--engine", "ray", "--json"]) == 0
+    finally:
+        ray.shutdown()
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["retried_batches"] == ["fuzzy-000-00002"] and summary["failed_batches"] == {}
+    assert pq.read_table(out / "cases.parquet").num_rows == 80
+
+
 def test_wilson_interval_and_spearman_against_scipy():
     for passes, n in ((0, 10), (7, 10), (95, 100), (100, 100), (1234, 5000)):
         ref = stats.binomtest(passes, n).proportion_ci(confidence_level=0.95, method="wilson")

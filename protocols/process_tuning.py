@@ -1,0 +1,72 @@
+"""Real-time settings of the rig's processes: SCHED_FIFO priority, CPU placement, frozen GC.
+
+Shared by the plant server, the autopilot, the recorder and the benches' floor, each of
+which applies its own settings at start and says what took effect. `--rt` (hil rehearse,
+hil bench) gives the plant the highest priority, the autopilot the next and the recorder the
+lowest, and places them as measured best on this 2-core machine (README, Real-time).
+"""
+
+from __future__ import annotations
+
+import gc
+import os
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class RtPlan:
+    """Priorities (SCHED_FIFO, 1-99) and CPUs of each process of a run."""
+
+    plant_priority: int = 50
+    autopilot_priority: int = 40
+    recorder_priority: int = 30
+    plant_cpu: int | None = 1
+    autopilot_cpu: int | None = 1
+    recorder_cpu: int | None = 0
+
+    def plant_args(self) -> list[str]:
+        return ["--sched-fifo", str(self.plant_priority), "--freeze-gc",
+                *(["--cpu", str(self.plant_cpu)] if self.plant_cpu is not None else []),
+                "--recorder-sched-fifo", str(self.recorder_priority),
+                *(["--recorder-cpu", str(self.recorder_cpu)] if self.recorder_cpu is not None else [])]
+
+    def autopilot_args(self) -> list[str]:
+        return ["--sched-fifo", str(self.autopilot_priority), "--freeze-gc",
+                *(["--cpu", str(self.autopilot_cpu)] if self.autopilot_cpu is not None else [])]
+
+
+def rt_permitted() -> tuple[bool, str]:
+    """Whether this process may use SCHED_FIFO (tried, then undone), and why not."""
+    if not hasattr(os, "sched_setscheduler"):
+        return False, "no sched_setscheduler on this platform"
+    try:
+        before = os.sched_getscheduler(0), os.sched_getparam(0)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+        os.sched_setscheduler(0, before[0], before[1])
+        return True, "SCHED_FIFO permitted"
+    except OSError as exc:
+        return False, f"SCHED_FIFO not permitted ({exc.strerror}: needs root, CAP_SYS_NICE or an rtprio limit)"
+
+
+def tune_process(realtime_priority: int | None, cpu: int | None, freeze_gc: bool) -> list[str]:
+    """Optional real-time settings; returns one line per setting saying what happened."""
+    notes = []
+    if cpu is not None:
+        try:
+            os.sched_setaffinity(0, {cpu})
+            notes.append(f"pinned to CPU {cpu}")
+        except (OSError, AttributeError) as exc:
+            notes.append(f"could not pin to CPU {cpu}: {exc}")
+    if realtime_priority is not None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(realtime_priority))
+            notes.append(f"SCHED_FIFO priority {realtime_priority}")
+        except (OSError, AttributeError) as exc:
+            notes.append(f"SCHED_FIFO not permitted ({exc}); running SCHED_OTHER "
+                         "(needs root or CAP_SYS_NICE / an rtprio limit)")
+    if freeze_gc:
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        notes.append("garbage collector frozen and disabled for the run")
+    return notes
