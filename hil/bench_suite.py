@@ -247,10 +247,40 @@ def _lockstep_text(doc: dict[str, Any]) -> str:
                      f"(latency p50 {ls['latency_p50_us']:.0f} us)" for ls in doc["lockstep"])
 
 
+def targets(doc: dict[str, Any]) -> list[str]:
+    """Each target of the real-time work against this run: met, or missed by how much."""
+    def row(rt: bool) -> dict[str, Any] | None:
+        return next((r for r in doc["realtime"] if r["transport"] == "mavlink" and r["rate_hz"] == 1000.0
+                     and r["rt"] is rt and not r.get("failed")), None)
+
+    def check(name: str, value: float | None, target: float, higher_is_better: bool, unit: str = "") -> str:
+        if value is None:
+            return f"  {name}: not measured in this run"
+        ok = value >= target if higher_is_better else value <= target
+        miss = (target - value) if higher_is_better else (value - target)
+        return f"  {name}: {value:.4g}{unit} (target {'>=' if higher_is_better else '<='} {target:g}{unit}) " + \
+            ("met" if ok else f"MISSED by {miss:.3g}{unit}")
+
+    out = ["targets at 1 kHz, MAVLink, recording on:"]
+    rt, plain = row(True), row(False)
+    if rt is not None:
+        out += [check("--rt periods on time", 100 * rt["on_time_fraction"], 99.9, True, " %"),
+                check("--rt step lateness p99", rt["lateness_p99_us"], 100.0, False, " us"),
+                check("--rt latency p50 / floor", rt["ratio_to_floor"], 3.0, False, "x"),
+                check("--rt latency p99", rt["latency_p99_us"], 300.0, False, " us")]
+    ls = [x for x in doc["lockstep"] if x["rt"]] or doc["lockstep"]
+    out.append(check("lockstep speed" + (" (--rt)" if ls[0]["rt"] else ""), ls[0]["realtime_factor"], 10.0, True,
+                     "x real time"))
+    if plain is not None:
+        out.append(check("without --rt, periods on time", 100 * plain["on_time_fraction"], 99.5, True, " %"))
+    return out
+
+
 def format_suite(doc: dict[str, Any]) -> str:
     return (f"{doc['scenario']}, {doc['controller']}; real-time settings: {doc['rt_note']}\n"
             + format_table(HEADERS, _table_rows(doc))
             + f"\nlockstep at 1 kHz: {_lockstep_text(doc)}"
+            + "\n" + "\n".join(targets(doc))
             + ("" if "can" in doc["transports"] else "\nCAN: skipped (no vcan0 on this machine)")
             + ("\n\nlive outputs (served by the recorder process):\n"
                + format_table(OUTPUT_HEADERS, _output_table_rows(doc)) if doc.get("outputs") else ""))
@@ -262,7 +292,7 @@ def report_markdown(doc: dict[str, Any]) -> str:
              "transport, with the same real-time settings as the row.", "",
              "| " + " | ".join(HEADERS) + " |", "|" + "---|" * len(HEADERS)]
     lines += ["| " + " | ".join(r) + " |" for r in _table_rows(doc)]
-    lines += ["", f"Lockstep at 1 kHz: {_lockstep_text(doc)}.", ""]
+    lines += ["", f"Lockstep at 1 kHz: {_lockstep_text(doc)}.", "", *targets(doc), ""]
     if doc.get("outputs"):
         lines += ["Live outputs, same run (the two runs without give the run-to-run noise):", "",
                   "| " + " | ".join(OUTPUT_HEADERS) + " |", "|" + "---|" * len(OUTPUT_HEADERS)]
