@@ -39,8 +39,10 @@ test-vcan: $(STAMP)
 	fi
 
 # The second main job: a 10,000-case dispersion campaign, PD against fuzzy (about 30 s here).
+# Each run replaces the previous results in out/campaigns/coupled-dispersions.
 campaign: $(STAMP)
-	$(BIN)/hil campaign run campaigns/coupled-dispersions.toml --out out/campaigns/coupled-dispersions-$$(date +%Y%m%d-%H%M%S)
+	rm -rf out/campaigns/coupled-dispersions
+	$(BIN)/hil campaign run campaigns/coupled-dispersions.toml --out out/campaigns/coupled-dispersions
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
