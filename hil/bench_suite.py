@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.processes import free_udp_port
+from hil.processes import free_tcp_port, free_udp_port
 from hil.rehearse import Rehearsal, run_rehearsal
 from hil.udp_pingpong import pingpong
 from logs.loop_metrics import latencies_ns
@@ -173,9 +173,7 @@ def output_rows(out: Path, duration: float) -> list[dict[str, Any]]:
         extra: dict[str, str] = {}
         viewer = sink = None
         if label.startswith("live"):
-            with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-                s.bind(("127.0.0.1", 0))
-                port = s.getsockname()[1]
+            port = free_tcp_port()
             extra["live"] = f"127.0.0.1:{port}"
             viewer = CountingViewer(f"ws://127.0.0.1:{port}")
             viewer.start()

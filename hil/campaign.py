@@ -11,8 +11,10 @@ or the order of completion: each lane is its case alone.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import sys
 import time
 from collections import defaultdict
 from dataclasses import dataclass
@@ -167,9 +169,6 @@ def execute(spec: CampaignSpec, batches: list[Batch], out: Path, engine: str = "
     start = time.monotonic()
     try:
         if engine == "ray":
-            import contextlib
-            import sys
-
             # Ray prints its own notices (a task retried, a worker lost) on the driver's stdout,
             # which belongs to --json's document: send them to stderr.
             with contextlib.redirect_stdout(sys.stderr):

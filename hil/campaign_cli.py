@@ -186,31 +186,30 @@ def cmd_rerun(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_scenario(args: argparse.Namespace) -> int:
+def case_toml(out: Path, case: int) -> str:
+    """Case `case` of the campaign in `out` as a scenario file's text."""
     from plant_server.scenario import to_toml
 
+    spec, scenario, _, values = case_of(out, case, None)
+    data = scenario.to_dict()
+    data["name"] = f"{spec.name}-case-{case}"
+    data["description"] = f"Case {case} of campaign {spec.name} (seed {spec.seed}): {values}"
+    return to_toml(data)
+
+
+def cmd_scenario(args: argparse.Namespace) -> int:
     try:
-        spec, scenario, _, values = case_of(Path(args.dir), args.case, None)
+        print(case_toml(Path(args.dir), args.case), end="")
     except SpecError as exc:
         print(f"hil campaign: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    data = scenario.to_dict()
-    data["name"] = f"{spec.name}-case-{args.case}"
-    data["description"] = f"Case {args.case} of campaign {spec.name} (seed {spec.seed}): {values}"
-    print(to_toml(data), end="")
     return 0
 
 
 def scenario_file(out: Path, case: int) -> Path:
     """Case `case` as a TOML file in a fresh temporary folder (for a two-process re-flight)."""
-    from plant_server.scenario import to_toml
-
-    spec, scenario, _, _ = case_of(out, case, None)
-    folder = Path(tempfile.mkdtemp(prefix="hil-case-"))
-    path = folder / f"case-{case}.toml"
-    data = scenario.to_dict()
-    data["name"] = f"{spec.name}-case-{case}"
-    path.write_text(to_toml(data), encoding="utf-8")
+    path = Path(tempfile.mkdtemp(prefix="hil-case-")) / f"case-{case}.toml"
+    path.write_text(case_toml(out, case), encoding="utf-8")
     return path
 
 

@@ -32,6 +32,13 @@ def free_udp_port() -> int:
         return s.getsockname()[1]
 
 
+def free_tcp_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing holds right now (for a live view)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def session_signing_env(signing: bool) -> dict[str, str]:
     """A fresh MAVLink signing key for one run's two processes, through the environment
     (never the command line, which `ps` shows); empty when signing is off."""

@@ -12,9 +12,8 @@ from typing import Any
 from hil.processes import python_module, session_signing_env, start, stop, wait_until_ready
 from logs.loop_metrics import run_results
 from logs.recording import read_recording
-from plant_server.scenario import ScenarioError, load_scenario
+from plant_server.scenario import load_scenario
 from protocols.process_tuning import RtPlan
-from protocols.validate import guidance_problem
 
 DEFAULT_PORT = 14560
 STARTUP_MARGIN_S = 60.0
@@ -63,9 +62,7 @@ def _link_args(r: Rehearsal, role: str) -> list[str]:
 def run_rehearsal(r: Rehearsal) -> dict[str, Any]:
     """Run both processes to the end of the scenario; returns results, summaries and exit codes."""
     scenario = load_scenario(r.scenario)  # fail here, with the scenario's own message, not in a child
-    problem = guidance_problem(r.transport, *scenario.command.as_tuple())
-    if problem is not None:
-        raise ScenarioError(f"{scenario.source}: [command] {problem[0]}: {problem[1]}")
+    scenario.check_transport(r.transport)
     duration = r.duration_s or scenario.duration_s
     out = r.out_path()
     out.parent.mkdir(parents=True, exist_ok=True)

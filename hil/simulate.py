@@ -29,11 +29,11 @@ class Trajectory:
     command: np.ndarray  # (n, 3): delta_theta, delta_psi, delta_phi achieved (after the actuator)
     reference: tuple[float, float, float]  # pitch, yaw, roll
     saturation_counts: dict[str, int]
-    commanded: np.ndarray | None = None  # (n, 3): what the autopilot asked for, before the actuator
+    commanded: np.ndarray  # (n, 3): what the autopilot asked for, before the actuator
+    rate_limited: np.ndarray  # (n, 3) bool: the rate limit acted in period k
+    position_limited: np.ndarray  # (n, 3) bool: the position limit acted in period k
+    rate_limit_counts: dict[str, int]
     measured: np.ndarray | None = None  # (n, 6): what the autopilot saw (None: the true state)
-    rate_limited: np.ndarray | None = None  # (n, 3) bool: the rate limit acted in period k
-    position_limited: np.ndarray | None = None  # (n, 3) bool: the position limit acted in period k
-    rate_limit_counts: dict[str, int] | None = None
 
     def angle(self, channel: str) -> np.ndarray:
         return self.state[:, {"pitch": 2, "yaw": 1, "roll": 0}[channel]]
@@ -50,9 +50,8 @@ class Trajectory:
         dt = float(self.t_s[1] - self.t_s[0]) if len(self.t_s) > 1 else 0.0
         out = {}
         for i, ch in enumerate(CHANNEL_NAMES):
-            rate = 0.0 if self.rate_limited is None else float(self.rate_limited[:, i].sum()) * dt
-            pos = float(self.position_limited[:, i].sum()) * dt if self.position_limited is not None else 0.0
-            out[ch] = {"rate_limit_s": rate, "position_limit_s": pos}
+            out[ch] = {"rate_limit_s": float(self.rate_limited[:, i].sum()) * dt,
+                       "position_limit_s": float(self.position_limited[:, i].sum()) * dt}
         return out
 
 
@@ -97,8 +96,8 @@ def simulate(scenario: Scenario, config: AutopilotConfig, delay_steps: int = 0) 
         position_limited.append(position)
     t = np.arange(n) * dt
     return Trajectory(t, np.array(states), np.array(commands), ref, plant.saturation_counts, np.array(commanded),
-                      np.array(measured) if scenario.sensors.enabled else None, np.array(rate_limited),
-                      np.array(position_limited), plant.rate_limit_counts)
+                      np.array(rate_limited), np.array(position_limited), plant.rate_limit_counts,
+                      np.array(measured) if scenario.sensors.enabled else None)
 
 
 def record_offline(tr: Trajectory, scenario: Scenario, controller: str, path: Path) -> Path:
@@ -108,7 +107,7 @@ def record_offline(tr: Trajectory, scenario: Scenario, controller: str, path: Pa
     import json
 
     from logs.recorder import McapSink
-    from logs.schemas import TRUE_STATE_TOPIC
+    from logs.schemas import TRUE_STATE_TOPIC, true_state_document
     from plant_server.versions import versions
     from protocols.link import WireRecord
     from protocols.memory import encode_json
@@ -129,7 +128,7 @@ def record_offline(tr: Trajectory, scenario: Scenario, controller: str, path: Pa
         sink.wire(WireRecord(direction, t_ns, "memory", (encode_json(message),), (message,)))
 
     wire("tx", 0, Guidance(*tr.reference))
-    commanded = tr.command if tr.commanded is None else tr.commanded
+    commanded = tr.commanded
     n = len(tr.t_s)
     sent = tr.state if tr.measured is None else tr.measured
     for k in range(n):
@@ -137,17 +136,13 @@ def record_offline(tr: Trajectory, scenario: Scenario, controller: str, path: Pa
         t_us = round(k * 1e6 / scenario.rate_hz)
         wire("tx", t_ns, VehicleState(k, t_us, *map(float, sent[k]), 0))
         if tr.measured is not None:
-            x = tr.state[k]
-            sink.json(TRUE_STATE_TOPIC, t_ns, {"seq": k, "sim_time_us": t_us, **dict(zip(
-                ("phi_rad", "psi_rad", "theta_rad", "w_x_rad_s", "w_y_rad_s", "w_z_rad_s"), map(float, x))),
-                "flags": 0})
+            sink.json(TRUE_STATE_TOPIC, t_ns, true_state_document(k, t_us, tr.state[k]))
         c = commanded[k]
         wire("rx", t_ns, SwingCommand(k, t_us, float(c[0]), float(c[1]), float(c[2]), 0, 0))
         if k + 1 < n:
             a = tr.command[k]
-            rate = [False] * 3 if tr.rate_limited is None else [bool(v) for v in tr.rate_limited[k]]
-            position = [bool(v) for v in (np.abs(a) >= scenario.swing_limit_rad)] if tr.position_limited is None \
-                else [bool(v) for v in tr.position_limited[k]]
+            rate = [bool(v) for v in tr.rate_limited[k]]
+            position = [bool(v) for v in tr.position_limited[k]]
             sink.json("/plant/step", t_ns, {"seq": k, "sim_time_us": t_us, "applied_rad": [float(v) for v in a],
                                             "commanded_rad": [float(v) for v in c], "command_seq": k,
                                             "failsafe": False, "saturated": any(position), "rate_limited": rate,

@@ -11,6 +11,7 @@ import struct
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -64,7 +65,7 @@ def pingpong(count: int = 5000, rate_hz: float = 1000.0, rt: RtPlan | None = Non
             child.wait()
 
 
-def _tune_self(rt: RtPlan | None):
+def _tune_self(rt: RtPlan | None) -> Callable[[], None]:
     """Give this (the bench's) process the plant's settings for the ping-pong, undone after."""
     import os
 

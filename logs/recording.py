@@ -24,6 +24,7 @@ from mcap.reader import make_reader
 from mcap.records import Channel, Message, Metadata
 from mcap.stream_reader import StreamReader
 
+from logs.schemas import TRUE_STATE_TOPIC
 from protocols.can_codec import ALIVE_COUNTER_MASK, CAN_ID_MASK
 from protocols.can_codec import counter_fields as can_counter_fields
 from protocols.mavlink_codec import sequence_fields as mavlink_sequence_fields
@@ -48,7 +49,6 @@ STEP_FIELDS = ("seq", "sim_time_us", "delta_theta_rad", "delta_psi_rad", "delta_
                "late_ns", "command_seq", *LIMIT_FIELDS)
 _INT_FIELDS = {"seq", "sim_time_us", "state_seq", "state_time_us", "compute_time_us", "flags", "failsafe",
                "saturated", "late_ns", "command_seq", *LIMIT_FIELDS}
-TRUE_STATE_TOPIC = "/plant/true_state"
 
 
 class NotARecording(ValueError):

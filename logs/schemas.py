@@ -83,3 +83,9 @@ def schema_bytes(schema: dict[str, Any]) -> bytes:
 
 # The plant's true state, recorded beside the measured one it sends when a sensor model is on.
 TRUE_STATE_TOPIC = "/plant/true_state"
+
+
+def true_state_document(seq: int, sim_time_us: int, state: tuple[float, ...] | list[float]) -> dict[str, Any]:
+    """A /plant/true_state document: the VehicleState schema's fields for state (phi, psi,
+    theta, w_x, w_y, w_z) of sample seq."""
+    return dict(zip(MESSAGE_SCHEMAS["VehicleState"]["properties"], (seq, sim_time_us, *map(float, state), 0)))

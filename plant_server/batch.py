@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from plant_server.disturbance import AXES
+from plant_server.plant import is_paper
 from plant_server.scenario import Scenario
 from plant_server.schedule import SCHEDULED
 from plant_server.vehicle import MAX_ABS_PSI_RAD, earth_rate_launch_frame
@@ -105,7 +106,7 @@ class BatchPlant:
         self.zeta = _col([x.servo_damping_ratio for x in a])
         self.rate_limit = _col([math.inf if x.rate_limit_rad_s is None else x.rate_limit_rad_s for x in a])
         self.dead_band = _col([x.dead_band_rad for x in a])
-        self.paper = np.array([s.plant().paper for s in scenarios])
+        self.paper = np.array([is_paper(x, s.disturbance, s.schedule) for x, s in zip(a, scenarios)])
         # Internally component-major, (3, B) and (6, B): every row is contiguous.
         self.delayed: deque[np.ndarray] = deque([np.zeros((3, b))] * first.actuator.delay_periods)
         self.position = np.zeros((3, b))

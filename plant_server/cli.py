@@ -19,7 +19,6 @@ from protocols.mavlink_signing import SigningKeyError
 from protocols.messages import Node
 from protocols.peer_binding import parse_address
 from protocols.process_tuning import tune_process
-from protocols.validate import guidance_problem
 
 # 4: the run finished but did not test the autopilot (loop never closed, mostly failsafe,
 # recording failed): its summary's "warnings" say why.
@@ -72,9 +71,7 @@ def main(argv: list[str] | None = None) -> int:
             scenario = replace(scenario, rate_hz=args.rate_hz)
         if args.duration_s is not None:
             scenario = replace(scenario, duration_s=args.duration_s)
-        problem = guidance_problem(args.transport, *scenario.command.as_tuple())
-        if problem is not None:
-            raise ScenarioError(f"{scenario.source}: [command] {problem[0]}: {problem[1]}")
+        scenario.check_transport(args.transport)
         config = ServerConfig(mode=args.mode, wait_for_autopilot_s=args.wait_s,
                               command_timeout_s=args.command_timeout_s,
                               stale_after_periods=args.stale_after_periods, failsafe=args.failsafe)

@@ -32,6 +32,11 @@ from plant_server.vehicle import (
 )
 
 
+def is_paper(actuator: ActuatorConfig, disturbance: DisturbanceConfig, schedule: CoefficientSchedule | None) -> bool:
+    """Every realism effect off: a step is the frozen model's `advance` under the clipped command."""
+    return actuator.is_paper and not disturbance.active and schedule is None
+
+
 @dataclass
 class Plant:
     model: VehicleModel
@@ -56,7 +61,7 @@ class Plant:
         self.period_s = 1.0 / self.rate_hz
         self.applied: Command = (0.0, 0.0, 0.0)  # achieved deflection at the end of the last period
         self.commanded: Command = (0.0, 0.0, 0.0)  # what the last step was asked for
-        self.paper = self.actuator.is_paper and not self.disturbance.active and self.schedule is None
+        self.paper = is_paper(self.actuator, self.disturbance, self.schedule)
         self.servos = Servos(self.actuator)
         self._finite = SwingLimiter(math.inf)  # the general path's guard against NaN and inf
         self._disturbance = Disturbance(self.disturbance, self.rate_hz) if self.disturbance.active else None

@@ -72,6 +72,14 @@ class Scenario:
     def actuator_config(self) -> ActuatorConfig:
         return replace(self.actuator, swing_limit_rad=self.swing_limit_rad)
 
+    def check_transport(self, transport: str) -> None:
+        """Refuse command angles the transport cannot carry as themselves (ScenarioError)."""
+        from protocols.validate import guidance_problem
+
+        problem = guidance_problem(transport, *self.command.as_tuple())
+        if problem is not None:
+            raise ScenarioError(f"{self.source}: [command] {problem[0]}: {problem[1]}")
+
     def plant(self) -> Plant:
         """A fresh plant core for this scenario (the offline simulator and the server use it)."""
         from plant_server.plant import Plant

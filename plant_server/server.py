@@ -30,6 +30,7 @@ from typing import Any, TextIO
 
 from logs.percentiles import percentiles_us
 from logs.recorder import Recorder
+from logs.schemas import true_state_document
 from plant_server.pacing import RealtimePacer
 from plant_server.scenario import Scenario
 from plant_server.vehicle import ModelDomainError
@@ -237,10 +238,7 @@ class PlantServer:
             flags |= StateFlags.SATURATED
         state = VehicleState(k, t_us, s[0], s[1], s[2], s[3], s[4], s[5], int(flags))
         if self.recorder is not None and self.scenario.sensors.enabled:
-            x = self.plant.state
-            self.recorder.true_state(time.monotonic_ns(), {
-                "seq": k, "sim_time_us": t_us, "phi_rad": x[0], "psi_rad": x[1], "theta_rad": x[2],
-                "w_x_rad_s": x[3], "w_y_rad_s": x[4], "w_z_rad_s": x[5], "flags": 0})
+            self.recorder.true_state(time.monotonic_ns(), true_state_document(k, t_us, self.plant.state))
         t = self.link.send(state)
         if self.recorder is not None:
             self.recorder.commit()  # now, while the autopilot computes its answer (never blocks)

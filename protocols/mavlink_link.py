@@ -88,7 +88,7 @@ class MavlinkLink(Link):
             if exc.errno in (errno.EAGAIN, errno.EWOULDBLOCK, errno.ECONNREFUSED):
                 return None
             raise
-        self._rx_address: Address = (address[0], address[1])
+        self._rx_address = (address[0], address[1])
         return data or None
 
     def unbound_report(self) -> str:

@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 import threading
 from collections import deque
-from dataclasses import asdict, fields
+from dataclasses import MISSING, asdict, fields
 
 from protocols.link import Link, Rejection, Tap
 from protocols.messages import MESSAGE_TYPES, Health, Message, Mode, Node
@@ -21,6 +21,8 @@ MAX_UNIT_BYTES = 4096
 # (not a bool) where it has a float. Checked before construction, so a mistyped unit
 # is a rejection here and not a TypeError later in the value checks.
 _FIELD_KINDS = {t.__name__: {f.name: f.type for f in fields(t)} for t in MESSAGE_TYPES}
+_REQUIRED = {t.__name__: [f.name for f in fields(t) if f.default is MISSING] for t in MESSAGE_TYPES}
+_INTEGER_KINDS = {"int", *(e.__name__ for e in _ENUM_FIELDS.values())}
 
 
 def _field_problem(name: str, doc: dict) -> str | None:
@@ -29,10 +31,9 @@ def _field_problem(name: str, doc: dict) -> str | None:
         kind = kinds.get(key)
         if kind is None:
             return f"{name} has no field {key!r}"
-        if isinstance(value, bool) or not isinstance(value, int if kind in ("int", "Node", "Mode", "Health")
-                                                    else (int, float)):
+        if isinstance(value, bool) or not isinstance(value, int if kind in _INTEGER_KINDS else (int, float)):
             return f"{name}.{key}: {type(value).__name__} {value!r} where {kind} is expected"
-    missing = [k for k in kinds if k not in doc and k not in ("flags", "compute_time_us")]
+    missing = [k for k in _REQUIRED[name] if k not in doc]
     if missing:
         return f"{name} lacks {', '.join(missing)}"
     return None

@@ -18,7 +18,7 @@ import pytest
 from pymavlink import mavutil
 from websockets.sync.client import connect
 
-from hil.processes import free_udp_port, wait_until_ready
+from hil.processes import free_tcp_port, free_udp_port, wait_until_ready
 from logs.recording import read_recording
 
 REPO = Path(__file__).resolve().parents[1]
@@ -27,14 +27,6 @@ pytestmark = pytest.mark.timeout(120)
 # "foxglove.sdk.v1" (what the Foxglove app offers too). Offer both, as a client should.
 SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
 MESSAGE_DATA = 0x01
-
-
-def free_tcp_port() -> int:
-    import socket
-
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 
