@@ -244,6 +244,13 @@ def cmd_bench_campaign(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_placement(args: argparse.Namespace) -> int:
+    from hil.bench_placement import run_placement_benchmark
+
+    print(run_placement_benchmark(args.duration_s, args.runs))
+    return 0
+
+
 def cmd_bench_codecs(args: argparse.Namespace) -> int:
     from hil.bench_codecs import run_codec_benchmark
 
@@ -353,6 +360,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--runs", type=int, default=10_000, help="cases of the campaign run (0: skip it)")
     b.add_argument("--workers", type=positive_int)
     b.set_defaults(func=cmd_bench_campaign)
+    b = bench.add_parser("placement", help="CPU placements of the processes under SCHED_FIFO, against each other")
+    b.add_argument("--duration-s", type=positive_float, default=3.0)
+    b.add_argument("--runs", type=positive_int, default=3)
+    b.set_defaults(func=cmd_bench_placement)
     b = bench.add_parser("codecs", help="encode + decode microseconds per message of each wire mapping")
     b.add_argument("--n", type=positive_int, default=2000, help="messages per timing run")
     b.set_defaults(func=cmd_bench_codecs)

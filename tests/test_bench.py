@@ -32,3 +32,18 @@ def test_bench_codecs_and_sim_print_figures(capsys):
     assert hil_main(["bench", "sim", "--sim-seconds", "0.5"]) == 0
     out = capsys.readouterr().out
     assert "mavlink" in out and "can" in out and "real time" in out
+
+
+@pytest.mark.timeout(300)
+def test_bench_placement_prints_every_placement(capsys):
+    from protocols.process_tuning import rt_permitted
+
+    assert hil_main(["bench", "placement", "--duration-s", "0.5", "--runs", "1"]) == 0
+    out = capsys.readouterr().out
+    if rt_permitted()[0]:
+        from hil.bench_placement import PLACEMENTS
+
+        rows = [line for line in out.splitlines() if line.startswith(tuple(PLACEMENTS))]
+        assert len(rows) == len(PLACEMENTS) and all(row.rstrip().endswith(" 1") for row in rows)  # one run each
+    else:
+        assert "not permitted" in out
