@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 	@touch $(STAMP)
 
 rehearse: $(STAMP)
-	$(BIN)/hil rehearse --scenario paper-nominal --transport mavlink --mode realtime --out out/rehearsal.mcap
+	$(BIN)/hil rehearse --scenario paper-nominal --transport mavlink --mode realtime --rt auto --out out/rehearsal.mcap
 
 test: $(STAMP)
 	$(BIN)/ruff check .

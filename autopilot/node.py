@@ -141,7 +141,8 @@ class AutopilotNode:
             if self.config.max_runtime_s is not None and now - start > self.config.max_runtime_s:
                 outcome = "max runtime reached"
                 break
-            self._heartbeat(now)
+            if self.mode is not Mode.RUNNING:
+                self._heartbeat(now)  # while running, after each answer (below)
             self._watchdog(now)
             got = self.link.recv(0.05)
             if got is None:
@@ -157,6 +158,8 @@ class AutopilotNode:
                     self._next_heartbeat = 0.0
                 self._last_state_mono = time.monotonic()
                 self._answer(msg)
+                # In the slack after the answer: sent before it, the heartbeat would delay it.
+                self._heartbeat(self._last_state_mono)
             elif isinstance(msg, Guidance):
                 self.reference = msg.as_tuple()
             elif isinstance(msg, PlantAnnouncement):

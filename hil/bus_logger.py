@@ -48,11 +48,14 @@ def record_bus(interface: str | None, channel: str | None, out: str, duration_s:
                 stopped_by = "recording failed"
                 break
         # A clean stop loses nothing already on the bus: drain the socket until it is quiet.
-        units = -1
-        while units != link.counters.rx_units and not recorder.failed:
+        # Quiet is a wait that neither returned a message nor read a frame: one frame can
+        # complete two messages, and the second is returned without reading.
+        while not recorder.failed:
             units = link.counters.rx_units
-            link.recv(0.05)
+            got = link.recv(0.05)
             recorder.commit()
+            if got is None and link.counters.rx_units == units:
+                break
     finally:
         link.close()
         recorder.close()

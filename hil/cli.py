@@ -71,9 +71,7 @@ def cmd_rehearse(args: argparse.Namespace) -> int:
         ok, why = rt_permitted()
         if ok:
             rt = RtPlan()
-            print(f"hil rehearse: real-time scheduling ON: SCHED_FIFO plant {rt.plant_priority} > autopilot "
-                  f"{rt.autopilot_priority} > recorder {rt.recorder_priority}; plant and autopilot on CPU "
-                  f"{rt.plant_cpu}, recorder on CPU {rt.recorder_cpu}; garbage collector frozen", file=sys.stderr)
+            print(f"hil rehearse: real-time scheduling ON: {rt.describe()}", file=sys.stderr)
         elif args.rt == "on":
             print(f"hil rehearse: --rt: {why}", file=sys.stderr)
             return EXIT_USAGE

@@ -18,7 +18,7 @@ from protocols.config import add_link_arguments, link_config, open_link
 from protocols.mavlink_signing import SigningKeyError
 from protocols.messages import Node
 from protocols.peer_binding import parse_address
-from protocols.process_tuning import tune_process
+from protocols.process_tuning import hold_cpu_latency, tune_process
 
 # 4: the run finished but did not test the autopilot (loop never closed, mostly failsafe,
 # recording failed): its summary's "warnings" say why.
@@ -52,6 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sched-fifo", type=rt_priority, metavar="PRIO", help="SCHED_FIFO at this priority if permitted")
     p.add_argument("--cpu", type=nonneg_int, help="pin to this CPU")
     p.add_argument("--freeze-gc", action="store_true", help="freeze and disable the garbage collector for the run")
+    p.add_argument("--cpu-latency-us", type=nonneg_int, metavar="US",
+                   help="hold the kernel's CPU latency QoS at this bound for the run (0: idle CPUs poll; needs root)")
     p.add_argument("--recorder-sched-fifo", type=rt_priority, metavar="PRIO", help="the recorder process's priority")
     p.add_argument("--recorder-cpu", type=nonneg_int, help="pin the recorder process to this CPU")
     p.add_argument("--summary-json", metavar="FILE", help="also write the run summary as JSON")
@@ -89,6 +91,8 @@ def main(argv: list[str] | None = None) -> int:
     sys.setswitchinterval(50e-6)
     for note in tune_process(args.sched_fifo, args.cpu, args.freeze_gc):
         print(f"plant-server: {note}", file=sys.stderr)
+    if args.cpu_latency_us is not None:
+        print(f"plant-server: {hold_cpu_latency(args.cpu_latency_us)}", file=sys.stderr)
     labels = {}
     for item in args.label:
         key, sep, value = item.partition("=")

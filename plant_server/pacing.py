@@ -2,8 +2,9 @@
 
 next deadline = previous deadline + period (never "now + period", which drifts). The
 caller waits for traffic until shortly before the deadline (the wait doubles as the
-sleep), then `spin_until` polls the last stretch, since sleeping can overshoot by
-tens of microseconds.
+sleep), then `spin_until_deadline` spins the last stretch on the clock, since sleeping
+can overshoot by tens of microseconds. The plant spins only once nothing it still
+waits for can come (plant_server/server.py), so the spin never starves a peer.
 """
 
 from __future__ import annotations

@@ -128,6 +128,7 @@ class PlantServer:
         self._next_status = 0.0
         self._status_latency: list[int] = []
         self._status_mark = (time.monotonic(), 0)
+        percentiles_us([0])  # its first call loads numpy's percentile code: about 7 ms, not in the loop
         link.announce(scenario.swing_limit_rad, scenario.rate_hz)
 
     # -- small helpers -----------------------------------------------------------------
@@ -298,13 +299,30 @@ class PlantServer:
 
     def _realtime_period(self, k: int) -> None:
         pacer = self._pacer
+        answered = False  # the command answering state k is in: nothing fresher can come
+        housekept = False
         while True:
+            if answered and not housekept:
+                # Heartbeats, announcements and the status line go in the slack after the
+                # answer: sent before a state, the autopilot would decode them first.
+                self._periodic()
+                housekept = True
             budget = pacer.wait_budget_s()
             if budget <= 0.0:
                 break
-            self._handle_one(budget)
-        while time.monotonic_ns() < pacer.deadline_ns:
-            self._handle_one(0.0)
+            cmd = self._handle_one(budget)
+            answered = answered or (cmd is not None and cmd.state_seq == k)
+        # The last stretch before the deadline: block on the link while the answer is still
+        # due, since a busy-wait here, at the plant's higher priority, would starve an
+        # autopilot sharing its core and so make the answer miss the deadline; once it is in,
+        # spin on the clock alone, because a blocking wake-up can come tens of us late.
+        while not answered:
+            remaining_ns = pacer.deadline_ns - time.monotonic_ns()
+            if remaining_ns <= 0:
+                break
+            cmd = self._handle_one(remaining_ns / 1e9)
+            answered = cmd is not None and cmd.state_seq == k
+        pacer.spin_until_deadline()
         late = pacer.mark_step()
         if late > pacer.tolerance_ns:
             self._event("deadline_miss", seq=k, detail=f"{late / 1e3:.0f} us late")
@@ -315,6 +333,8 @@ class PlantServer:
             self.stats.watchdog_stale += 1
             self._event("watchdog_stale", seq=k, detail=f"newest command answers state {k - age}")
         self._step(k, *self._command_for_step(k, fresh), late)
+        if not housekept:
+            self._periodic()  # no answer this period: heartbeats must go on all the same
 
     def run(self) -> dict[str, Any]:
         """Wait for the autopilot, run the scenario, return the summary (raises NoAutopilot)."""
@@ -338,6 +358,7 @@ class PlantServer:
                 k = self._publish()
                 if self.config.mode == "lockstep":
                     self._lockstep_period(k)
+                    self._periodic()
                 elif i == 0:
                     # The real-time clock starts once the loop is closed: the first answer
                     # takes both processes through cold code paths and would otherwise
@@ -346,7 +367,6 @@ class PlantServer:
                     self._pacer.start()
                 else:
                     self._realtime_period(k)
-                self._periodic()
             else:
                 self._publish()  # the final state, so the recording ends on t = duration
         except ModelDomainError as exc:

@@ -1,15 +1,19 @@
-"""Real-time settings of the rig's processes: SCHED_FIFO priority, CPU placement, frozen GC.
+"""Real-time settings of the rig's processes: SCHED_FIFO priority, CPU placement, frozen GC,
+and the kernel's CPU latency QoS.
 
 Shared by the plant server, the autopilot, the recorder and the benches' floor, each of
 which applies its own settings at start and says what took effect. `--rt` (hil rehearse,
 hil bench) gives the plant the highest priority, the autopilot the next and the recorder the
-lowest, and places them as measured best on this 2-core machine (README, Real-time).
+lowest, and places them as measured best on this 2-core machine (README, Real-time). The
+plant also holds the CPU latency QoS at 0 us for the run, so an idle CPU polls instead of
+halting and a wake-up (a datagram, a deadline) is not delayed by the way back out of idle.
 """
 
 from __future__ import annotations
 
 import gc
 import os
+import struct
 from dataclasses import dataclass
 
 
@@ -23,9 +27,19 @@ class RtPlan:
     plant_cpu: int | None = 1
     autopilot_cpu: int | None = 1
     recorder_cpu: int | None = 0
+    cpu_latency_us: int | None = 0
+
+    def describe(self) -> str:
+        where = (f"plant and autopilot on CPU {self.plant_cpu}" if self.plant_cpu == self.autopilot_cpu
+                 else f"plant on CPU {self.plant_cpu}, autopilot on CPU {self.autopilot_cpu}")
+        qos = "" if self.cpu_latency_us is None else f"; CPU latency QoS {self.cpu_latency_us} us"
+        return (f"SCHED_FIFO plant {self.plant_priority} > autopilot {self.autopilot_priority} > recorder "
+                f"{self.recorder_priority}; {where}, recorder on CPU {self.recorder_cpu}; garbage collector "
+                f"frozen{qos}")
 
     def plant_args(self) -> list[str]:
         return ["--sched-fifo", str(self.plant_priority), "--freeze-gc",
+                *(["--cpu-latency-us", str(self.cpu_latency_us)] if self.cpu_latency_us is not None else []),
                 *(["--cpu", str(self.plant_cpu)] if self.plant_cpu is not None else []),
                 "--recorder-sched-fifo", str(self.recorder_priority),
                 *(["--recorder-cpu", str(self.recorder_cpu)] if self.recorder_cpu is not None else [])]
@@ -70,3 +84,23 @@ def tune_process(realtime_priority: int | None, cpu: int | None, freeze_gc: bool
         gc.disable()
         notes.append("garbage collector frozen and disabled for the run")
     return notes
+
+
+CPU_LATENCY_QOS = "/dev/cpu_dma_latency"
+_held_qos: list[int] = []  # the open requests: the kernel drops one when its descriptor closes
+
+
+def hold_cpu_latency(max_us: int, path: str = CPU_LATENCY_QOS) -> str:
+    """Ask the kernel to keep every CPU's wake-up latency under max_us for as long as this
+    process lives (PM QoS: the request lasts while the file stays open); says what happened."""
+    try:
+        fd = os.open(path, os.O_WRONLY)
+    except OSError as exc:
+        return f"CPU latency QoS not held ({path}: {exc.strerror}; needs root)"
+    try:
+        os.write(fd, struct.pack("i", max_us))
+    except OSError as exc:
+        os.close(fd)
+        return f"CPU latency QoS not held ({path}: {exc.strerror})"
+    _held_qos.append(fd)
+    return f"CPU latency QoS held at {max_us} us (idle CPUs poll) for the run"

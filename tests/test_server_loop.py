@@ -176,3 +176,44 @@ def test_a_loop_that_never_closes_says_so_and_the_cli_exits_non_zero():
     assert summary["link"]["rejected"].get("out_of_range", 0) > 0
     assert any("never closed" in w for w in summary["warnings"])
     assert any("flown in failsafe" in w for w in summary["warnings"])
+
+
+HOUSEKEEPING = ("Heartbeat", "PlantAnnouncement", "Counters", "Guidance")
+
+
+def test_realtime_housekeeping_waits_for_the_answer_so_it_never_delays_a_state_or_its_answer():
+    """The --rt defect: housekeeping sent after a step lands ahead of the next state, and the
+    autopilot's own heartbeat ahead of its answer; on one core the answer then missed the
+    deadline and the PD's kick was held twice. Both ends now send it in the slack after the
+    answer (the plant: after a step only when that period had no answer)."""
+    scenario = replace(load_scenario("paper-nominal"), duration_s=2.5, rate_hz=200.0)  # heartbeats at 1, 2 s
+    plant_link, ap_link = MemoryLink.pair()
+    plant_log: list[tuple[str, str]] = []
+    ap_log: list[tuple[str, str]] = []
+    plant_link.tap = lambda rec: plant_log.extend((rec.direction, type(m).__name__) for m in rec.decoded)
+    ap_link.tap = lambda rec: ap_log.extend((rec.direction, type(m).__name__) for m in rec.decoded)
+
+    class LoggedServer(PlantServer):
+        def _step(self, k, command, command_seq, late_ns):
+            plant_log.append(("step", "answered" if command_seq == k else "unanswered"))
+            super()._step(k, command, command_seq, late_ns)
+
+    node = AutopilotNode(ap_link, AutopilotConfig("pd"), NodeConfig(max_runtime_s=60))
+    t = threading.Thread(target=node.run, daemon=True)
+    t.start()
+    summary = LoggedServer(scenario, plant_link, ServerConfig(mode="realtime")).run()
+    t.join(30)
+    assert summary["outcome"] == "completed"
+    assert sum(1 for entry in plant_log if entry == ("tx", "Heartbeat")) >= 4
+    after_step = None  # what the last step was, until the next state goes out
+    for direction, kind in plant_log:
+        if direction == "step":
+            after_step = kind
+        elif direction == "tx" and kind == "VehicleState":
+            after_step = None
+        elif direction == "tx" and kind in HOUSEKEEPING and after_step == "answered":
+            raise AssertionError(f"{kind} sent between an answered step and the next state")
+    # The autopilot, while running, sends its heartbeat straight after an answer.
+    first_answer = ap_log.index(("tx", "SwingCommand"))
+    beats = [i for i, entry in enumerate(ap_log[:-1]) if entry == ("tx", "Heartbeat") and i > first_answer]
+    assert beats and all(ap_log[i - 1] == ("tx", "SwingCommand") for i in beats)
