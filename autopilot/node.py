@@ -68,6 +68,7 @@ class AutopilotNode:
         self._last_state_mono = 0.0
         self._primed = False
         self._next_heartbeat = 0.0
+        self._cpu_start_s = time.process_time()
 
     def _say(self, text: str) -> None:
         if self.log is not None:
@@ -131,6 +132,7 @@ class AutopilotNode:
 
     def run(self) -> dict[str, Any]:
         start = time.monotonic()
+        self._cpu_start_s = time.process_time()
         outcome = "stopped"
         self._say(f"{self.controller_config.controller} controller on {self.link.transport}, waiting for the plant")
         while True:
@@ -184,6 +186,9 @@ class AutopilotNode:
             "compute_p50_us": None if c is None else float(np.percentile(c, 50)) / 1e3,
             "compute_p99_us": None if c is None else float(np.percentile(c, 99)) / 1e3,
             "compute_max_us": None if c is None else float(c.max()) / 1e3,
+            # This process's CPU (user + system) per answer, start-up included: what answering costs.
+            "cpu_us_per_answer": (time.process_time() - self._cpu_start_s) / self.stats.answered * 1e6
+            if self.stats.answered else None,
             "link": self.link.counters.as_dict(),
             "faults": self.link.fault_counters,
         }

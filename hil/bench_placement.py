@@ -14,12 +14,14 @@ from hil.rehearse import Rehearsal, run_rehearsal
 from logs.tables import format_table
 from protocols.process_tuning import RtPlan, rt_permitted
 
-PLACEMENTS: dict[str, RtPlan | None] = {
+_PLACEMENTS: dict[str, RtPlan | None] = {
     "default scheduling": None,
     "SCHED_FIFO, no pinning": RtPlan(plant_cpu=None, autopilot_cpu=None, recorder_cpu=None),
-    "SCHED_FIFO, plant + autopilot CPU 1, recorder CPU 0 (--rt)": RtPlan(),
+    "SCHED_FIFO, plant + autopilot CPU 1, recorder CPU 0": RtPlan(plant_cpu=1, autopilot_cpu=1, recorder_cpu=0),
     "SCHED_FIFO, plant CPU 1, autopilot + recorder CPU 0": RtPlan(plant_cpu=1, autopilot_cpu=0, recorder_cpu=0),
+    "SCHED_FIFO, plant + recorder CPU 1, autopilot CPU 0": RtPlan(plant_cpu=1, autopilot_cpu=0, recorder_cpu=1),
 }
+PLACEMENTS = {f"{name} (--rt)" if plan == RtPlan() else name: plan for name, plan in _PLACEMENTS.items()}
 
 
 def run_placement_benchmark(duration_s: float = 3.0, runs: int = 3, out: str = "out/bench") -> str:

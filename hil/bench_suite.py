@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from hil import machine_noise
 from hil.processes import free_tcp_port, free_udp_port
 from hil.rehearse import Rehearsal, run_rehearsal
 from hil.udp_pingpong import pingpong
@@ -142,13 +143,20 @@ def run_suite(quick: bool = False, out_dir: str = "out/bench", progress: Any = N
         res, _ = _run(out, "mavlink", "lockstep", 1000.0, duration, rt=plan)
         lockstep.append({"transport": "mavlink", "mode": "lockstep", "rate_hz": 1000.0, "rt": plan is not None,
                          "realtime_factor": res["plant"]["realtime_factor"],
-                         "latency_p50_us": res["plant"]["latency_p50_us"]})
+                         "latency_p50_us": res["plant"]["latency_p50_us"],
+                         "plant_cpu_us_per_step": res["plant"].get("cpu_us_per_step"),
+                         "autopilot_cpu_us_per_answer": (res["autopilot"] or {}).get("cpu_us_per_answer")})
+    # What the machine itself allows: the share of 1 kHz deadlines a spinning thread misses.
+    noise = {"default": machine_noise.measure(None, None)}
+    if permitted:
+        noise["rt"] = machine_noise.measure(RtPlan().plant_cpu, RtPlan().plant_priority)
     if progress:
         progress(steps, steps + 1, "live view and ground-station stream")
     outputs = output_rows(out, duration)
     if progress:
         progress(steps + 1, steps + 1, "done")
     doc = {"quick": quick, "duration_s": duration, "transports": transports, "realtime": rows, "lockstep": lockstep,
+           "machine_noise": noise,
            "outputs": outputs, "rt_permitted": permitted, "rt_note": why, "scenario": BENCH_SCENARIO,
            "controller": BENCH_CONTROLLER,
            "vcan0": has_vcan0,
@@ -241,8 +249,12 @@ def _output_table_rows(doc: dict[str, Any]) -> list[list[str]]:
 
 
 def _lockstep_text(doc: dict[str, Any]) -> str:
+    def cpu(ls: dict[str, Any]) -> str:
+        p, a = ls.get("plant_cpu_us_per_step"), ls.get("autopilot_cpu_us_per_answer")
+        return "" if p is None or a is None else f", CPU per period: plant {p:.0f} us + autopilot {a:.0f} us"
+
     return "; ".join(f"{ls['realtime_factor']:.1f}x real time{' with --rt' if ls['rt'] else ''} "
-                     f"(latency p50 {ls['latency_p50_us']:.0f} us)" for ls in doc["lockstep"])
+                     f"(latency p50 {ls['latency_p50_us']:.0f} us{cpu(ls)})" for ls in doc["lockstep"])
 
 
 def targets(doc: dict[str, Any]) -> list[str]:
@@ -259,10 +271,19 @@ def targets(doc: dict[str, Any]) -> list[str]:
         return f"  {name}: {value:.4g}{unit} (target {'>=' if higher_is_better else '<='} {target:g}{unit}) " + \
             ("met" if ok else f"MISSED by {miss:.3g}{unit}")
 
+    def ceiling(rt: bool) -> str:
+        n = doc.get("machine_noise", {}).get("rt" if rt else "default")
+        if not n:
+            return ""
+        return (f"; this machine's own ceiling {100 * (1 - n['late_share']):.2f} % (a thread spinning "
+                f"{'at the plant priority and CPU' if rt else 'with default scheduling'} is interrupted "
+                f"{n['gaps_over_100us_per_s']:.0f} times a second for over 100 us, "
+                f"longest {n['longest_gap_us']:.0f} us)")
+
     out = ["targets at 1 kHz, MAVLink, recording on:"]
     rt, plain = row(True), row(False)
     if rt is not None:
-        out += [check("--rt periods on time", 100 * rt["on_time_fraction"], 99.9, True, " %"),
+        out += [check("--rt periods on time", 100 * rt["on_time_fraction"], 99.9, True, " %") + ceiling(True),
                 check("--rt step lateness p99", rt["lateness_p99_us"], 100.0, False, " us"),
                 check("--rt latency p50 / floor", rt["ratio_to_floor"], 3.0, False, "x"),
                 check("--rt latency p99", rt["latency_p99_us"], 300.0, False, " us")]
@@ -270,7 +291,8 @@ def targets(doc: dict[str, Any]) -> list[str]:
     out.append(check("lockstep speed" + (" (--rt)" if ls[0]["rt"] else ""), ls[0]["realtime_factor"], 10.0, True,
                      "x real time"))
     if plain is not None:
-        out.append(check("without --rt, periods on time", 100 * plain["on_time_fraction"], 99.5, True, " %"))
+        out.append(check("without --rt, periods on time", 100 * plain["on_time_fraction"], 99.5, True, " %")
+                   + ceiling(False))
     return out
 
 

@@ -107,7 +107,7 @@ def record_offline(tr: Trajectory, scenario: Scenario, controller: str, path: Pa
     import json
 
     from logs.recorder import McapSink
-    from logs.schemas import TRUE_STATE_TOPIC, true_state_document
+    from logs.schemas import TRUE_STATE_TOPIC, step_document, true_state_document
     from plant_server.versions import versions
     from protocols.link import WireRecord
     from protocols.memory import encode_json
@@ -143,9 +143,7 @@ def record_offline(tr: Trajectory, scenario: Scenario, controller: str, path: Pa
             a = tr.command[k]
             rate = [bool(v) for v in tr.rate_limited[k]]
             position = [bool(v) for v in tr.position_limited[k]]
-            sink.json("/plant/step", t_ns, {"seq": k, "sim_time_us": t_us, "applied_rad": [float(v) for v in a],
-                                            "commanded_rad": [float(v) for v in c], "command_seq": k,
-                                            "failsafe": False, "saturated": any(position), "rate_limited": rate,
-                                            "position_limited": position, "late_ns": None})
+            sink.json("/plant/step", t_ns, step_document((k, t_us, map(float, a), map(float, c), k, False,
+                                                          any(position), rate, position, None)))
     sink.finish()
     return path

@@ -1,7 +1,7 @@
 """MCAP recording of everything that crosses the link, in a process of its own.
 
-The loop process only pickles each record (a few microseconds) onto a pipe; a
-recorder process (`python -m logs.recorder`) turns them into MCAP. Writing, JSON
+The loop process only packs each record (a few microseconds; logs/pipe_records.py)
+onto a pipe; a recorder process (`python -m logs.recorder`) turns them into MCAP. Writing, JSON
 encoding and compression then take neither the loop's GIL nor its time. If the loop
 process dies, even by SIGKILL, the pipe closes and the recorder still finishes the
 file with its summary and indexes; if the recorder itself is killed, the file stays
@@ -31,7 +31,6 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import pickle
 import select
 import struct
 import subprocess
@@ -42,8 +41,9 @@ from typing import IO, Any
 
 from mcap.writer import CompressionType, Writer
 
-from logs.schemas import EVENT_SCHEMA, MESSAGE_SCHEMAS, STEP_SCHEMA, TRUE_STATE_TOPIC, schema_bytes
-from protocols.link import Ignored, Rejection, WireRecord
+from logs import pipe_records
+from logs.schemas import EVENT_SCHEMA, MESSAGE_SCHEMAS, STEP_SCHEMA, TRUE_STATE_TOPIC, schema_bytes, step_document
+from protocols.link import WireRecord
 
 RAW_ENCODING = {"mavlink": "mavlink2", "can": "can_frame", "memory": "json"}
 PROFILE = "launch-hil"
@@ -64,23 +64,6 @@ def clock_metadata() -> dict[str, str]:
         "unix_ns_at_start": str(wall),
         "to_wall_time": "unix_ns = log_time - monotonic_ns_at_start + unix_ns_at_start",
     }
-
-
-def _items(record: WireRecord) -> tuple[tuple[Any, ...], ...]:
-    out = []
-    for item in record.decoded:
-        if isinstance(item, Rejection):
-            out.append(("r", item.reason, item.detail[:500]))
-        elif isinstance(item, Ignored):
-            continue
-        else:
-            out.append(("m", type(item).__name__, tuple(getattr(item, f) for f in item.__slots__)))
-    return tuple(out)
-
-
-def _wire_tuple(record: WireRecord) -> tuple[Any, ...]:
-    """The picklable form a wire record travels in to the recorder process."""
-    return ("w", record.direction, record.time_ns, record.transport, record.units, _items(record))
 
 
 class OutputsUnavailable(RuntimeError):
@@ -150,16 +133,18 @@ class Recorder:
         return len(self._buffer) - self._offset
 
     def _send(self, obj: object) -> None:
+        self._queue(pipe_records.pickled(obj))
+
+    def _queue(self, data: bytes) -> None:
         if self.failed is not None:
             return
-        data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
-        if self.backlog_bytes + len(data) > self.max_backlog_bytes:
+        if len(self._buffer) - self._offset + len(data) > self.max_backlog_bytes:
             self.dropped += 1
             return
         self._buffer += FRAME.pack(len(data))
         self._buffer += data
         self.written += 1
-        if self.backlog_bytes > self.AUTO_COMMIT_BYTES:
+        if len(self._buffer) - self._offset > self.AUTO_COMMIT_BYTES:
             self.commit()
 
     def commit(self) -> None:
@@ -190,13 +175,14 @@ class Recorder:
             self._offset = 0
 
     def tap(self, record: WireRecord) -> None:
-        self._send(_wire_tuple(record))
+        self._queue(pipe_records.encode_wire(record))
 
     def event(self, time_ns: int, kind: str, **fields: Any) -> None:
         self._send(("j", "/events", time_ns, {"kind": kind, **fields}))
 
-    def step(self, time_ns: int, data: dict[str, Any]) -> None:
-        self._send(("j", "/plant/step", time_ns, data))
+    def step(self, time_ns: int, values: tuple[Any, ...]) -> None:
+        """What the plant applied this period: logs.schemas.STEP_FIELDS, in that order."""
+        self._queue(pipe_records.encode_step(time_ns, values))
 
     def true_state(self, time_ns: int, data: dict[str, Any]) -> None:
         self._send(("j", TRUE_STATE_TOPIC, time_ns, data))
@@ -279,7 +265,7 @@ class McapSink:
 
     def wire(self, record: WireRecord) -> None:
         """Write a wire record directly, in-process (offline runs, generated recordings)."""
-        self.handle(_wire_tuple(record))
+        self.handle(pipe_records.wire_tuple(record))
 
     def handle(self, rec: tuple[Any, ...]) -> None:
         kind = rec[0]
@@ -303,6 +289,8 @@ class McapSink:
                         self.live.publish(topic, name, MESSAGE_SCHEMAS[name], data, time_ns)
                     if self.gcs is not None and name == "VehicleState" and direction == "tx":
                         self.gcs.on_state(*values[1:8])
+        elif kind == "s":
+            self.json("/plant/step", rec[1], step_document(rec[2]))
         elif kind == "j":
             self.json(rec[1], rec[2], rec[3])
         elif kind == "meta":
@@ -374,7 +362,7 @@ def serve(path: Path, flush_interval_s: float, stream: IO[bytes], live: Any = No
                 (n,) = FRAME.unpack_from(pending, pos)
                 if len(pending) - pos - FRAME.size < n:
                     break
-                sink.handle(pickle.loads(pending[pos + FRAME.size: pos + FRAME.size + n]))
+                sink.handle(pipe_records.decode(pending[pos + FRAME.size: pos + FRAME.size + n]))
                 pos += FRAME.size + n
             del pending[:pos]  # a partial record left at EOF is from a loop that died mid-write
         if time.monotonic() >= next_flush:

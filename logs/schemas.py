@@ -89,3 +89,17 @@ def true_state_document(seq: int, sim_time_us: int, state: tuple[float, ...] | l
     """A /plant/true_state document: the VehicleState schema's fields for state (phi, psi,
     theta, w_x, w_y, w_z) of sample seq."""
     return dict(zip(MESSAGE_SCHEMAS["VehicleState"]["properties"], (seq, sim_time_us, *map(float, state), 0)))
+
+
+# A /plant/step document's fields, in the order the loop hands them to the recorder: a
+# tuple crosses the pipe, and the recorder process builds the document.
+STEP_FIELDS = ("seq", "sim_time_us", "applied_rad", "commanded_rad", "command_seq", "failsafe", "saturated",
+               "rate_limited", "position_limited", "late_ns")
+
+
+def step_document(values: tuple[Any, ...]) -> dict[str, Any]:
+    """A /plant/step document from its STEP_FIELDS values (sequences become lists)."""
+    doc = dict(zip(STEP_FIELDS, values))
+    for name in ("applied_rad", "commanded_rad", "rate_limited", "position_limited"):
+        doc[name] = list(doc[name])
+    return doc

@@ -128,6 +128,7 @@ class PlantServer:
         self._next_status = 0.0
         self._status_latency: list[int] = []
         self._status_mark = (time.monotonic(), 0)
+        self._cpu_s = 0.0
         percentiles_us([0])  # its first call loads numpy's percentile code: about 7 ms, not in the loop
         link.announce(scenario.swing_limit_rad, scenario.rate_hz)
 
@@ -272,12 +273,10 @@ class PlantServer:
         rate_limited, position_limited = self.plant.limits_active
         saturated = any(position_limited) or self.stats.clipped_commands != clipped_before
         self.stats.steps += 1
-        if self.recorder is not None:
-            self.recorder.step(time.monotonic_ns(), {
-                "seq": k, "sim_time_us": round(k * 1e6 / self.scenario.rate_hz),
-                "applied_rad": list(self.plant.applied), "commanded_rad": list(command), "command_seq": command_seq,
-                "failsafe": self._failsafe, "saturated": saturated, "rate_limited": rate_limited,
-                "position_limited": position_limited, "late_ns": late_ns})
+        if self.recorder is not None:  # logs.schemas.STEP_FIELDS
+            self.recorder.step(time.monotonic_ns(), (
+                k, round(k * 1e6 / self.scenario.rate_hz), tuple(self.plant.applied), command, command_seq,
+                self._failsafe, saturated, rate_limited, position_limited, late_ns))
 
     def _lockstep_period(self, k: int) -> None:
         timeout = self.period_s if self._failsafe else self.config.command_timeout_s
@@ -347,6 +346,7 @@ class PlantServer:
         n = self.scenario.steps
         outcome = "completed"
         start = time.monotonic()
+        cpu_start = time.process_time()
         try:
             for i in range(n):
                 if self.stop_requested:
@@ -373,6 +373,7 @@ class PlantServer:
             outcome = f"diverged: {exc}"
             self._event("model_domain_error", seq=self.plant.step_index, detail=str(exc))
         wall = time.monotonic() - start
+        self._cpu_s = time.process_time() - cpu_start
         self.mode = Mode.STOPPED
         for _ in range(3):
             self.link.send(Heartbeat(Node.PLANT, Mode.STOPPED, Health.OK))
@@ -406,6 +407,8 @@ class PlantServer:
             "wall_time_s": wall_s,
             "achieved_rate_hz": self.stats.steps / wall_s if wall_s > 0 else None,
             "realtime_factor": self.plant.time_s / wall_s if wall_s > 0 else None,
+            # This process's CPU (user + system) per step: the loop's own cost, without its waits.
+            "cpu_us_per_step": self._cpu_s / self.stats.steps * 1e6 if self.stats.steps else None,
             "deadline_misses": pacer.misses, "overruns": pacer.overruns,
             "lateness_p99_us": jitter,
             "latency_p50_us": p50, "latency_p99_us": p99, "latency_max_us": pmax,

@@ -138,17 +138,15 @@ class MavlinkCodec:
     def _pack_fast(self, msgid: int, *values: object) -> bytes:
         """The loop-rate messages, packed (and signed) as pymavlink packs and signs them."""
         unpacker, crc_extra = _FAST[msgid]
-        payload = unpacker.pack(*values)
+        payload = unpacker.pack(*values).rstrip(b"\0") or b"\0"  # MAVLink 2 drops trailing zeros, keeps one byte
         end = len(payload)
-        while end > 1 and payload[end - 1] == 0:  # MAVLink 2 drops trailing zeros, keeps one byte
-            end -= 1
         enc = self._encoder
         seq = enc.seq
         enc.seq = (seq + 1) % 256
         signing = enc.signing
         flags = SIGNED_FLAG if signing.sign_outgoing else 0
         head = _HEADER.pack(0xFD, end, flags, 0, seq, self.system_id, self._component_id, msgid & 0xFFFF)
-        body = head + bytes((msgid >> 16,)) + payload[:end]
+        body = head + bytes((msgid >> 16,)) + payload
         packet = body + _x25(body[1:] + bytes((crc_extra,))).to_bytes(2, "little")
         if not flags:
             return packet
@@ -231,8 +229,9 @@ class MavlinkCodec:
             # check and unpack it, skipping its byte-at-a-time stream parser.
             expected = raw[1] + 12 + (SIGNATURE_LEN if raw[2] & SIGNED_FLAG else 0)
             if expected == n and self._parser.buf_len() == 0:
-                if raw[9] == 0 and _HEADER.unpack_from(raw)[7] in _FAST:
-                    return [self._fast(raw)]
+                header = _HEADER.unpack_from(raw)
+                if raw[9] == 0 and header[7] in _FAST:
+                    return [self._fast(raw, header)]
                 try:
                     pkt = self._parser.decode(bytearray(raw))
                 except mavlink2.MAVError as exc:
@@ -281,9 +280,9 @@ class MavlinkCodec:
         mav_type = pkt.type if isinstance(pkt, mavlink2.MAVLink_heartbeat_message) else None
         return self.binding.admit(Peer(*peer, self.rx_address), item, mav_type) or item
 
-    def _fast(self, raw: bytes) -> Message | Rejection | Ignored:
+    def _fast(self, raw: bytes, header: tuple[int, ...]) -> Message | Rejection | Ignored:
         """One whole, framed HIL_STATE_QUATERNION or HIL_ACTUATOR_CONTROLS packet."""
-        _, mlen, _, _, seq, sysid, compid, msgid = _HEADER.unpack_from(raw)
+        _, mlen, _, _, seq, sysid, compid, msgid = header
         unpacker, crc_extra = _FAST[msgid]
         end = 10 + mlen
         if int.from_bytes(raw[end:end + 2], "little") != _x25(raw[1:end] + bytes((crc_extra,))):
@@ -304,9 +303,14 @@ class MavlinkCodec:
             item = self._state(v[0], v[1:5], v[5], v[6], v[7])
         else:
             item = self._command(v[0], v[2:18])  # time_usec, flags, controls[16], mode
-        if self.binding is None or isinstance(item, Rejection):
+        binding = self.binding
+        if binding is None or isinstance(item, Rejection):
             return item
-        return self.binding.admit(Peer(sysid, compid, self.rx_address), item) or item
+        bound = binding.peer  # the bound peer's own packets, every period: no Peer built for them
+        if bound is not None and bound.system_id == sysid and bound.component_id == compid \
+                and bound.address == self.rx_address:
+            return item
+        return binding.admit(Peer(sysid, compid, self.rx_address), item) or item
 
     def _state(self, time_usec: int, q: tuple[float, ...] | list[float], rollspeed: float, pitchspeed: float,
                yawspeed: float) -> Message | Rejection:

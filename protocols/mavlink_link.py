@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import operator
 import select
 import socket
-from dataclasses import replace
 
 from pymavlink import mavutil
 
@@ -24,6 +24,8 @@ from protocols.validate import rejection_reason
 
 DEFAULT_URL = {Node.PLANT: "udpin:127.0.0.1:14560", Node.AUTOPILOT: "udpout:127.0.0.1:14560"}
 READ_BYTES = 65535
+# A SwingCommand's fields after state_seq, which the wire does not carry (resolved from the echo).
+_ECHOED = operator.attrgetter(*SwingCommand.__slots__[1:])
 
 
 class MavlinkLink(Link):
@@ -45,9 +47,13 @@ class MavlinkLink(Link):
         self._datagram = isinstance(self.conn, mavutil.mavudp)
         self._server = self._datagram and self.conn.udp_server
         self._socket: socket.socket | None = self.conn.port if self._datagram else None
-        if self._datagram and not self._server and peer_address is None:
+        # udpout: states come from, and commands go to, the resolved destination only.
+        self._destination: tuple[str, int] | None = None
+        if self._datagram and not self._server and not self.conn.broadcast:
             host, port = self.conn.destination_addr
-            peer_address = (socket.gethostbyname(host), port)  # udpout: only that address answers
+            self._destination = (socket.gethostbyname(host), port)
+            if peer_address is None:
+                peer_address = self._destination
         self.binding = PeerBinding(self.codec.system_id, peer_system_id, peer_address)
         self.codec.binding = self.binding
         self.unsent_no_peer = 0  # units the plant had for an autopilot before one was bound
@@ -62,6 +68,10 @@ class MavlinkLink(Link):
         return self.codec.encode(message)
 
     def _write(self, raw: bytes) -> None:
+        if self._destination is not None:  # udpout, as pymavlink's write does it, minus its per-call checks
+            with contextlib.suppress(OSError):
+                self._socket.sendto(raw, self._destination)
+            return
         if not self._server:
             self.conn.write(raw)
             return
@@ -105,8 +115,8 @@ class MavlinkLink(Link):
                 self.codec.swing_full_scale_rad = item.swing_full_scale_rad
                 self.codec.rate_hz = item.rate_hz
             elif isinstance(item, SwingCommand):
-                found = self.resolve_echo(None, item.state_time_us)
-                item = replace(item, state_seq=found[0]) if found else Rejection("unknown_state_echo", repr(item))
+                found = self.sent_states.by_time(item.state_time_us)
+                item = SwingCommand(found[0], *_ECHOED(item)) if found else Rejection("unknown_state_echo", repr(item))
             out.append(item)
         return out
 

@@ -4,7 +4,8 @@ and the kernel's CPU latency QoS.
 Shared by the plant server, the autopilot, the recorder and the benches' floor, each of
 which applies its own settings at start and says what took effect. `--rt` (hil rehearse,
 hil bench) gives the plant the highest priority, the autopilot the next and the recorder the
-lowest, and places them as measured best on this 2-core machine (README, Real-time). The
+lowest, and places them as measured best on this 2-core machine (`hil bench placement`;
+README, Real-time): the autopilot alone on one core, the plant and the recorder on the other. The
 plant also holds the CPU latency QoS at 0 us for the run, so an idle CPU polls instead of
 halting and a wake-up (a datagram, a deadline) is not delayed by the way back out of idle.
 """
@@ -25,17 +26,18 @@ class RtPlan:
     autopilot_priority: int = 40
     recorder_priority: int = 30
     plant_cpu: int | None = 1
-    autopilot_cpu: int | None = 1
-    recorder_cpu: int | None = 0
+    autopilot_cpu: int | None = 0
+    recorder_cpu: int | None = 1
     cpu_latency_us: int | None = 0
 
     def describe(self) -> str:
-        where = (f"plant and autopilot on CPU {self.plant_cpu}" if self.plant_cpu == self.autopilot_cpu
-                 else f"plant on CPU {self.plant_cpu}, autopilot on CPU {self.autopilot_cpu}")
+        def cpu(n: int | None) -> str:
+            return "unpinned" if n is None else f"CPU {n}"
+
         qos = "" if self.cpu_latency_us is None else f"; CPU latency QoS {self.cpu_latency_us} us"
         return (f"SCHED_FIFO plant {self.plant_priority} > autopilot {self.autopilot_priority} > recorder "
-                f"{self.recorder_priority}; {where}, recorder on CPU {self.recorder_cpu}; garbage collector "
-                f"frozen{qos}")
+                f"{self.recorder_priority}; plant {cpu(self.plant_cpu)}, autopilot {cpu(self.autopilot_cpu)}, "
+                f"recorder {cpu(self.recorder_cpu)}; garbage collector frozen{qos}")
 
     def plant_args(self) -> list[str]:
         return ["--sched-fifo", str(self.plant_priority), "--freeze-gc",

@@ -24,7 +24,7 @@ def euler_to_quaternion(phi_rad: float, psi_rad: float, theta_rad: float) -> tup
 
 def quaternion_to_euler(q: tuple[float, float, float, float] | list[float]) -> tuple[float, float, float]:
     """(phi, psi, theta) of a quaternion; normalises first, so float32 round trips stay exact-ish."""
-    w, x, y, z = (float(c) for c in q)
+    w, x, y, z = q
     n = math.sqrt(w * w + x * x + y * y + z * z)
     if not math.isfinite(n) or n < 1e-6:
         raise ValueError(f"not a rotation quaternion: {q!r}")

@@ -19,6 +19,7 @@ def test_bench_quick_writes_report_json_and_histograms(tmp_path, capsys):
     if doc["rt_permitted"]:  # the same rows again with the real-time settings, in the same run
         assert [r["rate_hz"] for r in doc["realtime"] if r["rt"]] == [250.0, 1000.0]
         assert [ls["rt"] for ls in doc["lockstep"]] == [False, True]
+        assert 0 <= doc["machine_noise"]["rt"]["late_share"] <= 1
     for r in doc["realtime"]:
         assert r["failed"] is None, r  # PD on the coupled case is stable at every rate
         assert r["floor_p50_us"] > 0 and r["latency_p50_us"] > 0 and 0 <= r["on_time_fraction"] <= 1
@@ -47,3 +48,34 @@ def test_bench_placement_prints_every_placement(capsys):
         assert len(rows) == len(PLACEMENTS) and all(row.rstrip().endswith(" 1") for row in rows)  # one run each
     else:
         assert "not permitted" in out
+
+
+def test_machine_noise_ceiling_counts_the_deadlines_a_gap_makes_late():
+    """Against a brute-force count: deadlines every 1 ms at a random phase, a deadline is late
+    when it falls inside a gap more than the 100 us tolerance before the gap ends."""
+    import numpy as np
+
+    from hil.machine_noise import summarise
+
+    gaps_ns = [50_000, 150_000, 2_100_000, 999_000]
+    got = summarise(gaps_ns, 1.0)["late_share"]
+    assert got == pytest.approx((0 + 50e3 + 2.0e6 + 899e3) / 1e6 / 1000)  # closed form: sum(gap - tol) / period
+    rng = np.random.default_rng(7)
+    counts = []
+    for _ in range(4000):
+        late = 0
+        for g in gaps_ns:
+            start = rng.uniform(0, 1e6)  # the gap's start against the deadline grid (ns, modulo the period)
+            deadlines = np.arange(0, start + g + 1e6, 1e6)
+            late += int(np.sum((deadlines >= start) & (deadlines <= start + g - 100_000)))
+        counts.append(late)
+    assert np.mean(counts) / 1000 == pytest.approx(got, rel=0.05)
+
+
+@pytest.mark.timeout(60)
+def test_machine_noise_measures_in_a_process_of_its_own():
+    from hil.machine_noise import measure
+
+    n = measure(None, None, 0.2)
+    assert n is not None and 0.15 < n["seconds"] < 0.5
+    assert 0 <= n["late_share"] <= 1 and 0 <= n["lost_share"] <= 1 and n["longest_gap_us"] >= 0
