@@ -32,6 +32,8 @@ from protocols.messages import (
     VehicleState,
 )
 
+_CLIPPED_FLAG = int(CommandFlags.CLIPPED)
+
 
 @dataclass(frozen=True)
 class NodeConfig:
@@ -113,12 +115,12 @@ class AutopilotNode:
             return
         fs = self.full_scale_rad
         clipped = [max(-fs, min(fs, d)) for d in deltas]
-        flags = CommandFlags.NONE
+        flags = 0
         if clipped != list(deltas):
-            flags |= CommandFlags.CLIPPED
+            flags = _CLIPPED_FLAG
             self.stats.clipped += 1
         self.link.send(SwingCommand(state.seq, state.sim_time_us, clipped[0], clipped[1], clipped[2],
-                                    compute_ns // 1000, int(flags)))
+                                    compute_ns // 1000, flags))
         self.stats.answered += 1
         self.stats.compute_ns.append(compute_ns)
 

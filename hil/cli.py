@@ -249,6 +249,18 @@ def cmd_bench_placement(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_profile(args: argparse.Namespace) -> int:
+    from hil.bench_profile import format_profile, run_profile
+
+    try:
+        p = run_profile(args.sim_seconds, args.rate)
+    except RuntimeError as exc:
+        print(f"hil bench profile: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    print(json.dumps(p, indent=2) if args.json else format_profile(p))
+    return 0
+
+
 def cmd_bench_codecs(args: argparse.Namespace) -> int:
     from hil.bench_codecs import run_codec_benchmark
 
@@ -362,6 +374,11 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--duration-s", type=positive_float, default=3.0)
     b.add_argument("--runs", type=positive_int, default=3)
     b.set_defaults(func=cmd_bench_placement)
+    b = bench.add_parser("profile", help="where one lockstep period goes in both processes, sampled by py-spy")
+    b.add_argument("--sim-seconds", type=positive_float, default=30.0, help="simulated seconds at 1 kHz (default 30)")
+    b.add_argument("--rate", type=positive_int, default=1000, help="py-spy samples per second (default 1000)")
+    b.add_argument("--json", action="store_true")
+    b.set_defaults(func=cmd_bench_profile)
     b = bench.add_parser("codecs", help="encode + decode microseconds per message of each wire mapping")
     b.add_argument("--n", type=positive_int, default=2000, help="messages per timing run")
     b.set_defaults(func=cmd_bench_codecs)

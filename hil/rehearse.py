@@ -39,6 +39,9 @@ class Rehearsal:
     live: str | None = None  # [HOST:]PORT of a Foxglove live view
     gcs: str | None = None  # read-only ground-station stream (pymavlink connection string)
     rt: RtPlan | None = None  # SCHED_FIFO, CPU placement and frozen GC for every process
+    # Commands each process is started under (a profiler: hil bench profile).
+    plant_wrapper: tuple[str, ...] = ()
+    autopilot_wrapper: tuple[str, ...] = ()
 
     def out_path(self) -> Path:
         if self.out:
@@ -69,18 +72,18 @@ def run_rehearsal(r: Rehearsal) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="hil-rehearse-") as tmp:
         plant_summary, ap_summary = Path(tmp) / "plant.json", Path(tmp) / "autopilot.json"
         ready = Path(tmp) / "plant.ready"
-        plant_argv = python_module("plant_server.cli", [
+        plant_argv = [*r.plant_wrapper, *python_module("plant_server.cli", [
             "--scenario", r.scenario, *_link_args(r, "plant"), "--mode", r.mode,
             *(["--record", str(out)] if r.record else []),
             *(["--live", r.live] if r.live else []), *(["--gcs", r.gcs] if r.gcs else []),
             "--summary-json", str(plant_summary), "--label", f"controller={r.controller}", "--ready-file", str(ready),
             *(["--duration-s", str(r.duration_s)] if r.duration_s else []),
             *(["--rate-hz", str(r.rate_hz)] if r.rate_hz else []),
-            *(["--quiet"] if r.quiet else []), *(r.rt.plant_args() if r.rt else []), *r.plant_args])
-        ap_argv = python_module("autopilot.cli", [
+            *(["--quiet"] if r.quiet else []), *(r.rt.plant_args() if r.rt else []), *r.plant_args])]
+        ap_argv = [*r.autopilot_wrapper, *python_module("autopilot.cli", [
             *_link_args(r, "autopilot"), "--controller", r.controller, "--summary-json", str(ap_summary),
             "--max-runtime-s", str(duration * 20 + STARTUP_MARGIN_S),
-            *(["--quiet"] if r.quiet else []), *(r.rt.autopilot_args() if r.rt else []), *r.autopilot_args])
+            *(["--quiet"] if r.quiet else []), *(r.rt.autopilot_args() if r.rt else []), *r.autopilot_args])]
         env = session_signing_env(r.signing and r.transport == "mavlink")
         plant = start(plant_argv, env)
         # Start the autopilot once the plant listens, or its first messages go nowhere.

@@ -36,6 +36,7 @@ import struct
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
 
@@ -79,6 +80,7 @@ class Recorder:
     """
 
     AUTO_COMMIT_BYTES = 64 * 1024
+    AUTO_COMMIT_RECORDS = 256  # a caller that never commits still has its records packed and written
 
     def __init__(self, path: str | Path, metadata: dict[str, dict[str, str]] | None = None,
                  flush_interval_s: float = 0.5, max_backlog_bytes: int = MAX_BACKLOG_BYTES,
@@ -110,6 +112,7 @@ class Recorder:
         self.dropped = 0  # records refused because the backlog was full
         self._dropped_reported = 0
         self.failed: str | None = None
+        self._held: list[tuple[Callable[..., bytes], tuple[Any, ...]]] = []  # handed over, not yet packed
         self._buffer = bytearray()
         self._offset = 0  # bytes of _buffer already in the pipe
         self._closed = False
@@ -133,7 +136,19 @@ class Recorder:
         return len(self._buffer) - self._offset
 
     def _send(self, obj: object) -> None:
-        self._queue(pipe_records.pickled(obj))
+        self._hold(pipe_records.pickled, obj)
+
+    def _hold(self, pack: Callable[..., bytes], *args: Any) -> None:
+        """Keep a record to pack at the next commit, in order: the loop commits once it has
+        sent its state, so packing runs while the autopilot computes, off the loop's path."""
+        self._held.append((pack, args))
+        if len(self._held) >= self.AUTO_COMMIT_RECORDS:
+            self.commit()
+
+    def _pack_held(self) -> None:
+        held, self._held = self._held, []
+        for pack, args in held:
+            self._queue(pack(*args))
 
     def _queue(self, data: bytes) -> None:
         if self.failed is not None:
@@ -148,7 +163,10 @@ class Recorder:
             self.commit()
 
     def commit(self) -> None:
-        """Hand the pipe what it takes now, without waiting."""
+        """Pack the records held since the last commit and hand the pipe what it takes now,
+        without waiting."""
+        if self._held:
+            self._pack_held()
         if self._offset >= len(self._buffer) or self.failed is not None:
             return
         try:
@@ -175,14 +193,14 @@ class Recorder:
             self._offset = 0
 
     def tap(self, record: WireRecord) -> None:
-        self._queue(pipe_records.encode_wire(record))
+        self._hold(pipe_records.encode_wire, record)
 
     def event(self, time_ns: int, kind: str, **fields: Any) -> None:
         self._send(("j", "/events", time_ns, {"kind": kind, **fields}))
 
     def step(self, time_ns: int, values: tuple[Any, ...]) -> None:
         """What the plant applied this period: logs.schemas.STEP_FIELDS, in that order."""
-        self._queue(pipe_records.encode_step(time_ns, values))
+        self._hold(pipe_records.encode_step, time_ns, values)
 
     def true_state(self, time_ns: int, data: dict[str, Any]) -> None:
         self._send(("j", TRUE_STATE_TOPIC, time_ns, data))
@@ -197,12 +215,14 @@ class Recorder:
             return
         self._closed = True
         deadline = time.monotonic() + timeout_s
-        while self.backlog_bytes and self.failed is None:
+        self.commit()  # packs what is held (a drained backlog may hold its overflow event)
+        while (self.backlog_bytes or self._held) and self.failed is None:
             left = deadline - time.monotonic()
             if left <= 0:
                 self.failed = f"recorder did not take the last {self.backlog_bytes} bytes within {timeout_s:g} s"
                 break
-            select.select([], [self._fd], [], min(left, 0.5))
+            if self.backlog_bytes:
+                select.select([], [self._fd], [], min(left, 0.5))
             self.commit()
         with contextlib.suppress(OSError):
             self._pipe.close()

@@ -81,6 +81,9 @@ class NoAutopilot(RuntimeError):
 # Recorded but not printed: those that can come once a period (summed on the status line)
 # and the end record (the summary says it).
 _UNPRINTED_EVENTS = frozenset({"rejected", "deadline_miss", "late_command", "watchdog_stale", "run_end"})
+_LOCKSTEP_FLAG, _FAILSAFE_FLAG, _SATURATED_FLAG = int(StateFlags.LOCKSTEP), int(StateFlags.FAILSAFE), \
+    int(StateFlags.SATURATED)
+_CLIPPED_FLAG = int(CommandFlags.CLIPPED)
 # A run that spent more than this share of its steps in failsafe did not test the autopilot.
 FAILSAFE_WARN_SHARE = 0.5
 
@@ -233,12 +236,13 @@ class PlantServer:
         k = self.plant.step_index
         t_us = round(k * 1e6 / self.scenario.rate_hz)
         s = self.plant.measure()  # what the autopilot's sensors give it (the true state without a model)
-        flags = StateFlags.LOCKSTEP if self.config.mode == "lockstep" else StateFlags.NONE
+        # Plain ints: IntFlag arithmetic costs microseconds a period.
+        flags = _LOCKSTEP_FLAG if self.config.mode == "lockstep" else 0
         if self._failsafe:
-            flags |= StateFlags.FAILSAFE
+            flags |= _FAILSAFE_FLAG
         if any(self.plant.limits_active[1]):
-            flags |= StateFlags.SATURATED
-        state = VehicleState(k, t_us, s[0], s[1], s[2], s[3], s[4], s[5], int(flags))
+            flags |= _SATURATED_FLAG
+        state = VehicleState(k, t_us, s[0], s[1], s[2], s[3], s[4], s[5], flags)
         if self.recorder is not None and self.scenario.sensors.enabled:
             self.recorder.true_state(time.monotonic_ns(), true_state_document(k, t_us, self.plant.state))
         t = self.link.send(state)
@@ -256,7 +260,7 @@ class PlantServer:
                 self._event("failsafe_cleared", seq=k)
             cmd = self._latched.command
             self._last_valid = cmd.deltas_rad
-            if cmd.flags & CommandFlags.CLIPPED:
+            if cmd.flags & _CLIPPED_FLAG:
                 self.stats.clipped_commands += 1
             return cmd.deltas_rad, cmd.state_seq
         if not self._failsafe:

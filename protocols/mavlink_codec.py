@@ -46,7 +46,6 @@ from protocols.messages import (
     Mode,
     Node,
     PlantAnnouncement,
-    StateFlags,
     SwingCommand,
     VehicleState,
 )
@@ -321,7 +320,7 @@ class MavlinkCodec:
         except ValueError as exc:
             return Rejection("out_of_range", str(exc))
         seq = round(time_usec * self.rate_hz / 1e6)
-        return VehicleState(seq, time_usec, phi, psi, theta, rollspeed, yawspeed, pitchspeed, int(StateFlags.NONE))
+        return VehicleState(seq, time_usec, phi, psi, theta, rollspeed, yawspeed, pitchspeed, 0)  # no flags on the wire
 
     def _command(self, time_usec: int, c: tuple[float, ...] | list[float]) -> Message | Rejection:
         fs = self.swing_full_scale_rad
