@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 from logs.recorder import McapSink
+from logs.schemas import step_document
 from protocols.link import WireRecord
 from protocols.mavlink_codec import MavlinkCodec
 from protocols.messages import Guidance, Node, SwingCommand, VehicleState
@@ -55,6 +56,7 @@ def generate(path: Path, minutes: float, rate_hz: float = 1000.0) -> int:
                                   "rate_hz": str(rate_hz), "label.controller": "pd"}}))
     sink.wire(WireRecord("tx", 0, "mavlink", (b"",), (Guidance(1.0, 0.0, 0.0),)))
     period_ns = round(1e9 / rate_hz)
+    no_limits = (False, False, False)
     for k in range(n):
         t = 10**9 + k * period_ns
         theta = 1.0 - 0.9 ** (k / 100)
@@ -62,9 +64,8 @@ def generate(path: Path, minutes: float, rate_hz: float = 1000.0) -> int:
         cmd = SwingCommand(k, k * 1000, 0.85, 0.0, 0.0, 4, 0)
         sink.wire(WireRecord("tx", t, "mavlink", tuple(plant.encode(state)), (state,)))
         sink.wire(WireRecord("rx", t + 150_000, "mavlink", tuple(ap.encode(cmd)), (cmd,)))
-        sink.json("/plant/step", t + 900_000, {"seq": k, "sim_time_us": k * 1000, "applied_rad": [0.85, 0.0, 0.0],
-                                                "command_seq": k, "failsafe": False, "saturated": False,
-                                                "late_ns": 1000})
+        sink.json("/plant/step", t + 900_000, step_document((k, k * 1000, (0.85, 0.0, 0.0), (0.85, 0.0, 0.0), k,
+                                                             False, False, no_limits, no_limits, 1000)))
     sink.finish()
     return sink.messages
 

@@ -350,6 +350,7 @@ class McapSink:
 
 
 BATCH_S = 0.01  # wake at most 100 times a second: each wake-up takes a core from the loop
+RECORDER_NICE = 10
 
 
 def serve(path: Path, flush_interval_s: float, stream: IO[bytes], live: Any = None, gcs: Any = None) -> int:
@@ -404,6 +405,11 @@ def main() -> int:
     p.add_argument("--sched-fifo", type=int)
     p.add_argument("--cpu", type=int)
     args = p.parse_args()
+    if not args.sched_fifo:
+        # Under default scheduling the loop's processes should win every contest for a core:
+        # the recorder batches, and a few milliseconds' delay costs it nothing.
+        with contextlib.suppress(OSError):
+            os.nice(RECORDER_NICE)
     if args.sched_fifo or args.cpu is not None:
         from protocols.process_tuning import tune_process
 

@@ -79,3 +79,40 @@ def test_machine_noise_measures_in_a_process_of_its_own():
     n = measure(None, None, 0.2)
     assert n is not None and 0.15 < n["seconds"] < 0.5
     assert 0 <= n["late_share"] <= 1 and 0 <= n["lost_share"] <= 1 and n["longest_gap_us"] >= 0
+
+
+def test_profile_puts_each_loop_sample_in_its_innermost_category():
+    from hil.bench_profile import LOOP_MARKERS, PLANT_CATEGORIES, categorise
+
+    run = "<module> (plant_server/cli.py:1);main (plant_server/cli.py:2);PlantServer.run (plant_server/server.py:3)"
+    lines = [
+        f"{run};PlantServer._lockstep_period (s.py:1);PlantServer._handle_one (s.py:2);Link.recv (l.py:3);"
+        "MavlinkLink._read (m.py:4) 7",
+        f"{run};PlantServer._publish (s.py:1);Link.send (l.py:2);Recorder.tap (r.py:3);encode_wire (p.py:4) 3",
+        f"{run};PlantServer._publish (s.py:1);Link.send (l.py:2);MavlinkLink._write (m.py:3) 5",
+        f"{run};PlantServer._lockstep_period (s.py:1);PlantServer._step (s.py:2);Plant.step (p.py:3) 2",
+        f"{run};PlantServer._lockstep_period (s.py:1) 1",
+        f"{run};PlantServer.wait_for_autopilot (s.py:1);Link.recv (l.py:2);MavlinkLink._read (m.py:3) 99",  # not loop
+        "<module> (x.py:1);import_stuff (y.py:2) 50",  # start-up: not the loop
+        "",
+    ]
+    got = categorise(lines, LOOP_MARKERS["plant"], PLANT_CATEGORIES)
+    assert got == {"waiting in select for the autopilot's answer": 7,
+                   "recording: wire taps, step record, pipe commit": 3, "sendto of the state": 5,
+                   "the vehicle's RK4 step": 2,
+                   "the server loop itself (latching, failsafe, step bookkeeping)": 1}
+
+
+@pytest.mark.timeout(180)
+def test_bench_profile_samples_both_processes(capsys):
+    code = hil_main(["bench", "profile", "--sim-seconds", "3", "--rate", "500", "--json"])
+    out = capsys.readouterr()
+    if code != 0 and "ptrace" in out.err:
+        pytest.skip("py-spy may not ptrace here")
+    assert code == 0, out.err
+    doc = json.loads(out.out)
+    assert doc["steps"] == 3000
+    for process in ("plant", "autopilot"):
+        periods = doc["us_per_period"][process]
+        assert any(k.startswith("waiting in select") for k in periods)
+        assert 0 < sum(periods.values()) <= 1.05 * doc["wall_us_per_period"]  # samples never exceed the time
