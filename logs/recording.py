@@ -9,19 +9,24 @@ last complete record, with `warnings` saying what is missing.
 from __future__ import annotations
 
 import json
+import struct
 from array import array
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from io import BytesIO
 from operator import itemgetter
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import orjson
-from mcap.exceptions import McapError
+import zstandard
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import McapError, UnsupportedCompressionError
+from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap.records import Channel, Message, Metadata
+from mcap.records import Channel, Chunk, Message, Metadata
 from mcap.stream_reader import StreamReader
 
 from logs.schemas import TRUE_STATE_TOPIC
@@ -330,36 +335,36 @@ def _fill(run: RunData, f: Any) -> None:
         return (GUIDANCE if topic == GUIDANCE_TOPICS[view] else TIMES), times
 
     try:
-        for record in StreamReader(f, skip_magic=False).records:
-            if type(record) is Message:
-                cid = record.channel_id
+        for record in _records(f):
+            if type(record) is tuple:
+                cid, log_time, data = record
                 h = handlers.get(cid)
                 if h is None:
                     continue  # a message before its channel: not a valid MCAP, skip it
                 counts[cid] += 1
                 kind, target = h
                 if kind == COLUMNS:
-                    target.add(record.data, record.log_time)
+                    target.add(data, log_time)
                 elif kind == RAW:
-                    seqs.feed(target, record.data)
+                    seqs.feed(target, data)
                 elif kind == TIMES:
-                    target.append(record.log_time)
+                    target.append(log_time)
                 elif kind == EVENT:
-                    event = _document(record.data)
+                    event = _document(data)
                     if event is None or not isinstance(event.get("kind"), str):
                         run.rejected_records[EVENT_TOPIC] += 1
                     else:
-                        run.events.append({**event, "log_time": record.log_time})
+                        run.events.append({**event, "log_time": log_time})
                 elif kind == GUIDANCE:
                     if run.guidance is None:
-                        d = _document(record.data)
+                        d = _document(data)
                         ref = None if d is None else tuple(d.get(k) for k in ("pitch_rad", "yaw_rad", "roll_rad"))
                         if ref is None or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
                                                   for v in ref):
                             run.rejected_records[channels[cid].topic] += 1
                         else:
                             run.guidance = ref  # type: ignore[assignment]
-                    target.append(record.log_time)
+                    target.append(log_time)
             elif isinstance(record, Channel):
                 if record.id not in channels:
                     channels[record.id] = record
@@ -367,7 +372,7 @@ def _fill(run: RunData, f: Any) -> None:
                     counts[record.id] = 0
             elif isinstance(record, Metadata):
                 run.metadata[record.name] = dict(record.metadata)
-    except (McapError, EOFError, ValueError, OSError, AssertionError) as exc:
+    except (McapError, EOFError, ValueError, OSError, AssertionError, struct.error, zstandard.ZstdError) as exc:
         run.complete = False
         run.warnings.append(f"stopped at a damaged or incomplete record ({type(exc).__name__}): "
                             "data after the last complete chunk is lost")
@@ -383,6 +388,52 @@ def _fill(run: RunData, f: Any) -> None:
     run.stream_times = {t: np.frombuffer(a, dtype=np.int64).copy() for t, a in others.items() if len(a)}
     run.wire_sequence = seqs.stats
 
+
+
+_RECORD_HEAD = struct.Struct("<BQ")  # opcode, length
+_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+
+
+def _chunk_data(chunk: Chunk) -> bytes:
+    if chunk.compression == "zstd":
+        return zstandard.decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+    if chunk.compression == "lz4":
+        import lz4.frame  # the mcap library's own dependency, as zstandard is
+
+        return lz4.frame.decompress(chunk.data)
+    if chunk.compression == "":
+        return bytes(chunk.data)
+    raise UnsupportedCompressionError(chunk.compression)
+
+
+def _records(f: Any) -> Iterator[Any]:
+    """The file's records front to back, each message as (channel id, log time, data).
+
+    Chunks come whole from the mcap library's StreamReader and their messages are cut out
+    here with struct: the library's per-record parsing is most of its own iteration time
+    (`hil bench review`), and a review reads every message. Channels inside a chunk are
+    parsed by the library; schemas and unknown records inside one are not needed.
+    """
+    for record in StreamReader(f, skip_magic=False, emit_chunks=True).records:
+        kind = type(record)
+        if kind is Chunk:
+            data = _chunk_data(record)
+            pos, end = 0, len(data)
+            while pos < end:
+                opcode, length = _RECORD_HEAD.unpack_from(data, pos)
+                body = pos + _RECORD_HEAD.size
+                pos = body + length
+                if pos > end:
+                    raise EOFError("a record runs past the end of its chunk")
+                if opcode == Opcode.MESSAGE:
+                    cid, _, log_time, _ = _MESSAGE_HEAD.unpack_from(data, body)
+                    yield (cid, log_time, data[body + _MESSAGE_HEAD.size:pos])
+                elif opcode == Opcode.CHANNEL:
+                    yield Channel.read(ReadDataStream(BytesIO(data[body:pos])))
+        elif kind is Message:
+            yield (record.channel_id, record.log_time, record.data)
+        else:
+            yield record
 
 
 def _loads(data: bytes) -> Any:
