@@ -15,7 +15,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from protocols.process_tuning import RtPlan, tune_process
+from protocols.process_tuning import RtPlan, hold_cpu_latency, release_cpu_latency, tune_process
 
 PAYLOAD = struct.Struct("<Q52x")  # 60 bytes, the size of a HIL_STATE_QUATERNION packet
 
@@ -73,8 +73,11 @@ def _tune_self(rt: RtPlan | None) -> Callable[[], None]:
         return lambda: None
     policy, param, cpus = os.sched_getscheduler(0), os.sched_getparam(0), os.sched_getaffinity(0)
     tune_process(rt.plant_priority, rt.plant_cpu, False)
+    if rt.cpu_latency_us is not None:
+        hold_cpu_latency(rt.cpu_latency_us)  # as the plant holds it for a run
 
     def undo() -> None:
+        release_cpu_latency()
         try:
             os.sched_setscheduler(0, policy, param)
             os.sched_setaffinity(0, cpus)

@@ -106,3 +106,9 @@ def hold_cpu_latency(max_us: int, path: str = CPU_LATENCY_QOS) -> str:
         return f"CPU latency QoS not held ({path}: {exc.strerror})"
     _held_qos.append(fd)
     return f"CPU latency QoS held at {max_us} us (idle CPUs poll) for the run"
+
+
+def release_cpu_latency() -> None:
+    """Drop every CPU latency request this process holds."""
+    while _held_qos:
+        os.close(_held_qos.pop())
