@@ -57,11 +57,11 @@ def format_loop_benchmark(b: dict) -> str:
     table = format_table(["run (1 kHz, MAVLink/UDP loopback)", "p50 [us]", "p99 [us]", "max [us]",
                           "lateness p99 [us]", "misses", "speed"], rows)
     return "\n".join([
+        "default scheduling, fuzzy PD on paper-coupled (the real-time targets are for --rt: `hil bench`)",
         table,
-        f"latency p50 / floor p50: {b['latency_over_floor']:.2f} (target <= 3)",
-        f"deadline-miss rate (realtime, recording): {100 * b['deadline_miss_rate']:.2f} % "
-        f"(target: >= 99.9 % of periods on time)",
-        f"lockstep speed: {b['lockstep_realtime_factor']:.1f}x real time (target >= 10x)",
+        f"latency p50 / floor p50: {b['latency_over_floor']:.2f}",
+        f"deadline-miss rate (realtime, recording): {100 * b['deadline_miss_rate']:.2f} %",
+        f"lockstep speed: {b['lockstep_realtime_factor']:.1f}x real time",
         f"recording cost: {100 * b['recording_cost_of_lockstep_step']:.1f} % of a lockstep step, "
-        f"{b['recording_latency_delta_us']:+.0f} us on realtime latency p50 (target < 10 %)",
+        f"{b['recording_latency_delta_us']:+.0f} us on realtime latency p50",
     ])
