@@ -194,11 +194,12 @@ class Link(ABC):
         self.max_abs_deflection_rad = full_scale_rad
 
     def send(self, message: Message) -> int:
-        """Encode and send; returns the send time (monotonic ns) that latency is measured from."""
-        t_ns = self.clock()
+        """Encode and send; returns the send time (monotonic ns) that latency is measured from:
+        when the encoded units go to the wire, as the floor's ping-pong measures its own."""
         if isinstance(message, VehicleState):
             self.sent_states.add(message)
         units = self._encode(message)
+        t_ns = self.clock()
         path = self._faults.get("tx")
         if path is None:
             for raw in units:
