@@ -4,7 +4,8 @@ It holds no scenario: the plant announces the full scale and loop rate and sends
 the guidance (reference angles) on the link. Watchdog: when no state has arrived
 for `stale_after_s` the node reports FAILSAFE in its heartbeat (there is no state
 to answer, so it sends no commands) and logs the event; when states return it
-restarts its controllers bumplessly and reports RUNNING again.
+restarts its controllers bumplessly and reports RUNNING again. While running, its
+heartbeat goes out right after an answer, never ahead of one.
 """
 
 from __future__ import annotations

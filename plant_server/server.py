@@ -19,6 +19,11 @@ older state than one already applied is discarded (`late_command`), never applie
 
 A stop (signal) ends the run at once: in lockstep no step is taken for the state
 whose answer was awaited, and no timeout or failsafe is recorded for it.
+
+Realtime housekeeping (heartbeats, announcements, the status line) goes in the slack after
+the answer to the current state, never between a step and the next state, and the busy-wait
+before a deadline starts only once that answer is in: with the plant above the autopilot
+in priority, either would otherwise delay the answer past the deadline.
 """
 
 from __future__ import annotations
