@@ -107,7 +107,8 @@ def run_suite(quick: bool = False, out_dir: str = "out/bench", progress: Any = N
     has_vcan0 = vcan0()
     transports = ["mavlink"] + (["can"] if has_vcan0 else [])
     permitted, why = rt_permitted()
-    plans = [None, RtPlan()] if permitted else [None]
+    rt_plan = RtPlan()
+    plans = [None, rt_plan] if permitted else [None]
     todo = [(t, r, plan) for t in transports for r in rates for plan in plans]
     steps = len(todo) + 1
     rows, hists = [], {}
@@ -149,7 +150,7 @@ def run_suite(quick: bool = False, out_dir: str = "out/bench", progress: Any = N
     # What the machine itself allows: the share of 1 kHz deadlines a spinning thread misses.
     noise = {"default": machine_noise.measure(None, None)}
     if permitted:
-        noise["rt"] = machine_noise.measure(RtPlan().plant_cpu, RtPlan().plant_priority)
+        noise["rt"] = machine_noise.measure(rt_plan.plant_cpu, rt_plan.plant_priority)
     if progress:
         progress(steps, steps + 1, "live view and ground-station stream")
     outputs = output_rows(out, duration)

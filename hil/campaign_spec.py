@@ -22,7 +22,14 @@ from autopilot.attitude import CONTROLLER_KINDS, AutopilotConfig
 from autopilot.fuzzy import MembershipLayout
 from autopilot.pd import PDGains
 from logs.step_metrics import METRIC_NAMES
-from plant_server.scenario import _SCHEMA, Scenario, ScenarioError, load_scenario, scenario_from_dict
+from plant_server.scenario import (
+    _SCHEMA,
+    Scenario,
+    ScenarioError,
+    load_scenario,
+    read_config_text,
+    scenario_from_dict,
+)
 
 CHANNELS = ("pitch", "yaw", "roll")
 CASE_METRICS = (*METRIC_NAMES, "rate_limit_s", "position_limit_s")
@@ -209,16 +216,15 @@ def _distribution(where: str, spec: Any, base: Any) -> Distribution:
     return Distribution(kind, q)
 
 
+def _integer(source: str, key: str, value: Any, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise SpecError(f"{source}: {key}: expected an integer >= {minimum}, got {value!r}")
+    return value
+
+
 def load_spec(path: str | Path, runs: int | None = None) -> CampaignSpec:
     path = Path(path)
-    source = str(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise SpecError(f"{source}: no such campaign file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SpecError(f"{source}: cannot read: {exc}") from None
-    return parse_spec(text, source, path.parent, runs)
+    return parse_spec(read_config_text(path, "campaign", SpecError), str(path), path.parent, runs)
 
 
 def parse_spec(text: str, source: str, base_dir: Path, runs: int | None = None,
@@ -246,15 +252,9 @@ def parse_spec(text: str, source: str, base_dir: Path, runs: int | None = None,
     controllers = data.get("controllers", list(CONTROLLER_KINDS))
     if not isinstance(controllers, list) or not controllers or any(c not in CONTROLLER_KINDS for c in controllers):
         raise SpecError(f"{source}: controllers: expected a list of {', '.join(CONTROLLER_KINDS)}, got {controllers!r}")
-    n = data.get("runs", 100) if runs is None else runs
-    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-        raise SpecError(f"{source}: runs: expected an integer >= 1, got {n!r}")
-    seed = data.get("seed", 0)
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise SpecError(f"{source}: seed: expected an integer >= 0, got {seed!r}")
-    batch_size = data.get("batch_size", 1024)
-    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
-        raise SpecError(f"{source}: batch_size: expected an integer >= 1, got {batch_size!r}")
+    n = _integer(source, "runs", data.get("runs", 100) if runs is None else runs, 1)
+    seed = _integer(source, "seed", data.get("seed", 0), 0)
+    batch_size = _integer(source, "batch_size", data.get("batch_size", 1024), 1)
     allowed = dispersible_keys()
     flat = base.to_dict()
     dispersions = {}

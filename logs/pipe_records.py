@@ -32,13 +32,13 @@ _MESSAGE_LAYOUTS: dict[int, tuple[type, struct.Struct]] = {
     ord("S"): (VehicleState, struct.Struct("<qq6dq")),
     ord("C"): (SwingCommand, struct.Struct("<qq3dqq")),
 }
-_KIND_OF_TYPE = {cls: (kind, layout) for kind, (cls, layout) in _MESSAGE_LAYOUTS.items()}
+_FIELD_GETTERS = {cls: operator.attrgetter(*cls.__slots__) for cls in MESSAGE_TYPES}
+_KIND_OF_TYPE = {cls: (kind, layout, _FIELD_GETTERS[cls]) for kind, (cls, layout) in _MESSAGE_LAYOUTS.items()}
 _STEP = ord("P")
 _STEP_LAYOUT = struct.Struct("<Bqqq6dqHq")  # kind, time_ns, seq, sim_time_us, applied, commanded, command_seq,
 #                                              flags, late_ns
 _FAILSAFE, _SATURATED, _HAS_COMMAND, _HAS_LATE = 1, 2, 4, 8
 _RATE_SHIFT, _POSITION_SHIFT = 4, 7
-_FIELD_GETTERS = {cls: operator.attrgetter(*cls.__slots__) for cls in MESSAGE_TYPES}
 
 
 def _items(record: WireRecord) -> tuple[tuple[Any, ...], ...]:
@@ -64,12 +64,13 @@ def pickled(obj: object) -> bytes:
 def encode_wire(record: WireRecord) -> bytes:
     decoded = record.decoded
     if len(decoded) == 1:
-        kind = _KIND_OF_TYPE.get(type(decoded[0]))
-        if kind is not None and record.transport in _TRANSPORTS and len(record.units) < 256:
+        packed = _KIND_OF_TYPE.get(type(decoded[0]))
+        if packed is not None and record.transport in _TRANSPORTS and len(record.units) < 256:
+            kind, layout, fields = packed
             try:
-                parts = [_WIRE_HEADER.pack(kind[0], _DIRECTIONS.index(record.direction),
+                parts = [_WIRE_HEADER.pack(kind, _DIRECTIONS.index(record.direction),
                                            _TRANSPORTS.index(record.transport), len(record.units), record.time_ns),
-                         kind[1].pack(*_FIELD_GETTERS[type(decoded[0])](decoded[0]))]
+                         layout.pack(*fields(decoded[0]))]
                 for unit in record.units:
                     parts.append(_UNIT_LEN.pack(len(unit)))
                     parts.append(unit)

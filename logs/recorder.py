@@ -153,13 +153,13 @@ class Recorder:
     def _queue(self, data: bytes) -> None:
         if self.failed is not None:
             return
-        if len(self._buffer) - self._offset + len(data) > self.max_backlog_bytes:
+        if self.backlog_bytes + len(data) > self.max_backlog_bytes:
             self.dropped += 1
             return
         self._buffer += FRAME.pack(len(data))
         self._buffer += data
         self.written += 1
-        if len(self._buffer) - self._offset > self.AUTO_COMMIT_BYTES:
+        if self.backlog_bytes > self.AUTO_COMMIT_BYTES:
             self.commit()
 
     def commit(self) -> None:

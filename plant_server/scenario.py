@@ -330,17 +330,23 @@ def preset_names() -> list[str]:
     return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".toml"))
 
 
+def read_config_text(path: Path, kind: str, error: type[Exception]) -> str:
+    """A scenario or campaign file's text; `error` with the file's name and the reason if it
+    cannot be read."""
+    try:
+        return path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise error(f"{path}: no such {kind} file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise error(f"{path}: cannot read: {exc}") from None
+
+
 def load_scenario(name_or_path: str) -> Scenario:
     """Load a preset by name (e.g. "paper-coupled") or a TOML file by path."""
     path = Path(name_or_path)
     if path.suffix == ".toml" or path.exists() or "/" in name_or_path:
         source = str(path)
-        try:
-            text = path.read_text(encoding="utf-8")
-        except FileNotFoundError:
-            raise ScenarioError(f"{source}: no such scenario file") from None
-        except (OSError, UnicodeDecodeError) as exc:
-            raise ScenarioError(f"{source}: cannot read: {exc}") from None
+        text = read_config_text(path, "scenario", ScenarioError)
     else:
         preset = resources.files(PRESET_PACKAGE) / f"{name_or_path}.toml"
         source = f"{name_or_path} (preset)"
