@@ -49,10 +49,19 @@ def load_autopilot_config(path: str | None, controller: str) -> AutopilotConfig:
     if path is None:
         return AutopilotConfig(controller)
     try:
-        data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+        text = Path(path).read_text(encoding="utf-8")
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such config file") from None
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: cannot read: {exc}") from None
+    return autopilot_config_from_text(text, controller, path)
+
+
+def autopilot_config_from_text(text: str, controller: str, path: str) -> AutopilotConfig:
+    """The configuration a file's text gives (`path` names it in errors)."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: cannot read: {exc}") from None
     for key in data:
         if key not in ("pd", "fuzzy"):

@@ -64,8 +64,9 @@ def generate(path: Path, minutes: float, rate_hz: float = 1000.0) -> int:
         cmd = SwingCommand(k, k * 1000, 0.85, 0.0, 0.0, 4, 0)
         sink.wire(WireRecord("tx", t, "mavlink", tuple(plant.encode(state)), (state,)))
         sink.wire(WireRecord("rx", t + 150_000, "mavlink", tuple(ap.encode(cmd)), (cmd,)))
+        acts = ((150_000, k, 150_000),)
         sink.json("/plant/step", t + 900_000, step_document((k, k * 1000, (0.85, 0.0, 0.0), (0.85, 0.0, 0.0), k,
-                                                             False, False, no_limits, no_limits, 1000)))
+                                                             False, False, no_limits, no_limits, 1000, acts)))
     sink.finish()
     return sink.messages
 

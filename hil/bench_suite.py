@@ -75,9 +75,13 @@ def can_pingpong(count: int, rate_hz: float) -> np.ndarray:
                 child.wait()
 
 
-# The loop is timed on the coupled case flown by the classical PD: stable at every rate the
-# suite runs (the fuzzy PD is not at 100 Hz on this case; docs/paper-reproduction.md).
-BENCH_SCENARIO, BENCH_CONTROLLER = "paper-coupled", "pd"
+# The loop is timed on the paper's nominal case flown by the classical PD: stable at every rate
+# the suite runs. Not the coupled case: with commands acting when they arrive, the paper PD's
+# derivative kick (357 rad at 1 kHz) lasts from the first answer's arrival to the second's, so
+# a slow first exchange (a cold start beside the live view) lengthens it and the coupled
+# vehicle can leave the model's domain (seen in `hil bench --quick`); the fuzzy PD is not
+# stable at 100 Hz on that case either (docs/paper-reproduction.md).
+BENCH_SCENARIO, BENCH_CONTROLLER = "paper-nominal", "pd"
 
 
 class RowFailed(RuntimeError):
@@ -308,7 +312,7 @@ def format_suite(doc: dict[str, Any]) -> str:
 
 
 def report_markdown(doc: dict[str, Any]) -> str:
-    lines = ["# hil bench report", "", f"Realtime runs of {doc['duration_s']:g} s, recording on, paper-coupled with "
+    lines = ["# hil bench report", "", f"Realtime runs of {doc['duration_s']:g} s, recording on, paper-nominal with "
              "the classical PD (stable at every rate). Floor: raw ping-pong between two Python processes on the same "
              "transport, with the same real-time settings as the row.", "",
              "| " + " | ".join(HEADERS) + " |", "|" + "---|" * len(HEADERS)]

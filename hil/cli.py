@@ -8,11 +8,16 @@ import sys
 from pathlib import Path
 
 from autopilot.attitude import CONTROLLER_KINDS, AutopilotConfig
+from autopilot.config import ConfigError
 from logs.tables import format_metrics
+from plant_server.command_timing import COMMAND_TIMINGS
 from plant_server.scenario import ScenarioError, load_scenario
 from protocols.cli_types import port_number, positive_float, positive_int
 
 EXIT_USAGE = 2
+# A replay re-flies float64 states where the wire carried float32: 1e-5 rad leaves room for
+# that rounding fed around the loop, and is far below any effect of a misplaced command.
+REPLAY_TOLERANCE_RAD = 1e-5
 
 
 def _controllers(choice: str) -> list[str]:
@@ -79,8 +84,13 @@ def cmd_rehearse(args: argparse.Namespace) -> int:
             print(f"hil rehearse: real-time scheduling off: {why}", file=sys.stderr)
     r = Rehearsal(args.scenario, args.transport, args.mode, args.controller, args.out, args.port,
                   args.can_interface, args.can_channel, args.duration_s, args.rate_hz, quiet=args.json,
-                  signing=not args.no_signing, live=args.live, gcs=args.gcs, rt=rt)
-    results = run_rehearsal(r)
+                  signing=not args.no_signing, live=args.live, gcs=args.gcs, rt=rt,
+                  autopilot_config=args.config, command_timing=args.command_timing)
+    try:
+        results = run_rehearsal(r)
+    except (ScenarioError, ConfigError) as exc:
+        print(f"hil rehearse: {exc}", file=sys.stderr)
+        return EXIT_USAGE
     status = results["exit_status"]
     if args.json:
         print(json.dumps(results, indent=2, allow_nan=False, default=str))
@@ -115,6 +125,18 @@ def cmd_review(args: argparse.Namespace) -> int:
     except review.ReviewError as exc:
         print(f"hil review: {exc}", file=sys.stderr)
         return exc.status
+    replay_ok = True
+    if args.replay_delays:
+        from hil.replay import ReplayError, replay
+
+        try:
+            doc["replay"] = replay(run).as_dict()
+        except (ReplayError, ScenarioError, ValueError) as exc:
+            print(f"hil review: --replay-delays: {exc}", file=sys.stderr)
+            return EXIT_USAGE
+        doc["replay"]["tolerance_rad"] = REPLAY_TOLERANCE_RAD
+        replay_ok = doc["replay"]["max_angle_error_rad"] <= REPLAY_TOLERANCE_RAD
+        doc["replay"]["agrees"] = replay_ok
     if args.plots:
         from logs.plotting import PlottingUnavailable
         from logs.review_plots import write_plots
@@ -135,7 +157,11 @@ def cmd_review(args: argparse.Namespace) -> int:
             print(review.format_comparison(doc, docs[1], doc["compare"]["delta"]))
         for p in doc.get("plots", []):
             print(f"plot: {p}")
-    return review.exit_status(docs)
+        if "replay" in doc:
+            print()
+            print(review.format_replay(doc["replay"]))
+    status = review.exit_status(docs)
+    return status if status or replay_ok else 1
 
 
 def cmd_faults(args: argparse.Namespace) -> int:
@@ -292,6 +318,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--can-channel", help="CAN channel (default vcan0)")
     p.add_argument("--duration-s", type=positive_float)
     p.add_argument("--rate-hz", type=positive_float)
+    p.add_argument("--config", metavar="FILE", help="the autopilot's TOML ([pd] gains, [fuzzy] layout); recorded")
+    p.add_argument("--command-timing", choices=COMMAND_TIMINGS, default="arrival",
+                   help="realtime: a command acts at its arrival (default) or over the period after the deadline "
+                        "(the old rule, for comparison)")
     p.add_argument("--json", action="store_true", help="print one JSON object (hil simulate --json shape + loop)")
     p.add_argument("--no-signing", action="store_true",
                    help="MAVLink: do not sign the link (default: signed with a fresh key handed to both processes)")
@@ -308,6 +338,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="one JSON object: results, loop, events, warnings")
     p.add_argument("--plots", metavar="DIR", help="write PNG figures into DIR")
     p.add_argument("--compare", metavar="OTHER.mcap", help="put another run beside this one, with deltas")
+    p.add_argument("--replay-delays", action="store_true",
+                   help="re-fly the run offline with each command acting at its recorded offset, and compare "
+                        "(exit 1 if the recorded trajectory differs from it by more than float32 explains)")
     p.set_defaults(func=cmd_review)
 
     p = sub.add_parser("faults", help="fault-injection campaign: detection, failsafe, recovery, loss per fault")

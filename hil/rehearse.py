@@ -39,6 +39,8 @@ class Rehearsal:
     live: str | None = None  # [HOST:]PORT of a Foxglove live view
     gcs: str | None = None  # read-only ground-station stream (pymavlink connection string)
     rt: RtPlan | None = None  # SCHED_FIFO, CPU placement and frozen GC for every process
+    autopilot_config: str | None = None  # the autopilot's TOML ([pd], [fuzzy]); recorded for replays
+    command_timing: str = "arrival"  # realtime: when a command acts (plant-server --command-timing)
     # Commands each process is started under (a profiler: hil bench profile).
     plant_wrapper: tuple[str, ...] = ()
     autopilot_wrapper: tuple[str, ...] = ()
@@ -66,6 +68,12 @@ def run_rehearsal(r: Rehearsal) -> dict[str, Any]:
     """Run both processes to the end of the scenario; returns results, summaries and exit codes."""
     scenario = load_scenario(r.scenario)  # fail here, with the scenario's own message, not in a child
     scenario.check_transport(r.transport)
+    config_label: list[str] = []
+    if r.autopilot_config:
+        from autopilot.config import load_autopilot_config
+
+        load_autopilot_config(r.autopilot_config, r.controller)  # its own one-line error, here
+        config_label = ["--label", "autopilot_config=" + Path(r.autopilot_config).read_text(encoding="utf-8")]
     duration = r.duration_s or scenario.duration_s
     out = r.out_path()
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -76,13 +84,15 @@ def run_rehearsal(r: Rehearsal) -> dict[str, Any]:
             "--scenario", r.scenario, *_link_args(r, "plant"), "--mode", r.mode,
             *(["--record", str(out)] if r.record else []),
             *(["--live", r.live] if r.live else []), *(["--gcs", r.gcs] if r.gcs else []),
-            "--summary-json", str(plant_summary), "--label", f"controller={r.controller}", "--ready-file", str(ready),
+            "--summary-json", str(plant_summary), "--label", f"controller={r.controller}", *config_label,
+            "--command-timing", r.command_timing, "--ready-file", str(ready),
             *(["--duration-s", str(r.duration_s)] if r.duration_s else []),
             *(["--rate-hz", str(r.rate_hz)] if r.rate_hz else []),
             *(["--quiet"] if r.quiet else []), *(r.rt.plant_args() if r.rt else []), *r.plant_args])]
         ap_argv = [*r.autopilot_wrapper, *python_module("autopilot.cli", [
             *_link_args(r, "autopilot"), "--controller", r.controller, "--summary-json", str(ap_summary),
             "--max-runtime-s", str(duration * 20 + STARTUP_MARGIN_S),
+            *(["--config", r.autopilot_config] if r.autopilot_config else []),
             *(["--quiet"] if r.quiet else []), *(r.rt.autopilot_args() if r.rt else []), *r.autopilot_args])]
         env = session_signing_env(r.signing and r.transport == "mavlink")
         plant = start(plant_argv, env)

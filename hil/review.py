@@ -62,6 +62,11 @@ def format_loop(loop: dict[str, Any]) -> str:
     lat = loop.get("latency", {})
     rows = [["loop latency [us]", f"p50 {_us(lat.get('p50_us'))}  p95 {_us(lat.get('p95_us'))}  "
              f"p99 {_us(lat.get('p99_us'))}  max {_us(lat.get('max_us'))}  ({lat.get('samples', 0)} samples)"]]
+    if "actuation_delay" in loop:
+        ad = loop["actuation_delay"]
+        rows.append(["actuation delay [us]", f"p50 {_us(ad['p50_us'])}  p95 {_us(ad['p95_us'])}  "
+                     f"p99 {_us(ad['p99_us'])}  max {_us(ad['max_us'])}  (state sampled to command acting; "
+                     f"{loop.get('command_timing') or '-'})"])
     for stream, sp in loop.get("stream_periods", {}).items():
         if stream.startswith(("VehicleState", "SwingCommand")):
             rows.append([f"{stream} period [us]",
@@ -144,3 +149,22 @@ def _f(v: float | None, digits: int = 4, signed: bool = False) -> str:
     if v is None:
         return "-"
     return f"{v:+.{digits}f}" if signed else f"{v:.{digits}f}"
+
+
+def format_replay(r: dict[str, Any]) -> str:
+    """The replay beside the recording: does the plant's account of its command timing hold?"""
+    verdict = "agrees" if r["agrees"] else "DISAGREES"
+    lines = [f"replay with the recorded command offsets ({r['controller']}, {r['config']} configuration, "
+             f"{r['samples']} samples): {verdict}, max |angle difference| {r['max_angle_error_rad']:.3g} rad "
+             f"(tolerance {r['tolerance_rad']:g})"]
+    rows = []
+    for ch, m in r["metrics"].items():
+        rec = r["recorded_metrics"][ch]
+        if m.get("overshoot") is None:
+            continue
+        rows.append([ch, f"{rec['overshoot']:.6f}", f"{m['overshoot']:.6f}",
+                     f"{m['overshoot'] - rec['overshoot']:+.2e}", f"{rec['sse']:.6f}", f"{m['sse']:.6f}"])
+    if rows:
+        lines.append(format_table(["channel", "overshoot rec", "overshoot replay", "delta", "sse rec", "sse replay"],
+                                  rows))
+    return "\n".join(lines)

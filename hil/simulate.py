@@ -1,8 +1,10 @@
-"""Offline closed loop: plant and autopilot in one process, no transport delay.
+"""Offline closed loop: plant and autopilot in one process, no transport.
 
-Sampling is that of the real loop: at t_k the autopilot reads the state, its
-command is held over [t_k, t_k+1). The same Plant and controller objects serve
-the two-process rehearsal, so differences between the two are the link's.
+Sampling is that of the real loop: at t_k the autopilot reads the state, and its
+command acts from t_k plus the scenario's modelled command delay (default zero: held
+over [t_k, t_k+1)), as the lockstep plant applies it (plant_server/command_timing.py).
+The same Plant and controller objects serve the two-process rehearsal, so differences
+between the two are the link's.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import numpy as np
 
 from autopilot.attitude import AttitudeAutopilot, AutopilotConfig
 from logs.step_metrics import StepMetrics, step_metrics
+from plant_server.command_timing import ModelledTiming, timed
 from plant_server.scenario import Scenario
 
 CHANNEL_NAMES = ("pitch", "yaw", "roll")
@@ -34,6 +37,8 @@ class Trajectory:
     position_limited: np.ndarray  # (n, 3) bool: the position limit acted in period k
     rate_limit_counts: dict[str, int]
     measured: np.ndarray | None = None  # (n, 6): what the autopilot saw (None: the true state)
+    # Per period: (offset_s, seq of the state answered) of each command that took effect in it.
+    actuations: list[tuple[tuple[float, int], ...]] | None = None
 
     def angle(self, channel: str) -> np.ndarray:
         return self.state[:, {"pitch": 2, "yaw": 1, "roll": 0}[channel]]
@@ -74,6 +79,8 @@ def simulate(scenario: Scenario, config: AutopilotConfig, delay_steps: int = 0) 
     dt = plant.period_s
     limit = scenario.swing_limit_rad
     pending: deque[tuple[float, float, float]] = deque([(0.0, 0.0, 0.0)] * delay_steps)
+    timing = ModelledTiming(scenario.command_delay, dt) if scenario.command_delay.active else None
+    actuations: list[tuple[tuple[float, int], ...]] = []
     for k in range(n):
         states.append(plant.state)
         m = plant.measure()
@@ -86,7 +93,14 @@ def simulate(scenario: Scenario, config: AutopilotConfig, delay_steps: int = 0) 
             # driven by the unclamped command (the PD's 357 rad kick) would not be the rig's.
             u = (min(limit, max(-limit, u[0])), min(limit, max(-limit, u[1])), min(limit, max(-limit, u[2])))
         if k + 1 < n:
-            plant.step(u)
+            if timing is None:
+                plant.step(u)
+                actuations.append(((0.0, k),))
+            else:
+                timing.answer(k, u)
+                due = timing.due(k)
+                plant.step_timed(timed(due))
+                actuations.append(tuple((a.offset_s, a.state_seq) for a in due))
             commands.append(plant.applied)
             rate, position = plant.limits_active
         else:  # the last sample's answer is never applied: show where it would leave the nozzle
@@ -97,7 +111,7 @@ def simulate(scenario: Scenario, config: AutopilotConfig, delay_steps: int = 0) 
     t = np.arange(n) * dt
     return Trajectory(t, np.array(states), np.array(commands), ref, plant.saturation_counts, np.array(commanded),
                       np.array(rate_limited), np.array(position_limited), plant.rate_limit_counts,
-                      np.array(measured) if scenario.sensors.enabled else None)
+                      np.array(measured) if scenario.sensors.enabled else None, actuations)
 
 
 def record_offline(tr: Trajectory, scenario: Scenario, controller: str, path: Path) -> Path:
@@ -107,7 +121,7 @@ def record_offline(tr: Trajectory, scenario: Scenario, controller: str, path: Pa
     import json
 
     from logs.recorder import McapSink
-    from logs.schemas import TRUE_STATE_TOPIC, step_document, true_state_document
+    from logs.schemas import TRUE_STATE_TOPIC, actuation, step_document, true_state_document
     from plant_server.versions import versions
     from protocols.link import WireRecord
     from protocols.memory import encode_json
@@ -143,7 +157,10 @@ def record_offline(tr: Trajectory, scenario: Scenario, controller: str, path: Pa
             a = tr.command[k]
             rate = [bool(v) for v in tr.rate_limited[k]]
             position = [bool(v) for v in tr.position_limited[k]]
-            sink.json("/plant/step", t_ns, step_document((k, t_us, map(float, a), map(float, c), k, False,
-                                                          any(position), rate, position, None)))
+            acts = tuple(actuation(k, period_ns, round(offset * 1e9), seq) for offset, seq in tr.actuations[k]) \
+                if tr.actuations is not None else ()
+            acting = acts[-1][1] if acts else k
+            sink.json("/plant/step", t_ns, step_document((k, t_us, map(float, a), map(float, c), acting, False,
+                                                          any(position), rate, position, None, acts)))
     sink.finish()
     return path

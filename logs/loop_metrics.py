@@ -86,6 +86,12 @@ def loop_results(run: RunData) -> dict[str, Any]:
     out: dict[str, Any] = {}
     lat = latencies_ns(run)
     out["latency"] = {**_pcts(lat), "samples": int(lat.size)}
+    delay = run.actuations.get("delay_ns", np.empty(0, dtype=np.int64))
+    delay = delay[delay >= 0]  # not the failsafe's commands
+    if delay.size:  # recordings from before command timing have none
+        out["actuation_delay"] = {**_pcts(delay), "samples": int(delay.size)}
+    out["command_timing"] = run.run.get("command_timing", "deadline (recorded before command timing)"
+                                        if run.run.get("mode") == "realtime" else None)
     rate = _rate_hz(run)
     realtime = run.run.get("mode") == "realtime"
     nominal = 1e9 / rate if (rate and realtime) else None

@@ -8,7 +8,8 @@ no packed kind uses, so the first byte tells them apart.
 
 Packed wire record: kind, direction, transport, unit count, time_ns, the message's fields,
 then each unit as a 2-byte length and its bytes. Packed step: kind, time_ns, the
-logs.schemas.STEP_FIELDS values, with None and the boolean triples folded into flag bits.
+logs.schemas.STEP_FIELDS values, with None and the boolean triples folded into flag bits,
+then the actuation count and each actuation as three int64 (None as the minimum int64).
 """
 
 from __future__ import annotations
@@ -35,8 +36,10 @@ _MESSAGE_LAYOUTS: dict[int, tuple[type, struct.Struct]] = {
 _FIELD_GETTERS = {cls: operator.attrgetter(*cls.__slots__) for cls in MESSAGE_TYPES}
 _KIND_OF_TYPE = {cls: (kind, layout, _FIELD_GETTERS[cls]) for kind, (cls, layout) in _MESSAGE_LAYOUTS.items()}
 _STEP = ord("P")
-_STEP_LAYOUT = struct.Struct("<Bqqq6dqHq")  # kind, time_ns, seq, sim_time_us, applied, commanded, command_seq,
-#                                              flags, late_ns
+_STEP_LAYOUT = struct.Struct("<Bqqq6dqHqB")  # kind, time_ns, seq, sim_time_us, applied, commanded, command_seq,
+#                                               flags, late_ns, actuation count
+_ACTUATION = struct.Struct("<qqq")  # offset_ns, state_seq, delay_ns
+_NONE = -(2**63)
 _FAILSAFE, _SATURATED, _HAS_COMMAND, _HAS_LATE = 1, 2, 4, 8
 _RATE_SHIFT, _POSITION_SHIFT = 4, 7
 
@@ -81,15 +84,19 @@ def encode_wire(record: WireRecord) -> bytes:
 
 
 def encode_step(time_ns: int, values: tuple[Any, ...]) -> bytes:
-    seq, sim_time_us, applied, commanded, command_seq, failsafe, saturated, rate, position, late_ns = values
+    seq, sim_time_us, applied, commanded, command_seq, failsafe, saturated, rate, position, late_ns, acts = values
     flags = ((_FAILSAFE if failsafe else 0) | (_SATURATED if saturated else 0)
              | (_HAS_COMMAND if command_seq is not None else 0) | (_HAS_LATE if late_ns is not None else 0))
     try:
         for i in range(3):
             flags |= (bool(rate[i]) << (_RATE_SHIFT + i)) | (bool(position[i]) << (_POSITION_SHIFT + i))
-        return _STEP_LAYOUT.pack(_STEP, time_ns, seq, sim_time_us, *applied, *commanded,
-                                 0 if command_seq is None else command_seq, flags, 0 if late_ns is None else late_ns)
-    except (struct.error, IndexError, TypeError):
+        head = _STEP_LAYOUT.pack(_STEP, time_ns, seq, sim_time_us, *applied, *commanded,
+                                 0 if command_seq is None else command_seq, flags, 0 if late_ns is None else late_ns,
+                                 len(acts))
+        if not acts:
+            return head
+        return head + b"".join(_ACTUATION.pack(*(_NONE if v is None else v for v in a)) for a in acts)
+    except (struct.error, IndexError, TypeError, ValueError):
         return pickled(("s", time_ns, values))
 
 
@@ -99,12 +106,17 @@ def decode(payload: bytes | bytearray | memoryview) -> tuple[Any, ...]:
     if kind == _PICKLE:
         return pickle.loads(payload)
     if kind == _STEP:
-        (_, time_ns, seq, t_us, a0, a1, a2, c0, c1, c2, command_seq, flags, late_ns) = _STEP_LAYOUT.unpack_from(payload)
+        (_, time_ns, seq, t_us, a0, a1, a2, c0, c1, c2, command_seq, flags, late_ns,
+         n_acts) = _STEP_LAYOUT.unpack_from(payload)
         rate = [bool(flags >> (_RATE_SHIFT + i) & 1) for i in range(3)]
         position = [bool(flags >> (_POSITION_SHIFT + i) & 1) for i in range(3)]
+        acts = tuple(tuple(None if v == _NONE else v for v in
+                           _ACTUATION.unpack_from(payload, _STEP_LAYOUT.size + i * _ACTUATION.size))
+                     for i in range(n_acts))
         return ("s", time_ns, (seq, t_us, (a0, a1, a2), (c0, c1, c2),
                                command_seq if flags & _HAS_COMMAND else None, bool(flags & _FAILSAFE),
-                               bool(flags & _SATURATED), rate, position, late_ns if flags & _HAS_LATE else None))
+                               bool(flags & _SATURATED), rate, position, late_ns if flags & _HAS_LATE else None,
+                               acts))
     cls, layout = _MESSAGE_LAYOUTS[kind]
     _, direction, transport, n_units, time_ns = _WIRE_HEADER.unpack_from(payload)
     values = layout.unpack_from(payload, _WIRE_HEADER.size)

@@ -52,6 +52,8 @@ COMMAND_FIELDS = ("state_seq", "state_time_us", "delta_theta_rad", "delta_psi_ra
 LIMIT_FIELDS = tuple(f"{kind}_{ch}" for kind in ("rate_limited", "position_limited") for ch in ("pitch", "yaw", "roll"))
 STEP_FIELDS = ("seq", "sim_time_us", "delta_theta_rad", "delta_psi_rad", "delta_phi_rad", "failsafe", "saturated",
                "late_ns", "command_seq", *LIMIT_FIELDS)
+# One row per command that took effect; command_seq and delay_ns -1 for a failsafe command.
+ACTUATION_FIELDS = ("step_seq", "offset_ns", "command_seq", "delay_ns")
 _INT_FIELDS = {"seq", "sim_time_us", "state_seq", "state_time_us", "compute_time_us", "flags", "failsafe",
                "saturated", "late_ns", "command_seq", *LIMIT_FIELDS}
 
@@ -125,6 +127,27 @@ class _Columns:
 
 
 class _StepColumns(_Columns):
+    """Step documents, and beside them one row per actuation (a step holds any number)."""
+
+    def __init__(self, fields: tuple[str, ...], time_name: str) -> None:
+        super().__init__(fields, time_name)
+        self.actuations = {f: array("q") for f in ACTUATION_FIELDS}
+
+    def _extend(self, docs: list[Any]) -> None:
+        rows: list[tuple[int, int, int, int]] = []
+        for d in docs:
+            for a in d.get("actuations") or ():  # recordings from before command timing lack them
+                offset, state_seq, delay = a
+                rows.append((d["seq"], offset, -1 if state_seq is None else state_seq, -1 if delay is None else delay))
+        typed = [array("q", col) for col in zip(*rows)] if rows else []
+        super()._extend(docs)
+        for name, col in zip(ACTUATION_FIELDS, typed):
+            self.actuations[name].extend(col)
+
+    def actuation_arrays(self) -> dict[str, np.ndarray]:
+        self.flush()
+        return {f: np.frombuffer(a, dtype=np.int64) for f, a in self.actuations.items()}
+
     def _rows(self, docs: list[dict[str, Any]]) -> Iterator[tuple[str, list[Any]]]:
         applied = [d["applied_rad"] for d in docs]
         if any(len(a) != 3 for a in applied):
@@ -164,6 +187,7 @@ class RunData:
     states: dict[str, np.ndarray] = field(default_factory=dict)  # STATE_FIELDS + tx_ns
     commands: dict[str, np.ndarray] = field(default_factory=dict)  # COMMAND_FIELDS + rx_ns
     steps: dict[str, np.ndarray] = field(default_factory=dict)  # STEP_FIELDS + log_time
+    actuations: dict[str, np.ndarray] = field(default_factory=dict)  # ACTUATION_FIELDS: when each command acted
     true_states: dict[str, np.ndarray] = field(default_factory=dict)  # STATE_FIELDS + log_time, with a sensor model
     stream_times: dict[str, np.ndarray] = field(default_factory=dict)  # other decoded topics: log times
     guidance: tuple[float, float, float] | None = None
@@ -381,6 +405,7 @@ def _fill(run: RunData, f: Any) -> None:
             run.topics[channels[cid].topic] += n
     run.states, run.commands, run.steps = states.arrays(), commands.arrays(), steps.arrays()
     run.true_states = true_states.arrays()
+    run.actuations = steps.actuation_arrays()
     for topic, cols in ((STATE_TOPICS[0], states), (COMMAND_TOPIC, commands), (STEP_TOPIC, steps),
                         (TRUE_STATE_TOPIC, true_states)):
         if cols.rejected:

@@ -72,6 +72,10 @@ STEP_SCHEMA: dict[str, Any] = {
         "failsafe": {"type": "boolean"},
         "saturated": {"type": "boolean"},
         "late_ns": {"type": ["integer", "null"], "description": "realtime: step time minus its deadline"},
+        "actuations": {"type": "array", "description": "every command that took effect in the period: "
+                       "[offset into the period (ns), seq of the state it answers (null: failsafe), actuation "
+                       "delay from that state's sampling instant (ns, null: failsafe)]",
+                       "items": {"type": "array", "items": {"type": ["integer", "null"]}}},
     },
     "required": ["seq", "sim_time_us", "applied_rad", "failsafe", "saturated"],
 }
@@ -94,7 +98,7 @@ def true_state_document(seq: int, sim_time_us: int, state: tuple[float, ...] | l
 # A /plant/step document's fields, in the order the loop hands them to the recorder: a
 # tuple crosses the pipe, and the recorder process builds the document.
 STEP_FIELDS = ("seq", "sim_time_us", "applied_rad", "commanded_rad", "command_seq", "failsafe", "saturated",
-               "rate_limited", "position_limited", "late_ns")
+               "rate_limited", "position_limited", "late_ns", "actuations")
 
 
 def step_document(values: tuple[Any, ...]) -> dict[str, Any]:
@@ -102,4 +106,11 @@ def step_document(values: tuple[Any, ...]) -> dict[str, Any]:
     doc = dict(zip(STEP_FIELDS, values))
     for name in ("applied_rad", "commanded_rad", "rate_limited", "position_limited"):
         doc[name] = list(doc[name])
+    doc["actuations"] = [list(a) for a in doc.get("actuations", ())]
     return doc
+
+
+def actuation(seq: int, period_ns: int, offset_ns: int, state_seq: int | None) -> tuple[int, int | None, int | None]:
+    """One entry of a step's `actuations`: the command answering `state_seq` took effect
+    `offset_ns` into period `seq`; its actuation delay counts from that state's sampling instant."""
+    return (offset_ns, state_seq, None if state_seq is None else (seq - state_seq) * period_ns + offset_ns)

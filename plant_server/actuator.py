@@ -109,13 +109,14 @@ class Servos:
     position_limited_periods: dict[str, int] = field(default_factory=lambda: dict.fromkeys(CHANNELS, 0))
 
     def __post_init__(self) -> None:
-        self._delayed: deque[Command] = deque([(0.0, 0.0, 0.0)] * self.config.delay_periods)
+        # One list of (offset_s, command) per period: the delay shifts arrivals by whole periods.
+        self._delayed: deque[list[tuple[float, Command]]] = deque([[] for _ in range(self.config.delay_periods)])
 
-    def delayed(self, command: Command) -> Command:
-        """The command that acts this period (the one `delay_periods` periods old)."""
+    def delayed(self, actuations: list[tuple[float, Command]]) -> list[tuple[float, Command]]:
+        """The commands that act this period (those that arrived `delay_periods` periods ago)."""
         if not self._delayed:
-            return command
-        self._delayed.append(command)
+            return actuations
+        self._delayed.append(actuations)
         return self._delayed.popleft()
 
     def begin_period(self) -> None:

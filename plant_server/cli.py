@@ -10,6 +10,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from logs.recorder import OutputsUnavailable, Recorder
+from plant_server.command_timing import COMMAND_TIMINGS, command_timing_label
 from plant_server.scenario import ScenarioError, load_scenario
 from plant_server.server import FAILSAFE_POLICIES, MODES, NoAutopilot, PlantServer, ServerConfig
 from plant_server.versions import versions
@@ -47,6 +48,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="on stale commands: hold the last valid command, or neutral (zero swing)")
     p.add_argument("--stale-after-periods", type=nonneg_int, default=5,
                    help="realtime: command age that counts as stale")
+    p.add_argument("--command-timing", choices=COMMAND_TIMINGS, default="arrival",
+                   help="realtime: a command acts at its arrival (default) or, the old rule for comparison, "
+                        "over the whole period from the deadline after it")
     p.add_argument("--command-timeout-s", type=positive_float, default=1.0, help="lockstep: wait per command")
     p.add_argument("--wait-s", type=positive_float, default=30.0, help="wait this long for the autopilot's heartbeat")
     p.add_argument("--sched-fifo", type=rt_priority, metavar="PRIO", help="SCHED_FIFO at this priority if permitted")
@@ -74,9 +78,14 @@ def main(argv: list[str] | None = None) -> int:
         if args.duration_s is not None:
             scenario = replace(scenario, duration_s=args.duration_s)
         scenario.check_transport(args.transport)
+        if args.mode == "realtime" and scenario.command_delay.active:
+            raise ScenarioError(f"{scenario.source}: [run] command_delay_s models the delay of lockstep and offline "
+                                "runs; in realtime the commands act when they arrive (add a delay with a fault, "
+                                "e.g. [faults] specs = [\"rx:delay=2ms\"])")
         config = ServerConfig(mode=args.mode, wait_for_autopilot_s=args.wait_s,
                               command_timeout_s=args.command_timeout_s,
-                              stale_after_periods=args.stale_after_periods, failsafe=args.failsafe)
+                              stale_after_periods=args.stale_after_periods, failsafe=args.failsafe,
+                              command_timing=args.command_timing)
         address = None if args.autopilot_address is None else parse_address(args.autopilot_address)
         link = open_link(Node.PLANT, replace(link_config(args), peer_system_id=args.autopilot_sysid,
                                              peer_address=address))
@@ -111,7 +120,9 @@ def main(argv: list[str] | None = None) -> int:
             "run": {"role": "plant-server", "mode": args.mode, "transport": args.transport,
                     "rate_hz": str(scenario.rate_hz), "duration_s": str(scenario.duration_s),
                     "failsafe": args.failsafe, "stale_after_periods": str(args.stale_after_periods),
-                    "faults": json.dumps(faults), **labels},
+                    "faults": json.dumps(faults),
+                    "command_timing": command_timing_label(scenario.command_delay, args.mode, args.command_timing),
+                    **labels},
             "versions": versions(),
         }
         try:

@@ -1,6 +1,11 @@
 """The plant core: vehicle state, sim time, actuators, sensors, disturbances and the
 coefficient schedule. Stepping only, no I/O, no clocks.
 
+A period is flown piecewise when commands take effect inside it (`step_timed`): before
+each command's offset the one already in effect acts, after it the new one, each piece with
+`substeps` RK4 steps of its own length; the servo's rate limit and dead band act per piece,
+while the sensors measure and the turbulence advances once per period.
+
 The offline simulator and the plant server both drive one of these, one control
 period at a time, so what is tested offline is what runs against the autopilot.
 
@@ -13,6 +18,7 @@ vehicle's, so the nozzle moves within the period.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 from plant_server.actuator import ActuatorConfig, Servos, SwingLimiter
@@ -60,7 +66,8 @@ class Plant:
         self.limiter = SwingLimiter(self.actuator.swing_limit_rad)
         self.period_s = 1.0 / self.rate_hz
         self.applied: Command = (0.0, 0.0, 0.0)  # achieved deflection at the end of the last period
-        self.commanded: Command = (0.0, 0.0, 0.0)  # what the last step was asked for
+        self.commanded: Command = (0.0, 0.0, 0.0)  # the command in effect at the end of the last period
+        self._acting: Command = (0.0, 0.0, 0.0)  # after the guard and the delay queue: what the servo follows
         self.paper = is_paper(self.actuator, self.disturbance, self.schedule)
         self.servos = Servos(self.actuator)
         self._finite = SwingLimiter(math.inf)  # the general path's guard against NaN and inf
@@ -102,18 +109,65 @@ class Plant:
         self.commanded = command
         try:
             if self.paper:
-                self.applied = self.limiter(command)
+                self.applied = self._acting = self.limiter(command)
                 self.state = advance(self.model, self.state, self.applied, self.period_s, self.substeps)
             else:
-                self._step_general(command)
+                self._step_general(((0.0, command),))
         except ModelDomainError as exc:
-            s = self.state
-            raise ModelDomainError(
-                f"{exc}, in the period from t = {self.time_s:.4f} s (step {self.step_index}) with state "
-                f"phi/psi/theta {s[0]:.4f}/{s[1]:.4f}/{s[2]:.4f} rad, w_x/w_y/w_z {s[3]:.4f}/{s[4]:.4f}/{s[5]:.4f} "
-                f"rad/s, swing {self.applied[0]:.4g}/{self.applied[1]:.4g}/{self.applied[2]:.4g} rad") from None
+            self._domain_error(exc)
         self.step_index += 1
         return self.state
+
+    def step_timed(self, actuations: Sequence[tuple[float, Command]]) -> State:
+        """Fly one control period in which each (offset_s, command) takes effect at its offset
+        (ascending, within [0, period)); before the first, the command already in effect acts.
+        `step(c)` is `step_timed([(0.0, c)])`, bit for bit."""
+        if len(actuations) == 1 and actuations[0][0] <= 0.0:
+            return self.step(actuations[0][1])
+        if actuations:
+            self.commanded = actuations[-1][1]
+        try:
+            if self.paper:
+                self._step_paper_pieces(actuations)
+            else:
+                self._step_general(actuations)
+        except ModelDomainError as exc:
+            self._domain_error(exc)
+        self.step_index += 1
+        return self.state
+
+    def _pieces(self, acting: Command,
+                actuations: Sequence[tuple[float, Command]]) -> list[tuple[float, float, Command]]:
+        """(start_s, length_s, command) of each stretch of the period with one command acting."""
+        period = self.period_s
+        out = []
+        start, command = 0.0, acting
+        for offset, new in actuations:
+            offset = min(period, max(0.0, offset))
+            if offset > start:
+                out.append((start, offset - start, command))
+                start = offset
+            command = new
+        if period > start:
+            out.append((start, period - start, command))
+        return out
+
+    def _step_paper_pieces(self, actuations: Sequence[tuple[float, Command]]) -> None:
+        state = self.state
+        limited = [(offset, self.limiter(command)) for offset, command in actuations]
+        for _, length, command in self._pieces(self._acting, limited):
+            state = advance(self.model, state, command, length, self.substeps)
+        if limited:
+            self._acting = limited[-1][1]
+        self.state = state
+        self.applied = self._acting
+
+    def _domain_error(self, exc: ModelDomainError) -> None:
+        s = self.state
+        raise ModelDomainError(
+            f"{exc}, in the period from t = {self.time_s:.4f} s (step {self.step_index}) with state "
+            f"phi/psi/theta {s[0]:.4f}/{s[1]:.4f}/{s[2]:.4f} rad, w_x/w_y/w_z {s[3]:.4f}/{s[4]:.4f}/{s[5]:.4f} "
+            f"rad/s, swing {self.applied[0]:.4g}/{self.applied[1]:.4g}/{self.applied[2]:.4g} rad") from None
 
     # -- the general path -----------------------------------------------------------------
     def _args_at(self, t_s: float) -> tuple[float, ...]:
@@ -124,24 +178,33 @@ class Plant:
         acc = (0.0, 0.0, 0.0) if self._disturbance is None else self._disturbance.body_accelerations(t_s)
         return coeffs + acc
 
-    def _step_general(self, command: Command) -> None:
+    def _step_general(self, actuations: Sequence[tuple[float, Command]]) -> None:
         rhs = self.model.rhs
         servos = self.servos
-        cmd = servos.delayed(self._finite(command))
+        due = servos.delayed([(offset, self._finite(command)) for offset, command in actuations])
         servos.begin_period()
-        h = self.period_s / self.substeps
         t = self.time_s
         state = self.state
-        if self.actuator.servo == "ideal":
-            deflection = servos.ideal_step(cmd, self.period_s)
-            for i in range(self.substeps):
-                t0 = t + i * h
-                state = rk4_step_staged(rhs, state, deflection, h, self._args_at(t0), self._args_at(t0 + 0.5 * h),
-                                        self._args_at(t0 + h))
-        else:
+        deflection = self.applied
+        ideal = self.actuator.servo == "ideal"
+        if not ideal:
             pos, vel = list(servos.position_rad), list(servos.velocity_rad_s)
-            for i in range(self.substeps):
-                state, pos, vel = _rk4_with_servos(rhs, servos, t + i * h, state, pos, vel, cmd, h, self._args_at)
+        for start, length, cmd in self._pieces(self._acting, due):
+            h = length / self.substeps
+            t_piece = t + start
+            if ideal:
+                deflection = servos.ideal_step(cmd, length)
+                for i in range(self.substeps):
+                    t0 = t_piece + i * h
+                    state = rk4_step_staged(rhs, state, deflection, h, self._args_at(t0),
+                                            self._args_at(t0 + 0.5 * h), self._args_at(t0 + h))
+            else:
+                for i in range(self.substeps):
+                    state, pos, vel = _rk4_with_servos(rhs, servos, t_piece + i * h, state, pos, vel, cmd, h,
+                                                       self._args_at)
+        if due:
+            self._acting = due[-1][1]
+        if not ideal:
             servos.position_rad, servos.velocity_rad_s = pos, vel
             deflection = servos.achieved(pos)
         servos.end_period()

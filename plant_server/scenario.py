@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from plant_server.actuator import SERVO_KINDS, ActuatorConfig
+from plant_server.command_timing import CommandDelay
 from plant_server.disturbance import AXES, AxisDisturbance, DisturbanceConfig
 from plant_server.schedule import POSITIVE, SCHEDULED, CoefficientSchedule
 from plant_server.sensors import ATTITUDE_SOURCES, SensorConfig
@@ -53,6 +54,8 @@ class Scenario:
     duration_s: float = 3.0
     rate_hz: float = 1000.0
     physics_substeps: int = 1
+    # When a command acts in lockstep, offline and in the batch engine (plant_server/command_timing.py).
+    command_delay: CommandDelay = CommandDelay()
     # Link-layer faults of the plant's link (protocols/faults.py): ("rx:drop=0.1", ...).
     faults: tuple[str, ...] = ()
     fault_seed: int = 0
@@ -119,7 +122,10 @@ class Scenario:
                 f"{axis}_{k}": v for axis in AXES for k, v in vars(getattr(self.disturbance, axis)).items()
                 if v != getattr(AxisDisturbance(), k)}},
             "run": {"duration_s": self.duration_s, "rate_hz": self.rate_hz,
-                    "physics_substeps": self.physics_substeps},
+                    "physics_substeps": self.physics_substeps,
+                    **({"command_delay_s": self.command_delay.delay_s,
+                        "command_delay_jitter_s": self.command_delay.jitter_s,
+                        "command_delay_seed": self.command_delay.seed} if self.command_delay.active else {})},
             "faults": {"specs": list(self.faults), "seed": self.fault_seed},
         }
 
@@ -156,7 +162,8 @@ _SCHEMA: dict[str, dict[str, str]] = {
         ("step_rad_s2", "any"), ("step_time_s", "nonneg"), ("ramp_rad_s3", "any"), ("ramp_start_s", "nonneg"),
         ("gust_amplitude_rad_s2", "any"), ("gust_start_s", "nonneg"), ("gust_duration_s", "nonneg"),
         ("turbulence_rms_rad_s2", "nonneg"), ("turbulence_time_constant_s", "pos"))}},
-    "run": {"duration_s": "pos", "rate_hz": "pos", "physics_substeps": "int_pos"},
+    "run": {"duration_s": "pos", "rate_hz": "pos", "physics_substeps": "int_pos", "command_delay_s": "nonneg",
+            "command_delay_jitter_s": "nonneg", "command_delay_seed": "int"},
     "faults": {"specs": "fault_list", "seed": "int"},
 }
 _TOP_LEVEL_STRINGS = ("name", "description")
@@ -281,6 +288,12 @@ def scenario_from_dict(data: dict[str, Any], source: str = "<dict>") -> Scenario
     dist = s.get("disturbance", {})
     axes = {axis: AxisDisturbance(**{k[len(axis) + 1:]: v for k, v in dist.items() if k.startswith(axis + "_")})
             for axis in AXES}
+    duration_s = run.get("duration_s", base.duration_s)
+    delay = CommandDelay(run.get("command_delay_s", 0.0), run.get("command_delay_jitter_s", 0.0),
+                         run.get("command_delay_seed", 0))
+    problem = delay.problem(duration_s)
+    if problem is not None:
+        raise ScenarioError(f"{source}: [run] {problem[0]}: {problem[1]}")
     return Scenario(
         name=data.get("name", Path(source).stem if source.endswith(".toml") else base.name),
         description=data.get("description", ""),
@@ -292,7 +305,8 @@ def scenario_from_dict(data: dict[str, Any], source: str = "<dict>") -> Scenario
         coupling=coupling,
         command=replace(base.command, **s.get("command", {})),
         swing_limit_rad=s.get("actuator", {}).get("swing_limit_rad", base.swing_limit_rad),
-        duration_s=run.get("duration_s", base.duration_s),
+        duration_s=duration_s,
+        command_delay=delay,
         rate_hz=run.get("rate_hz", base.rate_hz),
         physics_substeps=run.get("physics_substeps", base.physics_substeps),
         faults=s.get("faults", {}).get("specs", base.faults),

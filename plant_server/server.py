@@ -6,9 +6,18 @@ Modes:
             does not arrive within `command_timeout_s` is an explicit `command_timeout`
             event and the failsafe applies; while failsafe is engaged the plant steps
             at the real-time rate, so a dead autopilot neither stalls nor races the run.
-  realtime  steps on absolute wall-clock deadlines; the freshest command that arrived
-            by the deadline is applied (zero-order hold). Misses, overruns and period
-            lateness are counted and recorded.
+  realtime  steps on absolute wall-clock deadlines. Misses, overruns and period lateness
+            are counted and recorded.
+
+When a command acts (plant_server/command_timing.py). Realtime, `arrival` (the default):
+each command takes effect at its receive time, measured from the sampling instant of the
+period it lands in (the deadline at which that period's state was taken), and the period
+is flown piecewise around it; an answer that lands after the deadline acts in the next
+period at its offset. Realtime, `deadline`: the freshest command in by the deadline acts
+over the whole period (the old rule, kept for comparison). Lockstep: the scenario's
+modelled delay (default zero: the answer to state k acts from k T). The first realtime
+period follows the rule too: the clock starts as state 0 is taken. Each step record lists
+every command that took effect in the period with its offset and actuation delay.
 
 Watchdog: the command is stale when the newest one answers a state more than
 `stale_after_periods` old (realtime: event `watchdog_stale`) or did not come in time
@@ -35,7 +44,8 @@ from typing import Any, TextIO
 
 from logs.percentiles import percentiles_us
 from logs.recorder import Recorder
-from logs.schemas import true_state_document
+from logs.schemas import actuation, true_state_document
+from plant_server.command_timing import COMMAND_TIMINGS, Actuation, ModelledTiming
 from plant_server.pacing import RealtimePacer
 from plant_server.scenario import Scenario
 from plant_server.vehicle import ModelDomainError
@@ -71,10 +81,13 @@ class ServerConfig:
     status_period_s: float = 1.0
     heartbeat_lost_after_s: float = 3.0
     drain_s: float = 1.0  # after the run: wait this long for the autopilot's last words
+    command_timing: str = "arrival"  # realtime: "arrival" or "deadline"
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if self.command_timing not in COMMAND_TIMINGS:
+            raise ValueError(f"command timing must be one of {COMMAND_TIMINGS}, got {self.command_timing!r}")
         if self.failsafe not in FAILSAFE_POLICIES:
             raise ValueError(f"failsafe must be one of {FAILSAFE_POLICIES}, got {self.failsafe!r}")
 
@@ -121,11 +134,18 @@ class PlantServer:
         self.log = log
         self.plant = scenario.plant()
         self.period_s = self.plant.period_s
+        self._period_ns = round(self.period_s * 1e9)
         self.guidance = Guidance(*scenario.command.as_tuple())
         self.stats = RunStats()
         self.stop_requested: str | None = None
         self.mode = Mode.INIT
         self._latched: _Latched | None = None
+        # Realtime, arrival rule: commands received and not yet flown, with their receive times.
+        self._arrivals: list[tuple[int, SwingCommand]] = []
+        self._period_start_ns = 0  # realtime: the wall instant of the current period's start
+        self._acting_seq: int | None = None  # the state the command in effect answers
+        delay = scenario.command_delay
+        self._timing = ModelledTiming(delay, self.period_s) if delay.active and config.mode == "lockstep" else None
         self._last_valid: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self._failsafe = False
         self._state_tx_ns: dict[int, int] = {}
@@ -137,6 +157,7 @@ class PlantServer:
         self._status_latency: list[int] = []
         self._status_mark = (time.monotonic(), 0)
         self._cpu_s = 0.0
+        self._pacer = RealtimePacer(self.period_s)
         percentiles_us([0])  # its first call loads numpy's percentile code: about 7 ms, not in the loop
         link.announce(scenario.swing_limit_rad, scenario.rate_hz)
 
@@ -212,6 +233,8 @@ class PlantServer:
                 if self.log is not None:  # only the status line drains this
                     self._status_latency.append(lat)
             self._latched = _Latched(msg, got.rx_time_ns)
+            if self._pacer.deadline_ns:  # realtime, past the first period
+                self._arrivals.append((got.rx_time_ns, msg))
             return msg
         if isinstance(msg, Heartbeat) and msg.node is Node.AUTOPILOT:
             if self._autopilot_lost:
@@ -258,34 +281,74 @@ class PlantServer:
             self._state_tx_ns.pop(next(iter(self._state_tx_ns)))
         return k
 
-    def _command_for_step(self, k: int, fresh: bool) -> tuple[tuple[float, float, float], int | None]:
-        if fresh and self._latched is not None:
+    def _fresh(self, k: int, commands: list[tuple[float, SwingCommand]]) -> list[Actuation]:
+        """Valid commands taking effect in period k at their offsets (none: the one in effect holds)."""
+        if not commands:
             if self._failsafe:
-                self._failsafe = False
-                self._event("failsafe_cleared", seq=k)
-            cmd = self._latched.command
-            self._last_valid = cmd.deltas_rad
+                self.stats.failsafe_steps += 1
+            return []
+        if self._failsafe:
+            self._failsafe = False
+            self._event("failsafe_cleared", seq=k)
+        out = []
+        for offset_s, cmd in commands:
             if cmd.flags & _CLIPPED_FLAG:
                 self.stats.clipped_commands += 1
-            return cmd.deltas_rad, cmd.state_seq
+            out.append(Actuation(offset_s, cmd.deltas_rad, cmd.state_seq))
+        self._last_valid = out[-1].command
+        return out
+
+    def _failsafe_actuation(self, k: int) -> list[Actuation]:
         if not self._failsafe:
             self._failsafe = True
             self.stats.failsafe_engaged += 1
             self._event("failsafe_engaged", seq=k, detail=f"policy {self.config.failsafe}")
         self.stats.failsafe_steps += 1
-        return (self._last_valid if self.config.failsafe == "hold" else (0.0, 0.0, 0.0)), None
+        if self._timing is not None:
+            self.stats.late_commands += self._timing.drop_pending()
+        return [Actuation(0.0, self._last_valid if self.config.failsafe == "hold" else (0.0, 0.0, 0.0), None)]
 
-    def _step(self, k: int, command: tuple[float, float, float], command_seq: int | None,
-              late_ns: int | None) -> None:
+    def _realtime_actuations(self, k: int, fresh: bool) -> list[Actuation]:
+        """Period k's commands under the realtime rule; moves the period start on."""
+        start_ns = self._period_start_ns
+        end_ns = start_ns + self._pacer.period_ns
+        self._period_start_ns = self._pacer.deadline_ns - self._pacer.period_ns
+        arrivals = self._arrivals
+        n = 0
+        while n < len(arrivals) and arrivals[n][0] < end_ns:
+            n += 1
+        due = arrivals[:n]
+        del arrivals[:n]
+        if not fresh:
+            return self._failsafe_actuation(k)
+        if self.config.command_timing == "deadline":
+            return self._fresh(k, [(0.0, self._latched.command)])  # type: ignore[union-attr]
+        return self._fresh(k, [(max(0, rx - start_ns) / 1e9, cmd) for rx, cmd in due])
+
+    def _lockstep_actuations(self, k: int, cmd: SwingCommand) -> list[Actuation]:
+        if self._timing is None:
+            return self._fresh(k, [(0.0, cmd)])
+        late_before = self._timing.late
+        self._timing.answer(k, cmd)  # type: ignore[arg-type]
+        self.stats.late_commands += self._timing.late - late_before
+        return self._fresh(k, [(a.offset_s, a.command) for a in self._timing.due(k)])  # type: ignore[misc]
+
+    def _step(self, k: int, actuations: list[Actuation], late_ns: int | None) -> None:
         clipped_before = self.stats.clipped_commands
-        self.plant.step(command)
+        if len(actuations) == 1 and actuations[0].offset_s == 0.0:
+            self.plant.step(actuations[0].command)
+        else:
+            self.plant.step_timed([(a.offset_s, a.command) for a in actuations])
+        if actuations:
+            self._acting_seq = actuations[-1].state_seq
         rate_limited, position_limited = self.plant.limits_active
         saturated = any(position_limited) or self.stats.clipped_commands != clipped_before
         self.stats.steps += 1
         if self.recorder is not None:  # logs.schemas.STEP_FIELDS
             self.recorder.step(time.monotonic_ns(), (
-                k, round(k * 1e6 / self.scenario.rate_hz), tuple(self.plant.applied), command, command_seq,
-                self._failsafe, saturated, rate_limited, position_limited, late_ns))
+                k, round(k * 1e6 / self.scenario.rate_hz), tuple(self.plant.applied), self.plant.commanded,
+                self._acting_seq, self._failsafe, saturated, rate_limited, position_limited, late_ns,
+                tuple(actuation(k, self._period_ns, round(a.offset_s * 1e9), a.state_seq) for a in actuations)))
 
     def _lockstep_period(self, k: int) -> None:
         timeout = self.period_s if self._failsafe else self.config.command_timeout_s
@@ -294,7 +357,7 @@ class PlantServer:
             # In slices: a stop must not wait out a long command timeout.
             cmd = self._handle_one(min(STOP_POLL_S, max(0.0, deadline - time.monotonic())))
             if cmd is not None and cmd.state_seq == k:
-                self._step(k, *self._command_for_step(k, True), None)
+                self._step(k, self._lockstep_actuations(k, cmd), None)
                 return
             if self.stop_requested:
                 return  # a stop is not a lost command
@@ -303,7 +366,7 @@ class PlantServer:
         if not self._failsafe:
             self.stats.command_timeouts += 1
             self._event("command_timeout", seq=k, detail=f"no command for state {k} within {timeout:g} s")
-        self._step(k, *self._command_for_step(k, False), None)
+        self._step(k, self._failsafe_actuation(k), None)
 
     def _realtime_period(self, k: int) -> None:
         pacer = self._pacer
@@ -340,13 +403,12 @@ class PlantServer:
         if age is not None and not fresh and not self._failsafe:
             self.stats.watchdog_stale += 1
             self._event("watchdog_stale", seq=k, detail=f"newest command answers state {k - age}")
-        self._step(k, *self._command_for_step(k, fresh), late)
+        self._step(k, self._realtime_actuations(k, fresh), late)
         if not housekept:
             self._periodic()  # no answer this period: heartbeats must go on all the same
 
     def run(self) -> dict[str, Any]:
         """Wait for the autopilot, run the scenario, return the summary (raises NoAutopilot)."""
-        self._pacer = RealtimePacer(self.period_s)
         self.wait_for_autopilot()
         self._next_status = time.monotonic() + self.config.status_period_s
         self._status_mark = (time.monotonic(), 0)
@@ -356,6 +418,10 @@ class PlantServer:
         outcome = "completed"
         start = time.monotonic()
         cpu_start = time.process_time()
+        if self.config.mode == "realtime" and self.config.command_timing == "arrival":
+            # The clock starts as state 0 is taken, so its answer acts at its own latency
+            # like every other (a cold first answer shows, as it would on the bench).
+            self._period_start_ns = self._pacer.start() - self._pacer.period_ns
         try:
             for i in range(n):
                 if self.stop_requested:
@@ -368,12 +434,12 @@ class PlantServer:
                 if self.config.mode == "lockstep":
                     self._lockstep_period(k)
                     self._periodic()
-                elif i == 0:
-                    # The real-time clock starts once the loop is closed: the first answer
-                    # takes both processes through cold code paths and would otherwise
-                    # arrive late and hold the first command (the PD's kick) twice.
+                elif i == 0 and not self._pacer.deadline_ns:
+                    # The deadline rule: the real-time clock starts once the loop is closed,
+                    # or a cold first answer would miss the deadline and hold the first
+                    # command (the PD's kick) twice.
                     self._lockstep_period(k)
-                    self._pacer.start()
+                    self._period_start_ns = self._pacer.start() - self._pacer.period_ns
                 else:
                     self._realtime_period(k)
             else:

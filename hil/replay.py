@@ -1,0 +1,119 @@
+"""Re-fly a recorded run offline with each command acting when the recording says it did.
+
+The check that the realtime plant did what it says: the scenario and the controller (and its
+configuration, when the rehearsal recorded one) come from the recording's metadata; the
+autopilot is re-run on the states it answered, in the order and with the time steps it saw;
+each of its commands takes effect in the period and at the offset the plant recorded, failsafe
+commands included. The replayed trajectory must equal the recorded one to the precision of
+the wire (float32 on MAVLink and CAN).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from autopilot.attitude import AttitudeAutopilot, AutopilotConfig
+from autopilot.config import autopilot_config_from_text
+from logs.loop_metrics import CHANNEL_ANGLE
+from logs.recording import RunData
+from logs.step_metrics import StepMetrics, step_metrics
+from plant_server.scenario import scenario_from_dict
+
+ANGLE_INDEX = {"phi_rad": 0, "psi_rad": 1, "theta_rad": 2}
+
+
+class ReplayError(ValueError):
+    """The recording lacks what a replay needs (said in one line)."""
+
+
+@dataclass
+class Replay:
+    t_s: np.ndarray
+    state: np.ndarray  # (n, 6) true state at each sample, replayed
+    recorded: np.ndarray  # (n, 3) phi, psi, theta as recorded (true where a sensor model ran)
+    metrics: dict[str, StepMetrics]
+    recorded_metrics: dict[str, StepMetrics]
+    controller: str
+    config_source: str
+
+    @property
+    def max_angle_error_rad(self) -> float:
+        return float(np.max(np.abs(self.state[:, :3] - self.recorded))) if len(self.t_s) else 0.0
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"controller": self.controller, "config": self.config_source, "samples": len(self.t_s),
+                "max_angle_error_rad": self.max_angle_error_rad, "metrics": self.metrics,
+                "recorded_metrics": self.recorded_metrics}
+
+
+def replay(run: RunData) -> Replay:
+    scenario_doc = run.scenario
+    if scenario_doc is None:
+        raise ReplayError("the recording has no scenario metadata: nothing to re-fly")
+    st, acts = run.steps, run.actuations
+    if not len(st.get("seq", ())) or not len(acts.get("step_seq", ())):
+        raise ReplayError("the recording has no actuation records (made before command timing was recorded)")
+    scenario = scenario_from_dict(scenario_doc, source=f"{run.path} (recorded scenario)")
+    controller = run.run.get("label.controller", "pd")
+    text = run.run.get("label.autopilot_config")
+    config = AutopilotConfig(controller) if text is None else autopilot_config_from_text(
+        text, controller, f"{run.path} (recorded autopilot config)")
+    plant = scenario.plant()
+    autopilot = AttitudeAutopilot(config)
+    ref = scenario.command.as_tuple()
+    limit = scenario.swing_limit_rad
+    hold = run.run.get("failsafe", "hold") == "hold"
+
+    answered = np.unique(run.commands["state_seq"]) if len(run.commands.get("state_seq", ())) else np.empty(0, int)
+    answered_set = set(answered.tolist())
+    by_step: dict[int, list[tuple[float, int]]] = {}
+    for k, offset, seq in zip(acts["step_seq"].tolist(), acts["offset_ns"].tolist(), acts["command_seq"].tolist()):
+        by_step.setdefault(k, []).append((offset / 1e9, seq))
+    n_steps = int(st["seq"].max()) + 1
+    computed: dict[int, tuple[float, float, float]] = {}
+    last_valid = (0.0, 0.0, 0.0)
+    previous_time_s: float | None = None
+    states = []
+    period = plant.period_s
+    for k in range(n_steps + 1):
+        states.append(plant.state)
+        m = plant.measure()
+        if k in answered_set:
+            # As the autopilot node: sample 0 keeps the derivative kick, joining later primes.
+            if previous_time_s is None and k != 0:
+                autopilot.prime(ref, (m[2], m[1], m[0]))
+            t_s = k * period
+            dt = t_s - previous_time_s if previous_time_s is not None else period
+            u = autopilot(ref, (m[2], m[1], m[0]), dt)
+            computed[k] = tuple(max(-limit, min(limit, d)) for d in u)  # type: ignore[assignment]
+            previous_time_s = t_s
+        if k == n_steps:
+            break
+        pieces = []
+        for offset, seq in by_step.get(k, ()):
+            if seq < 0:
+                cmd = last_valid if hold else (0.0, 0.0, 0.0)
+            else:
+                if seq not in computed:
+                    raise ReplayError(f"step {k} applied the answer to state {seq}, which the recording "
+                                      "never received")
+                cmd = last_valid = computed[seq]
+            pieces.append((offset, cmd))
+        plant.step_timed(pieces)
+    n = len(states)
+    t = np.arange(n) * period
+    state = np.array(states)
+    recorded_states, _ = run.judged_states
+    order = np.argsort(recorded_states["seq"], kind="stable")
+    seqs = recorded_states["seq"][order]
+    keep = seqs < n
+    rec = np.full((n, 3), np.nan)
+    for name, i in ANGLE_INDEX.items():
+        rec[seqs[keep], i] = recorded_states[name][order][keep]
+    metrics = {ch: step_metrics(t, state[:, ANGLE_INDEX[f]], r) for (ch, f), r in zip(CHANNEL_ANGLE.items(), ref)}
+    rec_metrics = {ch: step_metrics(t, rec[:, ANGLE_INDEX[f]], r) for (ch, f), r in zip(CHANNEL_ANGLE.items(), ref)}
+    return Replay(t, state, rec, metrics, rec_metrics, controller,
+                  "defaults" if text is None else "recorded")
