@@ -16,6 +16,7 @@ from autopilot.attitude import AutopilotConfig
 from autopilot.batch import batch_controller
 from logs.step_metrics import METRIC_NAMES, step_metrics
 from plant_server.batch import BatchPlant
+from plant_server.command_timing import ModelledTiming, timed
 from plant_server.scenario import Scenario
 
 CHANNELS = (("pitch", 2), ("yaw", 1), ("roll", 0))  # name, index in (phi, psi, theta)
@@ -42,12 +43,21 @@ def simulate_batch(scenarios: list[Scenario], configs: list[AutopilotConfig],
     peak = np.zeros(b)
     rate_periods = np.zeros((b, 3))
     position_periods = np.zeros((b, 3))
+    # The modelled command delay, per lane with the scalar loop's own queue and draws (a
+    # Python loop over lanes: paid only by batches that model a delay).
+    timings = [ModelledTiming(s.command_delay, dt) for s in scenarios] \
+        if any(s.command_delay.active for s in scenarios) else None
     for k in range(n):
         angles[k] = plant.state[:, :3]
         m = plant.measure()
         u = ctrl(ref, m[:, [2, 1, 0]], dt)
         if k + 1 < n:
-            plant.step(u)
+            if timings is None:
+                plant.step(u)
+            else:
+                for i, timing in enumerate(timings):
+                    timing.answer(k, u[i])
+                plant.step_timed([timed(timing.due(k)) for timing in timings])
             peak = np.maximum(peak, np.max(np.abs(plant.applied), axis=1))
             rate_periods += plant.rate_limited
             position_periods += plant.position_limited

@@ -95,9 +95,15 @@ def encode_step(time_ns: int, values: tuple[Any, ...]) -> bytes:
                                  len(acts))
         if not acts:
             return head
-        return head + b"".join(_ACTUATION.pack(*(_NONE if v is None else v for v in a)) for a in acts)
+        return head + b"".join(_ACTUATION.pack(*(_NONE if v is None else _not_none(v) for v in a)) for a in acts)
     except (struct.error, IndexError, TypeError, ValueError):
         return pickled(("s", time_ns, values))
+
+
+def _not_none(value: int) -> int:
+    if value == _NONE:  # the packed form's None: such a step is pickled instead
+        raise ValueError(value)
+    return value
 
 
 def decode(payload: bytes | bytearray | memoryview) -> tuple[Any, ...]:

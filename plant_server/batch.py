@@ -112,6 +112,7 @@ class BatchPlant:
         self.position = np.zeros((3, b))
         self.velocity = np.zeros((3, b))
         self.previous_applied = np.zeros((3, b))
+        self.acting = np.zeros((3, b))  # the command in effect (after the guard and the delay queue)
         # disturbances: per lane and axis (pitch, yaw, roll) parameters
         d = [s.disturbance for s in scenarios]
 
@@ -250,20 +251,25 @@ class BatchPlant:
         banded = np.where(error > band, error - band, np.where(error < -band, error + band, 0.0))
         return np.where(band <= 0.0, error, banded)
 
-    def _ideal(self, command: np.ndarray) -> np.ndarray:
+    def _ideal(self, command: np.ndarray, length_s: float | np.ndarray | None = None,
+               live: np.ndarray | bool = True) -> np.ndarray:
+        """`live` False: a zero-length piece, which the scalar plant skips (no move, no flag)."""
         now = self.position
         pos = np.where(self.dead_band <= 0.0, command, now + self._dead_band(command - now))
-        most = self.rate_limit * self.period_s
+        with np.errstate(invalid="ignore"):  # no rate limit (inf) over a zero-length piece: no move either way
+            most = self.rate_limit * (self.period_s if length_s is None else length_s)
         over = np.abs(pos - now) > most
         pos = np.where(over, now + np.copysign(most, pos - now), pos)
-        self.rate_limits |= over
+        self.rate_limits |= over & live
         stop = np.abs(pos) >= self.limit
         pos = np.where(stop, np.copysign(self.limit, pos), pos)
-        self.position_limits |= stop
+        self.position_limits |= stop & live
+        pos = np.where(live, pos, now)
         self.position = pos
         return pos
 
-    def _servo_derivative(self, pos: np.ndarray, vel: np.ndarray, cmd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _servo_derivative(self, pos: np.ndarray, vel: np.ndarray, cmd: np.ndarray,
+                          live: np.ndarray | bool = True) -> tuple[np.ndarray, np.ndarray]:
         error = self._dead_band(cmd - pos)
         if self.servo == "first_order":
             rate = error / self.tau
@@ -273,16 +279,17 @@ class BatchPlant:
             d_vel = self.wn * self.wn * error - 2.0 * self.zeta * self.wn * vel
         over = np.abs(rate) > self.rate_limit
         rate = np.where(over, np.copysign(self.rate_limit, rate), rate)
-        self.rate_limits |= over
+        self.rate_limits |= over & live
         stop = ((pos >= self.limit) & (rate > 0.0)) | ((pos <= -self.limit) & (rate < 0.0))
         rate = np.where(stop, 0.0, rate)
-        self.position_limits |= stop
+        self.position_limits |= stop & live
         return rate, d_vel
 
-    def _constrain(self, pos: np.ndarray, vel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _constrain(self, pos: np.ndarray, vel: np.ndarray,
+                   live: np.ndarray | bool = True) -> tuple[np.ndarray, np.ndarray]:
         stop = np.abs(pos) >= self.limit
         pos = np.where(stop, np.copysign(self.limit, pos), pos)
-        self.position_limits |= stop
+        self.position_limits |= stop & live
         vel = np.where(stop & (vel * pos > 0.0), 0.0, vel)
         vel = np.where(np.abs(vel) > self.rate_limit, np.copysign(self.rate_limit, vel), vel)
         return pos, vel
@@ -332,17 +339,21 @@ class BatchPlant:
         return self.sensor_delay.popleft()
 
     # -- one period ------------------------------------------------------------------------------
-    def step(self, command_b3: np.ndarray) -> None:
-        """Apply each lane's command (B, 3) for one period (non-finite commands hold the last)."""
-        command = command_b3.T
+    def _guard(self, command: np.ndarray) -> np.ndarray:
+        """(3, B) commands: non-finite ones hold the last deflection; clamped off the paper path."""
         command = np.where(np.isfinite(command), command, self.previous_applied)
         if not self.paper.all():
             command = np.where(self.paper, command, np.minimum(self.limit, np.maximum(-self.limit, command)))
+        return command
+
+    def step(self, command_b3: np.ndarray) -> None:
+        """Apply each lane's command (B, 3) for one period (non-finite commands hold the last)."""
+        command = self._guard(command_b3.T)
         if self.delayed:
             self.delayed.append(command)
             command = self.delayed.popleft()
-        self.rate_limits = np.zeros((3, self.n_lanes), dtype=bool)
-        self.position_limits = np.zeros((3, self.n_lanes), dtype=bool)
+        self.acting = command
+        self._begin_period()
         h = self.period_s / self.substeps
         t = self.step_index * self.period_s
         x = self.x
@@ -357,6 +368,67 @@ class BatchPlant:
                 x, pos, vel = self._rk4_servo(t + i * h, x, pos, vel, command, h)
             self.position, self.velocity = pos, vel
             u = self._achieved(pos)
+        self._end_period(t, x, u)
+
+    def step_timed(self, actuations: list[list[tuple[float, np.ndarray]]]) -> None:
+        """Each lane's (offset_s, command (3,)) taking effect in this period, as Plant.step_timed:
+        piece p of every lane is integrated at once, each lane with its own piece length (a
+        lane with fewer pieces flies zero-length ones, which change nothing)."""
+        b = self.n_lanes
+        n_pieces = max((len(a) for a in actuations), default=0)
+        period = self.period_s
+        bounds = np.full((n_pieces + 2, b), period)
+        bounds[0] = 0.0
+        commands = np.zeros((n_pieces + 1, 3, b))
+        for i, lane in enumerate(actuations):
+            for p, (offset, command) in enumerate(lane):
+                bounds[p + 1, i] = offset
+                commands[p + 1, :, i] = command
+        for p in range(1, n_pieces + 1):  # the guard and the clamp, piece by piece, as the scalar
+            commands[p] = self._guard(commands[p])
+        counts = [len(a) for a in actuations]
+        if self.delayed:
+            self.delayed.append((bounds, commands, counts))
+            queued = self.delayed.popleft()
+            if isinstance(queued, np.ndarray):  # from before the first period: nothing arrived
+                bounds, commands, counts = np.array([[0.0] * b, [period] * b]), np.zeros((1, 3, b)), [0] * b
+            else:
+                bounds, commands, counts = queued
+            n_pieces = len(commands) - 1
+        bounds = np.minimum(period, np.maximum(0.0, bounds))
+        bounds = np.maximum.accumulate(bounds, axis=0)
+        commands[0] = self.acting
+        for i, n in enumerate(counts):  # past a lane's last actuation its command stays in effect
+            commands[n + 1:, :, i] = commands[n, :, i]
+        self.acting = commands[-1].copy()
+        self._begin_period()
+        t = self.step_index * period
+        x = self.x
+        pos, vel = self.position, self.velocity
+        u = self.applied_rows
+        for p in range(n_pieces + 1):
+            length = bounds[p + 1] - bounds[p]
+            live = length > 0.0
+            h = length / self.substeps
+            t_piece = t + bounds[p]
+            if self.servo == "ideal":
+                u = self._ideal(commands[p], length, live)
+                for i in range(self.substeps):
+                    t0 = t_piece + i * h
+                    x = self._rk4(x, u, h, self._args(t0), self._args(t0 + 0.5 * h), self._args(t0 + h))
+            else:
+                for i in range(self.substeps):
+                    x, pos, vel = self._rk4_servo(t_piece + i * h, x, pos, vel, commands[p], h, live)
+        if self.servo != "ideal":
+            self.position, self.velocity = pos, vel
+            u = self._achieved(pos)
+        self._end_period(t, x, u)
+
+    def _begin_period(self) -> None:
+        self.rate_limits = np.zeros((3, self.n_lanes), dtype=bool)
+        self.position_limits = np.zeros((3, self.n_lanes), dtype=bool)
+
+    def _end_period(self, t: float, x: np.ndarray, u: np.ndarray) -> None:
         if self.turbulent:
             e = self._turb_noise.next()[:, :3].T
             rms = self.dist["turbulence_rms_rad_s2"]
@@ -384,11 +456,11 @@ class BatchPlant:
         h6 = h / 6.0
         return x + h6 * (a + 2.0 * (b + c) + d)
 
-    def _rk4_servo(self, t: float, x: np.ndarray, pos: np.ndarray, vel: np.ndarray, cmd: np.ndarray,
-                   h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        def f(tk: float, xk: np.ndarray, pk: np.ndarray, vk: np.ndarray) -> tuple[np.ndarray, ...]:
+    def _rk4_servo(self, t: float | np.ndarray, x: np.ndarray, pos: np.ndarray, vel: np.ndarray, cmd: np.ndarray,
+                   h: float | np.ndarray, live: np.ndarray | bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        def f(tk: float | np.ndarray, xk: np.ndarray, pk: np.ndarray, vk: np.ndarray) -> tuple[np.ndarray, ...]:
             dx = self.rhs(xk, self._achieved(pk), *self._args(tk))
-            dp, dv = self._servo_derivative(pk, vk, cmd)
+            dp, dv = self._servo_derivative(pk, vk, cmd, live)
             return dx, dp, dv
 
         h2 = 0.5 * h
@@ -401,5 +473,5 @@ class BatchPlant:
         def combine(a: np.ndarray, j: int) -> np.ndarray:
             return a + h6 * (k1[j] + 2.0 * (k2[j] + k3[j]) + k4[j])
 
-        new_pos, new_vel = self._constrain(combine(pos, 1), combine(vel, 2))
+        new_pos, new_vel = self._constrain(combine(pos, 1), combine(vel, 2), live)
         return combine(x, 0), new_pos, new_vel

@@ -197,3 +197,19 @@ def test_a_bad_delay_on_the_command_line_exits_2(tmp_path):
     assert p.returncode == 2
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and "command_delay_s" in lines[0]
+
+
+# -- the batch engine -------------------------------------------------------------------------------
+@pytest.mark.parametrize(("name", "controller"), [("paper-coupled", "pd"), ("realistic-flight", "fuzzy"),
+                                                  ("realistic-flight", "pd"), ("realistic-gimbal", "pd")])
+def test_batch_lanes_with_modelled_delays_equal_the_scalar_loop(name, controller):
+    from hil.batch_simulate import simulate_batch
+
+    delays = [(0.0, 0.0), (0.4e-3, 0.0), (2.5e-3, 0.0), (2.5e-3, 1e-3), (1.3e-3, 1.3e-3), (0.7e-3, 0.2e-3)]
+    scenarios = [_delayed(name, d, j, seed=i, duration_s=0.8) for i, (d, j) in enumerate(delays)]
+    configs = [AutopilotConfig(controller)] * len(scenarios)
+    run = simulate_batch(scenarios, configs, keep_trajectories=True)
+    for lane, s in enumerate(scenarios):
+        scalar = simulate(s, configs[lane])
+        assert not run.metrics[lane]["failed"]
+        np.testing.assert_allclose(run.angles[:, lane, :], scalar.state[:, :3], rtol=0, atol=1e-9)

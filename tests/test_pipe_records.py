@@ -70,11 +70,14 @@ triples = st.lists(st.booleans(), min_size=3, max_size=3)
 vectors = st.tuples(finite, finite, finite)
 
 
+actuations = st.lists(st.tuples(ints, st.none() | ints, st.none() | ints), max_size=4).map(tuple)
+
+
 @given(ints, ints, ints, vectors, vectors, st.none() | ints, st.booleans(), st.booleans(), triples, triples,
-       st.none() | ints)
+       st.none() | ints, actuations)
 def test_a_packed_step_decodes_to_its_values(time_ns, seq, t_us, applied, commanded, command_seq, failsafe,
-                                             saturated, rate, position, late_ns):
-    values = (seq, t_us, applied, commanded, command_seq, failsafe, saturated, rate, position, late_ns)
+                                             saturated, rate, position, late_ns, acts):
+    values = (seq, t_us, applied, commanded, command_seq, failsafe, saturated, rate, position, late_ns, acts)
     assert len(values) == len(STEP_FIELDS)
     packed = pipe_records.encode_step(time_ns, values)
     assert packed[0] != 0x80
@@ -82,5 +85,12 @@ def test_a_packed_step_decodes_to_its_values(time_ns, seq, t_us, applied, comman
 
 
 def test_a_step_outside_the_layout_is_pickled():
-    values = (1, 1000, (1.0, 2.0), (0.0, 0.0, 0.0), None, False, False, [False] * 3, [False] * 3, None)
+    values = (1, 1000, (1.0, 2.0), (0.0, 0.0, 0.0), None, False, False, [False] * 3, [False] * 3, None, ())
     assert pipe_records.decode(pipe_records.encode_step(7, values)) == ("s", 7, values)
+
+
+def test_an_actuation_holding_the_packed_none_value_is_pickled_not_misread():
+    values = (1, 1000, (1.0, 2.0, 3.0), (0.0, 0.0, 0.0), 1, False, False, [False] * 3, [False] * 3, None,
+              ((-(2**63), 1, 5),))
+    packed = pipe_records.encode_step(7, values)
+    assert packed[0] == 0x80 and pipe_records.decode(packed) == ("s", 7, values)
