@@ -6,6 +6,10 @@ for `stale_after_s` the node reports FAILSAFE in its heartbeat (there is no stat
 to answer, so it sends no commands) and logs the event; when states return it
 restarts its controllers bumplessly and reports RUNNING again. While running, its
 heartbeat goes out right after an answer, never ahead of one.
+
+A run ends when the plant says so (its heartbeat reports STOPPED) or a plant starts anew
+(INIT or WAITING): a long-lived autopilot (`--keep-running`) then starts the next run's
+controllers exactly as a fresh process does, from rest with the step's derivative kick.
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ from protocols.messages import (
 )
 
 _CLIPPED_FLAG = int(CommandFlags.CLIPPED)
+_RUN_OVER = (Mode.STOPPED, Mode.INIT, Mode.WAITING)  # a plant heartbeat in these: no run is going on
 
 
 @dataclass(frozen=True)
@@ -125,6 +130,15 @@ class AutopilotNode:
         self.stats.answered += 1
         self.stats.compute_ns.append(compute_ns)
 
+    def _new_run(self) -> None:
+        """Forget the last run: the next state is answered as by a fresh process."""
+        if self._last_state is None:
+            return
+        self.autopilot = AttitudeAutopilot(self.controller_config)
+        self._last_state = None
+        self._primed = False
+        self._say("the plant's run ended: controllers reset for the next run")
+
     def _watchdog(self, now: float) -> None:
         if self.mode is Mode.RUNNING and now - self._last_state_mono > self.config.stale_after_s:
             self.mode = Mode.FAILSAFE
@@ -169,10 +183,11 @@ class AutopilotNode:
                 self.reference = msg.as_tuple()
             elif isinstance(msg, PlantAnnouncement):
                 self.full_scale_rad, self.rate_hz = msg.swing_full_scale_rad, msg.rate_hz
-            elif isinstance(msg, Heartbeat) and msg.node is Node.PLANT and msg.mode is Mode.STOPPED \
-                    and self.config.exit_on_plant_stop and self.stats.answered:
-                outcome = "plant stopped"
-                break
+            elif isinstance(msg, Heartbeat) and msg.node is Node.PLANT and msg.mode in _RUN_OVER:
+                if msg.mode is Mode.STOPPED and self.config.exit_on_plant_stop and self.stats.answered:
+                    outcome = "plant stopped"
+                    break
+                self._new_run()
         self.mode = Mode.STOPPED
         self.link.send(Heartbeat(Node.AUTOPILOT, Mode.STOPPED, Health.OK))
         return self.summary(outcome)

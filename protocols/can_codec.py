@@ -163,6 +163,8 @@ class CanCodec:
         if isinstance(message, Heartbeat):
             signals: dict[str, Any] = {"Mode": int(message.mode), "Health": int(message.health)}
             if message.node is Node.PLANT:
+                # The announcement rides in this frame too: it repeats the last mode said.
+                self.mode, self.health = message.mode, message.health
                 if self.rate_hz is None or self.swing_full_scale_rad is None:
                     raise ValueError("the plant's CAN heartbeat needs rate_hz and swing_full_scale_rad set")
                 signals |= {"RateHz": round(self.rate_hz), "SwingFullScale": self.swing_full_scale_rad}
@@ -275,6 +277,14 @@ class CanCodec:
             except ValueError:
                 return [Rejection("out_of_range", f"{name} mode/health {v['Mode']}/{v['Health']}")]
             if node is Node.PLANT:
+                if beat.mode in (Mode.INIT, Mode.WAITING, Mode.STOPPED):
+                    # No run going on: the next run's samples count from 0 again, and a plant
+                    # that said it stops restarts its alive counters (its own status frame's
+                    # check is kept while it is still talking).
+                    self._full_seq = None
+                    status_id = self._by_name[name].frame_id
+                    status = self._rx_counter.get(status_id)
+                    self._rx_counter = {} if beat.mode is Mode.STOPPED or status is None else {status_id: status}
                 if not v["SwingFullScale"] > 0.0:
                     return [Rejection("out_of_range", f"SwingFullScale {v['SwingFullScale']}")]
                 announcement = PlantAnnouncement(float(v["SwingFullScale"]), float(v["RateHz"]))
