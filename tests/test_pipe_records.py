@@ -70,7 +70,8 @@ triples = st.lists(st.booleans(), min_size=3, max_size=3)
 vectors = st.tuples(finite, finite, finite)
 
 
-actuations = st.lists(st.tuples(ints, st.none() | ints, st.none() | ints), max_size=4).map(tuple)
+act_ints = st.integers(min_value=-(2**63) + 1, max_value=2**63 - 1)  # -2**63 is the packed None
+actuations = st.lists(st.tuples(act_ints, st.none() | act_ints, st.none() | act_ints), max_size=4).map(tuple)
 
 
 @given(ints, ints, ints, vectors, vectors, st.none() | ints, st.booleans(), st.booleans(), triples, triples,

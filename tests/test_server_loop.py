@@ -194,9 +194,10 @@ def test_realtime_housekeeping_waits_for_the_answer_so_it_never_delays_a_state_o
     ap_link.tap = lambda rec: ap_log.extend((rec.direction, type(m).__name__) for m in rec.decoded)
 
     class LoggedServer(PlantServer):
-        def _step(self, k, command, command_seq, late_ns):
-            plant_log.append(("step", "answered" if command_seq == k else "unanswered"))
-            super()._step(k, command, command_seq, late_ns)
+        def _step(self, k, actuations, late_ns):
+            answered = any(a.state_seq == k for a in actuations)
+            plant_log.append(("step", "answered" if answered else "unanswered"))
+            super()._step(k, actuations, late_ns)
 
     node = AutopilotNode(ap_link, AutopilotConfig("pd"), NodeConfig(max_runtime_s=60))
     t = threading.Thread(target=node.run, daemon=True)
