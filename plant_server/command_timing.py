@@ -70,7 +70,9 @@ class Actuation:
 
 
 class ActuationQueue:
-    """Commands waiting to act, each at its own instant (seconds of simulated time)."""
+    """Commands waiting to act, each at its own instant: seconds of simulated time (the
+    modelled delay), or the realtime plant's receive times in monotonic ns, whose `take`
+    then gives offsets in ns too."""
 
     def __init__(self) -> None:
         self._pending: list[tuple[float, int | None, Command]] = []  # ascending in time and in seq

@@ -45,7 +45,7 @@ from typing import Any, TextIO
 from logs.percentiles import percentiles_us
 from logs.recorder import Recorder
 from logs.schemas import actuation, true_state_document
-from plant_server.command_timing import COMMAND_TIMINGS, Actuation, ModelledTiming
+from plant_server.command_timing import COMMAND_TIMINGS, Actuation, ActuationQueue, ModelledTiming, timed
 from plant_server.pacing import RealtimePacer
 from plant_server.scenario import Scenario
 from plant_server.vehicle import ModelDomainError
@@ -141,7 +141,7 @@ class PlantServer:
         self.mode = Mode.INIT
         self._latched: _Latched | None = None
         # Realtime, arrival rule: commands received and not yet flown, with their receive times.
-        self._arrivals: list[tuple[int, SwingCommand]] = []
+        self._arrivals = ActuationQueue()  # in monotonic ns
         self._period_start_ns = 0  # realtime: the wall instant of the current period's start
         self._acting_seq: int | None = None  # the state the command in effect answers
         delay = scenario.command_delay
@@ -234,7 +234,7 @@ class PlantServer:
                     self._status_latency.append(lat)
             self._latched = _Latched(msg, got.rx_time_ns)
             if self._pacer.deadline_ns:  # realtime, past the first period
-                self._arrivals.append((got.rx_time_ns, msg))
+                self._arrivals.add(got.rx_time_ns, msg.state_seq, msg)  # type: ignore[arg-type]
             return msg
         if isinstance(msg, Heartbeat) and msg.node is Node.AUTOPILOT:
             if self._autopilot_lost:
@@ -313,17 +313,12 @@ class PlantServer:
         start_ns = self._period_start_ns
         end_ns = start_ns + self._pacer.period_ns
         self._period_start_ns = self._pacer.deadline_ns - self._pacer.period_ns
-        arrivals = self._arrivals
-        n = 0
-        while n < len(arrivals) and arrivals[n][0] < end_ns:
-            n += 1
-        due = arrivals[:n]
-        del arrivals[:n]
+        due = self._arrivals.take(start_ns, end_ns)
         if not fresh:
             return self._failsafe_actuation(k)
         if self.config.command_timing == "deadline":
             return self._fresh(k, [(0.0, self._latched.command)])  # type: ignore[union-attr]
-        return self._fresh(k, [(max(0, rx - start_ns) / 1e9, cmd) for rx, cmd in due])
+        return self._fresh(k, [(a.offset_s / 1e9, a.command) for a in due])  # type: ignore[misc]
 
     def _lockstep_actuations(self, k: int, cmd: SwingCommand) -> list[Actuation]:
         if self._timing is None:
@@ -335,10 +330,7 @@ class PlantServer:
 
     def _step(self, k: int, actuations: list[Actuation], late_ns: int | None) -> None:
         clipped_before = self.stats.clipped_commands
-        if len(actuations) == 1 and actuations[0].offset_s == 0.0:
-            self.plant.step(actuations[0].command)
-        else:
-            self.plant.step_timed([(a.offset_s, a.command) for a in actuations])
+        self.plant.step_timed(timed(actuations))
         if actuations:
             self._acting_seq = actuations[-1].state_seq
         rate_limited, position_limited = self.plant.limits_active
