@@ -160,7 +160,11 @@ def record_offline(tr: Trajectory, scenario: Scenario, controller: str, path: Pa
             acts = tuple(actuation(k, period_ns, round(offset * 1e9), seq) for offset, seq in tr.actuations[k]) \
                 if tr.actuations is not None else ()
             acting = acts[-1][1] if acts else k
+            # As the plant counts it: at the stop, or a command acting at full scale.
+            acted = [commanded[seq] for _, seq, _ in acts] or [commanded[acting]]
+            channels = [position[i] or any(abs(float(u[i])) >= scenario.swing_limit_rad for u in acted)
+                        for i in range(3)]
             sink.json("/plant/step", t_ns, step_document((k, t_us, map(float, a), map(float, c), acting, False,
-                                                          any(position), rate, position, None, acts)))
+                                                          any(channels), rate, position, None, acts, channels)))
     sink.finish()
     return path

@@ -139,11 +139,15 @@ def loop_results(run: RunData) -> dict[str, Any]:
 
 
 def saturation_counts(run: RunData) -> dict[str, int]:
-    """Periods each actuator spent at its swing limit (the limit from the scenario metadata)."""
+    """Periods each channel was saturated: as the plant recorded it (at the position limit, or
+    commanded within one received step of full scale); for recordings from before it recorded
+    that, periods whose deflection reached the swing limit of the scenario metadata."""
     st = run.steps
     scenario = run.scenario
     if not len(st.get("seq", ())):
         return {}
+    if all(np.all(st[f"saturated_{ch}"] >= 0) for ch in CHANNEL_ANGLE):
+        return {ch: int(np.sum(st[f"saturated_{ch}"])) for ch in CHANNEL_ANGLE}
     if scenario is None:
         return {"any": int(np.sum(st["saturated"]))}
     limit = float(scenario["actuator"]["swing_limit_rad"])

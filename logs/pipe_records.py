@@ -41,7 +41,7 @@ _STEP_LAYOUT = struct.Struct("<Bqqq6dqHqB")  # kind, time_ns, seq, sim_time_us, 
 _ACTUATION = struct.Struct("<qqq")  # offset_ns, state_seq, delay_ns
 _NONE = -(2**63)
 _FAILSAFE, _SATURATED, _HAS_COMMAND, _HAS_LATE = 1, 2, 4, 8
-_RATE_SHIFT, _POSITION_SHIFT = 4, 7
+_RATE_SHIFT, _POSITION_SHIFT, _SATURATED_SHIFT = 4, 7, 10
 
 
 def _items(record: WireRecord) -> tuple[tuple[Any, ...], ...]:
@@ -84,12 +84,14 @@ def encode_wire(record: WireRecord) -> bytes:
 
 
 def encode_step(time_ns: int, values: tuple[Any, ...]) -> bytes:
-    seq, sim_time_us, applied, commanded, command_seq, failsafe, saturated, rate, position, late_ns, acts = values
+    (seq, sim_time_us, applied, commanded, command_seq, failsafe, saturated, rate, position, late_ns, acts,
+     channels) = values
     flags = ((_FAILSAFE if failsafe else 0) | (_SATURATED if saturated else 0)
              | (_HAS_COMMAND if command_seq is not None else 0) | (_HAS_LATE if late_ns is not None else 0))
     try:
         for i in range(3):
-            flags |= (bool(rate[i]) << (_RATE_SHIFT + i)) | (bool(position[i]) << (_POSITION_SHIFT + i))
+            flags |= (bool(rate[i]) << (_RATE_SHIFT + i)) | (bool(position[i]) << (_POSITION_SHIFT + i)) \
+                | (bool(channels[i]) << (_SATURATED_SHIFT + i))
         head = _STEP_LAYOUT.pack(_STEP, time_ns, seq, sim_time_us, *applied, *commanded,
                                  0 if command_seq is None else command_seq, flags, 0 if late_ns is None else late_ns,
                                  len(acts))
@@ -116,13 +118,14 @@ def decode(payload: bytes | bytearray | memoryview) -> tuple[Any, ...]:
          n_acts) = _STEP_LAYOUT.unpack_from(payload)
         rate = [bool(flags >> (_RATE_SHIFT + i) & 1) for i in range(3)]
         position = [bool(flags >> (_POSITION_SHIFT + i) & 1) for i in range(3)]
+        channels = [bool(flags >> (_SATURATED_SHIFT + i) & 1) for i in range(3)]
         acts = tuple(tuple(None if v == _NONE else v for v in
                            _ACTUATION.unpack_from(payload, _STEP_LAYOUT.size + i * _ACTUATION.size))
                      for i in range(n_acts))
         return ("s", time_ns, (seq, t_us, (a0, a1, a2), (c0, c1, c2),
                                command_seq if flags & _HAS_COMMAND else None, bool(flags & _FAILSAFE),
                                bool(flags & _SATURATED), rate, position, late_ns if flags & _HAS_LATE else None,
-                               acts))
+                               acts, channels))
     cls, layout = _MESSAGE_LAYOUTS[kind]
     _, direction, transport, n_units, time_ns = _WIRE_HEADER.unpack_from(payload)
     values = layout.unpack_from(payload, _WIRE_HEADER.size)

@@ -49,7 +49,8 @@ STATE_FIELDS = ("seq", "sim_time_us", "phi_rad", "psi_rad", "theta_rad", "w_x_ra
                 "flags")
 COMMAND_FIELDS = ("state_seq", "state_time_us", "delta_theta_rad", "delta_psi_rad", "delta_phi_rad",
                   "compute_time_us", "flags")
-LIMIT_FIELDS = tuple(f"{kind}_{ch}" for kind in ("rate_limited", "position_limited") for ch in ("pitch", "yaw", "roll"))
+LIMIT_FIELDS = tuple(f"{kind}_{ch}" for kind in ("rate_limited", "position_limited", "saturated")
+                     for ch in ("pitch", "yaw", "roll"))
 STEP_FIELDS = ("seq", "sim_time_us", "delta_theta_rad", "delta_psi_rad", "delta_phi_rad", "failsafe", "saturated",
                "late_ns", "command_seq", *LIMIT_FIELDS)
 # One row per command that took effect; command_seq and delay_ns -1 for a failsafe command.
@@ -160,8 +161,10 @@ class _StepColumns(_Columns):
         yield "saturated", [int(d["saturated"]) for d in docs]
         yield "late_ns", [-1 if d.get("late_ns") is None else d["late_ns"] for d in docs]
         yield "command_seq", [-1 if d.get("command_seq") is None else d["command_seq"] for d in docs]
-        for kind in ("rate_limited", "position_limited"):  # recordings from before the servo model lack them
-            flags = [d.get(kind) or (False, False, False) for d in docs]
+        # Older recordings lack some: no limit acted (0), saturation not recorded (-1).
+        for kind, key, absent in (("rate_limited", "rate_limited", 0), ("position_limited", "position_limited", 0),
+                                  ("saturated", "saturated_channels", -1)):
+            flags = [d.get(key) or (absent,) * 3 for d in docs]
             if any(len(f) != 3 for f in flags):
                 raise ValueError(f"{kind} is not three flags")
             for i, ch in enumerate(("pitch", "yaw", "roll")):

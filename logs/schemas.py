@@ -70,7 +70,10 @@ STEP_SCHEMA: dict[str, Any] = {
                              "description": "per channel: the position limit (swing limit) acted during the period"},
         "command_seq": {"type": ["integer", "null"], "description": "seq of the state the applied command answered"},
         "failsafe": {"type": "boolean"},
-        "saturated": {"type": "boolean"},
+        "saturated": {"type": "boolean", "description": "any channel saturated, or a command flagged clipped"},
+        "saturated_channels": {"type": "array", "items": {"type": "boolean"},
+                               "description": "per channel: at the position limit, or commanded within one "
+                                              "received step (CAN: the DBC's) of full scale"},
         "late_ns": {"type": ["integer", "null"], "description": "realtime: step time minus its deadline"},
         "actuations": {"type": "array", "description": "every command that took effect in the period: "
                        "[offset into the period (ns), seq of the state it answers (null: failsafe), actuation "
@@ -98,14 +101,14 @@ def true_state_document(seq: int, sim_time_us: int, state: tuple[float, ...] | l
 # A /plant/step document's fields, in the order the loop hands them to the recorder: a
 # tuple crosses the pipe, and the recorder process builds the document.
 STEP_FIELDS = ("seq", "sim_time_us", "applied_rad", "commanded_rad", "command_seq", "failsafe", "saturated",
-               "rate_limited", "position_limited", "late_ns", "actuations")
+               "rate_limited", "position_limited", "late_ns", "actuations", "saturated_channels")
 
 
 def step_document(values: tuple[Any, ...]) -> dict[str, Any]:
     """A /plant/step document from its STEP_FIELDS values (sequences become lists)."""
     doc = dict(zip(STEP_FIELDS, values))
-    for name in ("applied_rad", "commanded_rad", "rate_limited", "position_limited"):
-        doc[name] = list(doc[name])
+    for name in ("applied_rad", "commanded_rad", "rate_limited", "position_limited", "saturated_channels"):
+        doc[name] = list(doc.get(name, (False, False, False)))
     doc["actuations"] = [list(a) for a in doc.get("actuations", ())]
     return doc
 

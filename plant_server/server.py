@@ -45,6 +45,7 @@ from typing import Any, TextIO
 from logs.percentiles import percentiles_us
 from logs.recorder import Recorder
 from logs.schemas import actuation, true_state_document
+from plant_server.actuator import CHANNELS
 from plant_server.command_timing import COMMAND_TIMINGS, Actuation, ActuationQueue, ModelledTiming, timed
 from plant_server.pacing import RealtimePacer
 from plant_server.scenario import Scenario
@@ -122,6 +123,8 @@ class RunStats:
     late_commands: int = 0  # arrived answering an older state than one already applied: discarded
     watchdog_stale: int = 0  # realtime: the newest command was too old; failsafe engaged
     clipped_commands: int = 0  # applied commands the autopilot flagged as clipped to full scale (CAN)
+    # Per channel: periods saturated (at the position limit, or commanded at full scale).
+    saturated: dict[str, int] = field(default_factory=lambda: dict.fromkeys(CHANNELS, 0))
 
 
 class PlantServer:
@@ -334,13 +337,21 @@ class PlantServer:
         if actuations:
             self._acting_seq = actuations[-1].state_seq
         rate_limited, position_limited = self.plant.limits_active
-        saturated = any(position_limited) or self.stats.clipped_commands != clipped_before
+        # A command held at full scale is saturated, whatever the transport: within one
+        # received step of it (CAN quantises toward zero there), or at the stop.
+        at_full_scale = self.scenario.swing_limit_rad - self.link.deflection_step_rad
+        commands = [self.plant.commanded, *(a.command for a in actuations)]
+        channels = [position_limited[i] or any(abs(c[i]) >= at_full_scale for c in commands) for i in range(3)]
+        for name, flag in zip(CHANNELS, channels):
+            self.stats.saturated[name] += flag
+        saturated = any(channels) or self.stats.clipped_commands != clipped_before
         self.stats.steps += 1
         if self.recorder is not None:  # logs.schemas.STEP_FIELDS
             self.recorder.step(time.monotonic_ns(), (
                 k, round(k * 1e6 / self.scenario.rate_hz), tuple(self.plant.applied), self.plant.commanded,
                 self._acting_seq, self._failsafe, saturated, rate_limited, position_limited, late_ns,
-                tuple(actuation(k, self._period_ns, round(a.offset_s * 1e9), a.state_seq) for a in actuations)))
+                tuple(actuation(k, self._period_ns, round(a.offset_s * 1e9), a.state_seq) for a in actuations),
+                channels))
 
     def _lockstep_period(self, k: int) -> None:
         timeout = self.period_s if self._failsafe else self.config.command_timeout_s
@@ -484,7 +495,8 @@ class PlantServer:
             "command_timeouts": self.stats.command_timeouts, "late_commands": self.stats.late_commands,
             "watchdog_stale": self.stats.watchdog_stale,
             "non_finite_commands": self.plant.non_finite_counts,
-            "saturation_counts": self.plant.saturation_counts,
+            "saturation_counts": dict(self.stats.saturated),
+            "position_limit_counts": self.plant.saturation_counts,
             "rate_limit_counts": self.plant.rate_limit_counts,
             "clipped_commands": self.stats.clipped_commands,
             "link": self.link.counters.as_dict(),

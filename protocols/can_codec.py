@@ -106,6 +106,11 @@ class CanCodec:
         self._full_seq: int | None = None
         self.peer_events: list[tuple[str, str, int]] = []
 
+    @property
+    def deflection_step_rad(self) -> float:
+        """The DBC's resolution of a swing command."""
+        return self._deflection_step
+
     # -- encoding ------------------------------------------------------------------------
     def _frame(self, name: str, signals: dict[str, Any]) -> bytes:
         """One frame with its alive counter and CRC; signals must be in range (see _clip)."""

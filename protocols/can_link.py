@@ -90,6 +90,7 @@ class CanLink(Link):
         full_scale_rad = float(struct.unpack("<f", struct.pack("<f", full_scale_rad))[0])
         super().announce(full_scale_rad, rate_hz)
         self.codec.swing_full_scale_rad = full_scale_rad  # sent in PLANT_STATUS
+        self.deflection_step_rad = self.codec.deflection_step_rad
         self.codec.rate_hz = rate_hz
 
     def _encode(self, message: Message) -> list[bytes]:

@@ -149,6 +149,9 @@ class Link(ABC):
         self.sent_states = SentStates()
         # Set by the plant to its announced full scale: larger deflections are refused.
         self.max_abs_deflection_rad: float | None = None
+        # The resolution of a received deflection: a command within one step of full scale
+        # is at full scale (CAN quantises toward zero there; MAVLink carries it exactly).
+        self.deflection_step_rad = 0.0
         self._pending: deque[Received] = deque()
         self._closed = False
         self._faults: dict[str, FaultPath] = {}

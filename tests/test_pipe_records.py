@@ -75,10 +75,11 @@ actuations = st.lists(st.tuples(act_ints, st.none() | act_ints, st.none() | act_
 
 
 @given(ints, ints, ints, vectors, vectors, st.none() | ints, st.booleans(), st.booleans(), triples, triples,
-       st.none() | ints, actuations)
+       st.none() | ints, actuations, triples)
 def test_a_packed_step_decodes_to_its_values(time_ns, seq, t_us, applied, commanded, command_seq, failsafe,
-                                             saturated, rate, position, late_ns, acts):
-    values = (seq, t_us, applied, commanded, command_seq, failsafe, saturated, rate, position, late_ns, acts)
+                                             saturated, rate, position, late_ns, acts, channels):
+    values = (seq, t_us, applied, commanded, command_seq, failsafe, saturated, rate, position, late_ns, acts,
+              channels)
     assert len(values) == len(STEP_FIELDS)
     packed = pipe_records.encode_step(time_ns, values)
     assert packed[0] != 0x80
@@ -86,12 +87,13 @@ def test_a_packed_step_decodes_to_its_values(time_ns, seq, t_us, applied, comman
 
 
 def test_a_step_outside_the_layout_is_pickled():
-    values = (1, 1000, (1.0, 2.0), (0.0, 0.0, 0.0), None, False, False, [False] * 3, [False] * 3, None, ())
+    values = (1, 1000, (1.0, 2.0), (0.0, 0.0, 0.0), None, False, False, [False] * 3, [False] * 3, None, (),
+              [False] * 3)
     assert pipe_records.decode(pipe_records.encode_step(7, values)) == ("s", 7, values)
 
 
 def test_an_actuation_holding_the_packed_none_value_is_pickled_not_misread():
     values = (1, 1000, (1.0, 2.0, 3.0), (0.0, 0.0, 0.0), 1, False, False, [False] * 3, [False] * 3, None,
-              ((-(2**63), 1, 5),))
+              ((-(2**63), 1, 5),), [False] * 3)
     packed = pipe_records.encode_step(7, values)
     assert packed[0] == 0x80 and pipe_records.decode(packed) == ("s", 7, values)

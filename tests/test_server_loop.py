@@ -218,3 +218,26 @@ def test_realtime_housekeeping_waits_for_the_answer_so_it_never_delays_a_state_o
     first_answer = ap_log.index(("tx", "SwingCommand"))
     beats = [i for i, entry in enumerate(ap_log[:-1]) if entry == ("tx", "Heartbeat") and i > first_answer]
     assert beats and all(ap_log[i - 1] == ("tx", "SwingCommand") for i in beats)
+
+
+def test_saturation_is_counted_per_channel_the_same_way_over_can_and_the_exact_link(tmp_path):
+    """A command held at full scale is saturated whatever the transport: over CAN the DBC
+    quantises it one step inside the stop, so the position limit alone never fires there."""
+    import json
+
+    scenario = load_scenario("realistic-gimbal")
+    channel = f"hil-{uuid.uuid4().hex[:8]}"
+    out = tmp_path / "can.mcap"
+    recorder = Recorder(out, {"scenario": {"json": json.dumps(scenario.to_dict())}, "run": {"label.controller": "pd"}})
+    with CanLink(Node.PLANT, interface="virtual", channel=channel, tap=recorder.tap) as plant_link, \
+            CanLink(Node.AUTOPILOT, interface="virtual", channel=channel) as ap_link:
+        _, can = run_pair(scenario, plant_link, ap_link, "pd", recorder=recorder)
+    recorder.close()
+    plant_link, ap_link = MemoryLink.pair()
+    _, exact = run_pair(scenario, plant_link, ap_link, "pd")
+    from logs.loop_metrics import loop_results
+
+    reviewed = loop_results(read_recording(out))["saturation_counts"]
+    assert reviewed == can["plant"]["saturation_counts"]
+    for ch, n in exact["plant"]["saturation_counts"].items():
+        assert n > 0 and abs(can["plant"]["saturation_counts"][ch] - n) <= 2, (ch, can["plant"]["saturation_counts"])
