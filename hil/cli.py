@@ -67,6 +67,60 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_margins(args: argparse.Namespace) -> int:
+    from autopilot.config import load_autopilot_config
+    from hil import margins_report as report
+    from hil.margins import LEFT_OUT, MarginsError, analyse, fuzzy_axis_slopes, time_domain
+
+    scenario = load_scenario(args.scenario)
+    try:
+        configs = [load_autopilot_config(args.config, c) for c in _controllers(args.controller)]
+        doc: dict = {"scenario": scenario.name, "rate_hz": scenario.rate_hz,
+                     "command_delay_s": scenario.command_delay.delay_s, "left_out": list(LEFT_OUT), "controllers": {}}
+        for config in configs:
+            rows = analyse(scenario, config)
+            entry: dict = {"rows": rows}
+            if config.controller == "fuzzy":
+                entry["axis_slopes"] = dict(zip(("de_rad_per_rad", "dde_rad_per_rad_s"), fuzzy_axis_slopes(config)))
+                entry["amplitudes"] = report.amplitude_study(scenario, config)
+            if args.time_domain:
+                entry["time_domain"] = time_domain(scenario, config, rows)
+            doc["controllers"][config.controller] = entry
+    except (MarginsError, ConfigError) as exc:
+        print(f"hil margins: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    if args.plots:
+        from logs.plotting import PlottingUnavailable
+
+        try:
+            doc["plots"] = [str(p) for p in report.write_plots(scenario, configs, [
+                r for e in doc["controllers"].values() for r in e["rows"]], Path(args.plots))]
+        except (PlottingUnavailable, OSError) as exc:
+            print(f"hil margins: plots: {exc}", file=sys.stderr)
+            return EXIT_USAGE
+    if args.json:
+        print(json.dumps(doc, indent=2, default=float))
+        return 0
+    print(f"hil margins: {scenario.name}, {scenario.rate_hz:g} Hz, each channel broken at its swing command with "
+          f"the others closed, linearised at the commanded attitude"
+          + (f", modelled command delay {1e3 * scenario.command_delay.delay_s:g} ms" if scenario.command_delay.active
+             else ""))
+    print(report.format_rows([r for e in doc["controllers"].values() for r in e["rows"]]))
+    print("left out of the small-signal loop: " + "; ".join(LEFT_OUT))
+    for name, entry in doc["controllers"].items():
+        if "axis_slopes" in entry:
+            s = entry["axis_slopes"]
+            print(f"\nfuzzy PD at the origin: axis slopes dF/de = {s['de_rad_per_rad']:.3f} rad/rad, dF/d(de/dt) = "
+                  f"{s['dde_rad_per_rad_s']:.4f} rad/(rad/s) (DM slopes); the margins above use the describing "
+                  "function's small-signal limit (min-AND adds gain where e and de/dt share a sign)")
+            print(report.format_amplitudes(entry["amplitudes"], "pitch"))
+        if "time_domain" in entry:
+            print(f"\n{name}: " + report.format_time_domain(entry["time_domain"], entry["rows"]))
+    for p in doc.get("plots", []):
+        print(f"plot: {p}")
+    return 0
+
+
 def cmd_rehearse(args: argparse.Namespace) -> int:
     from hil.rehearse import Rehearsal, run_rehearsal
     from protocols.process_tuning import RtPlan, rt_permitted
@@ -332,6 +386,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="SCHED_FIFO (plant > autopilot > recorder), CPU placement and a frozen GC for every process; "
                    "auto: where permitted (make rehearse)")
     p.set_defaults(func=cmd_rehearse)
+
+    p = sub.add_parser("margins", help="gain, phase, delay and disk margins of each channel's loop (frozen time)")
+    p.add_argument("--scenario", default="paper-nominal", help="preset name or TOML path")
+    p.add_argument("--controller", choices=[*CONTROLLER_KINDS, "both"], default="both")
+    p.add_argument("--config", metavar="FILE", help="the autopilot's TOML ([pd] gains, [fuzzy] layout)")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--plots", metavar="DIR", help="Bode plots of every loop with the margins marked")
+    p.add_argument("--time-domain", action="store_true",
+                   help="also fly the scenario offline with the delay (and the PD's gain) raised until the "
+                        "oscillation grows: the nonlinear check")
+    p.set_defaults(func=cmd_margins)
 
     p = sub.add_parser("review", help="metrics, loop figures, events and plots from a recording alone")
     p.add_argument("recording", metavar="RUN.mcap")

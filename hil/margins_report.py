@@ -1,0 +1,169 @@
+"""`hil margins`: the tables, the amplitude study of the fuzzy PD, the plots and the timing budget."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from autopilot.attitude import AutopilotConfig
+from hil import margins as m
+from logs.tables import format_table
+from plant_server.scenario import Scenario
+
+AMPLITUDES_RAD = (1e-3, 0.01, 0.05, 0.1, 0.2, 0.5, 1.0)
+
+
+def _f(v: float | None, digits: int = 1) -> str:
+    return "-" if v is None else ("inf" if math.isinf(v) else f"{v:.{digits}f}")
+
+
+def format_rows(rows: list[dict[str, Any]]) -> str:
+    out = []
+    for r in rows:
+        slopes = r.get("slopes")
+        out.append([r["controller"], r["point"], r["channel"],
+                    f"{_f(r['gm_db'])} @ {_f(r['gm_w_rad_s'], 0)}", f"{_f(r['pm_deg'])} @ {_f(r['pc_w_rad_s'], 1)}",
+                    _f(r["dm_ms"], 2), "-" if r["disk_alpha"] is None else
+                    f"{r['disk_alpha']:.2f} ({_f(r['disk_gm_db'])} dB, {_f(r['disk_pm_deg'])} deg)",
+                    "-" if slopes is None else _f(slopes["dm_ms"], 2),
+                    "stable" if r["stable"] else f"UNSTABLE (|z| {r['closed_loop_radius']:.4f})"])
+    return format_table(["controller", "frozen time", "channel", "GM [dB] @ [rad/s]", "PM [deg] @ [rad/s]",
+                         "DM [ms]", "disk margin", "DM slopes [ms]", "small-signal loop"], out)
+
+
+def amplitude_study(scenario: Scenario, config: AutopilotConfig, channel: int = 0,
+                    amplitudes: tuple[float, ...] = AMPLITUDES_RAD) -> list[dict[str, Any]]:
+    """The fuzzy PD's margins with its describing function at error amplitude A (first
+    schedule point): how much delay the loop bears as the error grows."""
+    period = 1.0 / scenario.rate_hz
+    w = m.frequency_grid(period)
+    p = m.plant_response(scenario, w, m.schedule_points(scenario)[0][1])
+    rows = []
+    for a in amplitudes:
+        c = m.controller_response(config, w, period, amplitude_rad=a)
+        rows.append({"amplitude_rad": a, **m.margins_of(m.broken_loop(p, c, channel), w).as_dict()})
+    return rows
+
+
+def format_amplitudes(rows: list[dict[str, Any]], channel: str) -> str:
+    return format_table(["error amplitude [rad]", "GM [dB]", "PM [deg]", "crossover [rad/s]", "DM [ms]"],
+                        [[f"{r['amplitude_rad']:g}", _f(r["gm_db"]), _f(r["pm_deg"]), _f(r["pc_w_rad_s"]),
+                          _f(r["dm_ms"], 2)] for r in rows]) + f"\n(the fuzzy PD's {channel} loop, describing function)"
+
+
+def format_time_domain(td: dict[str, Any], rows: list[dict[str, Any]]) -> str:
+    judged = td["channels_judged"]
+    dm = [r["dm_ms"] for r in rows if r["channel"] in judged and r["dm_ms"] is not None]
+    gm = [r["gm_db"] for r in rows if r["channel"] in judged and r["gm_db"] is not None]
+    lines = [f"time domain (batch engine, {td['run_s']:.1f} s runs, judged on {', '.join(judged)}):",
+             f"  delay: stable at {_f(td['delay_stable_ms'], 2)} ms, envelope grows at "
+             f"{_f(td['delay_unstable_ms'], 2)} ms; frequency domain: {_f(min(dm), 2) if dm else '-'} ms"]
+    if "gain_stable_db" in td:
+        lines.append(f"  gain: stable at {_f(td['gain_stable_db'], 2)} dB, grows at {_f(td['gain_unstable_db'], 2)} dB "
+                     f"({td['gain_sweep_note']}); frequency domain: {_f(min(gm), 2) if gm else '-'} dB")
+    return "\n".join(lines)
+
+
+def write_plots(scenario: Scenario, configs: list[AutopilotConfig], rows: list[dict[str, Any]],
+                out: Path) -> list[Path]:
+    """Bode plots of each broken loop (first schedule point), gain and phase margins marked."""
+    from logs.plotting import pyplot
+
+    plt = pyplot()
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    t0 = m.schedule_points(scenario)[0][1]
+    for config in configs:
+        fig, axes = plt.subplots(2, 3, figsize=(13, 6), sharex=True)
+        for i, ch in enumerate(m.CHANNELS):
+            w, loop = m.loop_for_plot(scenario, config, i, t0)
+            mag, ph = 20 * np.log10(np.abs(loop)), np.degrees(np.unwrap(np.angle(loop)))
+            axes[0, i].semilogx(w, mag)
+            axes[0, i].axhline(0.0, color="grey", lw=0.8)
+            axes[1, i].semilogx(w, ph)
+            axes[1, i].axhline(-180.0, color="grey", lw=0.8)
+            r = next(x for x in rows if x["channel"] == ch and x["controller"] == config.controller)
+            if r["pc_w_rad_s"]:
+                axes[0, i].axvline(r["pc_w_rad_s"], color="tab:green", ls="--", lw=0.8)
+                axes[1, i].axvline(r["pc_w_rad_s"], color="tab:green", ls="--", lw=0.8,
+                                   label=f"PM {_f(r['pm_deg'])} deg, DM {_f(r['dm_ms'], 1)} ms")
+            if r["gm_w_rad_s"]:
+                axes[0, i].axvline(r["gm_w_rad_s"], color="tab:red", ls="--", lw=0.8,
+                                   label=f"GM {_f(r['gm_db'])} dB")
+            axes[0, i].set_title(f"{ch}: L(e^jwT), {config.controller}")
+            axes[1, i].set_xlabel("w [rad/s]")
+            for ax in axes[:, i]:
+                ax.grid(True, which="both", alpha=0.3)
+                if ax.get_legend_handles_labels()[0]:
+                    ax.legend(fontsize=7)
+        axes[0, 0].set_ylabel("|L| [dB]")
+        axes[1, 0].set_ylabel("arg L [deg]")
+        fig.suptitle(f"hil margins: {scenario.name} at {scenario.rate_hz:g} Hz ({m.schedule_points(scenario)[0][0]})")
+        fig.tight_layout()
+        path = out / f"margins-{scenario.name}-{config.controller}.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        written.append(path)
+    return written
+
+
+# -- the timing budget -------------------------------------------------------------------------------
+DEFAULT_BUDGET = 0.10
+
+
+def timing_budget(scenario: Scenario, config: AutopilotConfig, delay_us: dict[str, float | None],
+                  budget: float = DEFAULT_BUDGET, flown_s: float | None = None) -> dict[str, Any]:
+    """The loop's measured actuation delay (p50, p99, max) as a share of each channel's delay
+    margin at the tightest schedule point of the flown time (margins without a modelled delay:
+    the measured delay is the loop's own). Flags p99 above `budget` of the margin, or max above it."""
+    rows = m.analyse(replace_delay(scenario), config)
+    points = m.schedule_points(scenario)
+    if flown_s is not None and scenario.schedule is not None:
+        inside = [t for _, t in points if t <= flown_s + 1e-9] or [points[0][1]]
+        rows = [r for r in rows if r["time_s"] in inside]
+    out: dict[str, Any] = {"budget": budget, "channels": {}, "flags": []}
+    for ch in m.CHANNELS:
+        ch_rows = [r for r in rows if r["channel"] == ch]
+        finite = [r for r in ch_rows if r["dm_ms"] is not None]
+        if not finite:
+            out["channels"][ch] = {"dm_ms": None, "point": None, "note": "no delay margin: the small-signal loop "
+                                   "is unstable"}
+            out["flags"].append(f"{ch}: the small-signal loop has no delay margin")
+            continue
+        tight = min(finite, key=lambda r: r["dm_ms"])
+        dm_us = tight["dm_ms"] * 1e3
+        shares = {k: (None if v is None else v / dm_us) for k, v in delay_us.items()}
+        out["channels"][ch] = {"dm_ms": tight["dm_ms"], "point": tight["point"], "share": shares}
+        if shares.get("p99_us") is not None and shares["p99_us"] > budget:
+            out["flags"].append(f"{ch}: actuation delay p99 is {100 * shares['p99_us']:.1f} % of the delay margin "
+                                f"(budget {100 * budget:g} %)")
+        if shares.get("max_us") is not None and shares["max_us"] > 1.0:
+            out["flags"].append(f"{ch}: actuation delay max exceeds the delay margin ({delay_us['max_us']:.0f} us "
+                                f"against {dm_us:.0f} us)")
+    return out
+
+
+def replace_delay(scenario: Scenario) -> Scenario:
+    from dataclasses import replace
+
+    from plant_server.command_timing import CommandDelay
+
+    return replace(scenario, command_delay=CommandDelay())
+
+
+def format_budget(b: dict[str, Any]) -> str:
+    rows = []
+    for ch, c in b["channels"].items():
+        if c["dm_ms"] is None:
+            rows.append([ch, "-", "-", "-", "-", "-"])
+            continue
+        s = c["share"]
+        rows.append([ch, f"{c['dm_ms']:.2f}", c["point"], *(f"{100 * s[k]:.2f} %" if s.get(k) is not None else "-"
+                                                             for k in ("p50_us", "p99_us", "max_us"))])
+    text = format_table(["channel", "delay margin [ms]", "tightest point", "p50 share", "p99 share", "max share"], rows)
+    flags = b["flags"] or [f"within budget (p99 under {100 * b['budget']:g} % of every delay margin)"]
+    return "timing budget: actuation delay against the delay margin\n" + text + "\n" + "\n".join(
+        f"  {'FLAG: ' if b['flags'] else ''}{f}" for f in flags)

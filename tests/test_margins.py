@@ -1,0 +1,139 @@
+"""Stability margins against independent computations: python-control on loops built by hand,
+brute-force closed-loop eigenvalues on the edge, quadrature of the describing function, the
+plant's own piecewise integration for the fractional delay, and the nonlinear simulation."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+from dataclasses import replace
+
+import control
+import numpy as np
+import pytest
+from scipy.integrate import quad
+
+from autopilot.attitude import AutopilotConfig
+from autopilot.fuzzy import TABLE_I, fuzzy_surface
+from hil import margins as m
+from plant_server.command_timing import CommandDelay, ModelledTiming, timed
+from plant_server.scenario import load_scenario
+
+pytestmark = [pytest.mark.timeout(300), pytest.mark.filterwarnings("ignore:stability_margins:UserWarning")]
+T = 1e-3
+
+
+def _row(rows, channel):
+    return next(r for r in rows if r["channel"] == channel)
+
+
+def _hand_pitch_loop(kp=5.84, kd=0.351, delay_periods=0):
+    s = control.tf("s")
+    g = control.c2d(48.35 / (s * s + 0.1264 * s + 40.91), T, "zoh")
+    c = control.tf([kp + kd / T, -kd / T], [1, 0], T)
+    loop = c * g
+    if delay_periods:
+        loop = loop * control.tf([1], [1] + [0] * delay_periods, T)
+    return loop
+
+
+def test_pd_margins_equal_python_control_on_a_loop_built_by_hand():
+    rows = m.analyse(load_scenario("paper-nominal"), AutopilotConfig("pd"))
+    gm, pm, _, _, wgc, _ = control.stability_margins(_hand_pitch_loop())
+    r = _row(rows, "pitch")
+    assert r["gm_db"] == pytest.approx(20 * math.log10(gm), abs=0.01)
+    assert r["pm_deg"] == pytest.approx(pm, abs=0.01)
+    assert r["pc_w_rad_s"] == pytest.approx(wgc, rel=1e-3)
+    assert r["dm_ms"] == pytest.approx(1e3 * math.radians(pm) / wgc, rel=1e-3)
+    w = m.frequency_grid(T)
+    alpha, _, _ = control.disk_margins(_hand_pitch_loop(), w)
+    assert r["disk_alpha"] == pytest.approx(float(alpha), rel=1e-3)
+
+
+def test_the_gain_margin_and_the_delay_margin_are_on_the_edge_of_the_closed_loop_eigenvalues():
+    """Three loops closed, brute-force eigenvalues: the tightest channel (roll) sets the edge."""
+    s, c = load_scenario("paper-nominal"), AutopilotConfig("pd")
+    rows = m.analyse(s, c)
+    gm = min(r["gm_db"] for r in rows)
+    assert m.closed_loop_spectral_radius(s, c, gain=10 ** ((gm - 0.05) / 20)) < 1.0
+    assert m.closed_loop_spectral_radius(s, c, gain=10 ** ((gm + 0.05) / 20)) > 1.0
+    dm_periods = min(r["dm_ms"] for r in rows) * 1e-3 / T
+    assert m.closed_loop_spectral_radius(s, c, extra_delay_periods=math.floor(dm_periods)) < 1.0
+    assert m.closed_loop_spectral_radius(s, c, extra_delay_periods=math.ceil(dm_periods) + 1) > 1.0
+    # and the hand-built SISO pitch loop agrees on its own edge
+    dm_pitch = _row(rows, "pitch")["dm_ms"] * 1e-3 / T
+    for n, stable in ((math.floor(dm_pitch), True), (math.ceil(dm_pitch) + 1, False)):
+        poles = control.poles(control.feedback(control.ss(_hand_pitch_loop(delay_periods=n)), 1))
+        assert bool(np.max(np.abs(poles)) < 1.0) is stable
+
+
+def test_the_fractional_command_delay_is_the_plants_piecewise_integration():
+    """The modified hold of hil margins against Plant.step_timed under a 0.4 ms modelled delay."""
+    s = replace(load_scenario("paper-nominal"), command_delay=CommandDelay(1.4e-3))
+    a, b, c = m.continuous_plant(s)
+    ad, bd, cd, whole = m.discrete_plant(a, b, c, T, 1.4e-3)
+    assert whole == 1
+    plant, timing = s.plant(), ModelledTiming(s.command_delay, T)
+    rng = np.random.default_rng(1)
+    u = rng.uniform(-1, 1, (60, 3))
+    x = np.zeros(ad.shape[0])
+    queue = [np.zeros(3)] * whole
+    for k in range(60):
+        assert np.allclose(cd @ x, (plant.state[2], plant.state[1], plant.state[0]), atol=1e-12)
+        timing.answer(k, tuple(u[k]))
+        plant.step_timed(timed(timing.due(k)))
+        queue.append(u[k])
+        x = ad @ x + bd @ queue.pop(0)
+
+
+def test_the_describing_function_equals_quadrature_of_the_surface():
+    config = AutopilotConfig("fuzzy")
+    lay = config.fuzzy_layout
+    for a, w in ((0.05, 20.0), (0.3, 60.0), (1e-6 * 0.5, 100.0)):
+        d = (1 - np.exp(-1j * w * T)) / T
+        n = m.describing_function(config, a, np.array([w]), T)[0]
+
+        def f(th, a=a, d=d):
+            return fuzzy_surface(lay, TABLE_I, a * math.sin(th), a * abs(d) * math.sin(th + np.angle(d)))
+
+        b1 = quad(lambda th: f(th) * math.sin(th), 0, 2 * math.pi, limit=400)[0] / math.pi
+        a1 = quad(lambda th: f(th) * math.cos(th), 0, 2 * math.pi, limit=400)[0] / math.pi
+        assert n == pytest.approx((b1 + 1j * a1) / a, rel=2e-3, abs=1e-3)
+
+
+def test_the_fuzzy_pd_has_higher_gain_and_less_delay_margin_and_none_with_the_realistic_servo():
+    pd = m.analyse(load_scenario("paper-nominal"), AutopilotConfig("pd"))
+    fz = m.analyse(load_scenario("paper-nominal"), AutopilotConfig("fuzzy"))
+    assert _row(fz, "pitch")["pc_w_rad_s"] > 3 * _row(pd, "pitch")["pc_w_rad_s"]
+    assert _row(fz, "pitch")["dm_ms"] < _row(pd, "pitch")["dm_ms"] / 3
+    flight = m.analyse(load_scenario("realistic-flight"), AutopilotConfig("fuzzy"))
+    assert all(not r["stable"] and r["dm_ms"] is None for r in flight)
+    assert {r["point"] for r in flight} == {"flight t = 30 s", "flight t = 38 s", "flight t = 46 s"}
+
+
+def test_time_domain_margins_agree_with_the_frequency_domain_for_the_pd():
+    s, c = load_scenario("paper-nominal"), AutopilotConfig("pd")
+    rows = m.analyse(s, c)
+    td = m.time_domain(s, c, rows)
+    r = _row(rows, "pitch")
+    assert td["delay_stable_ms"] <= r["dm_ms"] + 1.0 and td["delay_unstable_ms"] >= r["dm_ms"] - 1.0
+    assert td["delay_unstable_ms"] - td["delay_stable_ms"] <= 1.0  # bracketed within one period
+    assert abs(td["gain_stable_db"] - r["gm_db"]) <= 0.5 and abs(td["gain_unstable_db"] - r["gm_db"]) <= 0.5
+
+
+@pytest.mark.parametrize(("args", "needle"), [
+    (["--scenario", "no-such-preset"], "no-such-preset"),
+    (["--scenario", "STEPLESS"], "no step"),
+    (["--scenario", "SLOW"], "too low a rate"),
+])
+def test_bad_input_is_one_line_and_exit_2(tmp_path, args, needle):
+    stepless = tmp_path / "stepless.toml"
+    stepless.write_text("[command]\npitch_rad = 0.0\n")
+    slow = tmp_path / "slow.toml"
+    slow.write_text("[run]\nrate_hz = 5\n")
+    args = [str(stepless) if a == "STEPLESS" else str(slow) if a == "SLOW" else a for a in args]
+    p = subprocess.run([sys.executable, "-m", "hil.cli", "margins", *args], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], p.stderr
