@@ -131,7 +131,7 @@ def run_suite(quick: bool = False, out_dir: str = "out/bench", progress: Any = N
             continue
         p = res["plant"]
         rows.append({"transport": transport, "mode": "realtime", "rate_hz": rate, "rt": plan is not None,
-                     "failed": None,
+                     "failed": None, **_budget_columns(res),
                      "lateness_p99_us": p["lateness_p99_us"],
                      "latency_p50_us": p["latency_p50_us"], "latency_p99_us": p["latency_p99_us"],
                      "latency_max_us": p["latency_max_us"], "jitter_p99_us": p["lateness_p99_us"],
@@ -223,6 +223,19 @@ def output_rows(out: Path, duration: float) -> list[dict[str, Any]]:
     return rows
 
 
+def _budget_columns(res: dict[str, Any]) -> dict[str, Any]:
+    """The actuation delay's p99 and its share of the tightest channel's delay margin."""
+    delay = res.get("loop", {}).get("actuation_delay", {})
+    budget = res.get("timing_budget") or {}
+    shares = [(c["share"]["p99_us"], ch, c["dm_ms"]) for ch, c in budget.get("channels", {}).items()
+              if c.get("dm_ms") is not None and c["share"].get("p99_us") is not None]
+    worst = max(shares, default=None)
+    return {"actuation_delay_p99_us": delay.get("p99_us"),
+            "actuation_p99_share_of_dm": None if worst is None else worst[0],
+            "tightest_dm": None if worst is None else {"channel": worst[1], "dm_ms": worst[2]},
+            "budget_flags": budget.get("flags", [])}
+
+
 def _table_rows(doc: dict[str, Any]) -> list[list[str]]:
     def f(v: float | None, d: int = 0) -> str:
         return "-" if v is None else f"{v:.{d}f}"
@@ -231,16 +244,18 @@ def _table_rows(doc: dict[str, Any]) -> list[list[str]]:
     for r in doc["realtime"]:
         head = [r["transport"], f"{r['rate_hz']:g}", "yes" if r["rt"] else "no"]
         if r.get("failed"):
-            rows.append([*head, f"FAILED: {r['failed']}"[:60], "", "", "", "", "", f(r["floor_p50_us"]), ""])
+            rows.append([*head, f"FAILED: {r['failed']}"[:60], "", "", "", "", "", f(r["floor_p50_us"]), "", "", ""])
             continue
         rows.append([*head, f(r["latency_p50_us"]), f(r["latency_p99_us"]), f(r["latency_max_us"]),
                      f(r["lateness_p99_us"]), f"{100 * r['on_time_fraction']:.2f} %", f(r["achieved_rate_hz"], 1),
-                     f(r["floor_p50_us"]), f(r["ratio_to_floor"], 1)])
+                     f(r["floor_p50_us"]), f(r["ratio_to_floor"], 1), f(r.get("actuation_delay_p99_us")),
+                     "-" if r.get("actuation_p99_share_of_dm") is None else
+                     f"{100 * r['actuation_p99_share_of_dm']:.2f} % of {r['tightest_dm']['dm_ms']:.1f} ms"])
     return rows
 
 
 HEADERS = ["transport", "rate [Hz]", "rt", "latency p50 [us]", "p99", "max", "lateness p99 [us]", "on time",
-           "achieved [Hz]", "floor p50 [us]", "p50 / floor"]
+           "achieved [Hz]", "floor p50 [us]", "p50 / floor", "actuation p99 [us]", "p99 of delay margin"]
 
 
 OUTPUT_HEADERS = ["1 kHz MAVLink, recording", "latency p50 [us]", "p99 [us]", "on time", "viewer msgs",

@@ -85,6 +85,11 @@ def run_batch(spec: CampaignSpec, batch: Batch, fail_marker: str | None = None) 
         result = simulate_batch(scenarios, configs)
         for case, metrics in zip(lanes, result.metrics):
             rows[case].update(metrics)
+    if spec.margins:
+        from hil.margins import case_margins
+
+        for case, scenario, config in zip(lanes, scenarios, configs):
+            rows[case].update(case_margins(scenario, config))
     return [rows[c] for c in batch.cases]
 
 
@@ -118,9 +123,7 @@ def _schema(columns: list[str], rows: list[dict[str, Any]]) -> Any:
 
 
 def columns_of(spec: CampaignSpec) -> list[str]:
-    from hil.campaign_spec import METRICS
-
-    return ["case", "controller", *spec.dispersions, *METRICS, "failed", "error"]
+    return ["case", "controller", *spec.dispersions, *spec.metrics, "failed", "error"]
 
 
 def write_manifest(out: Path, spec: CampaignSpec, batches: list[Batch], engine: str) -> None:

@@ -24,6 +24,8 @@ def add_parser(sub: Any) -> None:
     r = c.add_parser("run", help="run a campaign file")
     r.add_argument("spec", metavar="SPEC.toml")
     r.add_argument("--runs", type=positive_int, help="override the file's runs")
+    r.add_argument("--margins", action="store_true",
+                   help="also compute each case's stability margins (pitch.gm_db, pitch.pm_deg, pitch.dm_ms, ...)")
     _engine_args(r)
     r.add_argument("--out", metavar="DIR", help="results folder (default out/campaigns/NAME)")
     r.add_argument("--json", action="store_true", help="print summary.json's content")
@@ -85,6 +87,8 @@ def _finish(out: Path, spec: Any, batches: list, report: dict[str, Any], engine:
 def cmd_run(args: argparse.Namespace) -> int:
     try:
         spec = load_spec(args.spec, args.runs)
+        if args.margins:
+            spec = spec.with_margins()
     except SpecError as exc:
         print(f"hil campaign: {exc}", file=sys.stderr)
         return EXIT_USAGE

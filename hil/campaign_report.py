@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.campaign_spec import METRICS, CampaignSpec
+from hil.campaign_spec import CampaignSpec
 
 Z95 = 1.959963984540054
 PERCENTILES = (1, 5, 50, 95, 99)
@@ -75,7 +75,7 @@ def summarise(table: Any, spec: CampaignSpec, run_info: dict[str, Any]) -> dict[
         n = int(mask.sum())
         doc: dict[str, Any] = {"cases": n, "failed": int((failed & mask).sum()), "metrics": {}, "requirements": {},
                                "sensitivity": {}}
-        for metric in METRICS:
+        for metric in spec.metrics:
             v = _column(table, metric, mask)
             v = v[np.isfinite(v)]
             if not v.size:
@@ -92,7 +92,7 @@ def summarise(table: Any, spec: CampaignSpec, run_info: dict[str, Any]) -> dict[
                                            "runs_for_1pct": runs_needed(rate)}
         for key in numeric:  # every dispersed parameter against every metric (summary.json)
             x = _column(table, key, mask)
-            doc["sensitivity"][key] = {m: spearman(x, _column(table, m, mask)) for m in METRICS}
+            doc["sensitivity"][key] = {m: spearman(x, _column(table, m, mask)) for m in spec.metrics}
         out["per_controller"][c] = doc
     out["worst"] = worst_cases(table, spec)
     return out

@@ -34,12 +34,14 @@ from plant_server.scenario import (
 CHANNELS = ("pitch", "yaw", "roll")
 CASE_METRICS = (*METRIC_NAMES, "rate_limit_s", "position_limit_s")
 METRICS = (*(f"{ch}.{m}" for ch in CHANNELS for m in CASE_METRICS), "swing.peak_rad")
+# Stability margins per case (hil/margins.py), computed when `margins = true` or a requirement asks.
+MARGIN_METRICS = tuple(f"{ch}.{m}" for ch in CHANNELS for m in ("gm_db", "pm_deg", "dm_ms"))
 AUTOPILOT_KEYS = {"autopilot.pd.kp": "pos", "autopilot.pd.kd_s": "nonneg",
                   "autopilot.pd.derivative_filter_tau_s": "nonneg",
                   "autopilot.fuzzy.error_scale": "pos", "autopilot.fuzzy.error_rate_scale": "pos"}
 DISTRIBUTIONS = ("normal", "uniform", "truncnormal", "choice", "integers")
-TOP_KEYS = ("name", "description", "scenario", "controllers", "runs", "seed", "batch_size", "dispersions",
-            "requirements")
+TOP_KEYS = ("name", "description", "scenario", "controllers", "runs", "seed", "batch_size", "margins",
+            "dispersions", "requirements")
 
 
 class SpecError(ValueError):
@@ -118,6 +120,17 @@ class CampaignSpec:
     batch_size: int = 1024
     source: str = field(default="<spec>", compare=False)
     text: str = field(default="", compare=False)
+    margins: bool = False  # compute each case's stability margins (MARGIN_METRICS)
+
+    @property
+    def metrics(self) -> tuple[str, ...]:
+        return (*METRICS, *MARGIN_METRICS) if self.margins else METRICS
+
+    def with_margins(self) -> CampaignSpec:
+        """The spec with `margins = true` (in its text too, so a resume computes them as well)."""
+        if self.margins:
+            return self
+        return replace(self, margins=True, text="margins = true\n" + self.text)
 
     def draws(self, case: int) -> dict[str, Any]:
         """The dispersed values of case `case`, each from its own stream."""
@@ -273,9 +286,9 @@ def parse_spec(text: str, source: str, base_dir: Path, runs: int | None = None,
         raise SpecError(f"{source}: requirements: expected a table")
     for metric, bound in req_table.items():
         where = f"{source}: [requirements] {metric}"
-        if metric not in METRICS:
+        if metric not in METRICS and metric not in MARGIN_METRICS:
             raise SpecError(f"{where}: unknown metric (expected <channel>.<metric> with channel pitch, yaw or roll "
-                            f"and metric one of {', '.join(CASE_METRICS)}, or swing.peak_rad)")
+                            f"and metric one of {', '.join(CASE_METRICS)}, gm_db, pm_deg, dm_ms, or swing.peak_rad)")
         if not isinstance(bound, dict) or not bound or set(bound) - {"max", "min"}:
             raise SpecError(f"{where}: expected {{ max = X }} and/or {{ min = X }}, got {bound!r}")
         req = Requirement(metric, *(None if bound.get(k) is None else _number(where, bound[k])
@@ -283,5 +296,9 @@ def parse_spec(text: str, source: str, base_dir: Path, runs: int | None = None,
         if req.max is not None and req.min is not None and req.min > req.max:
             raise SpecError(f"{where}: min {req.min} is above max {req.max}")
         requirements[metric] = req
+    margins = data.get("margins", False)
+    if not isinstance(margins, bool):
+        raise SpecError(f"{source}: margins: expected true or false, got {margins!r}")
+    margins = margins or any(k in MARGIN_METRICS for k in requirements)
     return CampaignSpec(str(data.get("name", Path(source).stem)), scenario_name, base, tuple(controllers), n, seed,
-                        dispersions, requirements, batch_size, source, text)
+                        dispersions, requirements, batch_size, source, text, margins)

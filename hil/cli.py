@@ -70,7 +70,15 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 def cmd_margins(args: argparse.Namespace) -> int:
     from autopilot.config import load_autopilot_config
     from hil import margins_report as report
-    from hil.margins import LEFT_OUT, MarginsError, analyse, fuzzy_axis_slopes, time_domain
+    from hil.margins import (
+        LEFT_OUT,
+        MarginsError,
+        analyse,
+        fuzzy_axis_slopes,
+        limit_cycle,
+        simulated_oscillation,
+        time_domain,
+    )
 
     scenario = load_scenario(args.scenario)
     try:
@@ -83,6 +91,9 @@ def cmd_margins(args: argparse.Namespace) -> int:
             if config.controller == "fuzzy":
                 entry["axis_slopes"] = dict(zip(("de_rad_per_rad", "dde_rad_per_rad_s"), fuzzy_axis_slopes(config)))
                 entry["amplitudes"] = report.amplitude_study(scenario, config)
+                if not all(r["stable"] for r in rows):  # where the small signal grows, what does it grow to?
+                    entry["limit_cycle"] = {"predicted": limit_cycle(scenario, config),
+                                            "simulated": simulated_oscillation(scenario, config)}
             if args.time_domain:
                 entry["time_domain"] = time_domain(scenario, config, rows)
             doc["controllers"][config.controller] = entry
@@ -114,6 +125,8 @@ def cmd_margins(args: argparse.Namespace) -> int:
                   f"{s['dde_rad_per_rad_s']:.4f} rad/(rad/s) (DM slopes); the margins above use the describing "
                   "function's small-signal limit (min-AND adds gain where e and de/dt share a sign)")
             print(report.format_amplitudes(entry["amplitudes"], "pitch"))
+        if "limit_cycle" in entry:
+            print(report.format_limit_cycle(entry["limit_cycle"]))
         if "time_domain" in entry:
             print(f"\n{name}: " + report.format_time_domain(entry["time_domain"], entry["rows"]))
     for p in doc.get("plots", []):
@@ -139,7 +152,8 @@ def cmd_rehearse(args: argparse.Namespace) -> int:
     r = Rehearsal(args.scenario, args.transport, args.mode, args.controller, args.out, args.port,
                   args.can_interface, args.can_channel, args.duration_s, args.rate_hz, quiet=args.json,
                   signing=not args.no_signing, live=args.live, gcs=args.gcs, rt=rt,
-                  autopilot_config=args.config, command_timing=args.command_timing)
+                  autopilot_config=args.config, command_timing=args.command_timing,
+                  latency_budget=args.latency_budget)
     try:
         results = run_rehearsal(r)
     except (ScenarioError, ConfigError) as exc:
@@ -156,6 +170,10 @@ def cmd_rehearse(args: argparse.Namespace) -> int:
             from hil.review import format_loop
 
             print(format_loop(results["loop"]))
+        if "timing_budget" in results:
+            from hil.review import format_timing_budget
+
+            print(format_timing_budget(results["timing_budget"]))
         for w in results.get("warnings", []):
             print(f"warning: {w}")
         print(f"recording: {results['recording']}")
@@ -169,10 +187,10 @@ def cmd_review(args: argparse.Namespace) -> int:
     from hil import review
 
     try:
-        run, doc = review.load(args.recording)
+        run, doc = review.load(args.recording, args.latency_budget)
         runs, docs = [run], [doc]
         if args.compare:
-            other_run, other = review.load(args.compare)
+            other_run, other = review.load(args.compare, args.latency_budget)
             runs.append(other_run)
             docs.append(other)
             doc["compare"] = {"other": other, "delta": review.compare(doc, other)}
@@ -373,6 +391,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration-s", type=positive_float)
     p.add_argument("--rate-hz", type=positive_float)
     p.add_argument("--config", metavar="FILE", help="the autopilot's TOML ([pd] gains, [fuzzy] layout); recorded")
+    p.add_argument("--latency-budget", type=positive_float, default=0.10, metavar="SHARE",
+                   help="flag when the actuation delay's p99 uses more than this share of a channel's delay "
+                        "margin (default 0.10; the exit status is unchanged)")
     p.add_argument("--command-timing", choices=COMMAND_TIMINGS, default="arrival",
                    help="realtime: a command acts at its arrival (default) or over the period after the deadline "
                         "(the old rule, for comparison)")
@@ -403,6 +424,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="one JSON object: results, loop, events, warnings")
     p.add_argument("--plots", metavar="DIR", help="write PNG figures into DIR")
     p.add_argument("--compare", metavar="OTHER.mcap", help="put another run beside this one, with deltas")
+    p.add_argument("--latency-budget", type=positive_float, default=0.10, metavar="SHARE",
+                   help="flag when the actuation delay's p99 uses more than this share of a channel's delay "
+                        "margin (default 0.10); printed and in --json, the exit status is unchanged")
     p.add_argument("--replay-delays", action="store_true",
                    help="re-fly the run offline with each command acting at its recorded offset, and compare "
                         "(exit 1 if the recorded trajectory differs from it by more than float32 explains)")

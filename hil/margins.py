@@ -20,6 +20,8 @@ python-control does the linear algebra: `stability_margins` on the loop's freque
 
 from __future__ import annotations
 
+import functools
+import itertools
 import math
 import warnings
 from dataclasses import dataclass, replace
@@ -152,13 +154,8 @@ def plant_response(scenario: Scenario, w_rad_s: np.ndarray, time_s: float = 0.0,
     delay = scenario.command_delay.delay_s if command_delay_s is None else command_delay_s
     ad, bd, cd, whole = discrete_plant(*continuous_plant(scenario, time_s), period, delay)
     z = np.exp(1j * w_rad_s * period)
-    n = ad.shape[0]
-    eye = np.eye(n)
-    out = np.empty((len(w_rad_s), 3, 3), dtype=complex)
-    shift = z ** -(whole + plant_delay_periods(scenario))
-    for k, zk in enumerate(z):
-        out[k] = cd @ np.linalg.solve(zk * eye - ad, bd) * shift[k]
-    return out
+    resolvent = np.linalg.solve(z[:, None, None] * np.eye(ad.shape[0]) - ad, np.broadcast_to(bd, (len(z), *bd.shape)))
+    return (cd @ resolvent) * (z ** -(whole + plant_delay_periods(scenario)))[:, None, None]
 
 
 # -- the controllers -----------------------------------------------------------------------------
@@ -214,28 +211,31 @@ def controller_response(config: AutopilotConfig, w_rad_s: np.ndarray, period_s: 
         return -(ge + gd * derivative_response(w_rad_s, period_s))
     lay = config.fuzzy_layout
     a = amplitude_rad if amplitude_rad is not None else SMALL_AMPLITUDE * max(abs(x) for x in lay.error_centers_rad)
-    # The small-signal limit is degree-1 homogeneous: computed on a coarse grid, interpolated.
-    coarse = np.unique(np.concatenate([np.logspace(math.log10(w_rad_s[0]), math.log10(w_rad_s[-1]), 160),
-                                       w_rad_s[[0, -1]]]))
-    n = describing_function(config, a, coarse, period_s)
+    coarse, n = _coarse_df(config, a, float(w_rad_s[0]), float(w_rad_s[-1]), period_s)
     return -(np.interp(w_rad_s, coarse, n.real) + 1j * np.interp(w_rad_s, coarse, n.imag))
 
 
+@functools.lru_cache(maxsize=64)
+def _coarse_df(config: AutopilotConfig, amplitude_rad: float, w_lo: float, w_hi: float,
+               period_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """The describing function on 160 frequencies, interpolated between (it is smooth in w);
+    cached, since a campaign asks for the same layout case after case."""
+    coarse = np.logspace(math.log10(w_lo), math.log10(w_hi), 160)
+    return coarse, describing_function(config, amplitude_rad, coarse, period_s)
+
+
 # -- loops and margins -----------------------------------------------------------------------------
-def frequency_grid(period_s: float) -> np.ndarray:
-    return np.logspace(-2, math.log10(0.999 * math.pi / period_s), N_FREQUENCIES)
+def frequency_grid(period_s: float, n: int = N_FREQUENCIES) -> np.ndarray:
+    return np.logspace(-2, math.log10(0.999 * math.pi / period_s), n)
 
 
 def broken_loop(p: np.ndarray, c: np.ndarray, channel: int) -> np.ndarray:
     """L_i(w): channel i broken at its command, the other two closed (u_j = -C y_j)."""
-    out = np.empty(len(p), dtype=complex)
     others = np.ones(3)
     others[channel] = 0.0
-    for k in range(len(p)):
-        kd = np.diag(c[k] * others)
-        closed = np.linalg.solve(np.eye(3) + p[k] @ kd, p[k])
-        out[k] = c[k] * closed[channel, channel]
-    return out
+    kd = c[:, None] * others  # (nw, 3): the diagonal of the other loops' controllers
+    closed = np.linalg.solve(np.eye(3) + p * kd[:, None, :], p)
+    return c * closed[:, channel, channel]
 
 
 def disk_margin(loop: np.ndarray) -> float:
@@ -364,22 +364,24 @@ def check_analysable(scenario: Scenario) -> None:
 
 
 def analyse(scenario: Scenario, config: AutopilotConfig, command_delay_s: float | None = None,
-            amplitude_rad: float | None = None) -> list[dict[str, Any]]:
+            amplitude_rad: float | None = None, n_frequencies: int = N_FREQUENCIES,
+            with_radius: bool = True) -> list[dict[str, Any]]:
     """One row per (schedule point, channel): margins of the broken loop, with the fuzzy
     PD's axis-slope linearisation beside its describing-function limit."""
     check_analysable(scenario)
     period = 1.0 / scenario.rate_hz
-    w = frequency_grid(period)
+    w = frequency_grid(period, n_frequencies)
     c = controller_response(config, w, period, amplitude_rad=amplitude_rad)
     c_slopes = controller_response(config, w, period, "slopes") if config.controller == "fuzzy" else None
     rows = []
     for label, t in schedule_points(scenario):
         p = plant_response(scenario, w, t, command_delay_s)
-        radius = closed_loop_spectral_radius(scenario, config, t, command_delay_s=command_delay_s)
+        radius = closed_loop_spectral_radius(scenario, config, t, command_delay_s=command_delay_s) \
+            if with_radius else None
         for i, ch in enumerate(CHANNELS):
             row: dict[str, Any] = {"point": label, "time_s": t, "channel": ch, "controller": config.controller,
                                    **margins_of(broken_loop(p, c, i), w).as_dict(),
-                                   "closed_loop_radius": radius, "stable": radius < 1.0}
+                                   "closed_loop_radius": radius, "stable": None if radius is None else radius < 1.0}
             if c_slopes is not None:
                 row["slopes"] = margins_of(broken_loop(p, c_slopes, i), w).as_dict()
             rows.append(row)
@@ -470,4 +472,130 @@ def time_domain(scenario: Scenario, config: AutopilotConfig, rows: list[dict[str
         out |= {"gain_stable_db": None if stable_g is None else 20 * math.log10(stable_g),
                 "gain_unstable_db": None if unstable_g is None else 20 * math.log10(unstable_g),
                 "gain_sweep_note": "swing limit lifted for the gain sweep"}
+    return out
+
+
+# -- beyond small signal: the predicted limit cycle ------------------------------------------------------
+DUAL_POINTS = 256  # samples of one period for the biased (dual-input) describing function
+
+
+def dual_input_df(config: AutopilotConfig, bias_rad: float, amplitude_rad: float, w_rad_s: float,
+                  period_s: float, limit_rad: float, rate_limit: float | None) -> tuple[float, complex]:
+    """(mean, first harmonic / A) of the command the plant gets for e = e0 + A sin(wt): the
+    surface, the stop (the autopilot clips to full scale) and the servo's rate limit in cascade."""
+    lay = config.fuzzy_layout
+    theta = np.arange(DUAL_POINTS) * (2 * math.pi / DUAL_POINTS)
+    d = complex(derivative_response(np.array([w_rad_s]), period_s)[0])
+    e = bias_rad + amplitude_rad * np.sin(theta)
+    de = amplitude_rad * abs(d) * np.sin(theta + np.angle(d))
+    u = np.clip([fuzzy_surface(lay, TABLE_I, a, b) for a, b in zip(e, de)], -limit_rad, limit_rad)
+    if rate_limit is not None and np.max(np.abs(np.diff(np.append(u, u[0])))) * DUAL_POINTS * w_rad_s \
+            / (2 * math.pi) > rate_limit:
+        step = rate_limit * 2 * math.pi / (w_rad_s * DUAL_POINTS)
+        y, out = float(u.mean()), np.empty(3 * DUAL_POINTS)
+        for k in range(3 * DUAL_POINTS):
+            y += min(step, max(-step, u[k % DUAL_POINTS] - y))
+            out[k] = y
+        u = out[-DUAL_POINTS:]
+    first = complex(2 * np.mean(u * np.sin(theta)), 2 * np.mean(u * np.cos(theta))) / amplitude_rad
+    return float(u.mean()), first
+
+
+def limit_cycle(scenario: Scenario, config: AutopilotConfig, channel: int = 0) -> dict[str, Any]:
+    """Harmonic balance of the fuzzy PD's channel (the others left open) about its trim: the
+    error's mean e0 makes the command's mean hold the vehicle at reference + e0 (the stop makes
+    the oscillation lopsided where the trim deflection is a good share of it), and the first
+    harmonic balances the loop, N1(e0, A, w) P(w) = 1 (u = F(y - r): the loop is +N1 P). The
+    stop and the rate limit are in the describing function. Per amplitude: the phase crossover
+    and the loop gain there; `cycle`: (A, w, e0) of a stable limit cycle (the loop gain falls
+    through 1 as A grows), else None and a `verdict`."""
+    period = 1.0 / scenario.rate_hz
+    t0 = schedule_points(scenario)[0][1]
+    w = np.geomspace(2.0, min(200.0, 0.9 * math.pi / period), 36)
+    p = plant_response(scenario, w, t0)[:, channel, channel]
+    dc = float(plant_response(scenario, np.array([1e-7]), t0)[0, channel, channel].real)
+    ref = scenario.command.as_tuple()[channel]
+    limit, rate = scenario.swing_limit_rad, scenario.actuator.rate_limit_rad_s
+    universe = max(abs(c) for c in config.fuzzy_layout.error_centers_rad)
+
+    def trimmed(a: float, wk: float) -> tuple[float, complex]:
+        """Bisect the bias so the mean command holds the mean attitude."""
+        lo, hi = -universe, universe
+        for _ in range(18):
+            mid = 0.5 * (lo + hi)
+            mean, _ = dual_input_df(config, mid, a, wk, period, limit, rate)
+            # F falls with e: above the root the mean command is below what ref + e0 needs
+            if mean - (ref + mid) / dc < 0:
+                hi = mid
+            else:
+                lo = mid
+        e0 = 0.5 * (lo + hi)
+        return e0, dual_input_df(config, e0, a, wk, period, limit, rate)[1]
+
+    found = []
+    for a in np.geomspace(2e-3, 1.0, 18):
+        balance, bias = [], []
+        for wk, pk in zip(w, p):
+            e0, n1 = trimmed(float(a), float(wk))
+            balance.append(n1 * pk)
+            bias.append(e0)
+        for k in range(len(w) - 1):
+            b0, b1 = balance[k], balance[k + 1]
+            if np.sign(b0.imag) == np.sign(b1.imag):
+                continue
+            f = b0.imag / (b0.imag - b1.imag)
+            at = b0 + f * (b1 - b0)
+            if at.real > 0:  # phase 0, not the plant resonance's jump through 180 degrees
+                found.append((float(a), float(w[k] + f * (w[k + 1] - w[k])), abs(at), bias[k]))
+                break
+    out: dict[str, Any] = {"balance": [{"amplitude_rad": a, "w_rad_s": wk, "loop_gain": float(g), "bias_rad": e0}
+                                       for a, wk, g, e0 in found],
+                           "note": "harmonic balance about the trim, one channel, the stop and the rate limit "
+                                   "in the describing function"}
+    for (a0, w0, g0, e0), (a1, w1, g1, _) in itertools.pairwise(found):
+        if g0 >= 1.0 >= g1:  # the loop gain falls through 1 as the amplitude grows: a stable cycle
+            f = math.log(g0) / (math.log(g0) - math.log(g1)) if g0 != g1 else 0.0
+            wc = w0 + f * (w1 - w0)
+            out["cycle"] = {"amplitude_rad": a0 * (a1 / a0) ** f, "w_rad_s": wc, "frequency_hz": wc / (2 * math.pi),
+                            "bias_rad": e0}
+            return out
+    out["cycle"] = None
+    if found and all(g > 1.0 for _, _, g, _ in found):
+        out["verdict"] = (f"no stable limit cycle up to {found[-1][0]:g} rad: the loop gain at the phase crossover "
+                          f"stays above 1 ({found[-1][2]:.2f} there), so the oscillation grows")
+    return out
+
+
+def simulated_oscillation(scenario: Scenario, config: AutopilotConfig, channel: int = 0,
+                          duration_s: float = 30.0) -> dict[str, float]:
+    """The offline simulation's oscillation on the channel over its second half: the
+    frequency of its spectral peak and half its peak-to-peak."""
+    from hil.simulate import simulate
+
+    tr = simulate(replace(scenario, duration_s=duration_s), config)
+    x = tr.angle(CHANNELS[channel])[len(tr.t_s) // 2:]
+    x = x - x.mean()
+    spectrum = np.abs(np.fft.rfft(x * np.hanning(len(x))))
+    freqs = np.fft.rfftfreq(len(x), 1.0 / scenario.rate_hz)
+    k = int(np.argmax(spectrum[1:])) + 1
+    return {"frequency_hz": float(freqs[k]), "amplitude_rad": float((x.max() - x.min()) / 2), "run_s": duration_s}
+
+
+# -- per campaign case ------------------------------------------------------------------------------------
+CAMPAIGN_FREQUENCIES = 600
+
+
+def case_margins(scenario: Scenario, config: AutopilotConfig) -> dict[str, float | None]:
+    """`<channel>.gm_db`, `.pm_deg`, `.dm_ms` of one dispersed case: the tightest schedule point
+    of each (None where the small-signal loop has no such margin), on a coarser grid."""
+    try:
+        check_analysable(scenario)
+        rows = analyse(scenario, config, n_frequencies=CAMPAIGN_FREQUENCIES, with_radius=False)
+    except (MarginsError, np.linalg.LinAlgError, ValueError):
+        return {f"{ch}.{k}": None for ch in CHANNELS for k in ("gm_db", "pm_deg", "dm_ms")}
+    out: dict[str, float | None] = {}
+    for ch in CHANNELS:
+        for key in ("gm_db", "pm_deg", "dm_ms"):
+            values = [r[key] for r in rows if r["channel"] == ch]
+            out[f"{ch}.{key}"] = None if any(v is None for v in values) else min(values)
     return out

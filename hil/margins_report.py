@@ -167,3 +167,47 @@ def format_budget(b: dict[str, Any]) -> str:
     flags = b["flags"] or [f"within budget (p99 under {100 * b['budget']:g} % of every delay margin)"]
     return "timing budget: actuation delay against the delay margin\n" + text + "\n" + "\n".join(
         f"  {'FLAG: ' if b['flags'] else ''}{f}" for f in flags)
+
+
+def budget_for_run(run: Any, loop: dict[str, Any], budget: float = DEFAULT_BUDGET) -> dict[str, Any] | None:
+    """The timing budget of a recorded run: its scenario and controller (with the recorded
+    autopilot configuration) from the metadata, its actuation delay from the step records."""
+    from autopilot.config import autopilot_config_from_text
+    from plant_server.scenario import scenario_from_dict
+
+    delay = loop.get("actuation_delay")
+    if delay is None or run.scenario is None:
+        return None
+    controller = run.run.get("label.controller")
+    if controller not in ("pd", "fuzzy"):
+        return {"unavailable": "the recording does not say which controller flew (label.controller)"}
+    try:
+        scenario = scenario_from_dict(run.scenario, source=f"{run.path} (recorded scenario)")
+        text = run.run.get("label.autopilot_config")
+        config = AutopilotConfig(controller) if text is None else autopilot_config_from_text(
+            text, controller, f"{run.path} (recorded autopilot config)")
+        steps = loop.get("steps") or 0
+        out = timing_budget(scenario, config, delay, budget, flown_s=steps / scenario.rate_hz)
+    except (m.MarginsError, ValueError) as exc:
+        return {"unavailable": str(exc)}
+    out["controller"] = controller
+    return out
+
+
+def format_limit_cycle(lc: dict[str, Any]) -> str:
+    pred, sim = lc["predicted"], lc["simulated"]
+    lines = ["\nthe small-signal loop is unstable: the oscillation grows until the stop and the rate limit hold it "
+             f"(pitch; {pred['note']}):"]
+    cycle = pred.get("cycle")
+    if cycle is None:
+        lines.append(f"  predicted: {pred.get('verdict', 'no phase crossover found')}")
+    else:
+        lines.append(f"  predicted: a limit cycle of {cycle['amplitude_rad']:.3f} rad at "
+                     f"{cycle['frequency_hz']:.2f} Hz ({cycle['w_rad_s']:.2f} rad/s) about an error of "
+                     f"{cycle['bias_rad']:+.3f} rad")
+    lines.append(f"  simulated (hil simulate, {sim['run_s']:g} s, second half): {sim['amplitude_rad']:.3f} rad at "
+                 f"{sim['frequency_hz']:.2f} Hz")
+    if cycle is not None:
+        lines.append(f"  frequency error {100 * (cycle['frequency_hz'] / sim['frequency_hz'] - 1):+.0f} %, "
+                     f"amplitude error {100 * (cycle['amplitude_rad'] / sim['amplitude_rad'] - 1):+.0f} %")
+    return "\n".join(lines)

@@ -41,6 +41,7 @@ class Rehearsal:
     rt: RtPlan | None = None  # SCHED_FIFO, CPU placement and frozen GC for every process
     autopilot_config: str | None = None  # the autopilot's TOML ([pd], [fuzzy]); recorded for replays
     command_timing: str = "arrival"  # realtime: when a command acts (plant-server --command-timing)
+    latency_budget: float | None = 0.10  # share of the delay margin the actuation delay may use (None: no budget)
     # Commands each process is started under (a profiler: hil bench profile).
     plant_wrapper: tuple[str, ...] = ()
     autopilot_wrapper: tuple[str, ...] = ()
@@ -114,7 +115,14 @@ def run_rehearsal(r: Rehearsal) -> dict[str, Any]:
         for name, path in (("plant", plant_summary), ("autopilot", ap_summary)):
             summaries[name] = json.loads(path.read_text()) if path.exists() else None
     if r.record and out.exists():
-        results = run_results(read_recording(out))
+        run = read_recording(out)
+        results = run_results(run)
+        if r.latency_budget is not None:
+            from hil.margins_report import budget_for_run
+
+            budget = budget_for_run(run, results["loop"], r.latency_budget)
+            if budget is not None:
+                results["timing_budget"] = budget
     else:
         results = {"results": {}, "warnings": ["no recording"]}
     results["recording"] = str(out)

@@ -18,7 +18,8 @@ class ReviewError(Exception):
         self.status = status
 
 
-def load(path: str | Path) -> tuple[RunData, dict[str, Any]]:
+def load(path: str | Path, latency_budget: float | None = None) -> tuple[RunData, dict[str, Any]]:
+    """The review document; with `latency_budget`, also the timing budget (hil margins)."""
     try:
         run = read_recording(path)
     except NotARecording as exc:
@@ -28,6 +29,12 @@ def load(path: str | Path) -> tuple[RunData, dict[str, Any]]:
     doc = run_results(run)
     doc["recording"] = {"path": str(path), "complete": run.complete, "run": run.run,
                         "messages": sum(run.topics.values())}
+    if latency_budget is not None:
+        from hil.margins_report import budget_for_run
+
+        budget = budget_for_run(run, doc["loop"], latency_budget)
+        if budget is not None:
+            doc["timing_budget"] = budget
     return run, doc
 
 
@@ -118,9 +125,20 @@ def format_review(doc: dict[str, Any]) -> str:
     if doc["results"]:
         parts.append(f"step metrics on the {doc.get('metrics_on', 'sent states')}:")
         parts.append(format_metrics(doc["results"]))
-    parts += [format_loop(doc["loop"]), format_events(doc["events"])]
+    parts += [format_loop(doc["loop"])]
+    if "timing_budget" in doc:
+        parts.append(format_timing_budget(doc["timing_budget"]))
+    parts += [format_events(doc["events"])]
     parts += [f"warning: {w}" for w in doc["warnings"]]
     return "\n".join(parts)
+
+
+def format_timing_budget(budget: dict[str, Any]) -> str:
+    if "unavailable" in budget:
+        return f"timing budget: unavailable: {budget['unavailable']}"
+    from hil.margins_report import format_budget
+
+    return format_budget(budget)
 
 
 def format_comparison(doc_a: dict[str, Any], doc_b: dict[str, Any], delta: dict[str, Any]) -> str:

@@ -305,3 +305,35 @@ def test_the_worst_cases_re_flown_through_the_rig_agree_with_offline(tmp_path, s
     assert {r["controller"] for r in rows} == {"pd", "fuzzy"}
     assert any(r["metric"] == "pitch.overshoot" and r["wire"] is not None for r in rows)
     assert "versions" in json.loads((out / "summary.json").read_text())
+
+
+def test_margins_are_campaign_metrics_and_requirements(tmp_path, small, capsys):
+    """A margin requirement makes every case compute its margins; each equals hil margins of
+    the case's own scenario, and a resume keeps computing them."""
+    from hil.margins import analyse
+
+    spec_text = small.read_text().replace('runs = 40', 'runs = 6').replace(
+        '[requirements]', '[requirements]\n"pitch.pm_deg" = { min = 30 }')
+    (tmp_path / "margins-spec.toml").write_text(spec_text)
+    out = tmp_path / "margins"
+    assert hil_main(["campaign", "run", str(tmp_path / "margins-spec.toml"), "--out", str(out), "--json"]) in (0, 1)
+    summary = json.loads(capsys.readouterr().out)
+    table = pq.read_table(out / "cases.parquet").to_pylist()
+    for column in ("pitch.gm_db", "pitch.pm_deg", "pitch.dm_ms", "roll.dm_ms"):
+        assert column in table[0], column
+    assert "pitch.pm_deg" in summary["per_controller"]["pd"]["requirements"]
+    assert "pitch.dm_ms" in summary["per_controller"]["fuzzy"]["metrics"]
+    spec = load_spec(tmp_path / "margins-spec.toml")
+    for row in table[:4]:
+        s, cfg = spec.case(spec.draws(row["case"]), row["controller"])
+        ref = next(r for r in analyse(s, cfg) if r["channel"] == "pitch")
+        assert row["pitch.pm_deg"] == pytest.approx(ref["pm_deg"], abs=0.05)
+        assert row["pitch.dm_ms"] == pytest.approx(ref["dm_ms"], rel=2e-3)
+    # --margins asks for them without a requirement, and the manifest remembers it
+    out2 = tmp_path / "flag"
+    assert hil_main(["campaign", "run", str(small), "--runs", "2", "--margins", "--out", str(out2), "--json"]) in (0, 1)
+    capsys.readouterr()
+    from hil.campaign import load_manifest
+
+    assert load_manifest(out2)[0].margins
+    assert "yaw.gm_db" in pq.read_table(out2 / "cases.parquet").column_names
