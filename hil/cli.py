@@ -96,6 +96,16 @@ def cmd_margins(args: argparse.Namespace) -> int:
                                             "simulated": simulated_oscillation(scenario, config)}
             if args.time_domain:
                 entry["time_domain"] = time_domain(scenario, config, rows)
+            if args.rig:
+                from hil.margins import run_duration_s
+                from hil.margins_rig import rig_check
+
+                excited = [r for r in rows if r["dm_ms"] is not None
+                           and scenario.command.as_tuple()[("pitch", "yaw", "roll").index(r["channel"])] != 0.0]
+                if excited:
+                    boundary = min(r["dm_ms"] for r in excited)
+                    entry["rig"] = {"boundary_ms": boundary, "runs": rig_check(
+                        scenario, config.controller, boundary, run_duration_s(rows), out_dir=args.rig_out)}
             doc["controllers"][config.controller] = entry
     except (MarginsError, ConfigError) as exc:
         print(f"hil margins: {exc}", file=sys.stderr)
@@ -129,6 +139,8 @@ def cmd_margins(args: argparse.Namespace) -> int:
             print(report.format_limit_cycle(entry["limit_cycle"]))
         if "time_domain" in entry:
             print(f"\n{name}: " + report.format_time_domain(entry["time_domain"], entry["rows"]))
+        if "rig" in entry:
+            print(f"\n{name}: " + report.format_rig(entry["rig"]))
     for p in doc.get("plots", []):
         print(f"plot: {p}")
     return 0
@@ -417,6 +429,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--time-domain", action="store_true",
                    help="also fly the scenario offline with the delay (and the PD's gain) raised until the "
                         "oscillation grows: the nonlinear check")
+    p.add_argument("--rig", action="store_true",
+                   help="also fly the two-process rig a period and a half either side of the delay margin "
+                        "(lockstep with the modelled delay, realtime with a command-path delay fault)")
+    p.add_argument("--rig-out", metavar="DIR", help="keep the --rig recordings here")
     p.set_defaults(func=cmd_margins)
 
     p = sub.add_parser("review", help="metrics, loop figures, events and plots from a recording alone")

@@ -406,15 +406,23 @@ TIME_DOMAIN_LANES = 8
 TIME_DOMAIN_ROUNDS = 3
 
 
-def _grows(angles: np.ndarray, channel: int) -> np.ndarray:
+EXCURSION_RAD = 2.0  # this far from the reference, a small-signal loop has already gone unstable
+
+
+def _grows(angles: np.ndarray, channel: int, reference_rad: float) -> np.ndarray:
     """Per lane: the oscillation's envelope grows (the angle's step-to-step change over the
-    last quarter of the run against the quarter before), or the lane left the model."""
+    last quarter of the run against the quarter before), the angle went more than
+    EXCURSION_RAD from its reference (where a wrapped wire angle would bound it), or the lane
+    left the model."""
     idx = {0: 2, 1: 1, 2: 0}[channel]  # command order to (phi, psi, theta)
-    rate = np.abs(np.diff(angles[:, :, idx], axis=0))
+    angle = angles[:, :, idx]
+    with np.errstate(invalid="ignore"):
+        away = np.nanmax(np.abs(angle - reference_rad), axis=0) > EXCURSION_RAD
+    rate = np.abs(np.diff(angle, axis=0))
     n = len(rate)
     late, before = rate[3 * n // 4:].max(axis=0), rate[n // 2: 3 * n // 4].max(axis=0)
     floor = 1e-9 * np.nanmax(rate, axis=0)  # settled to rounding: not an oscillation
-    return ~np.isfinite(late) | ((late > before) & (late > floor))
+    return ~np.isfinite(late) | away | ((late > before) & (late > floor))
 
 
 def run_duration_s(rows: list[dict[str, Any]]) -> float:
@@ -440,7 +448,7 @@ def time_domain(scenario: Scenario, config: AutopilotConfig, rows: list[dict[str
             run = simulate_batch(scenarios, configs, keep_trajectories=True)
         out = np.array([bool(m["failed"]) for m in run.metrics])
         for i in excited:
-            out |= _grows(run.angles, i)
+            out |= _grows(run.angles, i, scenario.command.as_tuple()[i])
         return out
 
     def boundary(lo: float, hi: float, trial: Any, log: bool = False) -> tuple[float | None, float | None]:

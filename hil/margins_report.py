@@ -211,3 +211,12 @@ def format_limit_cycle(lc: dict[str, Any]) -> str:
         lines.append(f"  frequency error {100 * (cycle['frequency_hz'] / sim['frequency_hz'] - 1):+.0f} %, "
                      f"amplitude error {100 * (cycle['amplitude_rad'] / sim['amplitude_rad'] - 1):+.0f} %")
     return "\n".join(lines)
+
+
+def format_rig(rig: dict[str, Any]) -> str:
+    rows = [[r["mode"], f"{r['delay_asked_ms']:.2f}", _f(r["actuation_delay_p50_ms"], 2),
+             "grows" if r["grows"] else "decays", "grows" if r["expected_to_grow"] else "decays",
+             "yes" if r["agrees"] else "NO", str(r["stale_after_periods"])] for r in rig["runs"]]
+    return (f"the rig around the delay margin ({rig['boundary_ms']:.2f} ms; judged from each recording):\n"
+            + format_table(["mode", "delay asked [ms]", "actuation delay p50 [ms]", "envelope", "expected",
+                            "agrees", "watchdog raised to [periods]"], rows))

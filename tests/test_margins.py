@@ -137,3 +137,19 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, args, needle):
     assert p.returncode == 2
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0], p.stderr
+
+
+def test_the_rig_confirms_the_delay_margin_within_a_period(tmp_path):
+    """Lockstep (modelled delay) and realtime (a command-path delay fault): a period and a half
+    either side of the PD's delay margin on paper-nominal, judged from the recordings."""
+    from hil.margins_rig import rig_check
+
+    s, c = load_scenario("paper-nominal"), AutopilotConfig("pd")
+    rows = m.analyse(s, c)
+    boundary = _row(rows, "pitch")["dm_ms"]
+    runs = rig_check(s, "pd", boundary, m.run_duration_s(rows), out_dir=str(tmp_path))
+    assert [(r["mode"], r["grows"]) for r in runs] == [("lockstep", False), ("lockstep", True),
+                                                       ("realtime", False), ("realtime", True)]
+    assert all(r["agrees"] for r in runs)
+    realtime = [r for r in runs if r["mode"] == "realtime"]
+    assert all(r["actuation_delay_p50_ms"] >= r["delay_asked_ms"] for r in realtime)  # the loop's own delay adds
