@@ -168,7 +168,7 @@ def cmd_rehearse(args: argparse.Namespace) -> int:
                   latency_budget=args.latency_budget)
     try:
         results = run_rehearsal(r)
-    except (ScenarioError, ConfigError) as exc:
+    except (ScenarioError, ValueError) as exc:  # a bad scenario or config, a port another process holds
         print(f"hil rehearse: {exc}", file=sys.stderr)
         return EXIT_USAGE
     status = results["exit_status"]
@@ -188,6 +188,8 @@ def cmd_rehearse(args: argparse.Namespace) -> int:
             print(format_timing_budget(results["timing_budget"]))
         for w in results.get("warnings", []):
             print(f"warning: {w}")
+        for f in results.get("flags", []):
+            print(f"flag: {f}")
         print(f"recording: {results['recording']}")
     if status["plant"] != 0:
         print(f"hil rehearse: plant-server exited with status {status['plant']}", file=sys.stderr)

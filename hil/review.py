@@ -130,6 +130,7 @@ def format_review(doc: dict[str, Any]) -> str:
         parts.append(format_timing_budget(doc["timing_budget"]))
     parts += [format_events(doc["events"])]
     parts += [f"warning: {w}" for w in doc["warnings"]]
+    parts += [f"flag: {f}" for f in doc.get("flags", [])]
     return "\n".join(parts)
 
 

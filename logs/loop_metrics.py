@@ -16,6 +16,13 @@ TIMELINE_KINDS = ("autopilot_connected", "watchdog_stale", "late_command", "comm
                   "failsafe_cleared", "heartbeat_lost", "heartbeat_recovered", "model_domain_error")
 
 
+def failsafe_flags(failsafe_steps: int, steps: int) -> list[str]:
+    """Any time flown in failsafe, with its share: said, whatever the exit status says."""
+    if not failsafe_steps or not steps:
+        return []
+    return [f"{failsafe_steps} of {steps} steps ({100 * failsafe_steps / steps:.1f} %) flown in failsafe"]
+
+
 def _unique(a: np.ndarray) -> np.ndarray:
     """Sorted unique values by sorting: numpy 2's hash-based np.unique took a second per
     call on an hour of 1 kHz samples, ten times a sort."""
@@ -181,11 +188,13 @@ def run_results(run: RunData) -> dict[str, Any]:
     controller = run.run.get("label.controller", "autopilot")
     scenario = run.scenario
     results = step_results(run)
+    loop = loop_results(run)
     return {
         "scenario": scenario["name"] if scenario else run.metadata.get("scenario", {}).get("name"),
         "metrics_on": run.judged_states[1],
         "results": {controller: results} if results else {},
-        "loop": loop_results(run),
+        "loop": loop,
         "events": timeline(run),
         "warnings": list(run.warnings),
+        "flags": failsafe_flags(loop["failsafe_steps"], loop["steps"]),
     }

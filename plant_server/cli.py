@@ -199,6 +199,7 @@ def format_summary(s: dict) -> str:
     if "recording" in s:
         lines.append(f"  recording {s['recording']['path']} ({s['recording']['messages']} messages)")
     lines += [f"plant-server: WARNING: {w}" for w in s.get("warnings", [])]
+    lines += [f"plant-server: FLAG: {f}" for f in s.get("flags", [])]
     return "\n".join(lines)
 
 

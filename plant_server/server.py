@@ -42,6 +42,7 @@ from array import array
 from dataclasses import dataclass, field
 from typing import Any, TextIO
 
+from logs.loop_metrics import failsafe_flags
 from logs.percentiles import percentiles_us
 from logs.recorder import Recorder
 from logs.schemas import actuation, true_state_document
@@ -95,6 +96,7 @@ class ServerConfig:
 
 class NoAutopilot(RuntimeError):
     pass
+
 
 
 # Recorded but not printed: those that can come once a period (summed on the status line)
@@ -502,6 +504,7 @@ class PlantServer:
             "link": self.link.counters.as_dict(),
             "faults": self.link.fault_counters,
             "warnings": self.warnings(),
+            "flags": failsafe_flags(self.stats.failsafe_steps, self.stats.steps),
         }
 
     def warnings(self) -> list[str]:

@@ -28,6 +28,29 @@ READ_BYTES = 65535
 _ECHOED = operator.attrgetter(*SwingCommand.__slots__[1:])
 
 
+def refuse_a_held_port(url: str) -> None:
+    """pymavlink's udpin binds with SO_REUSEADDR, so two plants on one port would both
+    listen and share the autopilots' commands. A probe bound without it fails where any
+    other socket holds the port: that port is not ours."""
+    kind, _, address = url.partition(":")
+    if kind not in ("udpin", "udp"):
+        return
+    host, _, port = address.rpartition(":")
+    try:
+        number = int(port)
+    except ValueError:
+        return  # pymavlink says what is wrong with the URL
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        probe.bind((host or "0.0.0.0", number))
+    except OSError as exc:
+        if exc.errno == errno.EADDRINUSE:
+            raise ValueError(f"UDP port {number} on {host or '*'} is held by another process (another rig?): "
+                             "give another port (hil rehearse --port N, plant-server --mavlink udpin:HOST:N)") from None
+    finally:
+        probe.close()
+
+
 class MavlinkLink(Link):
     transport = "mavlink"
 
@@ -39,6 +62,7 @@ class MavlinkLink(Link):
         self.url = DEFAULT_URL[role] if url is None else url
         self.codec = MavlinkCodec(role, system_id, signing_key=signing_key, require_signed=require_signed,
                                   attitude_every=attitude_every)
+        refuse_a_held_port(self.url)
         try:
             self.conn = mavutil.mavlink_connection(self.url, source_system=self.codec.system_id,
                                                    autoreconnect=False, robust_parsing=True)
