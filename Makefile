@@ -4,15 +4,25 @@ PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
+# Every third-party package, the extras' too, pinned with hashes (uv pip compile); `make lock` refreshes it.
+LOCK   := requirements.lock
+EXTRAS := plots live cluster analysis test
 
-.PHONY: rehearse test test-vcan lint simulate reproduce bench campaign clean
+.PHONY: rehearse test test-vcan lint simulate reproduce bench campaign clean lock
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml $(LOCK)
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "need Python 3.11 or newer, found " + sys.version.split()[0])'
 	@$(PYTHON) -m venv $(VENV) || { echo "python3 -m venv failed: on Debian, apt-get install python3-venv"; exit 1; }
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[plots,live,cluster,analysis,test]'
+	$(BIN)/python -m pip install --quiet --require-hashes -r $(LOCK)
+	$(BIN)/python -m pip install --quiet --no-deps -e .
 	@touch $(STAMP)
+
+# Re-resolve the lock from pyproject.toml (newest releases that fit; review the diff, then make test).
+lock: $(STAMP)
+	$(BIN)/python -m pip install --quiet uv
+	$(BIN)/uv pip compile pyproject.toml $(foreach e,$(EXTRAS),--extra $(e)) --generate-hashes \
+		--python-version 3.11 --universal --upgrade -o $(LOCK)
 
 rehearse: $(STAMP)
 	$(BIN)/hil rehearse --scenario paper-nominal --transport mavlink --mode realtime --rt auto --out out/rehearsal.mcap
