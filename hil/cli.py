@@ -106,6 +106,10 @@ def cmd_margins(args: argparse.Namespace) -> int:
                     boundary = min(r["dm_ms"] for r in excited)
                     entry["rig"] = {"boundary_ms": boundary, "runs": rig_check(
                         scenario, config.controller, boundary, run_duration_s(rows), out_dir=args.rig_out)}
+            if args.measure:
+                from hil.margins_measure import measure
+
+                entry["measured"] = measure(scenario, config.controller, args.rig_out)
             doc["controllers"][config.controller] = entry
     except (MarginsError, ConfigError) as exc:
         print(f"hil margins: {exc}", file=sys.stderr)
@@ -141,6 +145,8 @@ def cmd_margins(args: argparse.Namespace) -> int:
             print(f"\n{name}: " + report.format_time_domain(entry["time_domain"], entry["rows"]))
         if "rig" in entry:
             print(f"\n{name}: " + report.format_rig(entry["rig"]))
+        if "measured" in entry:
+            print(f"\n{name}: " + report.format_measured(entry["measured"]))
     for p in doc.get("plots", []):
         print(f"plot: {p}")
     return 0
@@ -434,7 +440,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rig", action="store_true",
                    help="also fly the two-process rig a period and a half either side of the delay margin "
                         "(lockstep with the modelled delay, realtime with a command-path delay fault)")
-    p.add_argument("--rig-out", metavar="DIR", help="keep the --rig recordings here")
+    p.add_argument("--measure", action="store_true",
+                   help="also measure the pitch loop's frequency response in a lockstep rehearsal (a multisine "
+                        "injected at the plant's pitch command, estimated from the recording)")
+    p.add_argument("--rig-out", metavar="DIR", help="keep the --rig and --measure recordings here")
     p.set_defaults(func=cmd_margins)
 
     p = sub.add_parser("review", help="metrics, loop figures, events and plots from a recording alone")

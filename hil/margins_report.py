@@ -220,3 +220,18 @@ def format_rig(rig: dict[str, Any]) -> str:
     return (f"the rig around the delay margin ({rig['boundary_ms']:.2f} ms; judged from each recording):\n"
             + format_table(["mode", "delay asked [ms]", "actuation delay p50 [ms]", "envelope", "expected",
                             "agrees", "watchdog raised to [periods]"], rows))
+
+
+def format_measured(r: dict[str, Any]) -> str:
+    rows = [[f"{f['w_rad_s']:.1f}", f"{f['measured_db']:.2f}", f"{f['analysis_db']:.2f}",
+             f"{f['measured_db'] - f['analysis_db']:+.3f}", f"{f['measured_deg']:.2f}", f"{f['analysis_deg']:.2f}",
+             f"{(f['measured_deg'] - f['analysis_deg'] + 180) % 360 - 180:+.3f}"] for f in r["frequencies"]]
+    mm, an = r["measured"], r["analysis"]
+    return (f"the pitch loop measured in the rig (lockstep, MAVLink; a multisine of {r['amplitude_rad']:g} rad per "
+            f"sine at the plant's pitch command, {r['window_s']:g} s after {r['settle_s']:g} s):\n"
+            + format_table(["w [rad/s]", "|L| measured [dB]", "analysis [dB]", "diff", "arg L measured [deg]",
+                            "analysis [deg]", "diff"], rows)
+            + f"\n  from the measurement: PM {_f(mm['pm_deg'], 2)} deg at {_f(mm['pc_w_rad_s'], 2)} rad/s, DM "
+              f"{_f(mm['dm_ms'], 2)} ms, GM {_f(mm['gm_db'], 2)} dB at {_f(mm['gm_w_rad_s'], 0)} rad/s"
+            + f"\n  analysis:             PM {_f(an['pm_deg'], 2)} deg at {_f(an['pc_w_rad_s'], 2)} rad/s, DM "
+              f"{_f(an['dm_ms'], 2)} ms, GM {_f(an['gm_db'], 2)} dB at {_f(an['gm_w_rad_s'], 0)} rad/s")

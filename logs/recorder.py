@@ -43,7 +43,16 @@ from typing import IO, Any
 from mcap.writer import CompressionType, Writer
 
 from logs import pipe_records
-from logs.schemas import EVENT_SCHEMA, MESSAGE_SCHEMAS, STEP_SCHEMA, TRUE_STATE_TOPIC, schema_bytes, step_document
+from logs.schemas import (
+    EVENT_SCHEMA,
+    INJECTION_SCHEMA,
+    INJECTION_TOPIC,
+    MESSAGE_SCHEMAS,
+    STEP_SCHEMA,
+    TRUE_STATE_TOPIC,
+    schema_bytes,
+    step_document,
+)
 from protocols.link import WireRecord
 
 RAW_ENCODING = {"mavlink": "mavlink2", "can": "can_frame", "memory": "json"}
@@ -205,6 +214,9 @@ class Recorder:
     def true_state(self, time_ns: int, data: dict[str, Any]) -> None:
         self._send(("j", TRUE_STATE_TOPIC, time_ns, data))
 
+    def injection(self, time_ns: int, seq: int, injection_rad: tuple[float, float, float]) -> None:
+        self._send(("j", INJECTION_TOPIC, time_ns, {"seq": seq, "injection_rad": list(injection_rad)}))
+
     def close(self, timeout_s: float = 120.0) -> None:
         """Hand over the backlog and wait for the summary and indexes to be written.
 
@@ -323,6 +335,8 @@ class McapSink:
             schema, name = EVENT_SCHEMA, "Event"
         elif topic == TRUE_STATE_TOPIC:
             schema, name = MESSAGE_SCHEMAS["VehicleState"], "VehicleState"
+        elif topic == INJECTION_TOPIC:
+            schema, name = INJECTION_SCHEMA, "Injection"
         else:
             schema, name = STEP_SCHEMA, "PlantStep"
         cid = self._channel(topic, "json", name, schema)

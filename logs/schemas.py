@@ -88,6 +88,19 @@ def schema_bytes(schema: dict[str, Any]) -> bytes:
     return json.dumps(schema, separators=(",", ":")).encode()
 
 
+# A loop-break injection (hil margins --measure): what the plant added to the command it applied.
+INJECTION_TOPIC = "/plant/injection"
+INJECTION_SCHEMA: dict[str, Any] = {
+    "title": "Injection",
+    "type": "object",
+    "properties": {
+        "seq": {"type": "integer", "description": "plant step (period) the injection was added in"},
+        "injection_rad": {"type": "array", "items": {"type": "number"},
+                          "description": "added to delta_theta, delta_psi, delta_phi before the actuator"},
+    },
+    "required": ["seq", "injection_rad"],
+}
+
 # The plant's true state, recorded beside the measured one it sends when a sensor model is on.
 TRUE_STATE_TOPIC = "/plant/true_state"
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import signal
 import sys
 from dataclasses import replace
@@ -51,6 +52,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--command-timing", choices=COMMAND_TIMINGS, default="arrival",
                    help="realtime: a command acts at its arrival (default) or, the old rule for comparison, "
                         "over the whole period from the deadline after it")
+    p.add_argument("--multisine", type=multisine, metavar="W1,W2,...:AMP",
+                   help="add a multisine (rad/s, amplitude rad each, Schroeder phases) to the pitch command the "
+                        "plant applies, recorded on /plant/injection: a loop-break injection (hil margins --measure)")
     p.add_argument("--command-timeout-s", type=positive_float, default=1.0, help="lockstep: wait per command")
     p.add_argument("--wait-s", type=positive_float, default=30.0, help="wait this long for the autopilot's heartbeat")
     p.add_argument("--sched-fifo", type=rt_priority, metavar="PRIO", help="SCHED_FIFO at this priority if permitted")
@@ -69,6 +73,20 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def multisine(text: str) -> tuple[tuple[float, float, float], ...]:
+    """W1,W2,...:AMP: one sine per frequency, Schroeder phases (a low crest factor)."""
+    freqs, sep, amp = text.partition(":")
+    try:
+        ws = [float(w) for w in freqs.split(",")]
+        a = float(amp)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected W1,W2,...:AMP in rad/s and rad, got {text!r}") from None
+    if not sep or not ws or any(not (w > 0 and math.isfinite(w)) for w in ws) or not (a > 0 and math.isfinite(a)):
+        raise argparse.ArgumentTypeError(f"expected positive finite W1,W2,...:AMP, got {text!r}")
+    n = len(ws)
+    return tuple((w, a, -math.pi * i * (i - 1) / n) for i, w in enumerate(ws, start=1))
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
@@ -85,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
         config = ServerConfig(mode=args.mode, wait_for_autopilot_s=args.wait_s,
                               command_timeout_s=args.command_timeout_s,
                               stale_after_periods=args.stale_after_periods, failsafe=args.failsafe,
-                              command_timing=args.command_timing)
+                              command_timing=args.command_timing, multisine=args.multisine or ())
         address = None if args.autopilot_address is None else parse_address(args.autopilot_address)
         link = open_link(Node.PLANT, replace(link_config(args), peer_system_id=args.autopilot_sysid,
                                              peer_address=address))

@@ -37,6 +37,7 @@ in priority, either would otherwise delay the answer past the deadline.
 
 from __future__ import annotations
 
+import math
 import time
 from array import array
 from dataclasses import dataclass, field
@@ -84,6 +85,8 @@ class ServerConfig:
     heartbeat_lost_after_s: float = 3.0
     drain_s: float = 1.0  # after the run: wait this long for the autopilot's last words
     command_timing: str = "arrival"  # realtime: "arrival" or "deadline"
+    # A loop-break multisine on the pitch command (hil margins --measure): (w rad/s, amplitude rad, phase rad).
+    multisine: tuple[tuple[float, float, float], ...] = ()
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -149,6 +152,7 @@ class PlantServer:
         self._arrivals = ActuationQueue()  # in monotonic ns
         self._period_start_ns = 0  # realtime: the wall instant of the current period's start
         self._acting_seq: int | None = None  # the state the command in effect answers
+        self._uninjected: tuple[float, float, float] = (0.0, 0.0, 0.0)  # the command in effect, before a multisine
         delay = scenario.command_delay
         self._timing = ModelledTiming(delay, self.period_s) if delay.active and config.mode == "lockstep" else None
         self._last_valid: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -333,7 +337,21 @@ class PlantServer:
         self.stats.late_commands += self._timing.late - late_before
         return self._fresh(k, [(a.offset_s, a.command) for a in self._timing.due(k)])  # type: ignore[misc]
 
+    def _inject(self, k: int, actuations: list[Actuation]) -> list[Actuation]:
+        """Add the multisine to every command acting in period k (lockstep: the one answering k)."""
+        t = k * self.period_s
+        d = sum(a * math.sin(w * t + p) for w, a, p in self.config.multisine)
+        if self.recorder is not None:
+            self.recorder.injection(time.monotonic_ns(), k, (d, 0.0, 0.0))
+        if not actuations:  # the command in effect goes on, with this period's injection
+            actuations = [Actuation(0.0, self._uninjected, self._acting_seq)]
+        self._uninjected = actuations[-1].command
+        return [Actuation(a.offset_s, (a.command[0] + d, a.command[1], a.command[2]), a.state_seq)
+                for a in actuations]
+
     def _step(self, k: int, actuations: list[Actuation], late_ns: int | None) -> None:
+        if self.config.multisine:
+            actuations = self._inject(k, actuations)
         clipped_before = self.stats.clipped_commands
         self.plant.step_timed(timed(actuations))
         if actuations:

@@ -153,3 +153,20 @@ def test_the_rig_confirms_the_delay_margin_within_a_period(tmp_path):
     assert all(r["agrees"] for r in runs)
     # Not asserted (timing): in realtime the delay flown is the fault's plus the loop's own.
     print("\nrig runs:", [(r["mode"], round(r["delay_asked_ms"], 3), r["actuation_delay_p50_ms"]) for r in runs])
+
+
+def test_the_loop_measured_in_the_rig_equals_the_analysis(tmp_path):
+    """A multisine injected at the plant's pitch command in a lockstep rehearsal, the loop
+    estimated from the recording alone: within 1 dB and 5 degrees near crossover, and the
+    margins derived from the measurement within 10 % of hil margins'."""
+    from hil.margins_measure import measure
+
+    r = measure(load_scenario("paper-nominal"), "pd", str(tmp_path))
+    near = [f for f in r["frequencies"] if 10.0 <= f["w_rad_s"] <= 60.0]
+    assert len(near) >= 4
+    for f in near:
+        assert abs(f["measured_db"] - f["analysis_db"]) < 1.0
+        assert abs((f["measured_deg"] - f["analysis_deg"] + 180) % 360 - 180) < 5.0
+    a = r["analysis"]
+    for key in ("pm_deg", "dm_ms", "pc_w_rad_s", "gm_db"):
+        assert r["measured"][key] == pytest.approx(a[key], rel=0.1), key
