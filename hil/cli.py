@@ -15,9 +15,6 @@ from plant_server.scenario import ScenarioError, load_scenario
 from protocols.cli_types import port_number, positive_float, positive_int
 
 EXIT_USAGE = 2
-# A replay re-flies float64 states where the wire carried float32: 1e-5 rad leaves room for
-# that rounding fed around the loop, and is far below any effect of a misplaced command.
-REPLAY_TOLERANCE_RAD = 1e-5
 
 
 def _controllers(choice: str) -> list[str]:
@@ -219,15 +216,16 @@ def cmd_review(args: argparse.Namespace) -> int:
         return exc.status
     replay_ok = True
     if args.replay_delays:
-        from hil.replay import ReplayError, replay
+        from hil.replay import ReplayError, replay, replay_tolerance_rad
 
         try:
             doc["replay"] = replay(run).as_dict()
         except (ReplayError, ScenarioError, ValueError) as exc:
             print(f"hil review: --replay-delays: {exc}", file=sys.stderr)
             return EXIT_USAGE
-        doc["replay"]["tolerance_rad"] = REPLAY_TOLERANCE_RAD
-        replay_ok = doc["replay"]["max_angle_error_rad"] <= REPLAY_TOLERANCE_RAD
+        tolerance = replay_tolerance_rad(run.run.get("transport", "mavlink"))
+        doc["replay"]["tolerance_rad"] = tolerance
+        replay_ok = doc["replay"]["max_angle_error_rad"] <= tolerance
         doc["replay"]["agrees"] = replay_ok
     if args.plots:
         from logs.plotting import PlottingUnavailable

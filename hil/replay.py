@@ -25,6 +25,19 @@ from plant_server.scenario import scenario_from_dict
 ANGLE_INDEX = {"phi_rad": 0, "psi_rad": 1, "theta_rad": 2}
 
 
+# The replay re-flies float64 numbers where the wire carried less. MAVLink's float32: 1e-5 rad
+# leaves room for that rounding fed around the loop, far below what a command acting at the
+# wrong offset does (0.6 ms at 1 kHz moves the pitch's peak by 4e-3 rad). CAN's DBC steps
+# (2^-17 rad of attitude, 2^-10 rad of deflection) are not replayed: 1e-3 rad, measured 1.4e-5
+# on a 1 s paper-nominal run over python-can's virtual bus, so on CAN the check is coarser.
+# The in-memory link carries floats exactly.
+REPLAY_TOLERANCE_RAD = {"mavlink": 1e-5, "can": 1e-3, "memory": 1e-9, "none": 1e-9}
+
+
+def replay_tolerance_rad(transport: str) -> float:
+    return REPLAY_TOLERANCE_RAD.get(transport, REPLAY_TOLERANCE_RAD["mavlink"])
+
+
 class ReplayError(ValueError):
     """The recording lacks what a replay needs (said in one line)."""
 

@@ -213,3 +213,32 @@ def test_batch_lanes_with_modelled_delays_equal_the_scalar_loop(name, controller
         scalar = simulate(s, configs[lane])
         assert not run.metrics[lane]["failed"]
         np.testing.assert_allclose(run.angles[:, lane, :], scalar.state[:, :3], rtol=0, atol=1e-9)
+
+
+def test_a_can_recording_replays_within_its_transport_tolerance(tmp_path):
+    """The replay of a lockstep run over python-can's virtual bus (the DBC's quantisation in
+    the loop), against the tolerance hil review --replay-delays applies to CAN."""
+    import json
+    import uuid
+
+    from hil.replay import replay, replay_tolerance_rad
+    from logs.recorder import Recorder
+    from logs.recording import read_recording
+    from protocols.can_link import CanLink
+    from protocols.messages import Node
+
+    s = replace(load_scenario("paper-nominal"), duration_s=1.0)
+    out = tmp_path / "can.mcap"
+    recorder = Recorder(out, {"scenario": {"json": json.dumps(s.to_dict())},
+                              "run": {"label.controller": "pd", "transport": "can", "failsafe": "hold"}})
+    channel = f"hil-{uuid.uuid4().hex[:8]}"
+    with CanLink(Node.PLANT, interface="virtual", channel=channel, tap=recorder.tap) as plant_link, \
+            CanLink(Node.AUTOPILOT, interface="virtual", channel=channel) as ap_link:
+        node = AutopilotNode(ap_link, AutopilotConfig("pd"), NodeConfig(max_runtime_s=60))
+        t = threading.Thread(target=node.run, daemon=True)
+        t.start()
+        assert PlantServer(s, plant_link, ServerConfig(mode="lockstep"), recorder).run()["outcome"] == "completed"
+        t.join(30)
+    recorder.close()
+    r = replay(read_recording(out))
+    assert 0.0 < r.max_angle_error_rad <= replay_tolerance_rad("can")

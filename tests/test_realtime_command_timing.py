@@ -8,9 +8,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hil.cli import REPLAY_TOLERANCE_RAD
 from hil.rehearse import Rehearsal, run_rehearsal
-from hil.replay import replay
+from hil.replay import replay, replay_tolerance_rad
 from logs.recording import read_recording
 
 pytestmark = pytest.mark.timeout(300)
@@ -37,7 +36,7 @@ def _fly(tmp_path, free_udp_port, name: str, faults: str = "", timing: str = "ar
     assert res["exit_status"]["plant"] == 0, res["plant"]
     run = read_recording(out)
     r = replay(run)
-    assert r.max_angle_error_rad <= REPLAY_TOLERANCE_RAD  # the plant did what its records say
+    assert r.max_angle_error_rad <= replay_tolerance_rad("mavlink")  # the plant did what its records say
     return run, res, r
 
 
