@@ -94,7 +94,8 @@ def _run(out_dir: Path, transport: str, mode: str, rate: float, duration: float,
     res = run_rehearsal(Rehearsal(BENCH_SCENARIO, transport, mode, BENCH_CONTROLLER, str(rec), free_udp_port(),
                                   can_interface="socketcan" if transport == "can" else None,
                                   can_channel="vcan0" if transport == "can" else None,
-                                  duration_s=duration, rate_hz=rate, quiet=True, rt=rt, **outputs))
+                                  duration_s=duration, rate_hz=rate, quiet=True, rt=rt, latency_budget=0.10,
+                                  **outputs))
     if res["plant"] is None or res["exit_status"]["plant"] != 0:
         outcome = (res["plant"] or {}).get("outcome", "no summary")
         raise RowFailed(f"plant exited {res['exit_status']['plant']}: {outcome}")
@@ -227,13 +228,21 @@ def _budget_columns(res: dict[str, Any]) -> dict[str, Any]:
     """The actuation delay's p99 and its share of the tightest channel's delay margin."""
     delay = res.get("loop", {}).get("actuation_delay", {})
     budget = res.get("timing_budget") or {}
-    shares = [(c["share"]["p99_us"], ch, c["dm_ms"]) for ch, c in budget.get("channels", {}).items()
+    shares = [(c["share"]["p99_us"], ch, c) for ch, c in budget.get("channels", {}).items()
               if c.get("dm_ms") is not None and c["share"].get("p99_us") is not None]
-    worst = max(shares, default=None)
+    worst = max(shares, default=None, key=lambda x: x[0])
     return {"actuation_delay_p99_us": delay.get("p99_us"),
             "actuation_p99_share_of_dm": None if worst is None else worst[0],
-            "tightest_dm": None if worst is None else {"channel": worst[1], "dm_ms": worst[2]},
-            "budget_flags": budget.get("flags", [])}
+            "tightest_dm": None if worst is None else {"channel": worst[1], "dm_ms": worst[2]["dm_ms"],
+                                                        "point": worst[2]["point"], "share": worst[2]["share"]},
+            "timing_budget": budget or None, "budget_flags": budget.get("flags", [])}
+
+
+def _shares(tight: dict[str, Any]) -> str:
+    """p50/p99/max of the actuation delay as shares of the tightest channel's delay margin."""
+    s = tight["share"]
+    parts = "/".join("-" if s.get(k) is None else f"{100 * s[k]:.1f}" for k in ("p50_us", "p99_us", "max_us"))
+    return f"{parts} % of {tight['channel']} {tight['dm_ms']:.1f} ms ({tight['point']})"
 
 
 def _table_rows(doc: dict[str, Any]) -> list[list[str]]:
@@ -249,13 +258,13 @@ def _table_rows(doc: dict[str, Any]) -> list[list[str]]:
         rows.append([*head, f(r["latency_p50_us"]), f(r["latency_p99_us"]), f(r["latency_max_us"]),
                      f(r["lateness_p99_us"]), f"{100 * r['on_time_fraction']:.2f} %", f(r["achieved_rate_hz"], 1),
                      f(r["floor_p50_us"]), f(r["ratio_to_floor"], 1), f(r.get("actuation_delay_p99_us")),
-                     "-" if r.get("actuation_p99_share_of_dm") is None else
-                     f"{100 * r['actuation_p99_share_of_dm']:.2f} % of {r['tightest_dm']['dm_ms']:.1f} ms"])
+                     "-" if r.get("actuation_p99_share_of_dm") is None else _shares(r["tightest_dm"])])
     return rows
 
 
 HEADERS = ["transport", "rate [Hz]", "rt", "latency p50 [us]", "p99", "max", "lateness p99 [us]", "on time",
-           "achieved [Hz]", "floor p50 [us]", "p50 / floor", "actuation p99 [us]", "p99 of delay margin"]
+           "achieved [Hz]", "floor p50 [us]", "p50 / floor", "actuation p99 [us]",
+           "actuation p50/p99/max of the delay margin"]
 
 
 OUTPUT_HEADERS = ["1 kHz MAVLink, recording", "latency p50 [us]", "p99 [us]", "on time", "viewer msgs",
@@ -319,6 +328,8 @@ def targets(doc: dict[str, Any]) -> list[str]:
 def format_suite(doc: dict[str, Any]) -> str:
     return (f"{doc['scenario']}, {doc['controller']}; real-time settings: {doc['rt_note']}\n"
             + format_table(HEADERS, _table_rows(doc))
+            + "".join(f"\nFLAG ({r['transport']} {r['rate_hz']:g} Hz{' --rt' if r['rt'] else ''}): {f}"
+                      for r in doc["realtime"] for f in r.get("budget_flags") or [])
             + f"\nlockstep at 1 kHz: {_lockstep_text(doc)}"
             + "\n" + "\n".join(targets(doc))
             + ("" if "can" in doc["transports"] else "\nCAN: skipped (no vcan0 on this machine)")

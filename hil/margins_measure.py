@@ -115,7 +115,7 @@ def measure(scenario: Scenario, controller: str, out_dir: str | None = None) -> 
         path.write_text(to_toml(flown.to_dict()), encoding="utf-8")
         rec = folder / "measure.mcap"
         res = run_rehearsal(Rehearsal(str(path), "mavlink", "lockstep", controller, str(rec), free_udp_port(),
-                                      quiet=True, latency_budget=None, plant_args=("--multisine", spec)))
+                                      quiet=True, plant_args=("--multisine", spec)))
         if res["exit_status"]["plant"] != 0:
             raise m.MarginsError(f"the measuring run failed: {(res.get('plant') or {}).get('outcome')}")
         loop = measured_loop(rec, flown.rate_hz, w)

@@ -67,7 +67,7 @@ def rig_check(scenario: Scenario, controller: str, boundary_ms: float, duration_
                 path.write_text(to_toml(flown.to_dict()), encoding="utf-8")
                 stale = math.ceil(delay_ms / period_ms) + 20  # the watchdog raised for the run, and said so
                 res = run_rehearsal(Rehearsal(str(path), "mavlink", mode, controller, str(folder / f"{name}.mcap"),
-                                              free_udp_port(), quiet=True, latency_budget=None,
+                                              free_udp_port(), quiet=True,
                                               plant_args=("--stale-after-periods", str(stale))))
                 grows, flown_ms = _judge(folder / f"{name}.mcap", excited, scenario.command.as_tuple())
                 diverged = (res.get("plant") or {}).get("outcome", "").startswith("diverged")

@@ -41,7 +41,9 @@ class Rehearsal:
     rt: RtPlan | None = None  # SCHED_FIFO, CPU placement and frozen GC for every process
     autopilot_config: str | None = None  # the autopilot's TOML ([pd], [fuzzy]); recorded for replays
     command_timing: str = "arrival"  # realtime: when a command acts (plant-server --command-timing)
-    latency_budget: float | None = 0.10  # share of the delay margin the actuation delay may use (None: no budget)
+    # Share of the delay margin the actuation delay may use: the timing budget (hil margins),
+    # computed when given (hil rehearse and hil bench give it; None: not computed).
+    latency_budget: float | None = None
     # Commands each process is started under (a profiler: hil bench profile).
     plant_wrapper: tuple[str, ...] = ()
     autopilot_wrapper: tuple[str, ...] = ()

@@ -170,3 +170,25 @@ def test_the_loop_measured_in_the_rig_equals_the_analysis(tmp_path):
     a = r["analysis"]
     for key in ("pm_deg", "dm_ms", "pc_w_rad_s", "gm_db"):
         assert r["measured"][key] == pytest.approx(a[key], rel=0.1), key
+
+
+def test_the_timing_budget_reads_the_actuation_delay_against_each_channels_delay_margin(tmp_path):
+    from hil.margins_report import budget_for_run, format_budget
+    from hil.simulate import record_offline, simulate
+    from logs.loop_metrics import run_results
+    from logs.recording import read_recording
+
+    s = replace(load_scenario("paper-nominal"), duration_s=0.3)
+    path = record_offline(simulate(s, AutopilotConfig("pd")), s, "pd", tmp_path / "run.mcap")
+    run = read_recording(path)
+    loop = run_results(run)["loop"]
+    assert loop["actuation_delay"]["max_us"] == 0.0  # offline: commands act at their state's instant
+    rows = m.analyse(s, AutopilotConfig("pd"))
+    dm = {r["channel"]: r["dm_ms"] for r in rows}
+    loop["actuation_delay"] = {"p50_us": 1000.0, "p99_us": 4500.0, "max_us": 50_000.0}
+    b = budget_for_run(run, loop, 0.12)
+    assert b["channels"]["pitch"]["share"]["p99_us"] == pytest.approx(4.5 / dm["pitch"])
+    flagged = " ".join(b["flags"])
+    assert "roll: actuation delay p99" in flagged and "pitch: actuation delay p99" not in flagged  # 14 % vs 11 %
+    assert "pitch: actuation delay max exceeds" in flagged
+    assert "FLAG" in format_budget(b)
