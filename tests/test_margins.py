@@ -147,7 +147,7 @@ def test_the_rig_confirms_the_delay_margin_within_a_period(tmp_path):
     s, c = load_scenario("paper-nominal"), AutopilotConfig("pd")
     rows = m.analyse(s, c)
     boundary = _row(rows, "pitch")["dm_ms"]
-    runs = rig_check(s, "pd", boundary, m.run_duration_s(rows), out_dir=str(tmp_path))
+    runs = rig_check(s, "pd", boundary, 5.0, out_dir=str(tmp_path))  # enough at 1.5 periods off
     assert [(r["mode"], r["grows"]) for r in runs] == [("lockstep", False), ("lockstep", True),
                                                        ("realtime", False), ("realtime", True)]
     assert all(r["agrees"] for r in runs)
