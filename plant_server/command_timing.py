@@ -77,9 +77,6 @@ class ActuationQueue:
     def __init__(self) -> None:
         self._pending: list[tuple[float, int | None, Command]] = []  # ascending in time and in seq
 
-    def __len__(self) -> int:
-        return len(self._pending)
-
     def add(self, act_time_s: float, state_seq: int | None, command: Command) -> int:
         """Queue a command; returns how many older pending ones it makes late (discarded)."""
         pending = self._pending
