@@ -1,6 +1,6 @@
 """`hil bench placement`: which CPU placement of the rig's processes is best under SCHED_FIFO.
 
-The same 1 kHz realtime rehearsal (paper-coupled, classical PD, MAVLink, recording on) with
+The same 1 kHz realtime rehearsal (hil bench's: paper-nominal, classical PD, MAVLink, recording on) with
 default scheduling and with SCHED_FIFO under three placements, each run `runs` times in
 turn. Figures, never asserted.
 """
@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from hil.bench_suite import BENCH_CONTROLLER, BENCH_SCENARIO
 from hil.processes import free_udp_port
 from hil.rehearse import Rehearsal, run_rehearsal
 from logs.tables import format_table
@@ -31,8 +32,9 @@ def run_placement_benchmark(duration_s: float = 3.0, runs: int = 3, out: str = "
     rows: dict[str, list[dict[str, Any]]] = {name: [] for name in PLACEMENTS}
     for _ in range(runs):
         for name, plan in PLACEMENTS.items():
-            res = run_rehearsal(Rehearsal("paper-coupled", "mavlink", "realtime", "pd", f"{out}/placement.mcap",
-                                          free_udp_port(), duration_s=duration_s, quiet=True, rt=plan))
+            res = run_rehearsal(Rehearsal(BENCH_SCENARIO, "mavlink", "realtime", BENCH_CONTROLLER,
+                                          f"{out}/placement.mcap", free_udp_port(), duration_s=duration_s, quiet=True,
+                                          rt=plan))
             if res["plant"] is not None and res["exit_status"]["plant"] == 0:
                 rows[name].append(res["plant"])
 
@@ -46,6 +48,7 @@ def run_placement_benchmark(duration_s: float = 3.0, runs: int = 3, out: str = "
                       span([p["latency_p99_us"] for p in plants], "{:.0f}"),
                       span([100 * (1 - p["deadline_misses"] / p["steps"]) for p in plants], "{:.2f}"),
                       span([p["lateness_p99_us"] for p in plants], "{:.0f}"), str(len(plants))])
-    return (f"1 kHz realtime, paper-coupled, pd, MAVLink, recording on; {duration_s:g} s x {runs} runs each:\n"
+    return (f"1 kHz realtime, {BENCH_SCENARIO}, {BENCH_CONTROLLER}, MAVLink, recording on; "
+            f"{duration_s:g} s x {runs} runs each:\n"
             + format_table(["placement", "latency p50 [us]", "p99 [us]", "on time [%]", "lateness p99 [us]", "runs"],
                            table))
