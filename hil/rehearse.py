@@ -71,10 +71,15 @@ def run_rehearsal(r: Rehearsal) -> dict[str, Any]:
     """Run both processes to the end of the scenario; returns results, summaries and exit codes."""
     scenario = load_scenario(r.scenario)  # fail here, with the scenario's own message, not in a child
     scenario.check_transport(r.transport)
+    # Before any process starts: one line, not one from each process.
     if r.transport == "mavlink":
         from protocols.mavlink_link import refuse_a_held_port
 
-        refuse_a_held_port(f"udpin:127.0.0.1:{r.port}")  # before any process starts: one line, not two
+        refuse_a_held_port(f"udpin:127.0.0.1:{r.port}")
+    else:
+        from protocols.can_link import refuse_missing_socketcan
+
+        refuse_missing_socketcan(r.can_interface)
     config_label: list[str] = []
     if r.autopilot_config:
         from autopilot.config import load_autopilot_config

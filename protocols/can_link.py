@@ -7,6 +7,7 @@ config files), then this rig's defaults, socketcan on vcan0.
 
 from __future__ import annotations
 
+import errno
 import os
 import struct
 from dataclasses import replace
@@ -46,6 +47,26 @@ def bus_config(interface: str | None = None, channel: str | None = None, bitrate
     return config
 
 
+NO_SOCKETCAN = ("this kernel has no SocketCAN (AF_CAN): run the rig in the project's VM (tools/vcan-vm CMD ...), "
+                "on a machine whose kernel has CAN (then: modprobe vcan), or over another python-can interface "
+                "(--can-interface pcan, kvaser, slcan, ...)")
+
+
+def refuse_missing_socketcan(interface: str | None) -> None:
+    """Raise ValueError(NO_SOCKETCAN) where SocketCAN is asked for and the kernel has none."""
+    import socket
+
+    if bus_config(interface).get("interface") != "socketcan":
+        return
+    try:
+        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
+    except AttributeError:
+        raise ValueError(NO_SOCKETCAN) from None
+    except OSError as exc:
+        if exc.errno == errno.EAFNOSUPPORT:
+            raise ValueError(NO_SOCKETCAN) from None
+
+
 def vcan0_available(channel: str = "vcan0") -> bool:
     """True where a SocketCAN interface of that name exists (and this process may bind it)."""
     import socket
@@ -82,7 +103,11 @@ class CanLink(Link):
         self.config = bus_config(interface, channel, bitrate, **bus_kwargs) if bus is None else {}
         try:
             self.bus = bus if bus is not None else can.Bus(**self.config)
-        except (OSError, can.CanError, ValueError, ImportError) as exc:
+        except OSError as exc:
+            if exc.errno == errno.EAFNOSUPPORT:
+                raise ValueError(NO_SOCKETCAN) from exc
+            raise ValueError(f"cannot open CAN bus {self.config}: {exc}") from exc
+        except (can.CanError, ValueError, ImportError) as exc:
             raise ValueError(f"cannot open CAN bus {self.config}: {exc}") from exc
 
     def announce(self, full_scale_rad: float, rate_hz: float) -> None:

@@ -69,3 +69,22 @@ def test_failsafe_time_is_flagged_in_the_summary_and_the_review_without_changing
     assert doc["flags"] == summary["flags"]
     assert f"flag: {summary['flags'][0]}" in format_review(doc)
     assert read_recording(out).complete
+
+
+def _has_af_can() -> bool:
+    try:
+        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
+        return True
+    except (AttributeError, OSError):
+        return False
+
+
+@pytest.mark.skipif(_has_af_can(), reason="this kernel has SocketCAN: nothing to refuse")
+@pytest.mark.parametrize("argv", [["-m", "plant_server.cli", "--transport", "can", "--wait-s", "1"],
+                                  ["-m", "hil.cli", "rehearse", "--transport", "can", "--duration-s", "0.1"]])
+def test_without_socketcan_the_can_transport_says_so_and_names_the_routes(tmp_path, argv):
+    p = subprocess.run([sys.executable, *argv], capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert p.returncode == 2
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and "no SocketCAN" in lines[0] and "tools/vcan-vm" in lines[0], p.stderr
+    assert "Address family not supported" not in p.stderr
