@@ -119,7 +119,9 @@ def timing_budget(scenario: Scenario, config: AutopilotConfig, delay_us: dict[st
     """The loop's measured actuation delay (p50, p99, max) as a share of each channel's delay
     margin at the tightest schedule point of the flown time (margins without a modelled delay:
     the measured delay is the loop's own). Flags p99 above `budget` of the margin, or max above it."""
-    rows = m.analyse(replace_delay(scenario), config)
+    # The campaign's coarser grid and no eigenvalues: the budget needs the delay margins only,
+    # and runs after every rehearsal (under the VM's emulated CPU too).
+    rows = m.analyse(replace_delay(scenario), config, n_frequencies=m.CAMPAIGN_FREQUENCIES, with_radius=False)
     points = m.schedule_points(scenario)
     if flown_s is not None and scenario.schedule is not None:
         inside = [t for _, t in points if t <= flown_s + 1e-9] or [points[0][1]]
