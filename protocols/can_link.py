@@ -10,6 +10,7 @@ from __future__ import annotations
 import errno
 import os
 import struct
+from collections import deque
 from dataclasses import replace
 from typing import Any
 
@@ -42,8 +43,8 @@ def bus_config(interface: str | None = None, channel: str | None = None, bitrate
             raise ValueError(str(exc)) from None
         # Nothing anywhere names an interface: python-can refuses, this rig defaults.
         config = dict(can.util.load_config(config={"interface": DEFAULT_INTERFACE, **given}))
-    if config.get("channel") is None:
-        config["channel"] = DEFAULT_CHANNEL
+    if config.get("channel") is None and config.get("interface") == DEFAULT_INTERFACE:
+        config["channel"] = DEFAULT_CHANNEL  # other interfaces keep python-can's own default
     return config
 
 
@@ -91,6 +92,35 @@ def frame_of(msg: can.Message) -> bytes:
     return pack_frame(can_id, bytes(msg.data)[:8])
 
 
+class OwnFrames:
+    """The frames this node wrote recently, so that a bus which loops them back (python-can's
+    udp_multicast, which cannot turn that off) does not count them as another sender's.
+
+    Matched on the whole frame (id and data) and claimed once each, so a rogue that copies
+    our id with other data is still counted as unexpected."""
+
+    def __init__(self, capacity: int = 1024) -> None:
+        self._frames: deque[bytes] = deque(maxlen=capacity)
+
+    def wrote(self, frame: bytes) -> None:
+        self._frames.append(frame)
+
+    def claim(self, frame: bytes) -> bool:
+        """True (once) when frame is one this node wrote and has not yet seen come back."""
+        if self._frames and self._frames[0] == frame:  # the usual case: back in order
+            self._frames.popleft()
+            return True
+        try:
+            self._frames.remove(frame)
+        except ValueError:
+            return False
+        return True
+
+
+# python-can interfaces that hand a node its own frames back and cannot be told not to.
+ECHOING_INTERFACES = frozenset({"udp_multicast"})
+
+
 class CanLink(Link):
     transport = "can"
 
@@ -109,6 +139,8 @@ class CanLink(Link):
             raise ValueError(f"cannot open CAN bus {self.config}: {exc}") from exc
         except (can.CanError, ValueError, ImportError) as exc:
             raise ValueError(f"cannot open CAN bus {self.config}: {exc}") from exc
+        interface = self.config.get("interface") or getattr(self.bus, "interface", None)
+        self.own_frames = OwnFrames() if interface in ECHOING_INTERFACES else None
 
     def announce(self, full_scale_rad: float, rate_hz: float) -> None:
         # PLANT_STATUS carries the full scale as a float32: enforce what the autopilot is told.
@@ -125,6 +157,8 @@ class CanLink(Link):
 
     def _write(self, raw: bytes) -> None:
         can_id, _, data = unpack_frame(raw)
+        if self.own_frames is not None:
+            self.own_frames.wrote(raw)
         self.bus.send(can.Message(arbitration_id=can_id & 0x1FFFFFFF, data=data,
                                   is_extended_id=bool(can_id & CAN_EFF_FLAG)))
 
@@ -133,6 +167,8 @@ class CanLink(Link):
         return None if msg is None else frame_of(msg)
 
     def _decode(self, raw: bytes) -> list[Message | Rejection | Ignored]:
+        if self.own_frames is not None and self.own_frames.claim(raw):
+            return [Ignored("own_echo")]
         items = self.codec.decode(raw)
         self.counters.take_peer_events(self.codec.peer_events)
         out: list[Message | Rejection | Ignored] = []
