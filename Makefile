@@ -32,19 +32,21 @@ test: $(STAMP)
 	$(BIN)/pytest
 	@$(MAKE) --no-print-directory test-vcan
 
-# The vcan tests: natively where vcan0 exists, else in a VM (tools/vcan-vm), else a loud skip.
+# The vcan and two-host tests: natively where the kernel has vcan0 (and veth, bridge, vxcan,
+# sch_netem), else in a VM (tools/vcan-vm), else a loud skip.
+VM_TESTS := tests/vcan tests/two_hosts
 HAS_VCAN0 := $(BIN)/python -c 'from protocols.can_link import vcan0_available as v; raise SystemExit(not v())'
 test-vcan: $(STAMP)
 	@if $(HAS_VCAN0) 2>/dev/null; then \
-		echo "vcan0 is here: running the vcan tests natively"; \
-		$(BIN)/pytest -p no:cacheprovider --color=no tests/vcan; \
+		echo "vcan0 is here: running the vcan and two-host tests natively"; \
+		$(BIN)/pytest -p no:cacheprovider --color=no $(VM_TESTS); \
 	elif command -v qemu-system-x86_64 >/dev/null 2>&1 || [ "$$(id -u)" = 0 ]; then \
-		echo "no SocketCAN here: running the vcan tests in a VM (tools/vcan-vm, a few minutes)"; \
-		tools/vcan-vm $(BIN)/pytest -p no:cacheprovider --color=no tests/vcan; \
+		echo "no SocketCAN here: running the vcan and two-host tests in a VM (tools/vcan-vm, a few minutes)"; \
+		tools/vcan-vm $(BIN)/pytest -p no:cacheprovider --color=no $(VM_TESTS); \
 	else \
 		echo "*******************************************************************************"; \
-		echo "*** SKIPPED the vcan tests: no vcan0 and no qemu to make one.                ***"; \
-		echo "*** apt-get install qemu-system-x86 busybox-static kmod cpio can-utils        ***"; \
+		echo "*** SKIPPED the vcan and two-host tests: no vcan0 and no qemu to make one.   ***"; \
+		echo "*** as root: apt-get install qemu-system-x86 busybox-static kmod cpio can-utils ***"; \
 		echo "*******************************************************************************"; \
 	fi
 

@@ -2,7 +2,7 @@
 
 Arrays have a leading batch axis and the channel axis last: (B, 3) for (pitch, yaw, roll).
 Each lane has its own parameters; the arithmetic is the scalar controllers', operation for
-operation, so a lane equals the scalar controller of its case (tests/test_batch.py).
+operation, so a lane equals the scalar controller of its case (tests/test_batch_equals_scalar.py).
 """
 
 from __future__ import annotations

@@ -68,8 +68,8 @@ def surface_main(argv: list[str]) -> int:
 
 
 def node_parser() -> argparse.ArgumentParser:
-    from protocols.cli_types import nonneg_int, positive_float, rt_priority
     from protocols.config import add_link_arguments
+    from rig_support.cli_types import nonneg_int, positive_float, rt_priority
 
     p = argparse.ArgumentParser(
         prog="autopilot", description="Attitude autopilot node: answers each plant state with swing commands. "
@@ -106,7 +106,7 @@ def node_main(argv: list[str]) -> int:
     except (ConfigError, SigningKeyError, ValueError) as exc:
         print(f"autopilot: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    from protocols.process_tuning import tune_process
+    from rig_support.process_tuning import tune_process
 
     for note in tune_process(args.sched_fifo, args.cpu, args.freeze_gc):
         if not args.quiet:

@@ -16,11 +16,8 @@ from __future__ import annotations
 
 import math
 import time
-from array import array
 from dataclasses import dataclass, field
 from typing import Any, TextIO
-
-import numpy as np
 
 from autopilot.attitude import AttitudeAutopilot, AutopilotConfig
 from protocols.link import Link
@@ -36,6 +33,7 @@ from protocols.messages import (
     SwingCommand,
     VehicleState,
 )
+from rig_support.streaming_stats import StreamingQuantiles
 
 _CLIPPED_FLAG = int(CommandFlags.CLIPPED)
 _RUN_OVER = (Mode.STOPPED, Mode.INIT, Mode.WAITING)  # a plant heartbeat in these: no run is going on
@@ -55,7 +53,7 @@ class NodeStats:
     clipped: int = 0
     non_finite: int = 0  # controller outputs that were not numbers: never sent
     failsafe_engaged: int = 0
-    compute_ns: array = field(default_factory=lambda: array("q"))
+    compute_ns: StreamingQuantiles = field(default_factory=StreamingQuantiles)
 
 
 class AutopilotNode:
@@ -128,7 +126,7 @@ class AutopilotNode:
         self.link.send(SwingCommand(state.seq, state.sim_time_us, clipped[0], clipped[1], clipped[2],
                                     compute_ns // 1000, flags))
         self.stats.answered += 1
-        self.stats.compute_ns.append(compute_ns)
+        self.stats.compute_ns.add(compute_ns)
 
     def _new_run(self) -> None:
         """Forget the last run: the next state is answered as by a fresh process."""
@@ -193,7 +191,7 @@ class AutopilotNode:
         return self.summary(outcome)
 
     def summary(self, outcome: str) -> dict[str, Any]:
-        c = np.frombuffer(self.stats.compute_ns, dtype=np.int64) if len(self.stats.compute_ns) else None
+        p50, p99, pmax = self.stats.compute_ns.percentiles_us((50, 99, 100))
         return {
             "outcome": outcome,
             "controller": self.controller_config.controller,
@@ -201,9 +199,7 @@ class AutopilotNode:
             "clipped": self.stats.clipped,
             "non_finite": self.stats.non_finite,
             "failsafe_engaged": self.stats.failsafe_engaged,
-            "compute_p50_us": None if c is None else float(np.percentile(c, 50)) / 1e3,
-            "compute_p99_us": None if c is None else float(np.percentile(c, 99)) / 1e3,
-            "compute_max_us": None if c is None else float(c.max()) / 1e3,
+            "compute_p50_us": p50, "compute_p99_us": p99, "compute_max_us": pmax,
             # This process's CPU (user + system) per answer, start-up included: what answering costs.
             "cpu_us_per_answer": (time.process_time() - self._cpu_start_s) / self.stats.answered * 1e6
             if self.stats.answered else None,

@@ -12,7 +12,7 @@ from autopilot.config import ConfigError
 from logs.tables import format_metrics
 from plant_server.command_timing import COMMAND_TIMINGS
 from plant_server.scenario import ScenarioError, load_scenario
-from protocols.cli_types import port_number, positive_float, positive_int
+from rig_support.cli_types import port_number, positive_float, positive_int
 
 EXIT_USAGE = 2
 
@@ -22,7 +22,7 @@ def _controllers(choice: str) -> list[str]:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from hil.simulate import simulate
+    from hil.offline.simulate import simulate
 
     scenario = load_scenario(args.scenario)
     runs = {c: simulate(scenario, AutopilotConfig(c)) for c in _controllers(args.controller)}
@@ -33,7 +33,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         plot_attitude(runs, Path(args.plot), f"hil simulate: {scenario.name}")
     written = []
     if args.out:
-        from hil.simulate import record_offline
+        from hil.offline.simulate import record_offline
 
         out = Path(args.out)
         for c, tr in runs.items():
@@ -66,8 +66,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 def cmd_margins(args: argparse.Namespace) -> int:
     from autopilot.config import load_autopilot_config
-    from hil import margins_report as report
-    from hil.margins import (
+    from hil.margins import report
+    from hil.margins.analysis import (
         LEFT_OUT,
         MarginsError,
         analyse,
@@ -94,8 +94,8 @@ def cmd_margins(args: argparse.Namespace) -> int:
             if args.time_domain:
                 entry["time_domain"] = time_domain(scenario, config, rows)
             if args.rig:
-                from hil.margins import run_duration_s
-                from hil.margins_rig import rig_check
+                from hil.margins.analysis import run_duration_s
+                from hil.margins.rig import rig_check
 
                 excited = [r for r in rows if r["dm_ms"] is not None
                            and scenario.command.as_tuple()[("pitch", "yaw", "roll").index(r["channel"])] != 0.0]
@@ -104,7 +104,7 @@ def cmd_margins(args: argparse.Namespace) -> int:
                     entry["rig"] = {"boundary_ms": boundary, "runs": rig_check(
                         scenario, config.controller, boundary, run_duration_s(rows), out_dir=args.rig_out)}
             if args.measure:
-                from hil.margins_measure import measure
+                from hil.margins.measure import measure
 
                 entry["measured"] = measure(scenario, config.controller, args.rig_out)
             doc["controllers"][config.controller] = entry
@@ -149,9 +149,37 @@ def cmd_margins(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_two_hosts(args: argparse.Namespace) -> int:
+    from hil.rig.two_hosts import LanError, format_two_hosts, run_two_hosts
+
+    try:
+        res = run_two_hosts(args.transport, args.mode, args.scenario, args.controller, args.duration_s, args.rate_hz,
+                            args.netem, not args.no_rogue, args.out, args.autopilot_address, args.plant_address)
+    except (LanError, ScenarioError, ValueError) as exc:
+        print(f"hil two-hosts: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    if args.json:
+        print(json.dumps(res, indent=2, allow_nan=False, default=str))
+    else:
+        print(format_two_hosts(res))
+        if res["results"]:
+            print(format_metrics(res["results"]))
+        if "loop" in res:
+            from hil.rig.review import format_loop
+
+            print(format_loop(res["loop"]))
+        for w in res.get("warnings", []):
+            print(f"warning: {w}")
+        print(f"recording: {res['recording']}")
+    status = res["exit_status"]["plant"]
+    if status != 0:
+        print(f"hil two-hosts: plant-server exited with status {status}", file=sys.stderr)
+    return status
+
+
 def cmd_rehearse(args: argparse.Namespace) -> int:
-    from hil.rehearse import Rehearsal, run_rehearsal
-    from protocols.process_tuning import RtPlan, rt_permitted
+    from hil.rig.rehearse import Rehearsal, run_rehearsal
+    from rig_support.process_tuning import RtPlan, rt_permitted
 
     rt = None
     if args.rt != "off":
@@ -164,11 +192,20 @@ def cmd_rehearse(args: argparse.Namespace) -> int:
             return EXIT_USAGE
         else:
             print(f"hil rehearse: real-time scheduling off: {why}", file=sys.stderr)
+    from protocols.faults import paths_for
+
+    try:
+        paths_for([*args.fault, *args.autopilot_fault])  # a bad spec: one line here, not one per process
+    except ValueError as exc:
+        print(f"hil rehearse: --fault: {exc}", file=sys.stderr)
+        return EXIT_USAGE
     r = Rehearsal(args.scenario, args.transport, args.mode, args.controller, args.out, args.port,
                   args.can_interface, args.can_channel, args.duration_s, args.rate_hz, quiet=args.json,
                   signing=not args.no_signing, live=args.live, gcs=args.gcs, rt=rt,
                   autopilot_config=args.config, command_timing=args.command_timing,
-                  latency_budget=args.latency_budget)
+                  latency_budget=args.latency_budget,
+                  plant_args=tuple(f"--fault={spec}" for spec in args.fault),
+                  autopilot_args=tuple(f"--fault={spec}" for spec in args.autopilot_fault))
     try:
         results = run_rehearsal(r)
     except (ScenarioError, ValueError) as exc:  # a bad scenario or config, a port another process holds
@@ -182,11 +219,11 @@ def cmd_rehearse(args: argparse.Namespace) -> int:
         if results["results"]:
             print(format_metrics(results["results"]))
         if "loop" in results:
-            from hil.review import format_loop
+            from hil.rig.review import format_loop
 
             print(format_loop(results["loop"]))
         if "timing_budget" in results:
-            from hil.review import format_timing_budget
+            from hil.rig.review import format_timing_budget
 
             print(format_timing_budget(results["timing_budget"]))
         for w in results.get("warnings", []):
@@ -201,7 +238,7 @@ def cmd_rehearse(args: argparse.Namespace) -> int:
 
 
 def cmd_review(args: argparse.Namespace) -> int:
-    from hil import review
+    from hil.rig import review
 
     try:
         run, doc = review.load(args.recording, args.latency_budget)
@@ -216,7 +253,7 @@ def cmd_review(args: argparse.Namespace) -> int:
         return exc.status
     replay_ok = True
     if args.replay_delays:
-        from hil.replay import ReplayError, replay, replay_tolerance_rad
+        from hil.offline.replay import ReplayError, replay, replay_tolerance_rad
 
         try:
             doc["replay"] = replay(run).as_dict()
@@ -255,8 +292,8 @@ def cmd_review(args: argparse.Namespace) -> int:
 
 
 def cmd_faults(args: argparse.Namespace) -> int:
-    from hil.fault_campaign import format_campaign, run_campaign
     from hil.progress import ProgressBar
+    from hil.robustness.faults import format_campaign, run_campaign
 
     rows = run_campaign(args.quick, args.out, None if args.json else ProgressBar(), signing=not args.no_signing)
     print(json.dumps(rows, indent=2, default=str) if args.json else format_campaign(rows))
@@ -269,7 +306,7 @@ def cmd_faults(args: argparse.Namespace) -> int:
 
 
 def cmd_fuzz(args: argparse.Namespace) -> int:
-    from hil.fuzz import format_fuzz, run_fuzz
+    from hil.robustness.fuzz import format_fuzz, run_fuzz
 
     doc = run_fuzz(args.units, args.seed)
     print(json.dumps(doc, indent=2) if args.json else format_fuzz(doc))
@@ -281,7 +318,7 @@ def cmd_fuzz(args: argparse.Namespace) -> int:
 
 
 def cmd_record(args: argparse.Namespace) -> int:
-    from hil.bus_logger import RecordingFailed, record_bus_until_signalled
+    from hil.rig.bus_logger import RecordingFailed, record_bus_until_signalled
 
     try:
         record_bus_until_signalled(args.can_interface, args.can_channel, args.out, args.duration_s,
@@ -296,7 +333,7 @@ def cmd_record(args: argparse.Namespace) -> int:
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
-    from hil.reproduce import reproduce, summary_table
+    from hil.studies.reproduce import reproduce, summary_table
 
     studies, paths = reproduce(Path(args.out))
     print(summary_table(studies))
@@ -306,7 +343,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def cmd_realism(args: argparse.Namespace) -> int:
-    from hil.realism_study import write_study
+    from hil.studies.realism import write_study
 
     paths = write_study(Path(args.out))
     print(Path(paths["markdown"]).read_text(encoding="utf-8"))
@@ -316,7 +353,7 @@ def cmd_realism(args: argparse.Namespace) -> int:
 
 
 def cmd_bench_sim(args: argparse.Namespace) -> int:
-    from hil.bench_sim import run_sim_benchmarks
+    from hil.bench.sim import run_sim_benchmarks
 
     print(run_sim_benchmarks(args.scenario or ["paper-coupled", "realistic-flight"], args.controller, args.sim_seconds,
                              profile=args.profile))
@@ -324,7 +361,7 @@ def cmd_bench_sim(args: argparse.Namespace) -> int:
 
 
 def cmd_bench_suite(args: argparse.Namespace) -> int:
-    from hil.bench_suite import format_suite, run_suite
+    from hil.bench.suite import format_suite, run_suite
     from hil.progress import ProgressBar
 
     doc = run_suite(args.quick, args.out, None if args.json else ProgressBar())
@@ -337,14 +374,14 @@ def cmd_bench_suite(args: argparse.Namespace) -> int:
 
 
 def cmd_bench_review(args: argparse.Namespace) -> int:
-    from hil.bench_review import run_review_benchmark
+    from hil.bench.review import run_review_benchmark
 
     print(run_review_benchmark(args.minutes))
     return 0
 
 
 def cmd_bench_loop(args: argparse.Namespace) -> int:
-    from hil.bench_loop import format_loop_benchmark, run_loop_benchmark
+    from hil.bench.loop import format_loop_benchmark, run_loop_benchmark
 
     b = run_loop_benchmark(args.duration_s, args.rate_hz)
     print(json.dumps(b, indent=2, default=str) if args.json else format_loop_benchmark(b))
@@ -352,21 +389,21 @@ def cmd_bench_loop(args: argparse.Namespace) -> int:
 
 
 def cmd_bench_campaign(args: argparse.Namespace) -> int:
-    from hil.bench_campaign import run_campaign_benchmark
+    from hil.bench.campaign import run_campaign_benchmark
 
     print(run_campaign_benchmark(args.batch, campaign_runs=args.runs, workers=args.workers))
     return 0
 
 
 def cmd_bench_placement(args: argparse.Namespace) -> int:
-    from hil.bench_placement import run_placement_benchmark
+    from hil.bench.placement import run_placement_benchmark
 
     print(run_placement_benchmark(args.duration_s, args.runs))
     return 0
 
 
 def cmd_bench_profile(args: argparse.Namespace) -> int:
-    from hil.bench_profile import format_profile, run_profile
+    from hil.bench.profile import format_profile, run_profile
 
     try:
         p = run_profile(args.sim_seconds, args.rate)
@@ -377,8 +414,19 @@ def cmd_bench_profile(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_soak(args: argparse.Namespace) -> int:
+    from hil.bench.soak import format_soak, run_soak
+
+    s = run_soak(args.minutes, args.sample_s, rt=not args.no_rt, out=args.out)
+    if args.json:
+        print(json.dumps(s, indent=2, default=str))
+    else:
+        print(format_soak(s))
+    return 1 if "error" in s or (s.get("run") or {}).get("exit_status", {}).get("plant") != 0 else 0
+
+
 def cmd_bench_codecs(args: argparse.Namespace) -> int:
-    from hil.bench_codecs import run_codec_benchmark
+    from hil.bench.codecs import run_codec_benchmark
 
     print(run_codec_benchmark(args.n))
     return 0
@@ -424,7 +472,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rt", choices=["on", "auto", "off"], nargs="?", const="on", default="off",
                    help="SCHED_FIFO (plant > autopilot > recorder), CPU placement and a frozen GC for every process; "
                    "auto: where permitted (make rehearse)")
+    p.add_argument("--fault", action="append", default=[], metavar="DIR:KIND=VALUE",
+                   help="a link fault at the plant, repeatable: rx: the command path, tx: the state path "
+                        "(e.g. rx:drop=0.05, tx:delay=2ms+-1ms; docs/faults.md)")
+    p.add_argument("--autopilot-fault", action="append", default=[], metavar="DIR:KIND=VALUE",
+                   help="a link fault at the autopilot, repeatable")
     p.set_defaults(func=cmd_rehearse)
+
+    p = sub.add_parser("two-hosts", help="the rehearsal with plant and autopilot in two network namespaces "
+                                         "(root; tools/two-hosts runs it in the VM)")
+    p.add_argument("--transport", choices=["mavlink", "can"], default="mavlink")
+    p.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep")
+    p.add_argument("--scenario", default="paper-nominal")
+    p.add_argument("--controller", choices=["pd", "fuzzy"], default="pd")
+    p.add_argument("--duration-s", type=positive_float)
+    p.add_argument("--rate-hz", type=positive_float)
+    p.add_argument("--netem", metavar="'delay 5ms 1ms loss 2%'",
+                   help="tc netem on the autopilot's egress only (one way: its commands to the plant)")
+    p.add_argument("--no-rogue", action="store_true", help="no rogue sender in the third namespace")
+    p.add_argument("--autopilot-address", metavar="HOST[:PORT]",
+                   help="what the plant obeys (default the autopilot's host, 10.77.0.2)")
+    p.add_argument("--plant-address", metavar="HOST", help="where the autopilot sends (default the plant's, 10.77.0.1)")
+    p.add_argument("--out", metavar="FILE.mcap")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_two_hosts)
 
     p = sub.add_parser("margins", help="gain, phase, delay and disk margins of each channel's loop (frozen time)")
     p.add_argument("--scenario", default="paper-nominal", help="preset name or TOML path")
@@ -482,7 +553,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="out/reproduce", help="output folder (default out/reproduce)")
     p.set_defaults(func=cmd_reproduce)
 
-    from hil.campaign_cli import add_parser as add_campaign
+    from hil.campaign.cli import add_parser as add_campaign
 
     add_campaign(sub)
 
@@ -526,6 +597,14 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--rate", type=positive_int, default=1000, help="py-spy samples per second (default 1000)")
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=cmd_bench_profile)
+    b = bench.add_parser("soak", help="a long realtime rehearsal: each process's memory slope, misses and "
+                                      "failsafe time per hour")
+    b.add_argument("--minutes", type=positive_float, default=20.0, help="length of the run (default 20)")
+    b.add_argument("--sample-s", type=positive_float, default=10.0, help="memory sampling period (default 10 s)")
+    b.add_argument("--no-rt", action="store_true", help="default scheduling instead of --rt auto")
+    b.add_argument("--out", default="out/bench/soak.mcap", help="the run's recording")
+    b.add_argument("--json", action="store_true")
+    b.set_defaults(func=cmd_bench_soak)
     b = bench.add_parser("codecs", help="encode + decode microseconds per message of each wire mapping")
     b.add_argument("--n", type=positive_int, default=2000, help="messages per timing run")
     b.set_defaults(func=cmd_bench_codecs)

@@ -7,9 +7,9 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from logs.plotting import PlottingUnavailable, pyplot
+from logs.plotting import PlottingUnavailable, pyplot, save_figure
 
-__all__ = ["PlottingUnavailable", "plot_attitude", "pyplot"]
+__all__ = ["PlottingUnavailable", "plot_attitude", "pyplot", "save_figure"]
 
 
 def plot_attitude(runs: Mapping[str, Any], path: Path, title: str) -> None:
@@ -27,6 +27,4 @@ def plot_attitude(runs: Mapping[str, Any], path: Path, title: str) -> None:
         ax.legend(loc="lower right", fontsize=8)
     axes[-1].set_xlabel("time [s]")
     fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)

@@ -13,6 +13,7 @@ from __future__ import annotations
 from typing import Any
 
 from logs.schemas import schema_bytes
+from logs.topics import EVENT_TOPIC, STEP_TOPIC, decoded_topic
 
 DEFAULT_HOST, DEFAULT_PORT = "127.0.0.1", 8765
 BACKLOG_MESSAGES = 4096  # per client, then the oldest is dropped
@@ -49,11 +50,12 @@ class LiveView:
         # Advertised from the start, so a viewer that connects before the run sees all of it.
         from logs.schemas import EVENT_SCHEMA, MESSAGE_SCHEMAS, STEP_SCHEMA
 
-        for topic, name in (("/tx/VehicleState", "VehicleState"), ("/rx/SwingCommand", "SwingCommand"),
-                            ("/tx/Guidance", "Guidance"), ("/rx/Heartbeat", "Heartbeat")):
+        for direction, name in (("tx", "VehicleState"), ("rx", "SwingCommand"), ("tx", "Guidance"),
+                                ("rx", "Heartbeat")):
+            topic = decoded_topic(direction, name)
             self._channel(topic, name, MESSAGE_SCHEMAS[name])
-        self._channel("/events", "Event", EVENT_SCHEMA)
-        self._channel("/plant/step", "PlantStep", STEP_SCHEMA)
+        self._channel(EVENT_TOPIC, "Event", EVENT_SCHEMA)
+        self._channel(STEP_TOPIC, "PlantStep", STEP_SCHEMA)
 
     def _channel(self, topic: str, schema_name: str, schema: dict[str, Any]) -> Any:
         channel = self._channels.get(topic)

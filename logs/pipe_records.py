@@ -8,7 +8,7 @@ no packed kind uses, so the first byte tells them apart.
 
 Packed wire record: kind, direction, transport, unit count, time_ns, the message's fields,
 then each unit as a 2-byte length and its bytes. Packed step: kind, time_ns, the
-logs.schemas.STEP_FIELDS values, with None and the boolean triples folded into flag bits,
+logs.schemas.StepRecord values, with None and the boolean triples folded into flag bits,
 then the actuation count and each actuation as three int64 (None as the minimum int64).
 """
 

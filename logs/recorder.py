@@ -46,13 +46,13 @@ from logs import pipe_records
 from logs.schemas import (
     EVENT_SCHEMA,
     INJECTION_SCHEMA,
-    INJECTION_TOPIC,
     MESSAGE_SCHEMAS,
     STEP_SCHEMA,
-    TRUE_STATE_TOPIC,
+    StepRecord,
     schema_bytes,
     step_document,
 )
+from logs.topics import EVENT_TOPIC, INJECTION_TOPIC, STEP_TOPIC, TRUE_STATE_TOPIC, decoded_topic, raw_topic
 from protocols.link import WireRecord
 
 RAW_ENCODING = {"mavlink": "mavlink2", "can": "can_frame", "memory": "json"}
@@ -76,6 +76,34 @@ def clock_metadata() -> dict[str, str]:
     }
 
 
+# Each chunk leaves an index entry (about 0.9 KiB) in the writer until the file is finished,
+# so the chunk count sets the recorder's memory growth: one chunk a flush, never cut earlier
+# by size at 1 kHz (about 0.6 MiB a second of records), is about 53 KiB a minute. A crash
+# loses at most the last flush interval.
+FLUSH_INTERVAL_S = 1.0
+CHUNK_BYTES = 8 * 1024 * 1024
+
+
+def _glibc_trim() -> Any:
+    import ctypes
+
+    try:
+        return ctypes.CDLL("libc.so.6").malloc_trim
+    except (OSError, AttributeError):  # not glibc: nothing to trim
+        return None
+
+
+_MALLOC_TRIM = _glibc_trim() if sys.platform.startswith("linux") else None
+
+
+def _release_free_heap() -> None:
+    """Hand the heap pages freed since the last flush back to the kernel. The recorder frees a
+    chunk's buffers every flush; without this glibc keeps them, and the recorder's resident
+    memory crept up by about 200 KiB a minute at 1 kHz (hil bench soak)."""
+    if _MALLOC_TRIM is not None:
+        _MALLOC_TRIM(0)
+
+
 class OutputsUnavailable(RuntimeError):
     """The live view or the ground-station link could not be started."""
 
@@ -92,7 +120,7 @@ class Recorder:
     AUTO_COMMIT_RECORDS = 256  # a caller that never commits still has its records packed and written
 
     def __init__(self, path: str | Path, metadata: dict[str, dict[str, str]] | None = None,
-                 flush_interval_s: float = 0.5, max_backlog_bytes: int = MAX_BACKLOG_BYTES,
+                 flush_interval_s: float = FLUSH_INTERVAL_S, max_backlog_bytes: int = MAX_BACKLOG_BYTES,
                  live: str | None = None, gcs: str | None = None, gcs_rate_hz: float = 25.0,
                  sched_fifo: int | None = None, cpu: int | None = None) -> None:
         """live: [HOST:]PORT of a Foxglove WebSocket view; gcs: a pymavlink connection string
@@ -205,10 +233,10 @@ class Recorder:
         self._hold(pipe_records.encode_wire, record)
 
     def event(self, time_ns: int, kind: str, **fields: Any) -> None:
-        self._send(("j", "/events", time_ns, {"kind": kind, **fields}))
+        self._send(("j", EVENT_TOPIC, time_ns, {"kind": kind, **fields}))
 
-    def step(self, time_ns: int, values: tuple[Any, ...]) -> None:
-        """What the plant applied this period: logs.schemas.STEP_FIELDS, in that order."""
+    def step(self, time_ns: int, values: StepRecord) -> None:
+        """What the plant applied this period."""
         self._hold(pipe_records.encode_step, time_ns, values)
 
     def true_state(self, time_ns: int, data: dict[str, Any]) -> None:
@@ -265,7 +293,7 @@ class McapSink:
         self.live = live  # logs.live.LiveView, or None
         self.gcs = gcs  # protocols.gcs_stream.GcsStream, or None
         self._file = path.open("wb")
-        self._writer = Writer(self._file, chunk_size=512 * 1024, compression=CompressionType.ZSTD)
+        self._writer = Writer(self._file, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
         self._writer.start(profile=PROFILE, library="launch-hil recorder")
         self._channels: dict[tuple[str, str], int] = {}
         self._schemas: dict[str, int] = {}
@@ -303,16 +331,16 @@ class McapSink:
         kind = rec[0]
         if kind == "w":
             _, direction, time_ns, transport, units, items = rec
-            raw_cid = self._channel(f"/raw/{direction}", RAW_ENCODING.get(transport, transport))
+            raw_cid = self._channel(raw_topic(direction), RAW_ENCODING.get(transport, transport))
             for unit in units:
                 self._add(raw_cid, time_ns, unit)
             for item in items:
                 if item[0] == "r":
-                    self.json("/events", time_ns, {"kind": "rejected", "reason": item[1], "detail": item[2],
+                    self.json(EVENT_TOPIC, time_ns, {"kind": "rejected", "reason": item[1], "detail": item[2],
                                                    "direction": direction, "raw_hex": units[0].hex() if units else ""})
                 else:
                     name, values = item[1], item[2]
-                    topic = f"/{direction}/{name}"
+                    topic = decoded_topic(direction, name)
                     cid = self._channel(topic, "json", name, MESSAGE_SCHEMAS[name])
                     doc = dict(zip(self._fields[name], values))
                     data = json.dumps(doc, allow_nan=True).encode()
@@ -322,7 +350,7 @@ class McapSink:
                     if self.gcs is not None and name == "VehicleState" and direction == "tx":
                         self.gcs.on_state(*values[1:8])
         elif kind == "s":
-            self.json("/plant/step", rec[1], step_document(rec[2]))
+            self.json(STEP_TOPIC, rec[1], step_document(rec[2]))
         elif kind == "j":
             self.json(rec[1], rec[2], rec[3])
         elif kind == "meta":
@@ -331,7 +359,7 @@ class McapSink:
             self.flush()
 
     def json(self, topic: str, time_ns: int, data: dict[str, Any]) -> None:
-        if topic == "/events":
+        if topic == EVENT_TOPIC:
             schema, name = EVENT_SCHEMA, "Event"
         elif topic == TRUE_STATE_TOPIC:
             schema, name = MESSAGE_SCHEMAS["VehicleState"], "VehicleState"
@@ -344,13 +372,14 @@ class McapSink:
         self._add(cid, time_ns, raw)
         if self.live is not None:
             self.live.publish(topic, name, schema, raw, time_ns)
-        if self.gcs is not None and topic == "/events" and data.get("kind") != "rejected":
+        if self.gcs is not None and topic == EVENT_TOPIC and data.get("kind") != "rejected":
             self.gcs.on_event(str(data.get("kind")), str(data.get("detail", "")))
 
     def flush(self) -> None:
         self._writer.flush()
         self._file.flush()
         os.fsync(self._file.fileno())
+        _release_free_heap()
 
     def finish(self) -> None:
         if self.gcs is not None:
@@ -425,7 +454,7 @@ def main() -> int:
         with contextlib.suppress(OSError):
             os.nice(RECORDER_NICE)
     if args.sched_fifo or args.cpu is not None:
-        from protocols.process_tuning import tune_process
+        from rig_support.process_tuning import tune_process
 
         for note in tune_process(args.sched_fifo, args.cpu, False):
             print(f"recorder: {note}", file=sys.stderr)

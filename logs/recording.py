@@ -29,7 +29,15 @@ from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, Message, Metadata
 from mcap.stream_reader import StreamReader
 
-from logs.schemas import TRUE_STATE_TOPIC
+from logs.topics import (
+    COMMAND_RX_TOPIC,
+    EVENT_TOPIC,
+    RAW_RX_TOPIC,
+    STATE_TX_TOPIC,
+    STEP_TOPIC,
+    TRUE_STATE_TOPIC,
+    decoded_topic,
+)
 from protocols.can_codec import ALIVE_COUNTER_MASK, CAN_ID_MASK
 from protocols.can_codec import counter_fields as can_counter_fields
 from protocols.mavlink_codec import sequence_fields as mavlink_sequence_fields
@@ -37,12 +45,9 @@ from protocols.mavlink_codec import sequence_fields as mavlink_sequence_fields
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 # The plant's view; a bus logger (`hil record`) receives everything, so its states,
 # guidance and commands are all on /rx/.
-STATE_TOPICS = ("/tx/VehicleState", "/rx/VehicleState")
-COMMAND_TOPIC = "/rx/SwingCommand"
-GUIDANCE_TOPICS = ("/tx/Guidance", "/rx/Guidance")
-STEP_TOPIC = "/plant/step"
-EVENT_TOPIC = "/events"
-RAW_RX_TOPIC = "/raw/rx"
+STATE_TOPICS = (STATE_TX_TOPIC, decoded_topic("rx", "VehicleState"))
+COMMAND_TOPIC = COMMAND_RX_TOPIC
+GUIDANCE_TOPICS = (decoded_topic("tx", "Guidance"), decoded_topic("rx", "Guidance"))
 BATCH = 20_000
 
 STATE_FIELDS = ("seq", "sim_time_us", "phi_rad", "psi_rad", "theta_rad", "w_x_rad_s", "w_y_rad_s", "w_z_rad_s",
@@ -51,7 +56,8 @@ COMMAND_FIELDS = ("state_seq", "state_time_us", "delta_theta_rad", "delta_psi_ra
                   "compute_time_us", "flags")
 LIMIT_FIELDS = tuple(f"{kind}_{ch}" for kind in ("rate_limited", "position_limited", "saturated")
                      for ch in ("pitch", "yaw", "roll"))
-STEP_FIELDS = ("seq", "sim_time_us", "delta_theta_rad", "delta_psi_rad", "delta_phi_rad", "failsafe", "saturated",
+# The step columns a read recording holds (from /plant/step documents; not logs.schemas.STEP_FIELDS).
+STEP_COLUMNS = ("seq", "sim_time_us", "delta_theta_rad", "delta_psi_rad", "delta_phi_rad", "failsafe", "saturated",
                "late_ns", "command_seq", *LIMIT_FIELDS)
 # One row per command that took effect; command_seq and delay_ns -1 for a failsafe command.
 ACTUATION_FIELDS = ("step_seq", "offset_ns", "command_seq", "delay_ns")
@@ -189,7 +195,7 @@ class RunData:
     encodings: dict[str, str] = field(default_factory=dict)
     states: dict[str, np.ndarray] = field(default_factory=dict)  # STATE_FIELDS + tx_ns
     commands: dict[str, np.ndarray] = field(default_factory=dict)  # COMMAND_FIELDS + rx_ns
-    steps: dict[str, np.ndarray] = field(default_factory=dict)  # STEP_FIELDS + log_time
+    steps: dict[str, np.ndarray] = field(default_factory=dict)  # STEP_COLUMNS + log_time
     actuations: dict[str, np.ndarray] = field(default_factory=dict)  # ACTUATION_FIELDS: when each command acted
     true_states: dict[str, np.ndarray] = field(default_factory=dict)  # STATE_FIELDS + log_time, with a sensor model
     stream_times: dict[str, np.ndarray] = field(default_factory=dict)  # other decoded topics: log times
@@ -328,7 +334,7 @@ def _fill(run: RunData, f: Any) -> None:
     per-message work is a dict look-up and an append (this loop is most of `hil review`)."""
     states = _Columns(STATE_FIELDS, "tx_ns")
     commands = _Columns(COMMAND_FIELDS, "rx_ns")
-    steps = _StepColumns(STEP_FIELDS, "log_time")
+    steps = _StepColumns(STEP_COLUMNS, "log_time")
     true_states = _Columns(STATE_FIELDS, "log_time")
     others: dict[str, array] = {}
     seqs = _Sequences()

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from logs.loop_metrics import CHANNEL_ANGLE, CHANNEL_DEFLECTION, TIMELINE_KINDS, latencies_ns, reference
-from logs.plotting import pyplot
+from logs.plotting import pyplot, save_figure
 from logs.recording import RunData
 
 EVENT_STYLE = {"failsafe_engaged": ("tab:red", "-"), "failsafe_cleared": ("tab:green", "-"),
@@ -81,7 +81,7 @@ def write_plots(runs: list[RunData], out_dir: Path) -> list[Path]:
         ax.legend(loc="lower right", fontsize=7)
     axes[-1].set_xlabel("simulated time [s]")
     fig.suptitle("Attitude against the reference (events marked)")
-    paths.append(_save(fig, out_dir / "attitude.png", plt))
+    paths.append(save_figure(fig, out_dir / "attitude.png"))
 
     fig, axes = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
     for ax, field in zip(axes, CHANNEL_DEFLECTION.values()):
@@ -105,7 +105,7 @@ def write_plots(runs: list[RunData], out_dir: Path) -> list[Path]:
         ax.legend(loc="upper right", fontsize=7)
     axes[-1].set_xlabel("simulated time [s]")
     fig.suptitle("Swing deflections as applied by the plant (symmetric log scale)")
-    paths.append(_save(fig, out_dir / "swing.png", plt))
+    paths.append(save_figure(fig, out_dir / "swing.png"))
 
     fig, ax = plt.subplots(figsize=(9, 4.5))
     for run in runs:
@@ -121,7 +121,7 @@ def write_plots(runs: list[RunData], out_dir: Path) -> list[Path]:
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=8)
     ax.set_title("Loop latency per sample")
-    paths.append(_save(fig, out_dir / "latency_histogram.png", plt))
+    paths.append(save_figure(fig, out_dir / "latency_histogram.png"))
 
     fig, ax = plt.subplots(figsize=(10, 4.5))
     for i, run in enumerate(runs):
@@ -141,12 +141,7 @@ def write_plots(runs: list[RunData], out_dir: Path) -> list[Path]:
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=7, loc="upper right")
     ax.set_title("Period jitter of the state stream (events marked)")
-    paths.append(_save(fig, out_dir / "period_jitter.png", plt))
+    paths.append(save_figure(fig, out_dir / "period_jitter.png"))
     return paths
 
 
-def _save(fig: object, path: Path, plt: object) -> Path:
-    fig.tight_layout()  # type: ignore[attr-defined]
-    fig.savefig(path, dpi=110)  # type: ignore[attr-defined]
-    plt.close(fig)  # type: ignore[attr-defined]
-    return path

@@ -8,8 +8,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import typing
+from collections.abc import Sequence
 from enum import IntEnum
-from typing import Any
+from typing import Any, NamedTuple
 
 from protocols.messages import MESSAGE_TYPES
 
@@ -89,7 +90,6 @@ def schema_bytes(schema: dict[str, Any]) -> bytes:
 
 
 # A loop-break injection (hil margins --measure): what the plant added to the command it applied.
-INJECTION_TOPIC = "/plant/injection"
 INJECTION_SCHEMA: dict[str, Any] = {
     "title": "Injection",
     "type": "object",
@@ -101,24 +101,35 @@ INJECTION_SCHEMA: dict[str, Any] = {
     "required": ["seq", "injection_rad"],
 }
 
-# The plant's true state, recorded beside the measured one it sends when a sensor model is on.
-TRUE_STATE_TOPIC = "/plant/true_state"
-
-
 def true_state_document(seq: int, sim_time_us: int, state: tuple[float, ...] | list[float]) -> dict[str, Any]:
     """A /plant/true_state document: the VehicleState schema's fields for state (phi, psi,
     theta, w_x, w_y, w_z) of sample seq."""
     return dict(zip(MESSAGE_SCHEMAS["VehicleState"]["properties"], (seq, sim_time_us, *map(float, state), 0)))
 
 
-# A /plant/step document's fields, in the order the loop hands them to the recorder: a
-# tuple crosses the pipe, and the recorder process builds the document.
-STEP_FIELDS = ("seq", "sim_time_us", "applied_rad", "commanded_rad", "command_seq", "failsafe", "saturated",
-               "rate_limited", "position_limited", "late_ns", "actuations", "saturated_channels")
+class StepRecord(NamedTuple):
+    """What the plant applied in one period: a /plant/step document's fields. A tuple crosses
+    the pipe (logs/pipe_records.py packs it), and the recorder process builds the document."""
+
+    seq: int
+    sim_time_us: int
+    applied_rad: Sequence[float]  # achieved deflections (theta, psi, phi)
+    commanded_rad: Sequence[float]
+    command_seq: int | None  # the state the command in effect answers (None: none yet)
+    failsafe: bool
+    saturated: bool
+    rate_limited: Sequence[bool]
+    position_limited: Sequence[bool]
+    late_ns: int | None  # realtime: lateness of the step against its deadline
+    actuations: Sequence[tuple[int, int | None, int | None]]  # logs.schemas.actuation entries
+    saturated_channels: Sequence[bool]
+
+
+STEP_FIELDS = StepRecord._fields
 
 
 def step_document(values: tuple[Any, ...]) -> dict[str, Any]:
-    """A /plant/step document from its STEP_FIELDS values (sequences become lists)."""
+    """A /plant/step document from a StepRecord (or its plain tuple; sequences become lists)."""
     doc = dict(zip(STEP_FIELDS, values))
     for name in ("applied_rad", "commanded_rad", "rate_limited", "position_limited", "saturated_channels"):
         doc[name] = list(doc.get(name, (False, False, False)))

@@ -6,14 +6,13 @@ one batch share what changes the shape of the computation (servo kind, which cou
 on, rate, substeps, delays, attitude source); the campaign runner groups cases by that.
 Arithmetic follows the scalar code operation for operation, and each lane's random numbers
 come from its own Generator seeded as the scalar run seeds it, in the same order, so a lane
-equals `hil simulate` of its case (tests/test_batch.py, to 1e-9 rad).
+equals `hil simulate` of its case (tests/test_batch_equals_scalar.py, to 1e-9 rad).
 """
 
 from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -62,16 +61,6 @@ class _LaneNoise:
             out[i, :w] = self.buffers[i][self.pos[i]]
             self.pos[i] += 1
         return out
-
-
-@dataclass
-class BatchResult:
-    angles: np.ndarray  # (n, B, 3): phi, psi, theta, true, at each sample
-    achieved: np.ndarray  # (n - 1, B, 3): deflections achieved in each period
-    rate_limited: np.ndarray  # (n - 1, B, 3) bool
-    position_limited: np.ndarray  # (n - 1, B, 3) bool
-    failed: np.ndarray  # (B,) bool: left the model's domain
-    errors: list[str | None]
 
 
 class BatchPlant:

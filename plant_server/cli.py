@@ -11,16 +11,16 @@ from dataclasses import replace
 from pathlib import Path
 
 from logs.recorder import OutputsUnavailable, Recorder
+from logs.run_metadata import run_metadata
 from plant_server.command_timing import COMMAND_TIMINGS, command_timing_label
 from plant_server.scenario import ScenarioError, load_scenario
 from plant_server.server import FAILSAFE_POLICIES, MODES, NoAutopilot, PlantServer, ServerConfig
-from plant_server.versions import versions
-from protocols.cli_types import nonneg_int, positive_float, positive_int, rt_priority
 from protocols.config import add_link_arguments, link_config, open_link
 from protocols.mavlink_signing import SigningKeyError
 from protocols.messages import Node
 from protocols.peer_binding import parse_address
-from protocols.process_tuning import hold_cpu_latency, tune_process
+from rig_support.cli_types import nonneg_int, positive_float, positive_int, rt_priority
+from rig_support.process_tuning import hold_cpu_latency, tune_process
 
 # 4: the run finished but did not test the autopilot (loop never closed, mostly failsafe,
 # recording failed): its summary's "warnings" say why.
@@ -33,8 +33,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_link_arguments(p, "udpin:127.0.0.1:14560")
     p.add_argument("--autopilot-sysid", type=positive_int, metavar="ID",
                    help="MAVLink: obey only this autopilot system id (default: the first heartbeat's)")
-    p.add_argument("--autopilot-address", metavar="HOST:PORT",
-                   help="MAVLink UDP: obey only the autopilot sending from this address (no re-binding)")
+    p.add_argument("--autopilot-address", metavar="HOST[:PORT]",
+                   help="MAVLink UDP: obey only the autopilot sending from this host (any port: a restarted "
+                        "autopilot re-binds) or from this one address (no re-binding)")
     p.add_argument("--mode", choices=MODES, default="realtime")
     p.add_argument("--rate-hz", type=positive_float, help="override the scenario's loop rate")
     p.add_argument("--duration-s", type=positive_float, help="override the scenario's duration")
@@ -133,16 +134,10 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return EXIT_USAGE
     if args.record:
-        meta = {
-            "scenario": {"json": json.dumps(scenario.to_dict()), "name": scenario.name, "source": scenario.source},
-            "run": {"role": "plant-server", "mode": args.mode, "transport": args.transport,
-                    "rate_hz": str(scenario.rate_hz), "duration_s": str(scenario.duration_s),
-                    "failsafe": args.failsafe, "stale_after_periods": str(args.stale_after_periods),
-                    "faults": json.dumps(faults),
-                    "command_timing": command_timing_label(scenario.command_delay, args.mode, args.command_timing),
-                    **labels},
-            "versions": versions(),
-        }
+        meta = run_metadata("plant-server", scenario=scenario, mode=args.mode, transport=args.transport, run={
+            "failsafe": args.failsafe, "stale_after_periods": args.stale_after_periods, "faults": faults,
+            "command_timing": command_timing_label(scenario.command_delay, args.mode, args.command_timing),
+            **labels})
         try:
             recorder = Recorder(args.record, meta, live=args.live, gcs=args.gcs, gcs_rate_hz=args.gcs_rate_hz,
                                 sched_fifo=args.recorder_sched_fifo, cpu=args.recorder_cpu)

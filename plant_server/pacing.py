@@ -10,8 +10,9 @@ waits for can come (plant_server/server.py), so the spin never starves a peer.
 from __future__ import annotations
 
 import time
-from array import array
 from dataclasses import dataclass, field
+
+from rig_support.streaming_stats import StreamingQuantiles
 
 DEFAULT_SPIN_S = 200e-6
 
@@ -21,17 +22,15 @@ class PacerStats:
     periods: int = 0
     misses: int = 0  # a step taken later than its deadline by more than the tolerance
     overruns: int = 0  # fell a whole period behind: the schedule was re-anchored
-    lateness_ns: array = field(default_factory=lambda: array("q"))  # step time - deadline, per period
+    lateness_ns: StreamingQuantiles = field(default_factory=StreamingQuantiles)  # step time - deadline
 
 
 class RealtimePacer:
-    def __init__(self, period_s: float, miss_tolerance_s: float | None = None, spin_s: float = DEFAULT_SPIN_S,
-                 keep_samples: int = 10_000_000) -> None:
+    def __init__(self, period_s: float, miss_tolerance_s: float | None = None, spin_s: float = DEFAULT_SPIN_S) -> None:
         self.period_ns = round(period_s * 1e9)
         self.tolerance_ns = round((period_s / 10 if miss_tolerance_s is None else miss_tolerance_s) * 1e9)
         self.spin_ns = round(spin_s * 1e9)
         self.stats = PacerStats()
-        self.keep_samples = keep_samples
         self.deadline_ns = 0
 
     def start(self, now_ns: int | None = None) -> int:
@@ -52,8 +51,7 @@ class RealtimePacer:
         late = now - self.deadline_ns
         s = self.stats
         s.periods += 1
-        if len(s.lateness_ns) < self.keep_samples:
-            s.lateness_ns.append(late)
+        s.lateness_ns.add(late)
         if late > self.tolerance_ns:
             s.misses += 1
         if late > self.period_ns:

@@ -39,14 +39,13 @@ from __future__ import annotations
 
 import math
 import time
-from array import array
 from dataclasses import dataclass, field
 from typing import Any, TextIO
 
 from logs.loop_metrics import failsafe_flags
 from logs.percentiles import percentiles_us
 from logs.recorder import Recorder
-from logs.schemas import actuation, true_state_document
+from logs.schemas import StepRecord, actuation, true_state_document
 from plant_server.actuator import CHANNELS
 from plant_server.command_timing import COMMAND_TIMINGS, Actuation, ActuationQueue, ModelledTiming, timed
 from plant_server.pacing import RealtimePacer
@@ -66,6 +65,7 @@ from protocols.messages import (
     SwingCommand,
     VehicleState,
 )
+from rig_support.streaming_stats import StreamingQuantiles
 
 MODES = ("realtime", "lockstep")
 STOP_POLL_S = 0.1
@@ -121,7 +121,7 @@ class _Latched:
 @dataclass
 class RunStats:
     steps: int = 0
-    latency_ns: array = field(default_factory=lambda: array("q"))
+    latency_ns: StreamingQuantiles = field(default_factory=StreamingQuantiles)
     failsafe_engaged: int = 0
     failsafe_steps: int = 0
     command_timeouts: int = 0
@@ -238,7 +238,7 @@ class PlantServer:
             tx = self._state_tx_ns.pop(msg.state_seq, None)
             if tx is not None:
                 lat = got.rx_time_ns - tx
-                self.stats.latency_ns.append(lat)
+                self.stats.latency_ns.add(lat)
                 if self.log is not None:  # only the status line drains this
                     self._status_latency.append(lat)
             self._latched = _Latched(msg, got.rx_time_ns)
@@ -366,8 +366,8 @@ class PlantServer:
             self.stats.saturated[name] += flag
         saturated = any(channels) or self.stats.clipped_commands != clipped_before
         self.stats.steps += 1
-        if self.recorder is not None:  # logs.schemas.STEP_FIELDS
-            self.recorder.step(time.monotonic_ns(), (
+        if self.recorder is not None:
+            self.recorder.step(time.monotonic_ns(), StepRecord(
                 k, round(k * 1e6 / self.scenario.rate_hz), tuple(self.plant.applied), self.plant.commanded,
                 self._acting_seq, self._failsafe, saturated, rate_limited, position_limited, late_ns,
                 tuple(actuation(k, self._period_ns, round(a.offset_s * 1e9), a.state_seq) for a in actuations),
@@ -493,9 +493,9 @@ class PlantServer:
                 return
 
     def summary(self, outcome: str, wall_s: float) -> dict[str, Any]:
-        p50, p99, pmax = percentiles_us(self.stats.latency_ns, (50, 99, 100))
+        p50, p99, pmax = self.stats.latency_ns.percentiles_us((50, 99, 100))
         pacer = self._pacer.stats
-        jitter = percentiles_us(pacer.lateness_ns, (99,))[0] if self.config.mode == "realtime" else None
+        jitter = pacer.lateness_ns.percentiles_us((99,))[0] if self.config.mode == "realtime" else None
         return {
             "outcome": outcome,
             "mode": self.config.mode,

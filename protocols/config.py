@@ -5,10 +5,10 @@ from __future__ import annotations
 import argparse
 from dataclasses import dataclass
 
-from protocols.cli_types import positive_int
 from protocols.link import Link, Tap
 from protocols.mavlink_signing import load_key
 from protocols.messages import Node
+from rig_support.cli_types import positive_int
 
 TRANSPORTS = ("mavlink", "can")
 
@@ -24,7 +24,7 @@ class LinkConfig:
     can_bitrate: int | None = None
     # MAVLink, plant side: obey only this autopilot (else the first whose heartbeat arrives).
     peer_system_id: int | None = None
-    peer_address: tuple[str, int] | None = None
+    peer_address: tuple[str, int | None] | None = None  # port None: any port of that host
 
     def __post_init__(self) -> None:
         if self.transport not in TRANSPORTS:

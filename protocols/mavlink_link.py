@@ -57,7 +57,7 @@ class MavlinkLink(Link):
     def __init__(self, role: Node, url: str | None = None, *, tap: Tap | None = None,
                  signing_key: bytes | None = None, require_signed: bool = True,
                  system_id: int | None = None, attitude_every: int = 20,
-                 peer_system_id: int | None = None, peer_address: tuple[str, int] | None = None) -> None:
+                 peer_system_id: int | None = None, peer_address: tuple[str, int | None] | None = None) -> None:
         super().__init__(role, tap)
         self.url = DEFAULT_URL[role] if url is None else url
         self.codec = MavlinkCodec(role, system_id, signing_key=signing_key, require_signed=require_signed,

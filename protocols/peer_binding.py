@@ -35,11 +35,24 @@ class Peer:
         return f"system {self.system_id} component {self.component_id}{where}"
 
 
-def parse_address(text: str) -> tuple[str, int]:
-    """'HOST:PORT' as given to --autopilot-address."""
+def parse_address(text: str) -> tuple[str, int | None]:
+    """'HOST', 'HOST:PORT' or '[V6]:PORT' as given to --autopilot-address (HOST alone: any port of
+    that host). Numeric addresses only: the sender's address is compared as the socket reports it."""
+    import ipaddress
+
+    def numeric(host: str) -> bool:
+        try:
+            ipaddress.ip_address(host)
+        except ValueError:
+            return False
+        return True
+
+    if numeric(text):
+        return text, None
     host, sep, port = text.rpartition(":")
-    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise ValueError(f"--autopilot-address wants HOST:PORT, got {text!r}")
+    host = host[1:-1] if host.startswith("[") and host.endswith("]") else host
+    if not sep or not numeric(host) or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ValueError(f"--autopilot-address wants HOST or HOST:PORT (an IP address), got {text!r}")
     return host, int(port)
 
 
@@ -49,7 +62,7 @@ class PeerBinding:
 
     own_system_id: int
     expect_system_id: int | None = None
-    expect_address: Address = None
+    expect_address: tuple[str, int | None] | None = None  # port None: any port of that host
     peer: Peer | None = None
     rebinds: int = 0
     # Heartbeats that could not bind, for the "no autopilot" message: text -> count.
@@ -61,8 +74,12 @@ class PeerBinding:
             return f"system id {sender.system_id} is this node's own"
         if self.expect_system_id is not None and sender.system_id != self.expect_system_id:
             return f"expected system id {self.expect_system_id}"
-        if self.expect_address is not None and sender.address is not None and sender.address != self.expect_address:
-            return f"expected address {self.expect_address[0]}:{self.expect_address[1]}"
+        if self.expect_address is not None and sender.address is not None:
+            host, port = self.expect_address
+            if sender.address[0] != host:
+                return f"expected host {host}"
+            if port is not None and sender.address[1] != port:
+                return f"expected address {host}:{port}"
         if mav_type is not None and mav_type in _NEVER_A_PEER:
             return f"MAV_TYPE {mav_type} ({_NEVER_A_PEER[mav_type]}) never commands the loop"
         return None
@@ -79,7 +96,7 @@ class PeerBinding:
                     self.peer = sender
                     return None
                 if (sender.system_id, sender.component_id) == (bound.system_id, bound.component_id) \
-                        and self.expect_address is None:
+                        and (self.expect_address is None or self.expect_address[1] is None):
                     self.peer = sender  # the same node restarted on a new port
                     self.rebinds += 1
                     return None

@@ -4,7 +4,7 @@ import subprocess
 
 import pytest
 
-from hil.processes import free_udp_port as _free_udp_port
+from hil.rig.processes import free_udp_port as _free_udp_port
 
 
 @pytest.fixture

@@ -37,12 +37,12 @@ def test_bench_codecs_and_sim_print_figures(capsys):
 
 @pytest.mark.timeout(300)
 def test_bench_placement_prints_every_placement(capsys):
-    from protocols.process_tuning import rt_permitted
+    from rig_support.process_tuning import rt_permitted
 
     assert hil_main(["bench", "placement", "--duration-s", "0.5", "--runs", "1"]) == 0
     out = capsys.readouterr().out
     if rt_permitted()[0]:
-        from hil.bench_placement import PLACEMENTS
+        from hil.bench.placement import PLACEMENTS
 
         rows = [line for line in out.splitlines() if line.startswith(tuple(PLACEMENTS))]
         assert len(rows) == len(PLACEMENTS) and all(row.rstrip().endswith(" 1") for row in rows)  # one run each
@@ -55,7 +55,7 @@ def test_machine_noise_ceiling_counts_the_deadlines_a_gap_makes_late():
     when it falls inside a gap more than the 100 us tolerance before the gap ends."""
     import numpy as np
 
-    from hil.machine_noise import summarise
+    from hil.bench.machine_noise import summarise
 
     gaps_ns = [50_000, 150_000, 2_100_000, 999_000]
     got = summarise(gaps_ns, 1.0)["late_share"]
@@ -74,7 +74,7 @@ def test_machine_noise_ceiling_counts_the_deadlines_a_gap_makes_late():
 
 @pytest.mark.timeout(60)
 def test_machine_noise_measures_in_a_process_of_its_own():
-    from hil.machine_noise import measure
+    from hil.bench.machine_noise import measure
 
     n = measure(None, None, 0.2)
     assert n is not None and 0.15 < n["seconds"] < 0.5
@@ -82,7 +82,7 @@ def test_machine_noise_measures_in_a_process_of_its_own():
 
 
 def test_profile_puts_each_loop_sample_in_its_innermost_category():
-    from hil.bench_profile import LOOP_MARKERS, PLANT_CATEGORIES, categorise
+    from hil.bench.profile import LOOP_MARKERS, PLANT_CATEGORIES, categorise
 
     run = "<module> (plant_server/cli.py:1);main (plant_server/cli.py:2);PlantServer.run (plant_server/server.py:3)"
     lines = [

@@ -16,11 +16,11 @@ import pytest
 from scipy import stats
 
 from autopilot.attitude import AutopilotConfig
-from hil.batch_simulate import simulate_batch
-from hil.campaign_report import spearman, wilson
-from hil.campaign_spec import load_spec
+from hil.campaign.report import spearman, wilson
+from hil.campaign.spec import load_spec
 from hil.cli import main as hil_main
-from hil.simulate import simulate
+from hil.offline.batch import simulate_batch
+from hil.offline.simulate import simulate
 from plant_server.scenario import load_scenario
 
 REPO = Path(__file__).resolve().parents[1]
@@ -225,7 +225,7 @@ def test_a_campaign_writes_cases_summary_and_report(tmp_path, small, capsys):
 
 
 def test_a_failing_batch_is_retried_and_reported(tmp_path, small, monkeypatch, capsys):
-    from hil.campaign import FAIL_ONCE_ENV
+    from hil.campaign.engine import FAIL_ONCE_ENV
 
     monkeypatch.setenv(FAIL_ONCE_ENV, "pd-000-00001")
     out = tmp_path / "retry"
@@ -273,7 +273,7 @@ def test_the_ray_engine_equals_the_local_engine_bit_for_bit(tmp_path, small, cap
 
 def test_a_failing_batch_is_retried_by_ray_and_reported(tmp_path, small, monkeypatch, capsys):
     ray = pytest.importorskip("ray", reason="Ray is the [cluster] extra; make test installs it")
-    from hil.campaign import FAIL_ONCE_ENV
+    from hil.campaign.engine import FAIL_ONCE_ENV
 
     monkeypatch.setenv(FAIL_ONCE_ENV, "fuzzy-000-00002")
     out = tmp_path / "ray-retry"
@@ -310,7 +310,7 @@ def test_the_worst_cases_re_flown_through_the_rig_agree_with_offline(tmp_path, s
 def test_margins_are_campaign_metrics_and_requirements(tmp_path, small, capsys):
     """A margin requirement makes every case compute its margins; each equals hil margins of
     the case's own scenario, and a resume keeps computing them."""
-    from hil.margins import analyse
+    from hil.margins.analysis import analyse
 
     spec_text = small.read_text().replace('runs = 40', 'runs = 6').replace(
         '[requirements]', '[requirements]\n"pitch.pm_deg" = { min = 30 }')
@@ -333,7 +333,7 @@ def test_margins_are_campaign_metrics_and_requirements(tmp_path, small, capsys):
     out2 = tmp_path / "flag"
     assert hil_main(["campaign", "run", str(small), "--runs", "2", "--margins", "--out", str(out2), "--json"]) in (0, 1)
     capsys.readouterr()
-    from hil.campaign import load_manifest
+    from hil.campaign.engine import load_manifest
 
     assert load_manifest(out2)[0].margins
     assert "yaw.gm_db" in pq.read_table(out2 / "cases.parquet").column_names

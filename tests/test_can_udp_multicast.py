@@ -18,8 +18,8 @@ from pathlib import Path
 
 import pytest
 
-from hil.processes import free_udp_port
-from hil.rehearse import Rehearsal, run_rehearsal
+from hil.rig.processes import free_udp_port
+from hil.rig.rehearse import Rehearsal, run_rehearsal
 
 REPO = Path(__file__).resolve().parents[1]
 GROUP = "239.74.163.2"  # python-can's IPv4 default group

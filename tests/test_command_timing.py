@@ -15,7 +15,7 @@ from scipy.integrate import solve_ivp
 
 from autopilot.attitude import AutopilotConfig
 from autopilot.node import AutopilotNode, NodeConfig
-from hil.simulate import simulate
+from hil.offline.simulate import simulate
 from plant_server.command_timing import ActuationQueue, CommandDelay
 from plant_server.scenario import ScenarioError, load_scenario, scenario_from_dict
 from plant_server.server import PlantServer, ServerConfig
@@ -203,7 +203,7 @@ def test_a_bad_delay_on_the_command_line_exits_2(tmp_path):
 @pytest.mark.parametrize(("name", "controller"), [("paper-coupled", "pd"), ("realistic-flight", "fuzzy"),
                                                   ("realistic-flight", "pd"), ("realistic-gimbal", "pd")])
 def test_batch_lanes_with_modelled_delays_equal_the_scalar_loop(name, controller):
-    from hil.batch_simulate import simulate_batch
+    from hil.offline.batch import simulate_batch
 
     delays = [(0.0, 0.0), (0.4e-3, 0.0), (2.5e-3, 0.0), (2.5e-3, 1e-3), (1.3e-3, 1.3e-3), (0.7e-3, 0.2e-3)]
     scenarios = [_delayed(name, d, j, seed=i, duration_s=0.8) for i, (d, j) in enumerate(delays)]
@@ -221,7 +221,7 @@ def test_a_can_recording_replays_within_its_transport_tolerance(tmp_path):
     import json
     import uuid
 
-    from hil.replay import replay, replay_tolerance_rad
+    from hil.offline.replay import replay, replay_tolerance_rad
     from logs.recorder import Recorder
     from logs.recording import read_recording
     from protocols.can_link import CanLink

@@ -14,7 +14,7 @@ from autopilot.attitude import AutopilotConfig
 from autopilot.cli import main as autopilot_main
 from autopilot.fuzzy import SET_NAMES, TABLE_I, FuzzyPDController, MembershipLayout, fuzzy_surface
 from autopilot.pd import PAPER_KD_S, PAPER_KP, PDController, PDGains
-from hil.simulate import simulate
+from hil.offline.simulate import simulate
 from plant_server.scenario import load_scenario
 
 A0, A1, B = 40.91, 0.1264, 48.35

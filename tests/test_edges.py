@@ -20,7 +20,7 @@ from autopilot.attitude import AutopilotConfig
 from autopilot.config import ConfigError, load_autopilot_config
 from autopilot.node import AutopilotNode, NodeConfig
 from hil.cli import main as hil_main
-from hil.fuzz import run_fuzz
+from hil.robustness.fuzz import run_fuzz
 from logs.recorder import SLOW_ENV, Recorder
 from logs.recording import read_recording
 from plant_server import pacing
@@ -56,7 +56,9 @@ def test_pacer_counts_misses_and_reanchors_after_an_overrun(monkeypatch):
     assert p.mark_step() == 300_000 and p.stats.misses == 1 and p.deadline_ns == second + 1_000_000
     clock.now = p.deadline_ns + 2_500_000  # more than a period late: an overrun, re-anchored to now
     assert p.mark_step() == 2_500_000 and p.stats.overruns == 1 and p.deadline_ns == clock.now + 1_000_000
-    assert p.stats.periods == 3 and list(p.stats.lateness_ns) == [50_000, 300_000, 2_500_000]
+    lateness = p.stats.lateness_ns
+    assert p.stats.periods == 3 and len(lateness) == 3
+    assert lateness.percentiles_us((0, 100)) == [50.0, 2500.0]
 
 
 # -- the server loop in-process -----------------------------------------------------------------

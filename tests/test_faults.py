@@ -7,7 +7,7 @@ import random
 
 import pytest
 
-from hil.fault_campaign import run_campaign
+from hil.robustness.faults import run_campaign
 from protocols.faults import Fault, FaultPath, FaultSpecError, paths_for
 
 MS = 1_000_000

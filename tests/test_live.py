@@ -18,7 +18,7 @@ import pytest
 from pymavlink import mavutil
 from websockets.sync.client import connect
 
-from hil.processes import free_tcp_port, free_udp_port, wait_until_ready
+from hil.rig.processes import free_tcp_port, free_udp_port, wait_until_ready
 from logs.recording import read_recording
 
 REPO = Path(__file__).resolve().parents[1]

@@ -82,7 +82,7 @@ def _can_factory():
 
 
 def _mavlink_factory():
-    from hil.processes import free_udp_port
+    from hil.rig.processes import free_udp_port
 
     port = free_udp_port()
     return lambda: (MavlinkLink(Node.PLANT, f"udpin:127.0.0.1:{port}"),

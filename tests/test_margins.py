@@ -16,7 +16,7 @@ from scipy.integrate import quad
 
 from autopilot.attitude import AutopilotConfig
 from autopilot.fuzzy import TABLE_I, fuzzy_surface
-from hil import margins as m
+from hil.margins import analysis as m
 from plant_server.command_timing import CommandDelay, ModelledTiming, timed
 from plant_server.scenario import load_scenario
 
@@ -142,7 +142,7 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, args, needle):
 def test_the_rig_confirms_the_delay_margin_within_a_period(tmp_path):
     """Lockstep (modelled delay) and realtime (a command-path delay fault): a period and a half
     either side of the PD's delay margin on paper-nominal, judged from the recordings."""
-    from hil.margins_rig import rig_check
+    from hil.margins.rig import rig_check
 
     s, c = load_scenario("paper-nominal"), AutopilotConfig("pd")
     rows = m.analyse(s, c)
@@ -159,7 +159,7 @@ def test_the_loop_measured_in_the_rig_equals_the_analysis(tmp_path):
     """A multisine injected at the plant's pitch command in a lockstep rehearsal, the loop
     estimated from the recording alone: within 1 dB and 5 degrees near crossover, and the
     margins derived from the measurement within 10 % of hil margins'."""
-    from hil.margins_measure import measure
+    from hil.margins.measure import measure
 
     r = measure(load_scenario("paper-nominal"), "pd", str(tmp_path))
     near = [f for f in r["frequencies"] if 10.0 <= f["w_rad_s"] <= 60.0]
@@ -173,8 +173,8 @@ def test_the_loop_measured_in_the_rig_equals_the_analysis(tmp_path):
 
 
 def test_the_timing_budget_reads_the_actuation_delay_against_each_channels_delay_margin(tmp_path):
-    from hil.margins_report import budget_for_run, format_budget
-    from hil.simulate import record_offline, simulate
+    from hil.margins.report import budget_for_run, format_budget
+    from hil.offline.simulate import record_offline, simulate
     from logs.loop_metrics import run_results
     from logs.recording import read_recording
 

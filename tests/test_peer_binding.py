@@ -13,11 +13,11 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
 from hil.cli import main as hil_main
-from hil.rehearse import Rehearsal, run_rehearsal
+from hil.rig.rehearse import Rehearsal, run_rehearsal
 from logs.recording import read_recording
 from protocols.mavlink_link import MavlinkLink
 from protocols.messages import Guidance, Health, Heartbeat, Mode, Node, PlantAnnouncement, SwingCommand, VehicleState
-from protocols.peer_binding import Peer, PeerBinding
+from protocols.peer_binding import Peer, PeerBinding, parse_address
 
 BEAT = Heartbeat(Node.AUTOPILOT, Mode.WAITING, Health.OK)
 CMD = SwingCommand(0, 0, 0.1, 0.0, 0.0)
@@ -58,6 +58,26 @@ def test_a_ground_station_never_binds_and_a_fixed_address_never_rebinds():
     assert b.admit(Peer(255, 190, ("127.0.0.1", 5000)), BEAT, mav_type=mavlink2.MAV_TYPE_GCS) is not None
     assert b.admit(Peer(2, 1, ("127.0.0.1", 5000)), BEAT, mav_type=mavlink2.MAV_TYPE_GENERIC) is None
     assert b.admit(Peer(2, 1, ("127.0.0.1", 5001)), BEAT).reason == "unexpected_sender"
+
+
+def test_a_host_alone_binds_any_port_of_it_and_rebinds_a_restarted_autopilot():
+    b = PeerBinding(1, expect_address=("10.77.0.2", None))
+    assert b.admit(Peer(2, 1, ("10.77.0.3", 40000)), BEAT).reason == "unexpected_sender"  # another host
+    assert b.admit(Peer(2, 1, ("10.77.0.2", 40000)), BEAT) is None
+    assert b.admit(Peer(2, 1, ("10.77.0.2", 40001)), BEAT) is None and b.rebinds == 1  # restarted: new port
+    assert b.admit(Peer(2, 1, ("10.77.0.2", 40000)), CMD).reason == "unexpected_sender"  # the old port
+
+
+@pytest.mark.parametrize("text, expected", [("10.77.0.2", ("10.77.0.2", None)), ("10.77.0.2:5000", ("10.77.0.2", 5000)),
+                                            ("::1", ("::1", None))])
+def test_autopilot_address_takes_a_host_or_host_and_port(text, expected):
+    assert parse_address(text) == expected
+
+
+@pytest.mark.parametrize("text", ["", "host.example", "10.77.0.2:0", "10.77.0.2:99999", "10.77.0.2:x"])
+def test_a_bad_autopilot_address_is_refused(text):
+    with pytest.raises(ValueError, match="HOST or HOST:PORT"):
+        parse_address(text)
 
 
 def _client(port: int, system_id: int):

@@ -16,7 +16,7 @@ from scipy.integrate import solve_ivp
 from autopilot.attitude import AutopilotConfig
 from autopilot.node import AutopilotNode, NodeConfig
 from hil.cli import main as hil_main
-from hil.simulate import record_offline, simulate
+from hil.offline.simulate import record_offline, simulate
 from logs.recorder import Recorder
 from logs.recording import read_recording
 from plant_server.actuator import ActuatorConfig

@@ -8,8 +8,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hil.rehearse import Rehearsal, run_rehearsal
-from hil.replay import replay, replay_tolerance_rad
+from hil.offline.replay import replay, replay_tolerance_rad
+from hil.rig.rehearse import Rehearsal, run_rehearsal
 from logs.recording import read_recording
 
 pytestmark = pytest.mark.timeout(300)

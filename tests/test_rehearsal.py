@@ -18,8 +18,8 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from autopilot.attitude import AutopilotConfig
-from hil.rehearse import Rehearsal, run_rehearsal
-from hil.simulate import simulate
+from hil.offline.simulate import simulate
+from hil.rig.rehearse import Rehearsal, run_rehearsal
 from logs.loop_metrics import run_results
 from logs.recording import read_recording
 from plant_server.scenario import load_scenario

@@ -11,7 +11,7 @@ import pytest
 from mcap.writer import Writer
 
 from hil.cli import main as hil_main
-from hil.review import EXIT_FOREIGN, EXIT_PARTIAL, EXIT_UNREADABLE
+from hil.rig.review import EXIT_FOREIGN, EXIT_PARTIAL, EXIT_UNREADABLE
 from logs.recorder import McapSink
 from logs.recording import read_recording
 from logs.schemas import MESSAGE_SCHEMAS
@@ -165,7 +165,7 @@ def test_truncated_recording_gives_partial_results(known, tmp_path, capsys):
 
 
 def test_truncated_mid_chunk_keeps_the_chunks_before(tmp_path, capsys, free_udp_port):
-    from hil.rehearse import Rehearsal, run_rehearsal
+    from hil.rig.rehearse import Rehearsal, run_rehearsal
 
     rec = tmp_path / "run.mcap"
     run_rehearsal(Rehearsal("paper-nominal", "mavlink", "lockstep", "pd", str(rec), free_udp_port, quiet=True))

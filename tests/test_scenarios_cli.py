@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from hil.cli import main as hil_main
-from hil.reproduce import PAPER_TABLE_II, pd_closed_form_sse
+from hil.studies.reproduce import PAPER_TABLE_II, pd_closed_form_sse
 from plant_server.scenario import ScenarioError, load_scenario, preset_names
 
 REPO = Path(__file__).resolve().parents[1]

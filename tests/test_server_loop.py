@@ -12,7 +12,7 @@ import pytest
 
 from autopilot.attitude import AutopilotConfig
 from autopilot.node import AutopilotNode, NodeConfig
-from hil.simulate import simulate
+from hil.offline.simulate import simulate
 from logs.recorder import Recorder
 from logs.recording import read_recording
 from plant_server.scenario import load_scenario
@@ -97,7 +97,7 @@ def test_lockstep_command_timeout_engages_failsafe_and_steps_on():
 
 
 def test_bus_logger_sees_every_frame_both_nodes_sent(tmp_path):
-    from hil.bus_logger import record_bus
+    from hil.rig.bus_logger import record_bus
 
     channel = f"hil-{uuid.uuid4().hex[:8]}"
     done = threading.Event()

@@ -63,7 +63,7 @@ def test_failsafe_time_is_flagged_in_the_summary_and_the_review_without_changing
     share = 100 * summary["failsafe_steps"] / summary["steps"]
     assert summary["flags"] == [f"{summary['failsafe_steps']} of {summary['steps']} steps ({share:.1f} %) "
                                 "flown in failsafe"]
-    from hil.review import format_review, load
+    from hil.rig.review import format_review, load
 
     _, doc = load(out)
     assert doc["flags"] == summary["flags"]

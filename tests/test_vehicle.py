@@ -10,7 +10,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from autopilot.attitude import AutopilotConfig
-from hil.simulate import simulate
+from hil.offline.simulate import simulate
 from plant_server.actuator import SwingLimiter
 from plant_server.plant import Plant
 from plant_server.scenario import load_scenario

@@ -19,8 +19,8 @@ from pathlib import Path
 import cantools
 import pytest
 
-from hil.processes import free_udp_port, wait_until_ready
-from hil.rehearse import Rehearsal, run_rehearsal
+from hil.rig.processes import free_udp_port, wait_until_ready
+from hil.rig.rehearse import Rehearsal, run_rehearsal
 from logs.recording import read_recording
 from protocols.can_link import vcan0_available
 
@@ -43,11 +43,12 @@ def _can(tmp_path, name, **kw):
 
 @pytest.mark.parametrize("scenario", ["paper-nominal", "paper-coupled"])
 def test_can_lockstep_metrics_match_mavlink_lockstep(tmp_path, scenario):
-    can_res = _can(tmp_path, "can", scenario=scenario, mode="lockstep", controller="pd")
+    # 1 s of the 3 s scenarios: the step response is settled by then, and the VM is slow.
+    can_res = _can(tmp_path, "can", scenario=scenario, mode="lockstep", controller="pd", duration_s=1.0)
     mav_res = run_rehearsal(Rehearsal(scenario, "mavlink", "lockstep", "pd", str(tmp_path / "mav.mcap"),
-                                      free_udp_port(), quiet=True))
+                                      free_udp_port(), duration_s=1.0, quiet=True))
     assert can_res["exit_status"]["plant"] == 0 and mav_res["exit_status"]["plant"] == 0
-    assert can_res["loop"]["rejected"] == {} and can_res["loop"]["states_answered"] == 3001
+    assert can_res["loop"]["rejected"] == {} and can_res["loop"]["states_answered"] == 1001
     for channel, metrics in mav_res["results"]["pd"].items():
         for name, value in metrics.items():
             other = can_res["results"]["pd"][channel][name]

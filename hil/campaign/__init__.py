@@ -1,0 +1,1 @@
+"""Dispersion campaigns: spec, engine (local and Ray), report, cases, re-flights through the rig, CLI."""

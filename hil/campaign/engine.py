@@ -1,0 +1,283 @@
+"""`hil campaign run|resume|show|compare|rerun|scenario`: dispersion campaigns.
+
+Cases are grouped into batches of lanes that share a structure (plant_server/batch.py) and
+flown by the batch engine (hil/offline/batch.py), each case by each controller. A manifest
+(DIR/campaign.json) lists the batches; each finished batch is one Parquet file in
+DIR/batches/, so an interrupted campaign (Ctrl-C, a lost node) resumes by running only the
+missing ones. Engines: `local` (a process pool over the machine's cores) and `ray` (the same
+batches as Ray tasks, retried by Ray). Results never depend on the engine, the worker count
+or the order of completion: each lane is its case alone.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import sys
+import time
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from hil.campaign.spec import CampaignSpec, SpecError, parse_spec
+from logs.run_metadata import versions
+from plant_server.scenario import ScenarioError, scenario_from_dict
+
+MANIFEST = "campaign.json"
+BATCHES = "batches"
+# Test hook: fail the first attempt of this batch id (tests of retries and reporting).
+FAIL_ONCE_ENV = "HIL_CAMPAIGN_TEST_FAIL_ONCE"
+
+
+@dataclass(frozen=True)
+class Batch:
+    id: str
+    controller: str
+    cases: tuple[int, ...]
+
+
+def plan(spec: CampaignSpec) -> list[Batch]:
+    """Deterministic batches: cases in order, grouped by controller and structure, chunked."""
+    from plant_server.batch import structure_of
+
+    groups: dict[Any, list[int]] = defaultdict(list)
+    for case in range(spec.runs):
+        try:
+            scenario, _ = spec.case(spec.draws(case), spec.controllers[0])
+            key = repr(structure_of(scenario))
+        except (ScenarioError, ValueError):
+            key = "invalid"  # reported per case by the batch
+        groups[key].append(case)
+    batches = []
+    for controller in spec.controllers:
+        for gi, key in enumerate(sorted(groups)):
+            cases = groups[key]
+            for start in range(0, len(cases), spec.batch_size):
+                batches.append(Batch(f"{controller}-{gi:03d}-{start // spec.batch_size:05d}", controller,
+                                     tuple(cases[start:start + spec.batch_size])))
+    return batches
+
+
+def run_batch(spec: CampaignSpec, batch: Batch, fail_marker: str | None = None) -> list[dict[str, Any]]:
+    """Fly one batch; one row per case (a case whose drawn values the scenario refuses, or
+    whose model diverged, is a row with failed and its error)."""
+    from hil.offline.batch import simulate_batch
+
+    if fail_marker and batch.id == os.environ.get(FAIL_ONCE_ENV) and not Path(fail_marker).exists():
+        Path(fail_marker).write_text("failed once\n")
+        raise RuntimeError(f"injected failure of batch {batch.id}")
+    rows: dict[int, dict[str, Any]] = {}
+    lanes, scenarios, configs = [], [], []
+    for case in batch.cases:
+        values = spec.draws(case)
+        rows[case] = {"case": case, "controller": batch.controller, **values}
+        try:
+            scenario, config = spec.case(values, batch.controller)
+        except (ScenarioError, ValueError) as exc:
+            rows[case].update(failed=True, error=f"invalid case: {exc}")
+            continue
+        lanes.append(case)
+        scenarios.append(scenario)
+        configs.append(config)
+    if lanes:
+        result = simulate_batch(scenarios, configs)
+        for case, metrics in zip(lanes, result.metrics):
+            rows[case].update(metrics)
+    if spec.margins:
+        from hil.margins.analysis import case_margins
+
+        for case, scenario, config in zip(lanes, scenarios, configs):
+            rows[case].update(case_margins(scenario, config))
+    return [rows[c] for c in batch.cases]
+
+
+def _write_batch(out: Path, batch: Batch, rows: list[dict[str, Any]], columns: list[str]) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pa.Table.from_pylist([{c: r.get(c) for c in columns} for r in rows], schema=_schema(columns, rows))
+    tmp = out / BATCHES / f".{batch.id}.parquet.tmp"
+    pq.write_table(table, tmp)
+    tmp.replace(out / BATCHES / f"{batch.id}.parquet")  # whole files only: a batch is done or absent
+
+
+def _schema(columns: list[str], rows: list[dict[str, Any]]) -> Any:
+    import pyarrow as pa
+
+    fields = []
+    for c in columns:
+        if c in ("case",):
+            t = pa.int64()
+        elif c in ("controller", "error"):
+            t = pa.string()
+        elif c == "failed":
+            t = pa.bool_()
+        else:  # drawn values keep their type (a choice of strings, integers, booleans); metrics are floats
+            sample = next((r[c] for r in rows if r.get(c) is not None), None)
+            t = pa.bool_() if isinstance(sample, bool) else pa.string() if isinstance(sample, str) else \
+                pa.int64() if isinstance(sample, int) else pa.float64()
+        fields.append(pa.field(c, t))
+    return pa.schema(fields)
+
+
+def columns_of(spec: CampaignSpec) -> list[str]:
+    return ["case", "controller", *spec.dispersions, *spec.metrics, "failed", "error"]
+
+
+def write_manifest(out: Path, spec: CampaignSpec, batches: list[Batch], engine: str) -> None:
+    doc = {"name": spec.name, "spec_source": spec.source, "spec_text": spec.text, "runs": spec.runs,
+           "seed": spec.seed, "controllers": list(spec.controllers), "base_scenario": spec.base.to_dict(),
+           "engine": engine, "versions": versions(),
+           "batches": [{"id": b.id, "controller": b.controller, "cases": list(b.cases)} for b in batches]}
+    (out / MANIFEST).write_text(json.dumps(doc, indent=1), encoding="utf-8")
+
+
+def load_manifest(out: Path) -> tuple[CampaignSpec, list[Batch], dict[str, Any]]:
+    path = out / MANIFEST
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise SpecError(f"{path}: not a campaign folder ({exc})") from None
+    base = scenario_from_dict(doc["base_scenario"], f"{path} base scenario")
+    spec = parse_spec(doc["spec_text"], doc["spec_source"], Path(doc["spec_source"]).parent, doc["runs"], base)
+    batches = [Batch(b["id"], b["controller"], tuple(b["cases"])) for b in doc["batches"]]
+    return spec, batches, doc
+
+
+def missing_batches(out: Path, batches: list[Batch]) -> list[Batch]:
+    return [b for b in batches if not (out / BATCHES / f"{b.id}.parquet").exists()]
+
+
+class Interrupted(RuntimeError):
+    pass
+
+
+def execute(spec: CampaignSpec, batches: list[Batch], out: Path, engine: str = "local", workers: int | None = None,
+            address: str | None = None, progress: Any = None) -> dict[str, Any]:
+    """Run the missing batches with the engine; returns {"ran": [...], "failed": {id: error}}."""
+    (out / BATCHES).mkdir(parents=True, exist_ok=True)
+    todo = missing_batches(out, batches)
+    columns = columns_of(spec)
+    total = sum(len(b.cases) for b in batches)
+    done = total - sum(len(b.cases) for b in todo)
+    marker = str(out / ".fail-once-marker")
+    report: dict[str, Any] = {"ran": [], "failed": {}, "retried": []}
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, initial=done, unit="case", desc=spec.name, dynamic_ncols=True)
+    start = time.monotonic()
+    try:
+        if engine == "ray":
+            # Ray prints its own notices (a task retried, a worker lost) on the driver's stdout,
+            # which belongs to --json's document: send them to stderr.
+            with contextlib.redirect_stdout(sys.stderr):
+                _execute_ray(spec, todo, out, columns, workers, address, marker, report, bar)
+        else:
+            _execute_local(spec, todo, out, columns, workers, marker, report, bar)
+    except KeyboardInterrupt:
+        raise Interrupted(f"interrupted: {len(missing_batches(out, batches))} of {len(batches)} batches still to "
+                          f"run; finished ones are kept in {out / BATCHES}: hil campaign resume {out}") from None
+    finally:
+        if bar is not None:
+            bar.close()
+    report["wall_s"] = time.monotonic() - start
+    report["cases"] = sum(len(b.cases) for b in todo)
+    return report
+
+
+def _execute_local(spec: CampaignSpec, todo: list[Batch], out: Path, columns: list[str], workers: int | None,
+                   marker: str, report: dict[str, Any], bar: Any) -> None:
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    workers = workers or os.cpu_count() or 1
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        pending = {pool.submit(run_batch, spec, b, marker): b for b in todo}
+        try:
+            while pending:
+                retry = {}
+                for future in as_completed(pending):
+                    b = pending[future]
+                    try:
+                        rows = future.result()
+                    except Exception as exc:  # the local engine retries once, as Ray would
+                        if b.id in report["retried"]:
+                            report["failed"][b.id] = f"{type(exc).__name__}: {exc}"
+                            continue
+                        report["retried"].append(b.id)
+                        retry[pool.submit(run_batch, spec, b, marker)] = b
+                        continue
+                    _write_batch(out, b, rows, columns)
+                    report["ran"].append(b.id)
+                    if bar is not None:
+                        bar.update(len(b.cases))
+                pending = retry
+        except KeyboardInterrupt:
+            for f in pending:
+                f.cancel()
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+
+
+def _execute_ray(spec: CampaignSpec, todo: list[Batch], out: Path, columns: list[str], workers: int | None,
+                 address: str | None, marker: str, report: dict[str, Any], bar: Any) -> None:
+    try:
+        import ray
+    except ImportError:
+        raise SpecError("the ray engine needs Ray: pip install -e '.[cluster]'") from None
+    address = address or os.environ.get("RAY_ADDRESS")
+    if not ray.is_initialized():
+        if address:
+            ray.init(address=address, log_to_driver=False)
+        else:  # no cluster: a local Ray on this machine's cores, on loopback only
+            ray.init(num_cpus=workers or os.cpu_count(), include_dashboard=False, log_to_driver=False,
+                     _node_ip_address="127.0.0.1")
+    remote = ray.remote(max_retries=2, retry_exceptions=True)(_ray_batch)
+    spec_ref = ray.put(spec)
+    refs = {remote.remote(spec_ref, b, marker, os.environ.get(FAIL_ONCE_ENV)): b for b in todo}
+    try:
+        while refs:
+            ready, _ = ray.wait(list(refs), num_returns=1)
+            for ref in ready:
+                b = refs.pop(ref)
+                try:
+                    rows, attempts = ray.get(ref)
+                except Exception as exc:  # retries exhausted
+                    report["failed"][b.id] = f"{type(exc).__name__}: {exc}"
+                    continue
+                if attempts > 1:
+                    report["retried"].append(b.id)
+                _write_batch(out, b, rows, columns)
+                report["ran"].append(b.id)
+                if bar is not None:
+                    bar.update(len(b.cases))
+    except KeyboardInterrupt:
+        for ref in refs:
+            ray.cancel(ref, force=True)
+        raise
+
+
+def _ray_batch(spec: CampaignSpec, batch: Batch, marker: str, fail_once: str | None) -> tuple[list, int]:
+    if fail_once:
+        os.environ[FAIL_ONCE_ENV] = fail_once
+    attempts = 2 if Path(marker).exists() and batch.id == fail_once else 1
+    return run_batch(spec, batch, marker), attempts
+
+
+def collect(out: Path, spec: CampaignSpec, batches: list[Batch]) -> Any:
+    """All batches into DIR/cases.parquet, ordered by case and controller."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    tables = [pq.read_table(out / BATCHES / f"{b.id}.parquet") for b in batches
+              if (out / BATCHES / f"{b.id}.parquet").exists()]
+    table = pa.concat_tables(tables, promote_options="permissive") if tables else pa.table({})
+    if table.num_rows:
+        order = sorted(range(table.num_rows), key=lambda i: (table["case"][i].as_py(),
+                                                             spec.controllers.index(table["controller"][i].as_py())))
+        table = table.take(order)
+    pq.write_table(table, out / "cases.parquet")
+    return table

@@ -1,0 +1,238 @@
+"""`hil margins`: the tables, the amplitude study of the fuzzy PD, the plots and the timing budget."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from autopilot.attitude import AutopilotConfig
+from hil.margins import analysis as m
+from logs.plotting import save_figure
+from logs.tables import format_table
+from plant_server.scenario import Scenario
+
+AMPLITUDES_RAD = (1e-3, 0.01, 0.05, 0.1, 0.2, 0.5, 1.0)
+
+
+def _f(v: float | None, digits: int = 1) -> str:
+    return "-" if v is None else ("inf" if math.isinf(v) else f"{v:.{digits}f}")
+
+
+def format_rows(rows: list[dict[str, Any]]) -> str:
+    out = []
+    for r in rows:
+        slopes = r.get("slopes")
+        out.append([r["controller"], r["point"], r["channel"],
+                    f"{_f(r['gm_db'])} @ {_f(r['gm_w_rad_s'], 0)}", f"{_f(r['pm_deg'])} @ {_f(r['pc_w_rad_s'], 1)}",
+                    _f(r["dm_ms"], 2), "-" if r["disk_alpha"] is None else
+                    f"{r['disk_alpha']:.2f} ({_f(r['disk_gm_db'])} dB, {_f(r['disk_pm_deg'])} deg)",
+                    "-" if slopes is None else _f(slopes["dm_ms"], 2),
+                    "stable" if r["stable"] else f"UNSTABLE (|z| {r['closed_loop_radius']:.4f})"])
+    return format_table(["controller", "frozen time", "channel", "GM [dB] @ [rad/s]", "PM [deg] @ [rad/s]",
+                         "DM [ms]", "disk margin", "DM slopes [ms]", "small-signal loop"], out)
+
+
+def amplitude_study(scenario: Scenario, config: AutopilotConfig, channel: int = 0,
+                    amplitudes: tuple[float, ...] = AMPLITUDES_RAD) -> list[dict[str, Any]]:
+    """The fuzzy PD's margins with its describing function at error amplitude A (first
+    schedule point): how much delay the loop bears as the error grows."""
+    period = 1.0 / scenario.rate_hz
+    w = m.frequency_grid(period)
+    p = m.plant_response(scenario, w, m.schedule_points(scenario)[0][1])
+    rows = []
+    for a in amplitudes:
+        c = m.controller_response(config, w, period, amplitude_rad=a)
+        rows.append({"amplitude_rad": a, **m.margins_of(m.broken_loop(p, c, channel), w).as_dict()})
+    return rows
+
+
+def format_amplitudes(rows: list[dict[str, Any]], channel: str) -> str:
+    return format_table(["error amplitude [rad]", "GM [dB]", "PM [deg]", "crossover [rad/s]", "DM [ms]"],
+                        [[f"{r['amplitude_rad']:g}", _f(r["gm_db"]), _f(r["pm_deg"]), _f(r["pc_w_rad_s"]),
+                          _f(r["dm_ms"], 2)] for r in rows]) + f"\n(the fuzzy PD's {channel} loop, describing function)"
+
+
+def format_time_domain(td: dict[str, Any], rows: list[dict[str, Any]]) -> str:
+    judged = td["channels_judged"]
+    dm = [r["dm_ms"] for r in rows if r["channel"] in judged and r["dm_ms"] is not None]
+    gm = [r["gm_db"] for r in rows if r["channel"] in judged and r["gm_db"] is not None]
+    lines = [f"time domain (batch engine, {td['run_s']:.1f} s runs, judged on {', '.join(judged)}):",
+             f"  delay: stable at {_f(td['delay_stable_ms'], 2)} ms, envelope grows at "
+             f"{_f(td['delay_unstable_ms'], 2)} ms; frequency domain: {_f(min(dm), 2) if dm else '-'} ms"]
+    if "gain_stable_db" in td:
+        lines.append(f"  gain: stable at {_f(td['gain_stable_db'], 2)} dB, grows at {_f(td['gain_unstable_db'], 2)} dB "
+                     f"({td['gain_sweep_note']}); frequency domain: {_f(min(gm), 2) if gm else '-'} dB")
+    return "\n".join(lines)
+
+
+def write_plots(scenario: Scenario, configs: list[AutopilotConfig], rows: list[dict[str, Any]],
+                out: Path) -> list[Path]:
+    """Bode plots of each broken loop (first schedule point), gain and phase margins marked."""
+    from logs.plotting import pyplot
+
+    plt = pyplot()
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    t0 = m.schedule_points(scenario)[0][1]
+    for config in configs:
+        fig, axes = plt.subplots(2, 3, figsize=(13, 6), sharex=True)
+        for i, ch in enumerate(m.CHANNELS):
+            w, loop = m.loop_for_plot(scenario, config, i, t0)
+            mag, ph = 20 * np.log10(np.abs(loop)), np.degrees(np.unwrap(np.angle(loop)))
+            axes[0, i].semilogx(w, mag)
+            axes[0, i].axhline(0.0, color="grey", lw=0.8)
+            axes[1, i].semilogx(w, ph)
+            axes[1, i].axhline(-180.0, color="grey", lw=0.8)
+            r = next(x for x in rows if x["channel"] == ch and x["controller"] == config.controller)
+            if r["pc_w_rad_s"]:
+                axes[0, i].axvline(r["pc_w_rad_s"], color="tab:green", ls="--", lw=0.8)
+                axes[1, i].axvline(r["pc_w_rad_s"], color="tab:green", ls="--", lw=0.8,
+                                   label=f"PM {_f(r['pm_deg'])} deg, DM {_f(r['dm_ms'], 1)} ms")
+            if r["gm_w_rad_s"]:
+                axes[0, i].axvline(r["gm_w_rad_s"], color="tab:red", ls="--", lw=0.8,
+                                   label=f"GM {_f(r['gm_db'])} dB")
+            axes[0, i].set_title(f"{ch}: L(e^jwT), {config.controller}")
+            axes[1, i].set_xlabel("w [rad/s]")
+            for ax in axes[:, i]:
+                ax.grid(True, which="both", alpha=0.3)
+                if ax.get_legend_handles_labels()[0]:
+                    ax.legend(fontsize=7)
+        axes[0, 0].set_ylabel("|L| [dB]")
+        axes[1, 0].set_ylabel("arg L [deg]")
+        fig.suptitle(f"hil margins: {scenario.name} at {scenario.rate_hz:g} Hz ({m.schedule_points(scenario)[0][0]})")
+        path = out / f"margins-{scenario.name}-{config.controller}.png"
+        save_figure(fig, path, dpi=110)
+        written.append(path)
+    return written
+
+
+# -- the timing budget -------------------------------------------------------------------------------
+DEFAULT_BUDGET = 0.10
+
+
+def timing_budget(scenario: Scenario, config: AutopilotConfig, delay_us: dict[str, float | None],
+                  budget: float = DEFAULT_BUDGET, flown_s: float | None = None) -> dict[str, Any]:
+    """The loop's measured actuation delay (p50, p99, max) as a share of each channel's delay
+    margin at the tightest schedule point of the flown time (margins without a modelled delay:
+    the measured delay is the loop's own). Flags p99 above `budget` of the margin, or max above it."""
+    # The campaign's coarser grid and no eigenvalues: the budget needs the delay margins only,
+    # and runs after every rehearsal (under the VM's emulated CPU too).
+    rows = m.analyse(replace_delay(scenario), config, n_frequencies=m.CAMPAIGN_FREQUENCIES, with_radius=False)
+    points = m.schedule_points(scenario)
+    if flown_s is not None and scenario.schedule is not None:
+        inside = [t for _, t in points if t <= flown_s + 1e-9] or [points[0][1]]
+        rows = [r for r in rows if r["time_s"] in inside]
+    out: dict[str, Any] = {"budget": budget, "channels": {}, "flags": []}
+    for ch in m.CHANNELS:
+        ch_rows = [r for r in rows if r["channel"] == ch]
+        finite = [r for r in ch_rows if r["dm_ms"] is not None]
+        if not finite:
+            out["channels"][ch] = {"dm_ms": None, "point": None, "note": "no delay margin: the small-signal loop "
+                                   "is unstable"}
+            out["flags"].append(f"{ch}: the small-signal loop has no delay margin")
+            continue
+        tight = min(finite, key=lambda r: r["dm_ms"])
+        dm_us = tight["dm_ms"] * 1e3
+        shares = {k: (None if v is None else v / dm_us) for k, v in delay_us.items()}
+        out["channels"][ch] = {"dm_ms": tight["dm_ms"], "point": tight["point"], "share": shares}
+        if shares.get("p99_us") is not None and shares["p99_us"] > budget:
+            out["flags"].append(f"{ch}: actuation delay p99 is {100 * shares['p99_us']:.1f} % of the delay margin "
+                                f"(budget {100 * budget:g} %)")
+        if shares.get("max_us") is not None and shares["max_us"] > 1.0:
+            out["flags"].append(f"{ch}: actuation delay max exceeds the delay margin ({delay_us['max_us']:.0f} us "
+                                f"against {dm_us:.0f} us)")
+    return out
+
+
+def replace_delay(scenario: Scenario) -> Scenario:
+    from dataclasses import replace
+
+    from plant_server.command_timing import CommandDelay
+
+    return replace(scenario, command_delay=CommandDelay())
+
+
+def format_budget(b: dict[str, Any]) -> str:
+    rows = []
+    for ch, c in b["channels"].items():
+        if c["dm_ms"] is None:
+            rows.append([ch, "-", "-", "-", "-", "-"])
+            continue
+        s = c["share"]
+        rows.append([ch, f"{c['dm_ms']:.2f}", c["point"], *(f"{100 * s[k]:.2f} %" if s.get(k) is not None else "-"
+                                                             for k in ("p50_us", "p99_us", "max_us"))])
+    text = format_table(["channel", "delay margin [ms]", "tightest point", "p50 share", "p99 share", "max share"], rows)
+    flags = b["flags"] or [f"within budget (p99 under {100 * b['budget']:g} % of every delay margin)"]
+    return "timing budget: actuation delay against the delay margin\n" + text + "\n" + "\n".join(
+        f"  {'FLAG: ' if b['flags'] else ''}{f}" for f in flags)
+
+
+def budget_for_run(run: Any, loop: dict[str, Any], budget: float = DEFAULT_BUDGET) -> dict[str, Any] | None:
+    """The timing budget of a recorded run: its scenario and controller (with the recorded
+    autopilot configuration) from the metadata, its actuation delay from the step records."""
+    from autopilot.config import autopilot_config_from_text
+    from plant_server.scenario import scenario_from_dict
+
+    delay = loop.get("actuation_delay")
+    if delay is None or run.scenario is None:
+        return None
+    controller = run.run.get("label.controller")
+    if controller not in ("pd", "fuzzy"):
+        return {"unavailable": "the recording does not say which controller flew (label.controller)"}
+    try:
+        scenario = scenario_from_dict(run.scenario, source=f"{run.path} (recorded scenario)")
+        text = run.run.get("label.autopilot_config")
+        config = AutopilotConfig(controller) if text is None else autopilot_config_from_text(
+            text, controller, f"{run.path} (recorded autopilot config)")
+        steps = loop.get("steps") or 0
+        out = timing_budget(scenario, config, delay, budget, flown_s=steps / scenario.rate_hz)
+    except (m.MarginsError, ValueError) as exc:
+        return {"unavailable": str(exc)}
+    out["controller"] = controller
+    return out
+
+
+def format_limit_cycle(lc: dict[str, Any]) -> str:
+    pred, sim = lc["predicted"], lc["simulated"]
+    lines = ["\nthe small-signal loop is unstable: the oscillation grows until the stop and the rate limit hold it "
+             f"(pitch; {pred['note']}):"]
+    cycle = pred.get("cycle")
+    if cycle is None:
+        lines.append(f"  predicted: {pred.get('verdict', 'no phase crossover found')}")
+    else:
+        lines.append(f"  predicted: a limit cycle of {cycle['amplitude_rad']:.3f} rad at "
+                     f"{cycle['frequency_hz']:.2f} Hz ({cycle['w_rad_s']:.2f} rad/s) about an error of "
+                     f"{cycle['bias_rad']:+.3f} rad")
+    lines.append(f"  simulated (hil simulate, {sim['run_s']:g} s, second half): {sim['amplitude_rad']:.3f} rad at "
+                 f"{sim['frequency_hz']:.2f} Hz")
+    if cycle is not None:
+        lines.append(f"  frequency error {100 * (cycle['frequency_hz'] / sim['frequency_hz'] - 1):+.0f} %, "
+                     f"amplitude error {100 * (cycle['amplitude_rad'] / sim['amplitude_rad'] - 1):+.0f} %")
+    return "\n".join(lines)
+
+
+def format_rig(rig: dict[str, Any]) -> str:
+    rows = [[r["mode"], f"{r['delay_asked_ms']:.2f}", _f(r["actuation_delay_p50_ms"], 2),
+             "grows" if r["grows"] else "decays", "grows" if r["expected_to_grow"] else "decays",
+             "yes" if r["agrees"] else "NO", str(r["stale_after_periods"])] for r in rig["runs"]]
+    return (f"the rig around the delay margin ({rig['boundary_ms']:.2f} ms; judged from each recording):\n"
+            + format_table(["mode", "delay asked [ms]", "actuation delay p50 [ms]", "envelope", "expected",
+                            "agrees", "watchdog raised to [periods]"], rows))
+
+
+def format_measured(r: dict[str, Any]) -> str:
+    rows = [[f"{f['w_rad_s']:.1f}", f"{f['measured_db']:.2f}", f"{f['analysis_db']:.2f}",
+             f"{f['measured_db'] - f['analysis_db']:+.3f}", f"{f['measured_deg']:.2f}", f"{f['analysis_deg']:.2f}",
+             f"{(f['measured_deg'] - f['analysis_deg'] + 180) % 360 - 180:+.3f}"] for f in r["frequencies"]]
+    mm, an = r["measured"], r["analysis"]
+    return (f"the pitch loop measured in the rig (lockstep, MAVLink; a multisine of {r['amplitude_rad']:g} rad per "
+            f"sine at the plant's pitch command, {r['window_s']:g} s after {r['settle_s']:g} s):\n"
+            + format_table(["w [rad/s]", "|L| measured [dB]", "analysis [dB]", "diff", "arg L measured [deg]",
+                            "analysis [deg]", "diff"], rows)
+            + f"\n  from the measurement: PM {_f(mm['pm_deg'], 2)} deg at {_f(mm['pc_w_rad_s'], 2)} rad/s, DM "
+              f"{_f(mm['dm_ms'], 2)} ms, GM {_f(mm['gm_db'], 2)} dB at {_f(mm['gm_w_rad_s'], 0)} rad/s"
+            + f"\n  analysis:             PM {_f(an['pm_deg'], 2)} deg at {_f(an['pc_w_rad_s'], 2)} rad/s, DM "
+              f"{_f(an['dm_ms'], 2)} ms, GM {_f(an['gm_db'], 2)} dB at {_f(an['gm_w_rad_s'], 0)} rad/s")

@@ -1,0 +1,1 @@
+"""Robustness: the fault-injection campaign and the decoders fuzzer."""

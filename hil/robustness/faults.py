@@ -1,0 +1,197 @@
+"""`hil faults`: a matrix of link and process faults, each run as a real two-process rehearsal
+(realtime, MAVLink on 127.0.0.1), judged from its recording.
+
+Per fault: what detected it, how many periods until the failsafe engaged (counted from the
+last fresh command), how long after traffic returned the loop recovered, whether anything
+the plant saw is missing from its recording (must be 0), and the effect on the step metrics.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hil.rig.processes import free_udp_port, python_module, session_signing_env, start, stop, wait_until_ready
+from logs.loop_metrics import run_results
+from logs.recording import read_recording
+from logs.tables import format_table
+from logs.topics import RAW_RX_TOPIC, RAW_TX_TOPIC
+
+
+@dataclass(frozen=True)
+class FaultCase:
+    name: str
+    plant_faults: tuple[str, ...] = ()
+    autopilot_faults: tuple[str, ...] = ()
+    process: str | None = None  # "kill-autopilot" (killed, restarted) or "kill-plant"
+
+
+def cases(quick: bool) -> list[FaultCase]:
+    out = [
+        FaultCase("none (baseline)"),
+        FaultCase("command path: drop 5 %", ("rx:drop=0.05",)),
+        FaultCase("state path: drop 5 %", ("tx:drop=0.05",)),
+        FaultCase("command path: delay 2 ms", ("rx:delay=2ms",)),
+        FaultCase("command path: delay 2+-1.5 ms", ("rx:delay=2ms+-1.5ms",)),
+        FaultCase("command path: duplicate 5 %", ("rx:duplicate=0.05",)),
+        FaultCase("command path: reorder 5 %", ("rx:reorder=0.05",)),
+        FaultCase("command path: corrupt 5 %", ("rx:corrupt=0.05",)),
+        FaultCase("command path: stall 0.5 s", ("rx:stall=0.5s@1.5s",)),
+        FaultCase("state path: stall 0.5 s", ("tx:stall=0.5s@1.5s",)),
+        FaultCase("autopilot: delay its answers 3 ms", autopilot_faults=("tx:delay=3ms",)),
+        FaultCase("autopilot killed, restarted", process="kill-autopilot"),
+        FaultCase("plant killed", process="kill-plant"),
+    ]
+    if quick:
+        keep = {"none (baseline)", "command path: drop 5 %", "command path: delay 2 ms",
+                "command path: corrupt 5 %", "command path: stall 0.5 s", "autopilot killed, restarted"}
+        out = [c for c in out if c.name in keep]
+    return out
+
+
+def run_case(case: FaultCase, rec: Path, rate_hz: float, duration_s: float, stale_after: int,
+             signing: bool = True) -> dict[str, Any]:
+    port = free_udp_port()
+    env = session_signing_env(signing)
+    summary = rec.with_suffix(".plant.json")
+    ready = rec.with_suffix(".ready")
+    plant_argv = python_module("plant_server.cli", [
+        "--mavlink", f"udpin:127.0.0.1:{port}", "--mode", "realtime", "--rate-hz", str(rate_hz),
+        "--duration-s", str(duration_s), "--record", str(rec), "--summary-json", str(summary),
+        "--stale-after-periods", str(stale_after), "--ready-file", str(ready), "--quiet", "--label", "controller=pd",
+        *[a for f in case.plant_faults for a in ("--fault", f)]])
+    ap_argv = python_module("autopilot.cli", [
+        "--mavlink", f"udpout:127.0.0.1:{port}", "--quiet", "--max-runtime-s", str(duration_s * 10 + 60),
+        *[a for f in case.autopilot_faults for a in ("--fault", f)]])
+    plant = start(plant_argv, env)
+    wait_until_ready(plant, ready)
+    procs = [start(ap_argv, env)]
+    try:
+        if case.process == "kill-autopilot":
+            time.sleep(1.5)
+            procs[0].send_signal(signal.SIGKILL)
+            procs[0].wait(10)
+            time.sleep(0.5)
+            procs.append(start(ap_argv, env))
+        elif case.process == "kill-plant":
+            time.sleep(1.5)
+            plant.send_signal(signal.SIGKILL)
+        plant.wait(duration_s * 10 + 60)
+    except subprocess.TimeoutExpired:
+        stop(plant)
+    finally:
+        for p in procs:
+            try:
+                p.wait(5)
+            except subprocess.TimeoutExpired:
+                stop(p)
+    deadline = time.monotonic() + 30
+    while case.process == "kill-plant" and time.monotonic() < deadline and not read_recording(rec).complete:
+        time.sleep(0.2)  # the recorder process finishes the file once the plant's pipe closes
+    plant_summary = json.loads(summary.read_text()) if summary.exists() else None
+    return judge(case, rec, plant_summary, plant.returncode)
+
+
+def judge(case: FaultCase, rec: Path, plant_summary: dict | None, plant_status: int) -> dict:
+    run = read_recording(rec)
+    doc = run_results(run)
+    loop = doc["loop"]
+    st = run.steps
+    failsafe = st["failsafe"].astype(bool) if len(st["seq"]) else np.zeros(0, dtype=bool)
+    detection: dict[str, int] = {f"rejected {k}": v for k, v in loop["rejected"].items()}
+    for sender, w in loop["wire"].items():
+        for key in ("lost", "duplicated", "out_of_order"):
+            if w[key]:
+                detection[f"wire {key} ({sender})"] = w[key]
+    for kind in ("watchdog_stale", "command_timeout", "failsafe_engaged", "heartbeat_lost"):
+        if loop["event_counts"].get(kind):
+            detection[kind] = loop["event_counts"][kind]
+    if loop.get("unanswered_states"):
+        detection["unanswered states"] = loop["unanswered_states"]
+    engaged_after = recovered_s = None
+    if failsafe.any():
+        first = int(np.argmax(failsafe))
+        seqs, cmd_seq = st["seq"], st["command_seq"]
+        fresh = np.nonzero((cmd_seq == seqs)[:first])[0]  # steps applying the answer to their own state
+        engaged_after = int(first - fresh[-1]) if fresh.size else None
+        cleared = [e["log_time"] for e in run.events if e["kind"] == "failsafe_cleared"]
+        c = run.commands
+        returned = c["rx_ns"][c["state_seq"] >= seqs[first]] if len(c["state_seq"]) else np.empty(0)
+        back_ns = int(returned.min()) if returned.size else None
+        after = [t for t in cleared if back_ns is not None and t >= back_ns]
+        if after:
+            # from the first command received after the outage to the step that cleared the failsafe
+            recovered_s = (after[0] - back_ns) / 1e9
+    lost_in_recording = None
+    if plant_summary is not None:
+        link = plant_summary["link"]
+        lost_in_recording = (link["rx_units"] - run.topics[RAW_RX_TOPIC]) \
+            + (link["tx_units"] - run.topics[RAW_TX_TOPIC])
+    elif case.process == "kill-plant":
+        lost_in_recording = 0 if run.complete else None
+    metrics = doc["results"].get("pd", {}).get("pitch", {})
+    return {
+        "fault": case.name, "specs": [*case.plant_faults, *[f"autopilot {f}" for f in case.autopilot_faults]],
+        "process": case.process, "plant_status": plant_status, "recording_complete": run.complete,
+        "detected_by": detection, "failsafe_engaged_after_periods": engaged_after,
+        "failsafe_steps": int(failsafe.sum()), "recovered_after_s": recovered_s,
+        "recovered": bool(failsafe.any() and not failsafe[-1]) if failsafe.any() else None,
+        "lost_in_recording": lost_in_recording,
+        "latency_p50_us": loop["latency"]["p50_us"], "latency_max_us": loop["latency"]["max_us"],
+        "step_lateness_max_us": (loop.get("lateness") or {}).get("max_us"),
+        "pitch": {k: metrics.get(k) for k in ("sse", "overshoot")},
+        "plant_faults_applied": (plant_summary or {}).get("faults"),
+    }
+
+
+def run_campaign(quick: bool = False, out_dir: str | None = None, progress: Any = None,
+                 signing: bool = True) -> list[dict[str, Any]]:
+    # The restarted autopilot needs ~1 s to come up; shorter runs could end before it does.
+    rate, duration = (200.0, 4.0) if quick else (250.0, 4.0)
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="hil-faults-") as tmp:
+        base = Path(out_dir) if out_dir else Path(tmp)
+        base.mkdir(parents=True, exist_ok=True)
+        todo = cases(quick)
+        for i, case in enumerate(todo):
+            if progress:
+                progress(i, len(todo), case.name)
+            rows.append(run_case(case, base / f"fault-{i:02d}.mcap", rate, duration, 5, signing))
+        if progress:
+            progress(len(todo), len(todo), "done")
+    baseline = rows[0]["pitch"]
+    base_latency = rows[0]["latency_p50_us"]
+    for r in rows:
+        if base_latency and r["latency_p50_us"] and r["latency_p50_us"] > 2 * base_latency + 200:
+            r["detected_by"]["latency p50 over baseline [us]"] = round(r["latency_p50_us"] - base_latency)
+        r["pitch_delta"] = {k: (None if r["pitch"].get(k) is None or baseline.get(k) is None
+                                else r["pitch"][k] - baseline[k]) for k in ("sse", "overshoot")}
+    return rows
+
+
+def format_campaign(rows: list[dict[str, Any]]) -> str:
+    def det(d: dict[str, int]) -> str:
+        return ", ".join(f"{k} {v}" for k, v in d.items()) or "-"
+
+    table = []
+    for r in rows:
+        dp = r["pitch_delta"]
+        table.append([
+            r["fault"], det(r["detected_by"])[:70],
+            "-" if r["failsafe_engaged_after_periods"] is None else str(r["failsafe_engaged_after_periods"]),
+            "-" if r["recovered"] is None else (("yes" if r["recovered"] else "NO")
+                                                + ("" if r["recovered_after_s"] is None
+                                                   else f" ({1e3 * r['recovered_after_s']:.1f} ms)")),
+            "-" if r["lost_in_recording"] is None else str(r["lost_in_recording"]),
+            "-" if dp["overshoot"] is None else f"{dp['sse']:+.4f} / {dp['overshoot']:+.4f}",
+        ])
+    return format_table(["fault", "detected by", "failsafe after [periods]", "recovered", "lost in recording",
+                         "d sse / d overshoot"], table)

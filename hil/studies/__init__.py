@@ -1,0 +1,1 @@
+"""Studies: the paper reproduction and the realism study."""

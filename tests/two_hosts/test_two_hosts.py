@@ -1,0 +1,62 @@
+"""Two hosts with a real network between them: tc netem on the autopilot's egress, CAN over a
+vxcan pair. These need sch_netem and vxcan, which the VM's stock kernel has (`make test-vcan`
+runs them there: tools/vcan-vm); elsewhere they skip with the reason. The VM emulates its CPU:
+functional checks with generous margins, never timing figures.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from hil.rig.two_hosts import missing_features, run_two_hosts
+
+_missing = missing_features()
+pytestmark = [pytest.mark.skipif(bool(_missing), reason=f"this kernel lacks {', '.join(_missing)}: "
+                                                        "`make test-vcan` runs these in the VM"),
+              pytest.mark.timeout(900)]
+
+DELAY_MS, JITTER_MS, LOSS_PCT = 10.0, 1.0, 5
+NETEM = f"delay {DELAY_MS:g}ms {JITTER_MS:g}ms loss {LOSS_PCT}%"
+# A lost command must not hold each lockstep step for the default second.
+FAST_TIMEOUT = ("--command-timeout-s", "0.2")
+
+
+def _run(tmp_path, name, **kw):
+    res = run_two_hosts(out=str(tmp_path / f"{name}.mcap"), **kw)
+    assert res["exit_status"]["plant"] == 0, res.get("warnings")
+    return res
+
+
+def test_netem_one_way_shows_in_latency_actuation_delay_and_wire_counters(tmp_path):
+    kw = dict(transport="mavlink", mode="realtime", duration_s=2.0, rate_hz=50.0)
+    base = _run(tmp_path, "base", rogue=False, **kw)
+    lossy = _run(tmp_path, "netem", netem=NETEM, **kw)
+    b, n = base["loop"], lossy["loop"]
+    # One way only (the commands): the latency median grows by the netem delay, less its jitter.
+    grew_ms = (n["latency"]["p50_us"] - b["latency"]["p50_us"]) / 1e3
+    assert grew_ms >= DELAY_MS - JITTER_MS, grew_ms
+    grew_act_ms = (n["actuation_delay"]["p50_us"] - b["actuation_delay"]["p50_us"]) / 1e3
+    assert grew_act_ms >= DELAY_MS - JITTER_MS, grew_act_ms
+    # Loss: netem dropped packets, the plant saw the gaps in the autopilot's MAVLink sequence.
+    dropped = lossy["two_hosts"]["netem_counters"]["dropped"]
+    assert dropped > 0
+    wire_lost = sum(w["lost"] for w in n["wire"].values())
+    assert 0 < wire_lost <= dropped
+    assert b["states_answered"] == b["states_sent"]
+    # The rogue in the third host is refused as before.
+    assert lossy["plant"]["link"]["rejected"].get("unsigned", 0) > 0
+
+
+def test_lockstep_across_netem_answers_every_state_but_what_it_lost(tmp_path):
+    res = _run(tmp_path, "lockstep", transport="mavlink", mode="lockstep", duration_s=0.3, netem=NETEM,
+               plant_args=FAST_TIMEOUT)
+    loop = res["loop"]
+    unanswered = loop["states_sent"] - loop["states_answered"]
+    assert 0 <= unanswered <= res["two_hosts"]["netem_counters"]["dropped"]
+    assert res["plant"]["command_timeouts"] >= unanswered  # each lost answer timed out (a slow one may too)
+
+
+def test_can_over_a_vxcan_pair_closes_the_loop(tmp_path):
+    res = _run(tmp_path, "can", transport="can", mode="lockstep", duration_s=0.3)
+    assert res["loop"]["states_answered"] == res["loop"]["states_sent"] == 301
+    assert res["plant"]["link"]["rejected"] == {} and res["autopilot"]["link"]["rejected"] == {}
