@@ -158,6 +158,7 @@ class PlantServer:
         self._last_valid: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self._failsafe = False
         self._state_tx_ns: dict[int, int] = {}
+        self._last_latency_ns = 0
         self._autopilot_seen_ns: int | None = None
         self._autopilot_lost = False
         self._next_heartbeat = 0.0
@@ -238,6 +239,7 @@ class PlantServer:
             tx = self._state_tx_ns.pop(msg.state_seq, None)
             if tx is not None:
                 lat = got.rx_time_ns - tx
+                self._last_latency_ns = lat
                 self.stats.latency_ns.add(lat)
                 if self.log is not None:  # only the status line drains this
                     self._status_latency.append(lat)
@@ -373,8 +375,15 @@ class PlantServer:
                 tuple(actuation(k, self._period_ns, round(a.offset_s * 1e9), a.state_seq) for a in actuations),
                 channels))
 
+    def _failsafe_wait_s(self) -> float:
+        """Lockstep in failsafe: how long to wait for a fresh answer before stepping on. A
+        period, so a dead autopilot neither stalls nor races the run; but at least twice the
+        last latency measured, or an alive autopilot behind a slow network (answers taking
+        longer than a period) could never catch up after one lost command."""
+        return min(self.config.command_timeout_s, max(self.period_s, 2e-9 * self._last_latency_ns))
+
     def _lockstep_period(self, k: int) -> None:
-        timeout = self.period_s if self._failsafe else self.config.command_timeout_s
+        timeout = self._failsafe_wait_s() if self._failsafe else self.config.command_timeout_s
         deadline = time.monotonic() + timeout
         while True:
             # In slices: a stop must not wait out a long command timeout.

@@ -9,14 +9,19 @@ from __future__ import annotations
 import pytest
 
 from hil.rig.two_hosts import missing_features, run_two_hosts
+from logs.loop_metrics import latencies_ns
+from logs.recording import read_recording
 
 _missing = missing_features()
 pytestmark = [pytest.mark.skipif(bool(_missing), reason=f"this kernel lacks {', '.join(_missing)}: "
                                                         "`make test-vcan` runs these in the VM"),
               pytest.mark.timeout(900)]
 
-DELAY_MS, JITTER_MS, LOSS_PCT = 10.0, 1.0, 5
+DELAY_MS, JITTER_MS, LOSS_PCT = 20.0, 1.0, 5
 NETEM = f"delay {DELAY_MS:g}ms {JITTER_MS:g}ms loss {LOSS_PCT}%"
+# Run-to-run spread of the latency median under the VM's CPU emulation: the same two runs with
+# 10 ms of netem grew it by 8.3 ms once and by 19.9 ms another time.
+VM_SPREAD_MS = 4.0
 # A lost command must not hold each lockstep step for the default second.
 FAST_TIMEOUT = ("--command-timeout-s", "0.2")
 
@@ -28,20 +33,27 @@ def _run(tmp_path, name, **kw):
 
 
 def test_netem_one_way_shows_in_latency_actuation_delay_and_wire_counters(tmp_path):
-    kw = dict(transport="mavlink", mode="realtime", duration_s=2.0, rate_hz=50.0)
-    base = _run(tmp_path, "base", rogue=False, **kw)
+    # The rogue in both runs, so they carry the same load; a slow rate, so answers never queue.
+    kw = dict(transport="mavlink", mode="realtime", duration_s=4.0, rate_hz=25.0)
+    base = _run(tmp_path, "base", **kw)
     lossy = _run(tmp_path, "netem", netem=NETEM, **kw)
     b, n = base["loop"], lossy["loop"]
-    # One way only (the commands): the latency median grows by the netem delay, less its jitter.
+    # One way only (the commands): no answer can come back sooner than netem holds it ...
+    fastest_ms = latencies_ns(read_recording(lossy["recording"])).min() / 1e6
+    assert fastest_ms >= DELAY_MS - JITTER_MS, fastest_ms
+    # ... and the medians of latency and actuation delay grow by the delay (less its jitter and
+    # the emulation's spread).
     grew_ms = (n["latency"]["p50_us"] - b["latency"]["p50_us"]) / 1e3
-    assert grew_ms >= DELAY_MS - JITTER_MS, grew_ms
+    assert grew_ms >= DELAY_MS - JITTER_MS - VM_SPREAD_MS, grew_ms
     grew_act_ms = (n["actuation_delay"]["p50_us"] - b["actuation_delay"]["p50_us"]) / 1e3
-    assert grew_act_ms >= DELAY_MS - JITTER_MS, grew_act_ms
+    assert grew_act_ms >= DELAY_MS - JITTER_MS - VM_SPREAD_MS, grew_act_ms
     # Loss: netem dropped packets, the plant saw the gaps in the autopilot's MAVLink sequence.
     dropped = lossy["two_hosts"]["netem_counters"]["dropped"]
     assert dropped > 0
+    # (a reordered packet shows as a gap, then as out of order)
     wire_lost = sum(w["lost"] for w in n["wire"].values())
-    assert 0 < wire_lost <= dropped
+    reordered = sum(w["out_of_order"] for w in n["wire"].values())
+    assert 0 < wire_lost <= dropped + reordered
     assert b["states_answered"] == b["states_sent"]
     # The rogue in the third host is refused as before.
     assert lossy["plant"]["link"]["rejected"].get("unsigned", 0) > 0
@@ -53,7 +65,8 @@ def test_lockstep_across_netem_answers_every_state_but_what_it_lost(tmp_path):
     loop = res["loop"]
     unanswered = loop["states_sent"] - loop["states_answered"]
     assert 0 <= unanswered <= res["two_hosts"]["netem_counters"]["dropped"]
-    assert res["plant"]["command_timeouts"] >= unanswered  # each lost answer timed out (a slow one may too)
+    # Each state whose answer was lost was flown in failsafe (so may one whose answer came late).
+    assert res["plant"]["failsafe_steps"] >= unanswered
 
 
 def test_can_over_a_vxcan_pair_closes_the_loop(tmp_path):
