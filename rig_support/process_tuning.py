@@ -5,7 +5,7 @@ Shared by the plant server, the autopilot, the recorder and the benches' floor, 
 which applies its own settings at start and says what took effect. `--rt` (hil rehearse,
 hil bench) gives the plant the highest priority, the autopilot the next and the recorder the
 lowest, and places them as measured best on this 2-core machine (`hil bench placement`;
-README, Real-time): the autopilot alone on one core, the plant and the recorder on the other. The
+docs/realtime.md): the autopilot alone on one core, the plant and the recorder on the other. The
 plant also holds the CPU latency QoS at 0 us for the run, so an idle CPU polls instead of
 halting and a wake-up (a datagram, a deadline) is not delayed by the way back out of idle.
 """
