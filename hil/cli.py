@@ -151,10 +151,19 @@ def cmd_margins(args: argparse.Namespace) -> int:
 
 def cmd_two_hosts(args: argparse.Namespace) -> int:
     from hil.rig.two_hosts import LanError, format_two_hosts, run_two_hosts
+    from protocols.peer_binding import parse_address
 
     try:
+        if args.autopilot_address is not None:  # before any namespace or process: one line
+            if args.transport != "mavlink":
+                raise ValueError("--autopilot-address is MAVLink's peer binding; CAN has no addresses")
+            parse_address(args.autopilot_address)
+        if args.plant_address is not None:
+            parse_address(args.plant_address)
+        out = args.out or f"out/two-hosts-{args.transport}-{args.mode}.mcap"
         res = run_two_hosts(args.transport, args.mode, args.scenario, args.controller, args.duration_s, args.rate_hz,
-                            args.netem, not args.no_rogue, args.out, args.autopilot_address, args.plant_address)
+                            args.netem, not args.no_rogue, out, args.autopilot_address, args.plant_address,
+                            plant_args=("--wait-s", str(args.wait_s)))
     except (LanError, ScenarioError, ValueError) as exc:
         print(f"hil two-hosts: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -493,7 +502,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--autopilot-address", metavar="HOST[:PORT]",
                    help="what the plant obeys (default the autopilot's host, 10.77.0.2)")
     p.add_argument("--plant-address", metavar="HOST", help="where the autopilot sends (default the plant's, 10.77.0.1)")
-    p.add_argument("--out", metavar="FILE.mcap")
+    p.add_argument("--wait-s", type=positive_float, default=30.0,
+                   help="the plant waits this long for the autopilot's heartbeat, then exits 3 (default 30)")
+    p.add_argument("--out", metavar="FILE.mcap", help="recording (default out/two-hosts-TRANSPORT-MODE.mcap)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_two_hosts)
 

@@ -78,7 +78,7 @@ def clock_metadata() -> dict[str, str]:
 
 # Each chunk leaves an index entry (about 0.9 KiB) in the writer until the file is finished,
 # so the chunk count sets the recorder's memory growth: one chunk a flush, never cut earlier
-# by size at 1 kHz (about 0.6 MiB a second of records), is about 53 KiB a minute. A crash
+# by size at 1 kHz (about 0.6 MiB a second of records), is about 55 KiB a minute. A crash
 # loses at most the last flush interval.
 FLUSH_INTERVAL_S = 1.0
 CHUNK_BYTES = 8 * 1024 * 1024
@@ -98,8 +98,8 @@ _MALLOC_TRIM = _glibc_trim() if sys.platform.startswith("linux") else None
 
 def _release_free_heap() -> None:
     """Hand the heap pages freed since the last flush back to the kernel. The recorder frees a
-    chunk's buffers every flush; without this glibc keeps them, and the recorder's resident
-    memory crept up by about 200 KiB a minute at 1 kHz (hil bench soak)."""
+    chunk's buffers every flush; without this glibc kept them, and the recorder's resident
+    memory grew 271 KiB a minute at 1 kHz against 86 KiB with it (hil bench soak, docs/soak.md)."""
     if _MALLOC_TRIM is not None:
         _MALLOC_TRIM(0)
 

@@ -6,12 +6,12 @@ STEP_TOPIC = "/plant/step"  # what the plant applied each period
 EVENT_TOPIC = "/events"  # rejections, watchdog, failsafe, deadline misses, run_end
 TRUE_STATE_TOPIC = "/plant/true_state"  # with a sensor model: the true state beside the measured one sent
 INJECTION_TOPIC = "/plant/injection"  # hil margins --measure: the multisine added to each command
-RAW_TX_TOPIC, RAW_RX_TOPIC = "/raw/tx", "/raw/rx"  # wire units as they crossed the wire (raw_topic)
-
-
 def raw_topic(direction: str) -> str:
-    """RAW_TX_TOPIC or RAW_RX_TOPIC."""
-    return RAW_TX_TOPIC if direction == "tx" else RAW_RX_TOPIC
+    """Wire units as they crossed the wire, by direction ("tx" or "rx")."""
+    return f"/raw/{direction}"
+
+
+RAW_TX_TOPIC, RAW_RX_TOPIC = raw_topic("tx"), raw_topic("rx")
 
 
 def decoded_topic(direction: str, message_type: str) -> str:

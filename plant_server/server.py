@@ -379,7 +379,10 @@ class PlantServer:
         """Lockstep in failsafe: how long to wait for a fresh answer before stepping on. A
         period, so a dead autopilot neither stalls nor races the run; but at least twice the
         last latency measured, or an alive autopilot behind a slow network (answers taking
-        longer than a period) could never catch up after one lost command."""
+        longer than a period) could never catch up after one lost command. Once the autopilot's
+        heartbeats stop too, it is dead: a period."""
+        if self._autopilot_lost:
+            return self.period_s
         return min(self.config.command_timeout_s, max(self.period_s, 2e-9 * self._last_latency_ns))
 
     def _lockstep_period(self, k: int) -> None:

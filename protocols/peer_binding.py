@@ -37,7 +37,8 @@ class Peer:
 
 def parse_address(text: str) -> tuple[str, int | None]:
     """'HOST', 'HOST:PORT' or '[V6]:PORT' as given to --autopilot-address (HOST alone: any port of
-    that host). Numeric addresses only: the sender's address is compared as the socket reports it."""
+    that host; a bare IPv6 address is always a host). Numeric addresses only, in their canonical
+    spelling, as the socket reports the sender's."""
     import ipaddress
 
     def numeric(host: str) -> bool:
@@ -48,12 +49,12 @@ def parse_address(text: str) -> tuple[str, int | None]:
         return True
 
     if numeric(text):
-        return text, None
+        return str(ipaddress.ip_address(text)), None
     host, sep, port = text.rpartition(":")
     host = host[1:-1] if host.startswith("[") and host.endswith("]") else host
     if not sep or not numeric(host) or not port.isdigit() or not 0 < int(port) < 65536:
         raise ValueError(f"--autopilot-address wants HOST or HOST:PORT (an IP address), got {text!r}")
-    return host, int(port)
+    return str(ipaddress.ip_address(host)), int(port)
 
 
 @dataclass

@@ -42,13 +42,15 @@ def _compare(scenarios, configs) -> float:
     worst = 0.0
     for lane, (s, cfg) in enumerate(zip(scenarios, configs, strict=True)):
         scalar = simulate(s, cfg)
-        n = min(len(scalar.state), run.angles.shape[0])
-        worst = max(worst, float(np.max(np.abs(run.angles[:n, lane, :] - scalar.state[:n, :3]))))
+        assert len(scalar.state) == run.angles.shape[0], lane  # neither stopped early
+        worst = max(worst, float(np.max(np.abs(run.angles[:, lane, :] - scalar.state[:, :3]))))
         for ch, m in scalar.metrics().items():
             for name, value in m.items():
                 got = run.metrics[lane][f"{ch}.{name}"]
                 assert (got is None) == (value is None), (lane, ch, name, got, value)
-                assert value is None or abs(got - value) <= TOLERANCE, (lane, ch, name, got, value)
+                # Relative for large values: overshoot over a final value near zero can be 5e3.
+                assert value is None or abs(got - value) <= TOLERANCE * max(1.0, abs(value)), \
+                    (lane, ch, name, got, value)
     return worst
 
 
@@ -65,6 +67,7 @@ def test_every_preset_flown_by_a_lane_equals_the_scalar_loop(preset, controller)
 def test_dispersed_realistic_flight_lanes_equal_the_scalar_loop(tmp_path, substeps, controller):
     base = (resources.files(PRESET_PACKAGE) / "realistic-flight.toml").read_text(encoding="utf-8")
     base = base.replace("duration_s = 3.0", f"duration_s = 1.0\nphysics_substeps = {substeps}")
+    base = base.replace("pitch_gust_start_s = 1.0", "pitch_gust_start_s = 0.4")  # inside the shortened run
     (tmp_path / "base.toml").write_text(base)
     (tmp_path / "spec.toml").write_text(SPEC.format(runs=50, seed=40 + substeps))
     spec = load_spec(tmp_path / "spec.toml")

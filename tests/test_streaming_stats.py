@@ -28,13 +28,19 @@ def test_percentiles_are_within_half_a_bin_of_the_exact_ones(seed):
 
 
 def test_memory_does_not_grow_with_samples():
+    import tracemalloc
+
     s = StreamingQuantiles()
     for v in range(10_000):
         s.add(v)
-    size = s._bins.nbytes + s._buffer.itemsize * s._buffer.buffer_info()[1]
-    for v in range(1_000_000):
+    tracemalloc.start()
+    before = tracemalloc.get_traced_memory()[0]
+    for v in range(10_000, 1_010_000):
         s.add(v)
-    assert s._bins.nbytes + s._buffer.itemsize * s._buffer.buffer_info()[1] <= size + 8 * 4096
+    grown = tracemalloc.get_traced_memory()[0] - before
+    tracemalloc.stop()
+    assert grown < 4096, grown  # a million samples more: a few ints, not 8 MB of them
+    assert len(s) == 1_010_000
 
 
 def test_no_samples_gives_none():

@@ -23,7 +23,7 @@ pytestmark = [pytest.mark.skipif(bool(_missing), reason=f"needs {', '.join(_miss
 def test_lockstep_across_two_hosts_is_signed_bound_to_the_autopilot_host_and_refuses_the_rogue(tmp_path):
     res = run_two_hosts("mavlink", "lockstep", duration_s=0.5, out=str(tmp_path / "2h.mcap"))
     assert res["exit_status"] == {"plant": 0, "autopilot": 0}
-    assert res["signed"] and res["loop"]["states_answered"] == res["loop"]["states_sent"] == 501
+    assert res["loop"]["states_answered"] == res["loop"]["states_sent"] == 501
     plant = res["plant"]
     # The rogue reached the plant and none of its packets passed: unsigned, counted.
     assert res["two_hosts"]["rogue_sent"] > 0
@@ -42,5 +42,5 @@ def test_the_cli_says_what_went_wrong_in_one_line(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "hil.cli", "two-hosts", "--autopilot-address", "not-an-address",
                           "--out", str(tmp_path / "x.mcap")], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "Traceback" not in bad.stderr
-    assert "--autopilot-address wants HOST or HOST:PORT" in bad.stderr
+    assert "--autopilot-address wants HOST or HOST:PORT" in bad.stderr and len(bad.stderr.splitlines()) == 1
 

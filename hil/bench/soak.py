@@ -132,7 +132,10 @@ def format_soak(s: dict[str, Any]) -> str:
         verdict = "-" if slope is None else ("met" if slope < TARGET_KIB_PER_MIN else "MISSED")
         rows.append([role, f"{m['first_kib'] / 1024:.1f}", f"{m['last_kib'] / 1024:.1f}",
                      "-" if slope is None else f"{slope:+.1f}", verdict])
-    lines = [f"soak: {s['minutes']:g} min realtime, {s['scenario']}, {s['controller']}, MAVLink, 1 kHz, recording on, "
+    rate = (s.get("run") or {}).get("plant", {}) or {}
+    rate_hz = rate.get("steps", 0) / rate["sim_time_s"] if rate.get("sim_time_s") else None
+    lines = [f"soak: {s['minutes']:g} min realtime, {s['scenario']}, {s['controller']}, MAVLink, "
+             f"{'-' if rate_hz is None else f'{rate_hz:g} Hz'}, recording on, "
              f"--rt {'on' if s['rt'] else 'off'}",
              format_table(["process", "RSS first [MiB]", "RSS last [MiB]", "slope after warm-up [KiB/min]",
                            f"< {TARGET_KIB_PER_MIN:g} KiB/min"], rows)]

@@ -41,9 +41,10 @@ def _judge(path: Path, channels: list[int], reference: tuple[float, float, float
 
 
 def rig_check(scenario: Scenario, controller: str, boundary_ms: float, duration_s: float,
-              modes: tuple[str, ...] = ("lockstep", "realtime"), out_dir: str | None = None) -> list[dict[str, Any]]:
-    """Runs of the rig one and a half periods either side of `boundary_ms`, per mode, each
-    `duration_s` long (hil.margins.analysis.run_duration_s)."""
+              modes: tuple[str, ...] = ("lockstep", "realtime"), out_dir: str | None = None,
+              offsets_periods: tuple[float, ...] = OFFSETS_PERIODS) -> list[dict[str, Any]]:
+    """Runs of the rig `offsets_periods` (default one and a half periods) either side of
+    `boundary_ms`, per mode, each `duration_s` long (hil.margins.analysis.run_duration_s)."""
     from hil.rig.processes import free_udp_port
     from hil.rig.rehearse import Rehearsal, run_rehearsal
 
@@ -54,7 +55,7 @@ def rig_check(scenario: Scenario, controller: str, boundary_ms: float, duration_
         folder = Path(out_dir or tmp)
         folder.mkdir(parents=True, exist_ok=True)
         for mode in modes:
-            for offset in OFFSETS_PERIODS:
+            for offset in offsets_periods:
                 delay_ms = boundary_ms + offset * period_ms
                 flown = replace(scenario, duration_s=duration_s, sensors=replace(scenario.sensors, enabled=False),
                                 disturbance=type(scenario.disturbance)())

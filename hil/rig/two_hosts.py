@@ -132,6 +132,8 @@ def run_two_hosts(transport: str = "mavlink", mode: str = "lockstep", scenario: 
             key_file.touch(mode=0o600)
             key_file.write_text(secrets.token_hex(32) + "\n", encoding="ascii")
             plant_args = ("--autopilot-address", autopilot_address or ADDRESS["autopilot"], *plant_args)
+        elif autopilot_address is not None or plant_address is not None:
+            raise ValueError("--autopilot-address and --plant-address are MAVLink's; CAN has no addresses")
         sprayer = None
         if rogue and transport == "mavlink":
             sprayer = start(["ip", "netns", "exec", ns["rogue"],

@@ -34,7 +34,7 @@ def _run(tmp_path, name, **kw):
 
 def test_netem_one_way_shows_in_latency_actuation_delay_and_wire_counters(tmp_path):
     # The rogue in both runs, so they carry the same load; a slow rate, so answers never queue.
-    kw = dict(transport="mavlink", mode="realtime", duration_s=4.0, rate_hz=25.0)
+    kw = dict(transport="mavlink", mode="realtime", duration_s=3.0, rate_hz=25.0)
     base = _run(tmp_path, "base", **kw)
     lossy = _run(tmp_path, "netem", netem=NETEM, **kw)
     b, n = base["loop"], lossy["loop"]

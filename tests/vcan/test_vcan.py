@@ -41,7 +41,7 @@ def _can(tmp_path, name, **kw):
                                    out=str(tmp_path / f"{name}.mcap"), quiet=True, **kw))
 
 
-@pytest.mark.parametrize("scenario", ["paper-nominal", "paper-coupled"])
+@pytest.mark.parametrize("scenario", ["paper-coupled"])  # the coupled case exercises every channel
 def test_can_lockstep_metrics_match_mavlink_lockstep(tmp_path, scenario):
     # 1 s of the 3 s scenarios: the step response is settled by then, and the VM is slow.
     can_res = _can(tmp_path, "can", scenario=scenario, mode="lockstep", controller="pd", duration_s=1.0)
