@@ -6,6 +6,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 from autopilot.attitude import CONTROLLER_KINDS, AutopilotConfig
 from autopilot.config import ConfigError
@@ -149,17 +150,30 @@ def cmd_margins(args: argparse.Namespace) -> int:
     return 0
 
 
+def _print_rehearsal(results: dict[str, Any]) -> None:
+    """The tables of a two-process run (hil rehearse, hil two-hosts): metrics, loop, budget, then
+    its warnings, flags and recording."""
+    if results["results"]:
+        print(format_metrics(results["results"]))
+    if "loop" in results:
+        from hil.rig.review import format_loop
+
+        print(format_loop(results["loop"]))
+    if "timing_budget" in results:
+        from hil.rig.review import format_timing_budget
+
+        print(format_timing_budget(results["timing_budget"]))
+    for w in results.get("warnings", []):
+        print(f"warning: {w}")
+    for f in results.get("flags", []):
+        print(f"flag: {f}")
+    print(f"recording: {results['recording']}")
+
+
 def cmd_two_hosts(args: argparse.Namespace) -> int:
     from hil.rig.two_hosts import LanError, format_two_hosts, run_two_hosts
-    from protocols.peer_binding import parse_address
 
     try:
-        if args.autopilot_address is not None:  # before any namespace or process: one line
-            if args.transport != "mavlink":
-                raise ValueError("--autopilot-address is MAVLink's peer binding; CAN has no addresses")
-            parse_address(args.autopilot_address)
-        if args.plant_address is not None:
-            parse_address(args.plant_address)
         out = args.out or f"out/two-hosts-{args.transport}-{args.mode}.mcap"
         res = run_two_hosts(args.transport, args.mode, args.scenario, args.controller, args.duration_s, args.rate_hz,
                             args.netem, not args.no_rogue, out, args.autopilot_address, args.plant_address,
@@ -171,15 +185,7 @@ def cmd_two_hosts(args: argparse.Namespace) -> int:
         print(json.dumps(res, indent=2, allow_nan=False, default=str))
     else:
         print(format_two_hosts(res))
-        if res["results"]:
-            print(format_metrics(res["results"]))
-        if "loop" in res:
-            from hil.rig.review import format_loop
-
-            print(format_loop(res["loop"]))
-        for w in res.get("warnings", []):
-            print(f"warning: {w}")
-        print(f"recording: {res['recording']}")
+        _print_rehearsal(res)
     status = res["exit_status"]["plant"]
     if status != 0:
         print(f"hil two-hosts: plant-server exited with status {status}", file=sys.stderr)
@@ -225,21 +231,7 @@ def cmd_rehearse(args: argparse.Namespace) -> int:
         print(json.dumps(results, indent=2, allow_nan=False, default=str))
     else:
         print(f"rehearsal {r.scenario}: {r.controller} over {r.transport}, {r.mode}")
-        if results["results"]:
-            print(format_metrics(results["results"]))
-        if "loop" in results:
-            from hil.rig.review import format_loop
-
-            print(format_loop(results["loop"]))
-        if "timing_budget" in results:
-            from hil.rig.review import format_timing_budget
-
-            print(format_timing_budget(results["timing_budget"]))
-        for w in results.get("warnings", []):
-            print(f"warning: {w}")
-        for f in results.get("flags", []):
-            print(f"flag: {f}")
-        print(f"recording: {results['recording']}")
+        _print_rehearsal(results)
     if status["plant"] != 0:
         print(f"hil rehearse: plant-server exited with status {status['plant']}", file=sys.stderr)
         return 1

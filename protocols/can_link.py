@@ -106,10 +106,8 @@ class OwnFrames:
         self._frames.append(frame)
 
     def claim(self, frame: bytes) -> bool:
-        """True (once) when frame is one this node wrote and has not yet seen come back."""
-        if self._frames and self._frames[0] == frame:  # the usual case: back in order
-            self._frames.popleft()
-            return True
+        """True (once) when frame is one this node wrote and has not yet seen come back (they come
+        back in order, so the search from the oldest usually stops at once)."""
         try:
             self._frames.remove(frame)
         except ValueError:

@@ -31,6 +31,7 @@ from typing import Any
 
 from hil.rig.processes import python_module, start, stop
 from hil.rig.rehearse import Rehearsal, run_rehearsal
+from protocols.peer_binding import parse_address
 
 ADDRESS = {"plant": "10.77.0.1", "autopilot": "10.77.0.2", "rogue": "10.77.0.3"}
 PORT = 14560
@@ -124,7 +125,13 @@ def run_two_hosts(transport: str = "mavlink", mode: str = "lockstep", scenario: 
                   autopilot_address: str | None = None, plant_address: str | None = None,
                   plant_args: tuple[str, ...] = ()) -> dict[str, Any]:
     """One rehearsal across the emulated LAN. autopilot_address / plant_address override what the
-    plant obeys and where the autopilot sends (a wrong one shows what the operator then sees)."""
+    plant obeys and where the autopilot sends (a wrong one shows what the operator then sees);
+    a malformed one, or one given with CAN, is a ValueError before anything is built."""
+    if transport != "mavlink" and (autopilot_address is not None or plant_address is not None):
+        raise ValueError("--autopilot-address and --plant-address are MAVLink's; CAN has no addresses")
+    for address in (autopilot_address, plant_address):
+        if address is not None:
+            parse_address(address)
     with emulated_lan(netem, can=transport == "can") as ns, tempfile.TemporaryDirectory(prefix="hil-2h-") as tmp:
         key_file = None
         if transport == "mavlink":
@@ -132,8 +139,6 @@ def run_two_hosts(transport: str = "mavlink", mode: str = "lockstep", scenario: 
             key_file.touch(mode=0o600)
             key_file.write_text(secrets.token_hex(32) + "\n", encoding="ascii")
             plant_args = ("--autopilot-address", autopilot_address or ADDRESS["autopilot"], *plant_args)
-        elif autopilot_address is not None or plant_address is not None:
-            raise ValueError("--autopilot-address and --plant-address are MAVLink's; CAN has no addresses")
         sprayer = None
         if rogue and transport == "mavlink":
             sprayer = start(["ip", "netns", "exec", ns["rogue"],
