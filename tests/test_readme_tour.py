@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import re
 import shlex
+import shutil
 import subprocess
 import time
 from pathlib import Path
@@ -34,6 +35,8 @@ def test_the_tour_is_what_the_issue_promises():
 
 @pytest.mark.timeout(1200)
 def test_every_tour_command_runs_as_written():
+    # As on a fresh checkout: the campaign refuses a folder that holds one (README says so).
+    shutil.rmtree(REPO / "out" / "tour-campaign", ignore_errors=True)
     for line in TOUR:
         started = time.monotonic()
         done = subprocess.run(shlex.split(line), cwd=REPO, capture_output=True, text=True, timeout=600)
