@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 # Every third-party package, the extras' too, pinned with hashes (uv pip compile); `make lock` refreshes it.
 LOCK   := requirements.lock
-EXTRAS := plots live cluster analysis test
+EXTRAS := kernels plots live cluster analysis test
 
 .PHONY: rehearse test test-vcan lint simulate reproduce bench campaign clean lock
 

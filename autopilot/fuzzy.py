@@ -7,13 +7,17 @@ Facts found when reproducing the paper (see docs/paper-reproduction.md):
   * TABLE I as printed stabilises only when fed e = angle - reference;
   * inputs beyond the outermost sets must saturate, or no rule fires;
   * the membership layout sets the steady-state error.
+
+The rule surface and the law are kernels (rig_support/jit.py): interpreted in the autopilot,
+compiled in the batch engine, the same numbers either way.
 """
 
 from __future__ import annotations
 
-import bisect
 import itertools
 from dataclasses import dataclass
+
+from rig_support.jit import kernel
 
 SET_NAMES = ("NB", "NM", "NS", "ZE", "PS", "PM", "PB")
 
@@ -66,7 +70,8 @@ class MembershipLayout:
         return cls(spread(error_half_width_rad), spread(error_rate_half_width_rad_s))
 
 
-def _bracket(centers: tuple[float, ...], x: float) -> tuple[int, float]:
+@kernel
+def bracket(centers: tuple[float, ...], x: float) -> tuple[int, float]:
     """(i, w): x lies between centers[i] and centers[i+1] with membership 1-w in set i
     and w in set i+1; x is clamped to the universe first (outer sets saturate)."""
     last = len(centers) - 1
@@ -74,24 +79,28 @@ def _bracket(centers: tuple[float, ...], x: float) -> tuple[int, float]:
         return 0, 0.0
     if x >= centers[last]:
         return last - 1, 1.0
-    i = bisect.bisect_right(centers, x) - 1
+    i = 0  # bisect_right(centers, x) - 1
+    while centers[i + 1] <= x:
+        i += 1
     return i, (x - centers[i]) / (centers[i + 1] - centers[i])
 
 
 def memberships(centers: tuple[float, ...], x: float) -> list[tuple[int, float]]:
     """Non-zero (set index, membership) pairs of x, with x clamped to the universe."""
-    i, w = _bracket(centers, x)
+    i, w = bracket(centers, x)
     return [(k, mu) for k, mu in ((i, 1.0 - w), (i + 1, w)) if mu > 0.0]
 
 
-def fuzzy_surface(layout: MembershipLayout, table: tuple[tuple[float, ...], ...], e: float, de: float) -> float:
-    """F(e, de): TABLE I's function as printed (rows = e, columns = de).
+@kernel
+def rule_surface(error_centers: tuple[float, ...], rate_centers: tuple[float, ...],
+                 table: tuple[tuple[float, ...], ...], e: float, de: float) -> float:
+    """F(e, de): the table's function (rows = e, columns = de).
 
     At most two sets of each input fire, so at most four rules; AND = min and the
     centre average over them, unrolled because this runs per channel per period.
     """
-    i, we = _bracket(layout.error_centers_rad, e)
-    j, wd = _bracket(layout.error_rate_centers_rad_s, de)
+    i, we = bracket(error_centers, e)
+    j, wd = bracket(rate_centers, de)
     e0, e1 = 1.0 - we, we
     d0, d1 = 1.0 - wd, wd
     m00 = e0 if e0 < d0 else d0
@@ -101,6 +110,21 @@ def fuzzy_surface(layout: MembershipLayout, table: tuple[tuple[float, ...], ...]
     row0, row1 = table[i], table[i + 1]
     num = m00 * row0[j] + m01 * row0[j + 1] + m10 * row1[j] + m11 * row1[j + 1]
     return num / (m00 + m01 + m10 + m11)
+
+
+@kernel
+def fuzzy_law(error_centers: tuple[float, ...], rate_centers: tuple[float, ...],
+              table: tuple[tuple[float, ...], ...], previous_error_rad: float, reference_rad: float,
+              angle_rad: float, dt_s: float) -> tuple[float, float]:
+    """(u, error): u = F(angle - reference, d/dt of that), and the next sample's state."""
+    error = angle_rad - reference_rad
+    rate = (error - previous_error_rad) / dt_s
+    return rule_surface(error_centers, rate_centers, table, error, rate), error
+
+
+def fuzzy_surface(layout: MembershipLayout, table: tuple[tuple[float, ...], ...], e: float, de: float) -> float:
+    """F(e, de): TABLE I's function as printed (rows = e, columns = de)."""
+    return rule_surface(layout.error_centers_rad, layout.error_rate_centers_rad_s, table, e, de)
 
 
 class FuzzyPDController:
@@ -122,7 +146,6 @@ class FuzzyPDController:
         self.previous_error_rad = angle_rad - reference_rad
 
     def __call__(self, reference_rad: float, angle_rad: float, dt_s: float) -> float:
-        error = angle_rad - reference_rad
-        rate = (error - self.previous_error_rad) / dt_s
-        self.previous_error_rad = error
-        return fuzzy_surface(self.layout, self.table, error, rate)
+        u, self.previous_error_rad = fuzzy_law(self.layout.error_centers_rad, self.layout.error_rate_centers_rad_s,
+                                               self.table, self.previous_error_rad, reference_rad, angle_rad, dt_s)
+        return u

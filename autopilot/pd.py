@@ -1,8 +1,14 @@
-"""Classical PD controller of paper section IV.A: u = kp e + kd de/dt."""
+"""Classical PD controller of paper section IV.A: u = kp e + kd de/dt.
+
+`pd_law` is the control law, written once as a kernel (rig_support/jit.py): the autopilot
+runs it interpreted (numba is not needed to fly), the batch engine compiled.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+
+from rig_support.jit import kernel
 
 PAPER_KP = 5.84
 PAPER_KD_S = 0.351
@@ -17,6 +23,26 @@ class PDGains:
     derivative_on_measurement: bool = False
 
 
+    @property
+    def numbers(self) -> tuple[float, float, float, bool]:
+        return (self.kp, self.kd_s, self.derivative_filter_tau_s, self.derivative_on_measurement)
+
+
+@kernel
+def pd_law(kp: float, kd_s: float, tau_s: float, on_measurement: bool, previous_error_rad: float,
+           previous_angle_rad: float, filtered_rate_rad_s: float, reference_rad: float, angle_rad: float,
+           dt_s: float) -> tuple[float, float, float, float]:
+    """(u, error, angle, filtered rate): the command and the next sample's state."""
+    error = reference_rad - angle_rad
+    rate = -(angle_rad - previous_angle_rad) / dt_s if on_measurement else (error - previous_error_rad) / dt_s
+    if tau_s > 0.0:
+        # First-order low-pass, backward Euler: stable for any dt.
+        alpha = dt_s / (tau_s + dt_s)
+        filtered_rate_rad_s += alpha * (rate - filtered_rate_rad_s)
+        rate = filtered_rate_rad_s
+    return kp * error + kd_s * rate, error, angle_rad, filtered_rate_rad_s
+
+
 class PDController:
     """u = kp e + kd de/dt with e = reference - angle, one channel.
 
@@ -29,6 +55,7 @@ class PDController:
     def __init__(self, gains: PDGains = PDGains(), previous_error_rad: float = 0.0,
                  previous_angle_rad: float = 0.0) -> None:
         self.gains = gains
+        self._numbers = gains.numbers
         self.previous_error_rad = previous_error_rad
         self.previous_angle_rad = previous_angle_rad
         self.filtered_rate_rad_s = 0.0
@@ -40,17 +67,8 @@ class PDController:
         self.filtered_rate_rad_s = 0.0
 
     def __call__(self, reference_rad: float, angle_rad: float, dt_s: float) -> float:
-        g = self.gains
-        error = reference_rad - angle_rad
-        if g.derivative_on_measurement:
-            rate = -(angle_rad - self.previous_angle_rad) / dt_s
-        else:
-            rate = (error - self.previous_error_rad) / dt_s
-        if g.derivative_filter_tau_s > 0.0:
-            # First-order low-pass, backward Euler: stable for any dt.
-            alpha = dt_s / (g.derivative_filter_tau_s + dt_s)
-            self.filtered_rate_rad_s += alpha * (rate - self.filtered_rate_rad_s)
-            rate = self.filtered_rate_rad_s
-        self.previous_error_rad = error
-        self.previous_angle_rad = angle_rad
-        return g.kp * error + g.kd_s * rate
+        kp, kd, tau, on_measurement = self._numbers
+        u, self.previous_error_rad, self.previous_angle_rad, self.filtered_rate_rad_s = pd_law(
+            kp, kd, tau, on_measurement, self.previous_error_rad, self.previous_angle_rad, self.filtered_rate_rad_s,
+            reference_rad, angle_rad, dt_s)
+        return u

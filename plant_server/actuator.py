@@ -11,7 +11,8 @@ with its own dynamics, one per channel (pitch, yaw, roll), all with the same set
 The position limit clips the achieved deflection (the servo stops at it); a dead band
 ignores command errors smaller than it; a transport delay applies each command that
 many periods late (zero before). Servo states are integrated with the vehicle
-(plant_server/plant.py), so the nozzle moves within the period.
+(plant_server/period.py), so the nozzle moves within the period. The servo laws are
+@kernel functions over tuples, shared by the plant and the batch engine.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from collections import deque
 from dataclasses import dataclass, field
 
 from plant_server.vehicle import Command
+from rig_support.jit import kernel
 
 CHANNELS = ("pitch", "yaw", "roll")
 SERVO_KINDS = ("ideal", "first_order", "second_order")
@@ -86,7 +88,18 @@ class SwingLimiter:
         return self.last
 
 
-def _dead_band(error: float, band: float) -> float:
+# Bits of a servo kernel's "limited" mask: rate limit of channel i at 1 << i, stop at 8 << i.
+RATE_BIT, STOP_BIT = 1, 8
+
+
+def servo_numbers(c: ActuatorConfig) -> tuple[float, float, float, float, float, float]:
+    """(limit, tau, wn, zeta, rate_limit (inf: none), dead_band): the servo as the kernels see it."""
+    return (c.swing_limit_rad, c.servo_time_constant_s, c.servo_natural_frequency_rad_s, c.servo_damping_ratio,
+            math.inf if c.rate_limit_rad_s is None else c.rate_limit_rad_s, c.dead_band_rad)
+
+
+@kernel
+def dead_band(error: float, band: float) -> float:
     if band <= 0.0:
         return error
     if error > band:
@@ -96,19 +109,109 @@ def _dead_band(error: float, band: float) -> float:
     return 0.0
 
 
+@kernel
+def _ideal_channel(now: float, command: float, most: float, band: float, limit: float) -> tuple[float, int]:
+    # The command itself where nothing limits it (now + (command - now) need not be command).
+    pos = command if band <= 0.0 else now + dead_band(command - now, band)
+    limited = 0
+    if abs(pos - now) > most:
+        pos = now + math.copysign(most, pos - now)
+        limited |= RATE_BIT
+    if abs(pos) >= limit:
+        pos = math.copysign(limit, pos)
+        limited |= STOP_BIT
+    return pos, limited
+
+
+@kernel
+def ideal_servo(position: Command, command: Command, length_s: float,
+                servo: tuple[float, ...]) -> tuple[Command, int]:
+    """Ideal servo with dead band, rate and position limits: where it stands after a piece
+    of `length_s` under `command`, and the limited mask."""
+    limit, rate_limit, band = servo[0], servo[4], servo[5]
+    most = rate_limit * length_s if rate_limit < math.inf else math.inf
+    p0, f0 = _ideal_channel(position[0], command[0], most, band, limit)
+    p1, f1 = _ideal_channel(position[1], command[1], most, band, limit)
+    p2, f2 = _ideal_channel(position[2], command[2], most, band, limit)
+    return (p0, p1, p2), f0 | (f1 << 1) | (f2 << 2)
+
+
+@kernel
+def _servo_channel(pos: float, vel: float, command: float, second_order: bool,
+                   servo: tuple[float, ...]) -> tuple[float, float, int]:
+    limit, tau, wn, zeta, rate_limit, band = servo
+    error = dead_band(command - pos, band)
+    d_vel = 0.0
+    if second_order:
+        rate = vel
+        d_vel = wn * wn * error - 2.0 * zeta * wn * vel
+    else:
+        rate = error / tau
+    limited = 0
+    if abs(rate) > rate_limit:
+        rate = math.copysign(rate_limit, rate)
+        limited |= RATE_BIT
+    if (pos >= limit and rate > 0.0) or (pos <= -limit and rate < 0.0):
+        rate = 0.0  # against the stop
+        limited |= STOP_BIT
+    return rate, d_vel, limited
+
+
+@kernel
+def servo_derivative(position: Command, velocity: Command, command: Command, second_order: bool,
+                     servo: tuple[float, ...]) -> tuple[Command, Command, int]:
+    """(d position / dt, d velocity / dt, limited mask) of the dynamic servos."""
+    r0, v0, f0 = _servo_channel(position[0], velocity[0], command[0], second_order, servo)
+    r1, v1, f1 = _servo_channel(position[1], velocity[1], command[1], second_order, servo)
+    r2, v2, f2 = _servo_channel(position[2], velocity[2], command[2], second_order, servo)
+    return (r0, r1, r2), (v0, v1, v2), f0 | (f1 << 1) | (f2 << 2)
+
+
+@kernel
+def _constrain_channel(pos: float, vel: float, limit: float, rate_limit: float) -> tuple[float, float, int]:
+    limited = 0
+    if abs(pos) >= limit:
+        pos = math.copysign(limit, pos)
+        limited = STOP_BIT
+        if vel * pos > 0.0:
+            vel = 0.0
+    if abs(vel) > rate_limit:
+        vel = math.copysign(rate_limit, vel)
+    return pos, vel, limited
+
+
+@kernel
+def servo_constrain(position: Command, velocity: Command, servo: tuple[float, ...]) -> tuple[Command, Command, int]:
+    """After a step: the stop holds the nozzle, the rate limit holds the velocity state."""
+    limit, rate_limit = servo[0], servo[4]
+    p0, v0, f0 = _constrain_channel(position[0], velocity[0], limit, rate_limit)
+    p1, v1, f1 = _constrain_channel(position[1], velocity[1], limit, rate_limit)
+    p2, v2, f2 = _constrain_channel(position[2], velocity[2], limit, rate_limit)
+    return (p0, p1, p2), (v0, v1, v2), f0 | (f1 << 1) | (f2 << 2)
+
+
+@kernel
+def achieved(position: Command, limit: float) -> Command:
+    """The deflection a servo state gives: its position, within the stops."""
+    return (min(limit, max(-limit, position[0])), min(limit, max(-limit, position[1])),
+            min(limit, max(-limit, position[2])))
+
+
 @dataclass
 class Servos:
-    """The three channels' servo states and what limited them during the last period."""
+    """The three channels' servo states, the transport delay's queue, and what limited them:
+    the shell around the kernels above (plant_server/period.py flies them)."""
 
     config: ActuatorConfig
-    position_rad: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
-    velocity_rad_s: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
-    rate_limited: list[bool] = field(default_factory=lambda: [False, False, False])
-    position_limited: list[bool] = field(default_factory=lambda: [False, False, False])
+    position_rad: Command = (0.0, 0.0, 0.0)
+    velocity_rad_s: Command = (0.0, 0.0, 0.0)
+    limited: int = 0  # mask (RATE_BIT, STOP_BIT) of the last period
     rate_limited_periods: dict[str, int] = field(default_factory=lambda: dict.fromkeys(CHANNELS, 0))
     position_limited_periods: dict[str, int] = field(default_factory=lambda: dict.fromkeys(CHANNELS, 0))
 
     def __post_init__(self) -> None:
+        self.numbers = servo_numbers(self.config)
+        self.kind = SERVO_KINDS.index(self.config.servo)
         # One list of (offset_s, command) per period: the delay shifts arrivals by whole periods.
         self._delayed: deque[list[tuple[float, Command]]] = deque([[] for _ in range(self.config.delay_periods)])
 
@@ -119,74 +222,16 @@ class Servos:
         self._delayed.append(actuations)
         return self._delayed.popleft()
 
-    def begin_period(self) -> None:
-        self.rate_limited = [False, False, False]
-        self.position_limited = [False, False, False]
+    @property
+    def rate_limited(self) -> list[bool]:
+        return [bool(self.limited & (RATE_BIT << i)) for i in range(3)]
 
-    def end_period(self) -> None:
+    @property
+    def position_limited(self) -> list[bool]:
+        return [bool(self.limited & (STOP_BIT << i)) for i in range(3)]
+
+    def end_period(self, limited: int) -> None:
+        self.limited = limited
         for i, name in enumerate(CHANNELS):
-            self.rate_limited_periods[name] += self.rate_limited[i]
-            self.position_limited_periods[name] += self.position_limited[i]
-
-    def achieved(self, position: tuple[float, ...] | list[float]) -> Command:
-        lim = self.config.swing_limit_rad
-        return (min(lim, max(-lim, position[0])), min(lim, max(-lim, position[1])),
-                min(lim, max(-lim, position[2])))
-
-    def ideal_step(self, command: Command, period_s: float) -> Command:
-        """Ideal servo with dead band, rate and position limits: where it stands this period."""
-        c = self.config
-        out = []
-        for i in range(3):
-            now = self.position_rad[i]
-            # The command itself where nothing limits it (pos + (cmd - pos) need not be cmd).
-            pos = command[i] if c.dead_band_rad <= 0.0 else now + _dead_band(command[i] - now, c.dead_band_rad)
-            if c.rate_limit_rad_s is not None:
-                most = c.rate_limit_rad_s * period_s
-                if abs(pos - now) > most:
-                    pos = now + math.copysign(most, pos - now)
-                    self.rate_limited[i] = True
-            if abs(pos) >= c.swing_limit_rad:
-                pos = math.copysign(c.swing_limit_rad, pos)
-                self.position_limited[i] = True
-            self.position_rad[i] = pos
-            out.append(pos)
-        return (out[0], out[1], out[2])
-
-    def derivative(self, position: tuple[float, ...], velocity: tuple[float, ...],
-                   command: Command) -> tuple[list[float], list[float]]:
-        """(d position / dt, d velocity / dt) of the dynamic servos, limits applied."""
-        c = self.config
-        rate_limit = c.rate_limit_rad_s
-        lim = c.swing_limit_rad
-        d_pos, d_vel = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
-        first = c.servo == "first_order"
-        wn, zeta = c.servo_natural_frequency_rad_s, c.servo_damping_ratio
-        for i in range(3):
-            error = _dead_band(command[i] - position[i], c.dead_band_rad)
-            if first:
-                rate = error / c.servo_time_constant_s
-            else:
-                rate = velocity[i]
-                d_vel[i] = wn * wn * error - 2.0 * zeta * wn * velocity[i]
-            if rate_limit is not None and abs(rate) > rate_limit:
-                rate = math.copysign(rate_limit, rate)
-                self.rate_limited[i] = True
-            if (position[i] >= lim and rate > 0.0) or (position[i] <= -lim and rate < 0.0):
-                rate = 0.0  # against the stop
-                self.position_limited[i] = True
-            d_pos[i] = rate
-        return d_pos, d_vel
-
-    def constrain(self, position: list[float], velocity: list[float]) -> None:
-        """After a step: the stop holds the nozzle, the rate limit holds the velocity state."""
-        c = self.config
-        lim, rate_limit = c.swing_limit_rad, c.rate_limit_rad_s
-        for i in range(3):
-            if abs(position[i]) >= lim:
-                position[i] = math.copysign(lim, position[i])
-                self.position_limited[i] = True
-                if velocity[i] * position[i] > 0.0:
-                    velocity[i] = 0.0
-            if rate_limit is not None and abs(velocity[i]) > rate_limit:
-                velocity[i] = math.copysign(rate_limit, velocity[i])
+            self.rate_limited_periods[name] += bool(limited & (RATE_BIT << i))
+            self.position_limited_periods[name] += bool(limited & (STOP_BIT << i))

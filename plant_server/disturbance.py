@@ -14,11 +14,19 @@ The deterministic parts are functions of continuous time, evaluated inside the R
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
+from rig_support.jit import kernel
+
 AXES = ("pitch", "yaw", "roll")
+
+
+# An axis's numbers in the order the kernels take them; a disturbance is the three axes'
+# (pitch, yaw, roll) one after the other: a 27-tuple.
+AXIS_FIELDS = ("step_rad_s2", "step_time_s", "ramp_rad_s3", "ramp_start_s", "gust_amplitude_rad_s2", "gust_start_s",
+               "gust_duration_s", "turbulence_rms_rad_s2", "turbulence_time_constant_s")
 
 
 @dataclass(frozen=True)
@@ -38,17 +46,45 @@ class AxisDisturbance:
         return bool(self.step_rad_s2 or self.ramp_rad_s3 or (self.gust_amplitude_rad_s2 and self.gust_duration_s)
                     or self.turbulence_rms_rad_s2)
 
+    @property
+    def numbers(self) -> tuple[float, ...]:
+        return tuple(float(getattr(self, name)) for name in AXIS_FIELDS)
+
     def deterministic(self, t_s: float) -> float:
-        out = 0.0
-        if self.step_rad_s2 and t_s >= self.step_time_s:
-            out += self.step_rad_s2
-        if self.ramp_rad_s3 and t_s >= self.ramp_start_s:
-            out += self.ramp_rad_s3 * (t_s - self.ramp_start_s)
-        if self.gust_amplitude_rad_s2 and self.gust_duration_s and \
-                self.gust_start_s <= t_s <= self.gust_start_s + self.gust_duration_s:
-            out += 0.5 * self.gust_amplitude_rad_s2 * (
-                1.0 - math.cos(2.0 * math.pi * (t_s - self.gust_start_s) / self.gust_duration_s))
-        return out
+        return axis_deterministic(t_s, self.numbers, 0)
+
+
+@kernel
+def axis_deterministic(t_s: float, d: tuple[float, ...], o: int) -> float:
+    """Step + ramp + 1-cosine gust of the axis whose numbers start at d[o]."""
+    step, step_time, ramp, ramp_start = d[o], d[o + 1], d[o + 2], d[o + 3]
+    gust, gust_start, gust_duration = d[o + 4], d[o + 5], d[o + 6]
+    out = 0.0
+    if step != 0.0 and t_s >= step_time:
+        out += step
+    if ramp != 0.0 and t_s >= ramp_start:
+        out += ramp * (t_s - ramp_start)
+    if gust != 0.0 and gust_duration != 0.0 and gust_start <= t_s <= gust_start + gust_duration:
+        out += 0.5 * gust * (1.0 - math.cos(2.0 * math.pi * (t_s - gust_start) / gust_duration))
+    return out
+
+
+@kernel
+def body_accelerations(t_s: float, d: tuple[float, ...], turbulence: tuple[float, float, float]) -> tuple[
+        float, float, float]:
+    """(about x: roll, about y: yaw, about z: pitch) at time t; turbulence is (pitch, yaw, roll)."""
+    n = len(AXIS_FIELDS)
+    return (axis_deterministic(t_s, d, 2 * n) + turbulence[2], axis_deterministic(t_s, d, n) + turbulence[1],
+            axis_deterministic(t_s, d, 0) + turbulence[0])
+
+
+@kernel
+def turbulence_step(x: tuple[float, float, float], decay: tuple[float, float, float],
+                    rms: tuple[float, float, float], e: tuple[float, float, float]) -> tuple[float, float, float]:
+    """The first-order Gauss-Markov turbulence one period on, e standard normal draws."""
+    return (decay[0] * x[0] + math.sqrt(1.0 - decay[0] * decay[0]) * rms[0] * e[0],
+            decay[1] * x[1] + math.sqrt(1.0 - decay[1] * decay[1]) * rms[1] * e[1],
+            decay[2] * x[2] + math.sqrt(1.0 - decay[2] * decay[2]) * rms[2] * e[2])
 
 
 @dataclass(frozen=True)
@@ -62,34 +98,56 @@ class DisturbanceConfig:
     def active(self) -> bool:
         return self.pitch.active or self.yaw.active or self.roll.active
 
+    @property
+    def axes(self) -> tuple[AxisDisturbance, AxisDisturbance, AxisDisturbance]:
+        return (self.pitch, self.yaw, self.roll)
+
+    @property
+    def numbers(self) -> tuple[float, ...]:
+        return self.pitch.numbers + self.yaw.numbers + self.roll.numbers
+
+    @property
+    def turbulent(self) -> bool:
+        return any(a.turbulence_rms_rad_s2 for a in self.axes)
+
+    def decay(self, rate_hz: float) -> tuple[float, float, float]:
+        """exp(-1 / (f T)) per axis: the turbulence filter discretised at the loop rate."""
+        p, y, r = (math.exp(-1.0 / (rate_hz * a.turbulence_time_constant_s)) for a in self.axes)
+        return (p, y, r)
+
+    @property
+    def rms(self) -> tuple[float, float, float]:
+        return (self.pitch.turbulence_rms_rad_s2, self.yaw.turbulence_rms_rad_s2, self.roll.turbulence_rms_rad_s2)
+
+
+def standard_normals(rng: np.random.Generator) -> tuple[float, float, float]:
+    e = rng.standard_normal(3)
+    return (float(e[0]), float(e[1]), float(e[2]))
+
 
 @dataclass
 class Disturbance:
-    """The disturbance process of one run: turbulence state and the profile."""
+    """The disturbance process of one run: the turbulence state and its random numbers."""
 
     config: DisturbanceConfig
     rate_hz: float
-    turbulence: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    turbulence: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
         self.rng = np.random.default_rng(self.config.seed)
-        self._axes = (self.config.pitch, self.config.yaw, self.config.roll)
-        self._decay = [math.exp(-1.0 / (self.rate_hz * a.turbulence_time_constant_s)) for a in self._axes]
-        self._turbulent = any(a.turbulence_rms_rad_s2 for a in self._axes)
+        self.numbers = self.config.numbers
+        self._decay = self.config.decay(self.rate_hz)
+        self._rms = self.config.rms
+        self._turbulent = self.config.turbulent
         if self._turbulent:  # start in the stationary distribution
-            e = self.rng.standard_normal(3)
-            self.turbulence = [a.turbulence_rms_rad_s2 * float(x) for a, x in zip(self._axes, e)]
+            e = standard_normals(self.rng)
+            self.turbulence = (self._rms[0] * e[0], self._rms[1] * e[1], self._rms[2] * e[2])
 
     def advance(self) -> None:
         """Move the turbulence on by one period (call once per period, after using it)."""
-        if not self._turbulent:
-            return
-        e = self.rng.standard_normal(3)
-        self.turbulence = [d * x + math.sqrt(1.0 - d * d) * a.turbulence_rms_rad_s2 * float(w)
-                           for d, x, a, w in zip(self._decay, self.turbulence, self._axes, e)]
+        if self._turbulent:
+            self.turbulence = turbulence_step(self.turbulence, self._decay, self._rms, standard_normals(self.rng))
 
     def body_accelerations(self, t_s: float) -> tuple[float, float, float]:
         """(about x: roll, about y: yaw, about z: pitch) at time t within the current period."""
-        p, y, r = self._axes
-        return (r.deterministic(t_s) + self.turbulence[2], y.deterministic(t_s) + self.turbulence[1],
-                p.deterministic(t_s) + self.turbulence[0])
+        return body_accelerations(t_s, self.numbers, self.turbulence)

@@ -5,10 +5,14 @@ table. A table of one row is the frozen model of the paper's t ~ 38 s instant.
 
 from __future__ import annotations
 
-import bisect
 from dataclasses import dataclass
+from functools import cached_property
+from typing import NamedTuple
+
+import numpy as np
 
 from plant_server.vehicle import VehicleParams
+from rig_support.jit import kernel
 
 # The coefficients a schedule may carry, in the order the model's rhs takes them.
 SCHEDULED = ("pitch_stiffness_per_s2", "pitch_damping_per_s", "pitch_control_per_s2", "roll_damping_per_s",
@@ -22,22 +26,55 @@ class CoefficientSchedule:
     values: dict[str, tuple[float, ...]]  # coefficient -> one value per time
     start_time_s: float
 
+    @cached_property
+    def table(self) -> ScheduleTable:
+        """The schedule as the kernels take it."""
+        mask = np.array([name in self.values for name in SCHEDULED])
+        columns = [self.values.get(name, (0.0,) * len(self.time_s)) for name in SCHEDULED]
+        return ScheduleTable(np.array(self.time_s, dtype=float), np.array(columns, dtype=float).T.copy(), mask)
+
     def coefficients(self, base: VehicleParams, t_s: float) -> tuple[float, float, float, float, float]:
         """(a0, a1, b, r1, rb) at run time t: scheduled ones interpolated, others from base."""
-        tf = self.start_time_s + t_s
-        times = self.time_s
-        i = bisect.bisect_right(times, tf)
-        out = []
-        for name in SCHEDULED:
-            column = self.values.get(name)
-            if column is None:
-                out.append(getattr(base, name))
-            elif i == 0:
-                out.append(column[0])
-            elif i == len(times):
-                out.append(column[-1])
-            else:
-                t0, t1 = times[i - 1], times[i]
-                w = (tf - t0) / (t1 - t0)
-                out.append(column[i - 1] + w * (column[i] - column[i - 1]))
-        return (out[0], out[1], out[2], out[3], out[4])
+        c = scheduled_coefficients(self.start_time_s + t_s, (
+            base.pitch_stiffness_per_s2, base.pitch_damping_per_s, base.pitch_control_per_s2, base.roll_damping_per_s,
+            base.roll_control_per_s2, 0.0, 0.0, 0.0, 0.0), *self.table)
+        return (c[0], c[1], c[2], c[3], c[4])
+
+
+class ScheduleTable(NamedTuple):
+    time_s: np.ndarray  # (m,)
+    values: np.ndarray  # (m, 5): the SCHEDULED columns (0 where not scheduled)
+    scheduled: np.ndarray  # (5,) bool
+
+
+NO_SCHEDULE = ScheduleTable(np.empty(0), np.empty((0, 5)), np.zeros(5, dtype=bool))
+
+
+@kernel
+def _interpolated(times: np.ndarray, column: np.ndarray, i: int, tf: float) -> float:
+    if i == 0:
+        return float(column[0])
+    if i == len(times):
+        return float(column[len(times) - 1])
+    t0, t1 = times[i - 1], times[i]
+    w = (tf - t0) / (t1 - t0)
+    return float(column[i - 1] + w * (column[i] - column[i - 1]))
+
+
+@kernel
+def scheduled_coefficients(tf: float, c: tuple[float, ...], times: np.ndarray, values: np.ndarray,
+                           scheduled: np.ndarray) -> tuple[float, ...]:
+    """The coefficient tuple c (vehicle COEFFICIENTS) at flight time tf: the scheduled ones
+    interpolated in the table (held beyond its ends), the others as given."""
+    n = len(times)
+    if n == 0:
+        return c
+    i = 0  # bisect_right: how many times are <= tf
+    while i < n and times[i] <= tf:
+        i += 1
+    a0 = _interpolated(times, values[:, 0], i, tf) if scheduled[0] else c[0]
+    a1 = _interpolated(times, values[:, 1], i, tf) if scheduled[1] else c[1]
+    b = _interpolated(times, values[:, 2], i, tf) if scheduled[2] else c[2]
+    r1 = _interpolated(times, values[:, 3], i, tf) if scheduled[3] else c[3]
+    rb = _interpolated(times, values[:, 4], i, tf) if scheduled[4] else c[4]
+    return (a0, a1, b, r1, rb, c[5], c[6], c[7], c[8])

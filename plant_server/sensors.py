@@ -16,7 +16,8 @@ The attitude is one of:
                 initial attitude (a strapdown solution: it drifts with the gyro bias).
 
 The whole measurement is delayed by delay_periods samples (the first sample repeated
-before). Random numbers come from one numpy Generator seeded by the scenario.
+before). Random numbers come from one numpy Generator seeded by the scenario, drawn outside
+the kernel (`sense`), so the batch engine draws each lane's the same way.
 """
 
 from __future__ import annotations
@@ -27,7 +28,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from plant_server.vehicle import State
+from plant_server.vehicle import State, euler_rates
+from rig_support.jit import kernel
 
 ATTITUDE_SOURCES = ("reference", "integrated")
 
@@ -49,52 +51,85 @@ class SensorConfig:
             raise ValueError(f"attitude must be one of {ATTITUDE_SOURCES}, got {self.attitude!r}")
 
 
+@kernel
 def quantise(value: float, step: float) -> float:
     return value if step <= 0.0 else round(value / step) * step
 
 
-def euler_rates(phi: float, psi: float, wx: float, wy: float, wz: float) -> tuple[float, float, float]:
-    """(phi', psi', theta') from body rates: the model's kinematics without earth rate."""
-    sf, cf = math.sin(phi), math.cos(phi)
-    along = wy * sf + wz * cf
-    return (wx + math.tan(psi) * along, wy * cf - wz * sf, along / math.cos(psi))
+def sensor_numbers(config: SensorConfig, rate_hz: float) -> tuple[float, float, float, float]:
+    """(white noise sd, bias walk sd per sample, rate quantum, attitude noise sd)."""
+    return (config.gyro_noise_density_rad_s_per_rthz * math.sqrt(rate_hz),
+            config.gyro_bias_walk_rad_s_per_rts * math.sqrt(1.0 / rate_hz), config.rate_quantization_rad_s,
+            config.attitude_noise_rad)
+
+
+def draw_widths(config: SensorConfig, rate_hz: float) -> tuple[int, int, int]:
+    """Standard normals drawn per sample for (white noise, bias walk, attitude noise): 3 or 0."""
+    white, walk, _, attitude = sensor_numbers(config, rate_hz)
+    return (3 if white else 0, 3 if walk else 0, 3 if config.attitude != "integrated" and attitude else 0)
+
+
+@kernel
+def sense(true: State, bias: tuple[float, float, float], attitude: tuple[float, float, float],
+          draws: np.ndarray, numbers: tuple[float, float, float, float], integrated: bool,
+          period_s: float) -> tuple[State, tuple[float, float, float], tuple[float, float, float]]:
+    """(measured state, next bias, next integrated attitude) for one sample.
+
+    `draws` holds this sample's standard normals in the order the scalar Generator draws
+    them: white noise, bias walk, attitude noise, three each, only those whose sd is not 0.
+    """
+    white_sd, walk_sd, quantum, attitude_sd = numbers
+    o = 0
+    n0 = n1 = n2 = 0.0
+    if white_sd != 0.0:
+        n0, n1, n2 = draws[0] * white_sd, draws[1] * white_sd, draws[2] * white_sd
+        o = 3
+    g0 = quantise(true[3] + bias[0] + n0, quantum)
+    g1 = quantise(true[4] + bias[1] + n1, quantum)
+    g2 = quantise(true[5] + bias[2] + n2, quantum)
+    if walk_sd != 0.0:
+        bias = (bias[0] + draws[o] * walk_sd, bias[1] + draws[o + 1] * walk_sd, bias[2] + draws[o + 2] * walk_sd)
+        o += 3
+    if integrated:
+        angles = attitude
+        # Forward Euler over the next period with the rates measured now.
+        r = euler_rates(attitude[0], attitude[1], g0, g1, g2)
+        attitude = (attitude[0] + period_s * r[0], attitude[1] + period_s * r[1], attitude[2] + period_s * r[2])
+    elif attitude_sd != 0.0:
+        angles = (true[0] + draws[o] * attitude_sd, true[1] + draws[o + 1] * attitude_sd,
+                  true[2] + draws[o + 2] * attitude_sd)
+    else:
+        angles = (true[0], true[1], true[2])
+    return (angles[0], angles[1], angles[2], g0, g1, g2), bias, attitude
 
 
 class Sensors:
+    """One run's sensors: bias, strapdown attitude, delay queue and random numbers (the shell
+    around `sense`)."""
+
     def __init__(self, config: SensorConfig, rate_hz: float, initial: State) -> None:
         self.config = config
         self.period_s = 1.0 / rate_hz
         self.rng = np.random.default_rng(config.seed)
-        self.white_sd = config.gyro_noise_density_rad_s_per_rthz * math.sqrt(rate_hz)
-        self.walk_sd = config.gyro_bias_walk_rad_s_per_rts * math.sqrt(self.period_s)
-        self.bias = [config.gyro_bias_rad_s] * 3
-        self.attitude = list(initial[:3])  # the integrated solution (phi, psi, theta)
+        self.numbers = sensor_numbers(config, rate_hz)
+        self.width = sum(draw_widths(config, rate_hz))
+        self.integrated = config.attitude == "integrated"
+        b = config.gyro_bias_rad_s
+        self.bias = (b, b, b)
+        self.attitude = (initial[0], initial[1], initial[2])  # the integrated solution (phi, psi, theta)
         self._queue: deque[State] = deque()
+        self._none = np.zeros(0)
 
     def measure(self, true: State) -> State:
         """The measured state for true state `true` (call once per sample, in order)."""
-        c = self.config
-        noise = self.rng.standard_normal(3) * self.white_sd if self.white_sd else (0.0, 0.0, 0.0)
-        gyro = [quantise(true[3 + i] + self.bias[i] + float(noise[i]), c.rate_quantization_rad_s) for i in range(3)]
-        if self.walk_sd:
-            steps = self.rng.standard_normal(3) * self.walk_sd
-            self.bias = [b + float(s) for b, s in zip(self.bias, steps)]
-        if c.attitude == "integrated":
-            angles = tuple(self.attitude)
-            # Forward Euler over the next period with the rates measured now.
-            phi, psi, _ = self.attitude
-            rates = euler_rates(phi, psi, *gyro)
-            self.attitude = [a + self.period_s * r for a, r in zip(self.attitude, rates)]
-        else:
-            if c.attitude_noise_rad:
-                n = self.rng.standard_normal(3) * c.attitude_noise_rad
-                angles = (true[0] + float(n[0]), true[1] + float(n[1]), true[2] + float(n[2]))
-            else:
-                angles = true[:3]
-        measured: State = (angles[0], angles[1], angles[2], gyro[0], gyro[1], gyro[2])
-        if not c.delay_periods:
+        draws = self.rng.standard_normal(self.width) if self.width else self._none
+        measured, self.bias, self.attitude = sense(true, self.bias, self.attitude, draws, self.numbers,
+                                                   self.integrated, self.period_s)
+        measured = tuple(map(float, measured))  # type: ignore[assignment]
+        d = self.config.delay_periods
+        if not d:
             return measured
         if not self._queue:
-            self._queue.extend([measured] * c.delay_periods)
+            self._queue.extend([measured] * d)
         self._queue.append(measured)
         return self._queue.popleft()

@@ -1,7 +1,9 @@
 """Coupled 3-axis rigid-body attitude model of the paper's launch vehicle.
 
 Pure code: state in, state out. No I/O, no clocks, no globals, so the offline
-simulator, the real-time plant server and the tests all step the same function.
+simulator, the real-time plant server, the batch engine and the tests all step the same
+functions: the @kernel ones are written once in the subset numba compiles
+(rig_support/jit.py) and run interpreted from Python.
 
 State tuple (SI units, radians):
     (phi_rad, psi_rad, theta_rad, w_x_rad_s, w_y_rad_s, w_z_rad_s)
@@ -17,6 +19,8 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
+
+from rig_support.jit import kernel
 
 EARTH_RATE_RAD_S = 7.292115e-5
 
@@ -112,128 +116,146 @@ class VehicleModel:
 # rhs(state, command[, a0, a1, b, r1, rb, acc_x, acc_y, acc_z]) -> d state / dt
 Rhs = Callable[..., State]
 
+# The vehicle's numbers in the order the kernels take them ("coefficients", a 9-tuple).
+COEFFICIENTS = ("a0", "a1", "b", "r1", "rb", "k", "earth_x", "earth_y", "earth_z")
+
+
+def coefficients_of(model: VehicleModel) -> tuple[float, ...]:
+    """(a0, a1, b, r1, rb, 1 - I_x/I_c, w_E launch x, y, z): the model as the kernels see it."""
+    p = model.params
+    return (p.pitch_stiffness_per_s2, p.pitch_damping_per_s, p.pitch_control_per_s2, p.roll_damping_per_s,
+            p.roll_control_per_s2, 1.0 - p.ix_over_ic, *model.earth_rate_launch)
+
+
+@kernel
+def euler_rates_of(sf: float, cf: float, sp: float, cp: float, wx: float, wy: float,
+                   wz: float) -> tuple[float, float, float]:
+    """(phi', psi', theta') from body rates relative to the launch frame (paper eq. 33), given
+    sin and cos of phi and psi (the rhs has them already).
+
+    These Euler-angle rates replace theta' = w_z, psi' = w_y, phi' = w_x (reading
+    "theta' = theta' + theta_k" literally would count the pitch rate twice).
+    """
+    along = wy * sf + wz * cf
+    return (wx + sp / cp * along, wy * cf - wz * sf, along / cp)
+
+
+@kernel
+def euler_rates(phi: float, psi: float, wx: float, wy: float, wz: float) -> tuple[float, float, float]:
+    """(phi', psi', theta') from body rates: the vehicle's kinematics, for the strapdown
+    attitude of the sensors."""
+    return euler_rates_of(math.sin(phi), math.cos(phi), math.sin(psi), math.cos(psi), wx, wy, wz)
+
+
+@kernel
+def vehicle_rhs(x: State, u: Command, c: tuple[float, ...], acc: tuple[float, float, float], inertia: bool,
+                kinematic: bool) -> State:
+    """d state / dt under swing angles u, coefficients c (COEFFICIENTS) and disturbing
+    angular accelerations acc about (x, y, z)."""
+    phi, psi, theta, wx, wy, wz = x
+    d_theta, d_psi, d_phi = u
+    a0, a1, b, r1, rb, k, ex, ey, ez = c
+    # Moment per unit inertia (paper eqs. 1-3 collapsed to the transfer functions),
+    # plus any disturbing angular acceleration about each body axis.
+    dwx = -r1 * wx + rb * d_phi + acc[0]
+    dwy = -a0 * psi - a1 * wy + b * d_psi + acc[1]
+    dwz = -a0 * theta - a1 * wz + b * d_theta + acc[2]
+    if inertia:
+        # Euler's equations with I = diag(I_x, I_c, I_c) (paper eqs. 26-28).
+        dwy += k * wx * wz
+        dwz -= k * wx * wy
+    if not kinematic:
+        return (wx, wy, wz, dwx, dwy, dwz)
+    # Each sine and cosine once: they are most of a coupled step's time.
+    sf, cf = math.sin(phi), math.cos(phi)
+    sp, cp = math.sin(psi), math.cos(psi)
+    if ex != 0.0 or ey != 0.0 or ez != 0.0:
+        # w_r = w - L_bl w_E (paper eqs. 31-32), L_bl = R_x(phi) R_y(psi) R_z(theta):
+        # launch_to_body_matrix written out; tests/test_vehicle.py checks the two agree.
+        st, ct = math.sin(theta), math.cos(theta)
+        wx -= cp * ct * ex + cp * st * ey - sp * ez
+        wy -= (sf * sp * ct - cf * st) * ex + (sf * sp * st + cf * ct) * ey + sf * cp * ez
+        wz -= (cf * sp * ct + sf * st) * ex + (cf * sp * st - sf * ct) * ey + cf * cp * ez
+    d_phi_dt, d_psi_dt, d_theta_dt = euler_rates_of(sf, cf, sp, cp, wx, wy, wz)
+    return (d_phi_dt, d_psi_dt, d_theta_dt, dwx, dwy, dwz)
+
+
+@kernel
+def shifted(x: tuple[float, ...], k: tuple[float, ...], h: float) -> State:
+    """x + h k for 6-vectors."""
+    return (x[0] + h * k[0], x[1] + h * k[1], x[2] + h * k[2], x[3] + h * k[3], x[4] + h * k[4], x[5] + h * k[5])
+
+
+@kernel
+def vehicle_rk4(x: State, u: Command, h: float, c0: tuple[float, ...], cm: tuple[float, ...],
+                c1: tuple[float, ...], acc0: tuple[float, float, float], accm: tuple[float, float, float],
+                acc1: tuple[float, float, float], inertia: bool, kinematic: bool) -> State:
+    """One classical RK4 step with u held, the coefficients and accelerations given at the
+    beginning (c0, acc0), middle and end of the step."""
+    h2 = 0.5 * h
+    a = vehicle_rhs(x, u, c0, acc0, inertia, kinematic)
+    b = vehicle_rhs(shifted(x, a, h2), u, cm, accm, inertia, kinematic)
+    c = vehicle_rhs(shifted(x, b, h2), u, cm, accm, inertia, kinematic)
+    d = vehicle_rhs(shifted(x, c, h), u, c1, acc1, inertia, kinematic)
+    h6 = h / 6.0
+    return (
+        x[0] + h6 * (a[0] + 2.0 * (b[0] + c[0]) + d[0]),
+        x[1] + h6 * (a[1] + 2.0 * (b[1] + c[1]) + d[1]),
+        x[2] + h6 * (a[2] + 2.0 * (b[2] + c[2]) + d[2]),
+        x[3] + h6 * (a[3] + 2.0 * (b[3] + c[3]) + d[3]),
+        x[4] + h6 * (a[4] + 2.0 * (b[4] + c[4]) + d[4]),
+        x[5] + h6 * (a[5] + 2.0 * (b[5] + c[5]) + d[5]),
+    )
+
+
+@kernel
+def in_domain(x: State) -> bool:
+    """Finite, and |psi| within MAX_ABS_PSI_RAD (the Euler kinematics divide by cos psi)."""
+    for value in x:
+        if not math.isfinite(value):
+            return False
+    return abs(x[1]) <= MAX_ABS_PSI_RAD
+
+
+NO_ACCELERATION = (0.0, 0.0, 0.0)
+
 
 def build_rhs(model: VehicleModel) -> Rhs:
-    """The time derivative of the state under a held swing-angle command.
+    """The time derivative of the state under a held swing-angle command (vehicle_rhs with
+    the model's coefficients bound; a schedule may pass those of the moment, a disturbance
+    its accelerations)."""
+    c = coefficients_of(model)
+    inertia, kinematic = model.coupling.inertia, model.coupling.kinematic
 
-    Built once per model with every coefficient bound as a local: this runs four
-    times per RK4 step, and attribute look-ups were a third of its cost.
-    """
-    p = model.params
-    a0, a1, b = p.pitch_stiffness_per_s2, p.pitch_damping_per_s, p.pitch_control_per_s2
-    r1, rb = p.roll_damping_per_s, p.roll_control_per_s2
-    inertia = model.coupling.inertia
-    kinematic = model.coupling.kinematic
-    k = 1.0 - p.ix_over_ic
-    ex, ey, ez = model.earth_rate_launch
-    earth = bool(ex or ey or ez)
-    sin, cos, tan = math.sin, math.cos, math.tan
-
-    # The coefficients are defaults so a schedule can pass the ones of the moment (and a
-    # disturbance its accelerations) while the frozen model pays nothing for them.
-    def rhs(state: State, command: Command, a0: float = a0, a1: float = a1, b: float = b, r1: float = r1,
-            rb: float = rb, acc_x: float = 0.0, acc_y: float = 0.0, acc_z: float = 0.0) -> State:
-        phi, psi, theta, wx, wy, wz = state
-        d_theta, d_psi, d_phi = command
-        # Moment per unit inertia (paper eqs. 1-3 collapsed to the transfer functions),
-        # plus any disturbing angular acceleration about each body axis.
-        dwx = -r1 * wx + rb * d_phi + acc_x
-        dwy = -a0 * psi - a1 * wy + b * d_psi + acc_y
-        dwz = -a0 * theta - a1 * wz + b * d_theta + acc_z
-        if inertia:
-            # Euler's equations with I = diag(I_x, I_c, I_c) (paper eqs. 26-28).
-            dwy += k * wx * wz
-            dwz -= k * wx * wy
-        if not kinematic:
-            return (wx, wy, wz, dwx, dwy, dwz)
-        sf, cf = sin(phi), cos(phi)
-        if earth:
-            # w_r = w - L_bl w_E (paper eqs. 31-32), L_bl = R_x(phi) R_y(psi) R_z(theta):
-            # launch_to_body_matrix inlined (calling it cost 25 % of the loop);
-            # tests/test_vehicle.py checks the two agree.
-            sp, cp = sin(psi), cos(psi)
-            st, ct = sin(theta), cos(theta)
-            wx -= cp * ct * ex + cp * st * ey - sp * ez
-            wy -= (sf * sp * ct - cf * st) * ex + (sf * sp * st + cf * ct) * ey + sf * cp * ez
-            wz -= (cf * sp * ct + sf * st) * ex + (cf * sp * st - sf * ct) * ey + cf * cp * ez
-        along = wy * sf + wz * cf
-        # Paper eq. 33: these Euler-angle rates replace theta' = w_z, psi' = w_y,
-        # phi' = w_x (reading "theta' = theta' + theta_k" literally would count
-        # the pitch rate twice).
-        return (wx + tan(psi) * along, wy * cf - wz * sf, along / cos(psi), dwx, dwy, dwz)
+    def rhs(state: State, command: Command, a0: float = c[0], a1: float = c[1], b: float = c[2], r1: float = c[3],
+            rb: float = c[4], acc_x: float = 0.0, acc_y: float = 0.0, acc_z: float = 0.0) -> State:
+        return vehicle_rhs(state, command, (a0, a1, b, r1, rb, c[5], c[6], c[7], c[8]), (acc_x, acc_y, acc_z),
+                           inertia, kinematic)
 
     return rhs
 
 
 def check_domain(state: State) -> None:
     """Raise ModelDomainError if the state is outside the model's domain."""
+    if in_domain(state):
+        return
     for value in state:
         if not math.isfinite(value):
             raise ModelDomainError(f"non-finite state {state!r}")
-    if abs(state[1]) > MAX_ABS_PSI_RAD:
-        raise ModelDomainError(
-            f"|psi| = {abs(state[1]):.3f} rad exceeds {MAX_ABS_PSI_RAD:.3f} rad:"
-            " Euler kinematics singular (cos psi -> 0)"
-        )
-
-
-def rk4_step(rhs: Rhs, state: State, command: Command, dt_s: float) -> State:
-    """One classical fixed-step RK4 step with the command held (zero-order hold)."""
-    return rk4_step_staged(rhs, state, command, dt_s, (), (), ())
-
-
-def rk4_step_staged(rhs: Rhs, state: State, command: Command, dt_s: float, start: tuple[float, ...],
-                    middle: tuple[float, ...], end: tuple[float, ...]) -> State:
-    """RK4 with the rhs's extra arguments (scheduled coefficients, disturbing accelerations)
-    given at the beginning, middle and end of the step."""
-    h, h2 = dt_s, 0.5 * dt_s
-    x0, x1, x2, x3, x4, x5 = state
-    a = rhs(state, command, *start)
-    b = rhs((x0 + h2 * a[0], x1 + h2 * a[1], x2 + h2 * a[2], x3 + h2 * a[3], x4 + h2 * a[4], x5 + h2 * a[5]), command,
-            *middle)
-    c = rhs((x0 + h2 * b[0], x1 + h2 * b[1], x2 + h2 * b[2], x3 + h2 * b[3], x4 + h2 * b[4], x5 + h2 * b[5]), command,
-            *middle)
-    d = rhs((x0 + h * c[0], x1 + h * c[1], x2 + h * c[2], x3 + h * c[3], x4 + h * c[4], x5 + h * c[5]), command, *end)
-    h6 = h / 6.0
-    return (
-        x0 + h6 * (a[0] + 2.0 * (b[0] + c[0]) + d[0]),
-        x1 + h6 * (a[1] + 2.0 * (b[1] + c[1]) + d[1]),
-        x2 + h6 * (a[2] + 2.0 * (b[2] + c[2]) + d[2]),
-        x3 + h6 * (a[3] + 2.0 * (b[3] + c[3]) + d[3]),
-        x4 + h6 * (a[4] + 2.0 * (b[4] + c[4]) + d[4]),
-        x5 + h6 * (a[5] + 2.0 * (b[5] + c[5]) + d[5]),
+    raise ModelDomainError(
+        f"|psi| = {abs(state[1]):.3f} rad exceeds {MAX_ABS_PSI_RAD:.3f} rad:"
+        " Euler kinematics singular (cos psi -> 0)"
     )
 
 
 def advance(model: VehicleModel, state: State, command: Command, period_s: float, substeps: int = 1) -> State:
-    """Advance one control period with `substeps` RK4 steps under the held command.
-
-    Raises ModelDomainError if the result is outside the model's domain.
-    """
-    rhs = model.rhs
+    """Advance one period with `substeps` RK4 steps under the held command (the frozen
+    model, no disturbance). Raises ModelDomainError if the result is outside the domain."""
+    c = coefficients_of(model)
+    inertia, kinematic = model.coupling.inertia, model.coupling.kinematic
     h = period_s / substeps
     for _ in range(substeps):
-        state = _rk4_frozen(rhs, state, command, h)
+        state = vehicle_rk4(state, command, h, c, c, c, NO_ACCELERATION, NO_ACCELERATION, NO_ACCELERATION, inertia,
+                            kinematic)
     check_domain(state)
     return state
-
-
-def _rk4_frozen(rhs: Rhs, state: State, command: Command, dt_s: float) -> State:
-    """rk4_step_staged with no extra arguments, spelled out: the paper's loop runs this
-    once a period, and passing empty argument tuples cost it 5 % (hil bench sim).
-    tests/test_vehicle.py checks the two give the same bits."""
-    h, h2 = dt_s, 0.5 * dt_s
-    x0, x1, x2, x3, x4, x5 = state
-    a = rhs(state, command)
-    b = rhs((x0 + h2 * a[0], x1 + h2 * a[1], x2 + h2 * a[2], x3 + h2 * a[3], x4 + h2 * a[4], x5 + h2 * a[5]), command)
-    c = rhs((x0 + h2 * b[0], x1 + h2 * b[1], x2 + h2 * b[2], x3 + h2 * b[3], x4 + h2 * b[4], x5 + h2 * b[5]), command)
-    d = rhs((x0 + h * c[0], x1 + h * c[1], x2 + h * c[2], x3 + h * c[3], x4 + h * c[4], x5 + h * c[5]), command)
-    h6 = h / 6.0
-    return (
-        x0 + h6 * (a[0] + 2.0 * (b[0] + c[0]) + d[0]),
-        x1 + h6 * (a[1] + 2.0 * (b[1] + c[1]) + d[1]),
-        x2 + h6 * (a[2] + 2.0 * (b[2] + c[2]) + d[2]),
-        x3 + h6 * (a[3] + 2.0 * (b[3] + c[3]) + d[3]),
-        x4 + h6 * (a[4] + 2.0 * (b[4] + c[4]) + d[4]),
-        x5 + h6 * (a[5] + 2.0 * (b[5] + c[5]) + d[5]),
-    )

@@ -141,7 +141,7 @@ def _lanes_against_scalar(spec, cases, controller):
 
 
 def test_200_dispersed_cases_with_every_realism_feature_equal_hil_simulate_lane_by_lane(realism_spec):
-    from plant_server.batch import structure_of
+    from hil.offline.batch import structure_of
 
     cases = list(range(200))
     shapes = {structure_of(realism_spec.case(realism_spec.draws(c), "pd")[0]) for c in cases}

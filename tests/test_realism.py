@@ -26,7 +26,7 @@ from plant_server.scenario import ScenarioError, load_scenario, scenario_from_di
 from plant_server.schedule import CoefficientSchedule
 from plant_server.sensors import SensorConfig, Sensors
 from plant_server.server import PlantServer, ServerConfig
-from plant_server.vehicle import VehicleModel, VehicleParams, _rk4_frozen, rk4_step_staged
+from plant_server.vehicle import VehicleModel, VehicleParams
 from protocols.memory import MemoryLink
 
 RATE_HZ = 1000.0
@@ -48,12 +48,6 @@ def response(plant: Plant, command: tuple[float, float, float], n: int) -> np.nd
 
 
 # -- everything off is the paper, bit for bit ----------------------------------------------------
-def test_the_staged_rk4_without_arguments_is_the_frozen_one_bit_for_bit():
-    rhs = VehicleModel().rhs
-    x = (0.1, -0.2, 0.3, 1.0, -2.0, 3.0)
-    assert rk4_step_staged(rhs, x, (0.5, 0.1, -0.2), T, (), (), ()) == _rk4_frozen(rhs, x, (0.5, 0.1, -0.2), T)
-
-
 @pytest.mark.parametrize("name", ["paper-nominal", "paper-coupled", "realistic-gimbal"])
 @pytest.mark.parametrize("controller", ["pd", "fuzzy"])
 def test_every_effect_present_but_zero_gives_the_paper_numbers_bit_for_bit(name, controller):

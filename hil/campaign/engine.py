@@ -40,7 +40,7 @@ class Batch:
 
 def plan(spec: CampaignSpec) -> list[Batch]:
     """Deterministic batches: cases in order, grouped by controller and structure, chunked."""
-    from plant_server.batch import structure_of
+    from hil.offline.batch import structure_of
 
     groups: dict[Any, list[int]] = defaultdict(list)
     for case in range(spec.runs):

@@ -1,8 +1,11 @@
-"""`hil simulate` for B cases at once: the batch plant and batch controllers in the offline
-loop's order (hil/offline/simulate.py), metrics computed in the batch.
+"""`hil simulate` for B cases at once: each case a lane of the compiled lane loop
+(hil/offline/lanes.py), over the kernels the plant and the autopilot run; metrics per lane.
 
-Memory stays bounded: a batch keeps its lanes' true angles while it runs (n x B x 3
-floats) to compute the step metrics, and returns them only when asked.
+This module is the lane loop's shell: it lays the lanes' numbers out as arrays, draws each
+lane's random numbers from its own seeds in the scalar run's order (sensors, turbulence, the
+modelled command delay), hands the loop blocks of lanes, and turns its outputs into rows.
+Memory stays bounded: a block's random numbers are drawn when it flies, and the true angles
+(n x B x 3 floats, for the step metrics) are returned only when asked.
 """
 
 from __future__ import annotations
@@ -13,13 +16,27 @@ from typing import Any
 import numpy as np
 
 from autopilot.attitude import AutopilotConfig
-from autopilot.batch import batch_controller
+from autopilot.fuzzy import TABLE_I
+from hil.offline.lanes import FUZZY, PD, fly_lanes
 from logs.step_metrics import METRIC_NAMES, step_metrics
-from plant_server.batch import BatchPlant
-from plant_server.command_timing import ModelledTiming, timed
+from plant_server.actuator import SERVO_KINDS, servo_numbers
+from plant_server.command_timing import ModelledTiming
+from plant_server.plant import NO_DISTURBANCE
 from plant_server.scenario import Scenario
+from plant_server.schedule import NO_SCHEDULE
+from plant_server.sensors import draw_widths, sensor_numbers
+from plant_server.vehicle import coefficients_of
 
 CHANNELS = (("pitch", 2), ("yaw", 1), ("roll", 0))  # name, index in (phi, psi, theta)
+BLOCK_LANES = 256  # lanes per call of the compiled loop (their random numbers are drawn together)
+
+
+def structure_of(s: Scenario) -> tuple:
+    """What lanes of one batch must share (shapes and branches of the compiled loop)."""
+    c, a, z = s.coupling, s.actuator, s.sensors
+    return (c.inertia, c.kinematic, c.earth_rotation and c.kinematic, s.rate_hz, s.steps, s.physics_substeps,
+            a.servo, a.delay_periods, z.enabled, z.attitude if z.enabled else None, z.delay_periods if z.enabled else 0,
+            None if s.schedule is None else (s.schedule.time_s, tuple(sorted(s.schedule.values.items()))))
 
 
 @dataclass
@@ -28,50 +45,115 @@ class BatchRun:
     angles: np.ndarray | None = None  # (n, B, 3) phi, psi, theta when keep_trajectories
 
 
+def _modelled_timing(s: Scenario, n: int) -> tuple[list[int], list[list[float]], list[list[int]]]:
+    """Per period: how many commands act in it, their offsets and the states they answer.
+    Which command acts when does not depend on its value, so the scalar loop's own queue and
+    draws give it here, before the flight."""
+    timing = ModelledTiming(s.command_delay, 1.0 / s.rate_hz)
+    counts, offsets, seqs = [], [], []
+    for k in range(n - 1):
+        timing.answer(k, (0.0, 0.0, 0.0))
+        due = timing.due(k)
+        counts.append(len(due))
+        offsets.append([a.offset_s for a in due])
+        seqs.append([a.state_seq for a in due])
+    return counts, offsets, seqs
+
+
 def simulate_batch(scenarios: list[Scenario], configs: list[AutopilotConfig],
                    keep_trajectories: bool = False) -> BatchRun:
     kinds = {c.controller for c in configs}
     if len(kinds) != 1:
         raise ValueError("the lanes of a batch fly one controller kind")
-    plant = BatchPlant(scenarios)
-    ctrl = batch_controller(kinds.pop(), [c.pd_gains for c in configs], [c.fuzzy_layout for c in configs])
+    first = scenarios[0]
+    if any(structure_of(s) != structure_of(first) for s in scenarios):
+        raise ValueError("the lanes of a batch must share their structure (see structure_of)")
+    controller = PD if kinds.pop() == "pd" else FUZZY
     b = len(scenarios)
-    ref = np.array([s.command.as_tuple() for s in scenarios], dtype=float)  # pitch, yaw, roll
-    n = scenarios[0].steps + 1
-    dt = plant.period_s
-    angles = np.empty((n, b, 3))
+    n = first.steps + 1
+    angles = np.zeros((b, n, 3))
     peak = np.zeros(b)
-    rate_periods = np.zeros((b, 3))
-    position_periods = np.zeros((b, 3))
-    # The modelled command delay, per lane with the scalar loop's own queue and draws (a
-    # Python loop over lanes: paid only by batches that model a delay).
-    timings = [ModelledTiming(s.command_delay, dt) for s in scenarios] \
-        if any(s.command_delay.active for s in scenarios) else None
-    for k in range(n):
-        angles[k] = plant.state[:, :3]
-        m = plant.measure()
-        u = ctrl(ref, m[:, [2, 1, 0]], dt)
-        if k + 1 < n:
-            if timings is None:
-                plant.step(u)
-            else:
-                for i, timing in enumerate(timings):
-                    timing.answer(k, u[i])
-                plant.step_timed([timed(timing.due(k)) for timing in timings])
-            peak = np.maximum(peak, np.max(np.abs(plant.applied), axis=1))
-            rate_periods += plant.rate_limited
-            position_periods += plant.position_limited
+    rate_periods = np.zeros((b, 3), dtype=np.int64)
+    stop_periods = np.zeros((b, 3), dtype=np.int64)
+    failed_at = np.full(b, -1, dtype=np.int64)
+    failed_psi = np.zeros(b)
+    for lo in range(0, b, BLOCK_LANES):
+        hi = min(b, lo + BLOCK_LANES)
+        _fly_block(scenarios[lo:hi], configs[lo:hi], controller, n, angles[lo:hi], peak[lo:hi],
+                   rate_periods[lo:hi], stop_periods[lo:hi], failed_at[lo:hi], failed_psi[lo:hi])
+    dt = 1.0 / first.rate_hz
     t = np.arange(n) * dt
+    ref = np.array([s.command.as_tuple() for s in scenarios], dtype=float)
     rows = []
     for i in range(b):
-        row: dict[str, Any] = {"failed": bool(plant.failed[i]), "error": plant.errors[i]}
+        failed = failed_at[i] >= 0
+        error = None
+        if failed:
+            k = int(failed_at[i])
+            error = (f"left the model's domain in the period from t = {k * dt:.4f} s (step {k}): "
+                     f"psi {failed_psi[i]:.3f} rad")
+        row: dict[str, Any] = {"failed": bool(failed), "error": error}
         for ci, (ch, idx) in enumerate(CHANNELS):
-            m = step_metrics(t, angles[:, i, idx], float(ref[i, ci])) if not plant.failed[i] else \
-                dict.fromkeys(METRIC_NAMES, None)
+            m = dict.fromkeys(METRIC_NAMES, None) if failed else step_metrics(t, angles[i, :, idx], float(ref[i, ci]))
             for name, value in m.items():
                 row[f"{ch}.{name}"] = value
             row[f"{ch}.rate_limit_s"] = float(rate_periods[i, ci]) * dt
-            row[f"{ch}.position_limit_s"] = float(position_periods[i, ci]) * dt
-        row["swing.peak_rad"] = None if plant.failed[i] else float(peak[i])
+            row[f"{ch}.position_limit_s"] = float(stop_periods[i, ci]) * dt
+        row["swing.peak_rad"] = None if failed else float(peak[i])
         rows.append(row)
-    return BatchRun(rows, angles if keep_trajectories else None)
+    return BatchRun(rows, angles.transpose(1, 0, 2) if keep_trajectories else None)
+
+
+def _fly_block(scenarios: list[Scenario], configs: list[AutopilotConfig], controller: int, n: int,
+               *outputs: np.ndarray) -> None:
+    first = scenarios[0]
+    b = len(scenarios)
+    rate_hz = first.rate_hz
+    period_s = 1.0 / rate_hz
+    coefficients = np.array([coefficients_of(s.model) for s in scenarios])
+    servo = np.array([servo_numbers(s.actuator_config) for s in scenarios])
+    schedule = NO_SCHEDULE if first.schedule is None else first.schedule.table
+    start_time = np.array([s.schedule.start_time_s if s.schedule else 0.0 for s in scenarios])
+    disturbed = np.array([s.disturbance.active for s in scenarios])
+    dist = np.array([s.disturbance.numbers if s.disturbance.active else NO_DISTURBANCE for s in scenarios])
+    decay = np.array([s.disturbance.decay(rate_hz) for s in scenarios])
+    rms = np.array([s.disturbance.rms for s in scenarios])
+    turbulence_draws = np.zeros((b, n, 3))
+    for i, s in enumerate(scenarios):
+        if s.disturbance.active and s.disturbance.turbulent:
+            turbulence_draws[i] = np.random.default_rng(s.disturbance.seed).standard_normal((n, 3))
+    z = first.sensors
+    sensing = z.enabled
+    sensors = np.array([sensor_numbers(s.sensors, rate_hz) for s in scenarios])
+    bias0 = np.array([s.sensors.gyro_bias_rad_s for s in scenarios])
+    widths = [sum(draw_widths(s.sensors, rate_hz)) if sensing else 0 for s in scenarios]
+    sensor_draws = np.zeros((b, n, max(widths, default=0)))
+    for i, (s, w) in enumerate(zip(scenarios, widths)):
+        if w:
+            sensor_draws[i, :, :w] = np.random.default_rng(s.sensors.seed).standard_normal((n, w))
+    timed = any(s.command_delay.active for s in scenarios)
+    if timed:
+        plans = [_modelled_timing(s, n) for s in scenarios]
+        width = max((c for p in plans for c in p[0]), default=1)
+        act_n = np.zeros((b, n), dtype=np.int64)
+        act_offset = np.zeros((b, n, max(1, width)))
+        act_seq = np.zeros((b, n, max(1, width)), dtype=np.int64)
+        for i, (counts, offsets, seqs) in enumerate(plans):
+            for k, count in enumerate(counts):
+                act_n[i, k] = count
+                act_offset[i, k, :count] = offsets[k]
+                act_seq[i, k, :count] = seqs[k]
+    else:
+        act_n, act_offset, act_seq = np.zeros((b, 0), dtype=np.int64), np.zeros((b, 0, 0)), np.zeros(
+            (b, 0, 0), dtype=np.int64)
+    reference = np.array([s.command.as_tuple() for s in scenarios], dtype=float)
+    pd_numbers = np.array([c.pd_gains.numbers for c in configs], dtype=float)
+    error_centers = np.array([c.fuzzy_layout.error_centers_rad for c in configs], dtype=float)
+    rate_centers = np.array([c.fuzzy_layout.error_rate_centers_rad_s for c in configs], dtype=float)
+    table = np.array(TABLE_I, dtype=float)
+    c = first.coupling
+    fly_lanes(b, n, period_s, first.physics_substeps, SERVO_KINDS.index(first.actuator.servo), c.inertia,
+              c.kinematic, coefficients, servo, start_time, *schedule, disturbed, dist, decay, rms,
+              turbulence_draws, sensing, z.attitude == "integrated", z.delay_periods if sensing else 0, sensors,
+              bias0, sensor_draws, first.actuator.delay_periods, timed, act_n, act_offset, act_seq, controller,
+              reference, pd_numbers, error_centers, rate_centers, table, *outputs)

@@ -1,0 +1,179 @@
+"""The batch engine's lane loop: the offline closed loop (hil/offline/simulate.py) for many
+cases, compiled, over the same kernels the plant and the autopilot run.
+
+Per lane and sample k, in the order of the scalar loop: the true angles are kept for the
+metrics; the sensors measure (`sense`, with the lane's pre-drawn standard normals); the
+controller answers (`pd_law` / `fuzzy_law`, per channel); the command is guarded (a
+non-finite channel holds its last value) and clipped to the swing limit; and the period is
+flown (`period`) with the commands that take effect in it. Random numbers are drawn outside,
+per lane from its own seeds in the scalar run's order, so a lane is its case alone
+(tests/test_batch_equals_scalar.py ties them to 1e-9).
+
+This is the one module that imports both the plant's and the controllers' kernels.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from autopilot.fuzzy import fuzzy_law
+from autopilot.pd import pd_law
+from plant_server.disturbance import turbulence_step
+from plant_server.period import period
+from plant_server.sensors import sense
+from plant_server.vehicle import in_domain
+from rig_support.jit import compiled, kernel
+
+PD, FUZZY = 0, 1
+
+
+@kernel
+def _row3(a: np.ndarray, i: int) -> tuple[float, float, float]:
+    return (a[i, 0], a[i, 1], a[i, 2])
+
+
+@kernel
+def _row6(a: np.ndarray, i: int) -> tuple[float, ...]:
+    return (a[i, 0], a[i, 1], a[i, 2], a[i, 3], a[i, 4], a[i, 5])
+
+
+@kernel
+def _coefficients(a: np.ndarray, i: int) -> tuple[float, ...]:
+    return (a[i, 0], a[i, 1], a[i, 2], a[i, 3], a[i, 4], a[i, 5], a[i, 6], a[i, 7], a[i, 8])
+
+
+@kernel
+def _disturbance(a: np.ndarray, i: int) -> tuple[float, ...]:
+    r = a[i]
+    return (r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], r[9], r[10], r[11], r[12], r[13], r[14], r[15],
+            r[16], r[17], r[18], r[19], r[20], r[21], r[22], r[23], r[24], r[25], r[26])
+
+
+@kernel
+def _clip(u: float, last: float, limit: float) -> float:
+    if not math.isfinite(u):
+        return last
+    return min(limit, max(-limit, u))
+
+
+@kernel
+def fly_lane(i: int, n: int, period_s: float, substeps: int, servo_kind: int, inertia: bool, kinematic: bool,
+             coefficients: np.ndarray, servo: np.ndarray, start_time_s: np.ndarray, times: np.ndarray,
+             values: np.ndarray, scheduled: np.ndarray, disturbed: np.ndarray, dist: np.ndarray, decay: np.ndarray,
+             rms: np.ndarray, turbulence_draws: np.ndarray, sensing: bool, integrated: bool, sensor_delay: int,
+             sensor_numbers: np.ndarray, bias0: np.ndarray, sensor_draws: np.ndarray, actuator_delay: int,
+             timed: bool, act_n: np.ndarray, act_offset: np.ndarray, act_seq: np.ndarray, controller: int,
+             reference: np.ndarray, pd_numbers: np.ndarray, error_centers: np.ndarray, rate_centers: np.ndarray,
+             table: np.ndarray, angles: np.ndarray, peak: np.ndarray, rate_periods: np.ndarray,
+             stop_periods: np.ndarray, failed_at: np.ndarray, failed_psi: np.ndarray) -> None:
+    """Fly lane i for n samples, writing its outputs (angles[i], peak[i], ...)."""
+    c = _coefficients(coefficients, i)
+    sv = _row6(servo, i)
+    d = _disturbance(dist, i)
+    lane_disturbed = disturbed[i]
+    dec, rm = _row3(decay, i), _row3(rms, i)
+    turbulence = (0.0, 0.0, 0.0)
+    if lane_disturbed and (rm[0] != 0.0 or rm[1] != 0.0 or rm[2] != 0.0):  # the stationary start
+        turbulence = (rm[0] * turbulence_draws[i, 0, 0], rm[1] * turbulence_draws[i, 0, 1],
+                      rm[2] * turbulence_draws[i, 0, 2])
+        turbulent = True
+    else:
+        turbulent = False
+    sn = (sensor_numbers[i, 0], sensor_numbers[i, 1], sensor_numbers[i, 2], sensor_numbers[i, 3])
+    b0 = bias0[i]
+    bias = (b0, b0, b0)
+    ref = _row3(reference, i)  # pitch, yaw, roll
+    kp, kd, tau, on_measurement = pd_numbers[i, 0], pd_numbers[i, 1], pd_numbers[i, 2], pd_numbers[i, 3] != 0.0
+    ec, rc = error_centers[i], rate_centers[i]
+    limit = sv[0]
+    x = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    attitude = (0.0, 0.0, 0.0)
+    pos = vel = acting = (0.0, 0.0, 0.0)
+    # Per channel (pitch, yaw, roll): the controller's state.
+    e0 = e1 = e2 = 0.0
+    a0 = a1 = a2 = 0.0
+    f0 = f1 = f2 = 0.0
+    last = (0.0, 0.0, 0.0)
+    measured = np.empty((n if sensor_delay else 0, 6))
+    answers = np.empty((n, 3))
+    max_commands = act_offset.shape[2] if timed else 1
+    offsets = np.zeros(max(1, max_commands))
+    commands = np.zeros((max(1, max_commands), 3))
+    rate_count = np.zeros(3, dtype=np.int64)
+    stop_count = np.zeros(3, dtype=np.int64)
+    top = 0.0
+    for k in range(n):
+        angles[i, k, 0], angles[i, k, 1], angles[i, k, 2] = x[0], x[1], x[2]
+        m = x
+        if sensing:
+            m, bias, attitude = sense(x, bias, attitude, sensor_draws[i, k], sn, integrated, period_s)
+            if sensor_delay:
+                for q in range(6):
+                    measured[k, q] = m[q]
+                j = max(0, k - sensor_delay)
+                m = (measured[j, 0], measured[j, 1], measured[j, 2], measured[j, 3], measured[j, 4], measured[j, 5])
+        if controller == PD:
+            u0, e0, a0, f0 = pd_law(kp, kd, tau, on_measurement, e0, a0, f0, ref[0], m[2], period_s)
+            u1, e1, a1, f1 = pd_law(kp, kd, tau, on_measurement, e1, a1, f1, ref[1], m[1], period_s)
+            u2, e2, a2, f2 = pd_law(kp, kd, tau, on_measurement, e2, a2, f2, ref[2], m[0], period_s)
+        else:
+            u0, e0 = fuzzy_law(ec, rc, table, e0, ref[0], m[2], period_s)
+            u1, e1 = fuzzy_law(ec, rc, table, e1, ref[1], m[1], period_s)
+            u2, e2 = fuzzy_law(ec, rc, table, e2, ref[2], m[0], period_s)
+        last = (_clip(u0, last[0], limit), _clip(u1, last[1], limit), _clip(u2, last[2], limit))
+        answers[k, 0], answers[k, 1], answers[k, 2] = last[0], last[1], last[2]
+        if k + 1 == n:
+            break
+        arrived = k - actuator_delay  # the period whose arrivals act now
+        count = 0
+        if arrived >= 0:
+            if timed:
+                count = act_n[i, arrived]
+                for j in range(count):
+                    offsets[j] = act_offset[i, arrived, j]
+                    s = act_seq[i, arrived, j]
+                    commands[j, 0], commands[j, 1], commands[j, 2] = answers[s, 0], answers[s, 1], answers[s, 2]
+            else:
+                count = 1
+                offsets[0] = 0.0
+                commands[0, 0], commands[0, 1], commands[0, 2] = answers[arrived, 0], answers[arrived, 1], \
+                    answers[arrived, 2]
+        x, pos, vel, deflection, acting, limited = period(
+            x, pos, vel, acting, offsets, commands, count, k * period_s, period_s, substeps, servo_kind, sv, inertia,
+            kinematic, c, start_time_s[i], times, values, scheduled, lane_disturbed, d, turbulence)
+        for q in range(3):
+            rate_count[q] += (limited >> q) & 1
+            stop_count[q] += (limited >> (q + 3)) & 1
+        top = max(top, abs(deflection[0]), abs(deflection[1]), abs(deflection[2]))
+        if turbulent:
+            turbulence = turbulence_step(turbulence, dec, rm, _row3(turbulence_draws[i], k + 1))
+        if not in_domain(x):
+            failed_at[i] = k
+            failed_psi[i] = x[1]
+            return
+    peak[i] = top
+    for q in range(3):
+        rate_periods[i, q] = rate_count[q]
+        stop_periods[i, q] = stop_count[q]
+
+
+@compiled
+def fly_lanes(n_lanes: int, n: int, period_s: float, substeps: int, servo_kind: int, inertia: bool,
+              kinematic: bool, coefficients: np.ndarray, servo: np.ndarray, start_time_s: np.ndarray,
+              times: np.ndarray, values: np.ndarray, scheduled: np.ndarray, disturbed: np.ndarray, dist: np.ndarray,
+              decay: np.ndarray, rms: np.ndarray, turbulence_draws: np.ndarray, sensing: bool, integrated: bool,
+              sensor_delay: int, sensor_numbers: np.ndarray, bias0: np.ndarray, sensor_draws: np.ndarray,
+              actuator_delay: int, timed: bool, act_n: np.ndarray, act_offset: np.ndarray, act_seq: np.ndarray,
+              controller: int, reference: np.ndarray, pd_numbers: np.ndarray, error_centers: np.ndarray,
+              rate_centers: np.ndarray, table: np.ndarray, angles: np.ndarray, peak: np.ndarray,
+              rate_periods: np.ndarray, stop_periods: np.ndarray, failed_at: np.ndarray,
+              failed_psi: np.ndarray) -> None:
+    """Every lane of a block, one after the other (a lane's numbers stay in cache)."""
+    for i in range(n_lanes):
+        fly_lane(i, n, period_s, substeps, servo_kind, inertia, kinematic, coefficients, servo, start_time_s, times,
+                 values, scheduled, disturbed, dist, decay, rms, turbulence_draws, sensing, integrated, sensor_delay,
+                 sensor_numbers, bias0, sensor_draws, actuator_delay, timed, act_n, act_offset, act_seq, controller,
+                 reference, pd_numbers, error_centers, rate_centers, table, angles, peak, rate_periods,
+                 stop_periods, failed_at, failed_psi)

@@ -1,0 +1,180 @@
+"""The model's kernels, compiled where numba is installed and plain Python where it is not.
+
+Two decorators, both free of numba at import (the autopilot deploys without it):
+
+  @kernel    a model component (vehicle, servo, sensors, disturbances, schedule, control law):
+             a plain function over floats, tuples and arrays. Called from Python it runs
+             interpreted; called from a compiled driver it is compiled into it
+             (numba's `register_jitable`).
+  @compiled  a driver Python calls (the plant's period, the batch engine's lane loop): numba's
+             `njit(cache=True)` on first call, or the plain function without numba.
+
+The cache never runs stale code. numba keys a cached driver on its own file only, so an edit
+to a kernel in another file would go unnoticed (tests/test_kernels.py shows it would). The
+cache directory is therefore keyed on a hash of every file that holds kernels or drivers
+(KERNEL_FILES) and of numba's version: any edit selects a new directory. An unwritable cache
+(a read-only checkout or home) is not an error: the drivers compile in memory and say so once.
+
+Environment:
+  LAUNCH_HIL_JIT=0           run everything interpreted even where numba is installed
+  LAUNCH_HIL_NUMBA_CACHE=DIR  the cache's base directory (default ~/.cache/launch-hil/numba)
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+# Every file with a @kernel or a @compiled function, relative to the checkout.
+KERNEL_FILES = (
+    "rig_support/jit.py",
+    "plant_server/vehicle.py",
+    "plant_server/actuator.py",
+    "plant_server/schedule.py",
+    "plant_server/disturbance.py",
+    "plant_server/sensors.py",
+    "plant_server/period.py",
+    "autopilot/pd.py",
+    "autopilot/fuzzy.py",
+    "hil/offline/lanes.py",
+)
+ENV_JIT = "LAUNCH_HIL_JIT"
+ENV_CACHE = "LAUNCH_HIL_NUMBA_CACHE"
+# numba's "max" optimisation runs its inlining pass at -O3: measured, the batch engine's lanes
+# fly 1.0-2.1x faster with it (hil bench campaign). Read when numba is imported, so set here,
+# before any kernel can import it; a caller's own NUMBA_OPT wins.
+os.environ.setdefault("NUMBA_OPT", "max")
+
+_kernels: list[Callable[..., Any]] = []
+_registered: set[int] = set()
+_lock = threading.Lock()
+_state: dict[str, Any] = {}
+
+
+def kernel(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """Mark a model component: interpreted from Python, compiled inside a compiled driver."""
+    _kernels.append(fn)
+    return fn
+
+
+def jit_enabled() -> bool:
+    """numba is installed and not switched off by LAUNCH_HIL_JIT=0."""
+    if os.environ.get(ENV_JIT, "1").strip() in ("0", "off", "no", "false"):
+        return False
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def sources_hash() -> str:
+    """Hash of the kernel files (those present: a deployed autopilot has no plant or hil)."""
+    h = hashlib.sha256()
+    for rel in KERNEL_FILES:
+        path = ROOT / rel
+        if path.exists():
+            h.update(rel.encode() + b"\0" + path.read_bytes() + b"\0")
+    return h.hexdigest()[:16]
+
+
+def cache_dir() -> Path:
+    import numba
+
+    base = os.environ.get(ENV_CACHE) or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache"), "launch-hil", "numba")
+    return Path(base) / f"numba-{numba.__version__}-opt{numba.config.OPT}-{sources_hash()}"
+
+
+def _setup() -> bool:
+    """Once per process: choose the cache directory; False if it cannot be written."""
+    if "cache" in _state:
+        return _state["cache"]
+    import numba
+
+    path = cache_dir()
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        tempfile.TemporaryFile(dir=path).close()
+    except OSError as exc:
+        print(f"launch-hil: the numba cache {path} cannot be written ({exc.strerror or exc}): the kernels "
+              f"compile in memory for this run (set {ENV_CACHE} to a writable directory to keep them)",
+              file=sys.stderr)
+        _state["cache"] = False
+        return False
+    # Read when each driver is decorated, which happens below, after this.
+    numba.config.CACHE_DIR = str(path)
+    _state["cache"] = True
+    return True
+
+
+def _register_kernels() -> None:
+    from numba.extending import register_jitable
+
+    for fn in _kernels:
+        if id(fn) not in _registered:
+            register_jitable(fn)
+            _registered.add(id(fn))
+
+
+class _Driver:
+    """A @compiled function: built on first call (so importing costs nothing)."""
+
+    def __init__(self, fn: Callable[..., Any]) -> None:
+        self.py_func = fn
+        self._impl: Callable[..., Any] | None = None
+        self.__name__ = fn.__name__
+        self.__doc__ = fn.__doc__
+        self.__wrapped__ = fn
+
+    def _build(self) -> Callable[..., Any]:
+        with _lock:
+            if self._impl is None:
+                if jit_enabled():
+                    import numba
+
+                    cache = _setup()
+                    _register_kernels()
+                    self._impl = numba.njit(cache=cache, nogil=True)(self.py_func)
+                else:
+                    self._impl = self.py_func
+            return self._impl
+
+    def __call__(self, *args: Any) -> Any:
+        impl = self._impl or self._build()
+        return impl(*args)
+
+    @property
+    def is_compiled(self) -> bool:
+        return (self._impl or self._build()) is not self.py_func
+
+
+def compiled(fn: Callable[..., Any]) -> _Driver:
+    """Mark a driver Python calls: njit(cache=True) where numba is, else the plain function."""
+    return _Driver(fn)
+
+
+def warm_up(call: Callable[[], Any]) -> float:
+    """Run `call` once (compiling or loading the drivers it uses); seconds it took."""
+    t0 = time.perf_counter()
+    call()
+    return time.perf_counter() - t0
+
+
+def describe() -> str:
+    """One line for a run's log: compiled (and where the cache is) or interpreted."""
+    if not jit_enabled():
+        why = f"{ENV_JIT}=0" if os.environ.get(ENV_JIT) else "numba is not installed"
+        return f"model kernels: interpreted ({why})"
+    import numba
+
+    where = f"cache {cache_dir()}" if _state.get("cache", True) else "compiled in memory (cache not writable)"
+    return f"model kernels: compiled by numba {numba.__version__} ({where})"

@@ -1,0 +1,193 @@
+"""The model's kernels: compiled and interpreted agree, the compile cache never runs stale
+code, and an unwritable cache only costs a compile (rig_support/jit.py)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+numba = pytest.importorskip("numba")
+
+from autopilot.fuzzy import TABLE_I, MembershipLayout, fuzzy_law  # noqa: E402
+from autopilot.pd import pd_law  # noqa: E402
+from plant_server.scenario import load_scenario  # noqa: E402
+from plant_server.vehicle import coefficients_of, vehicle_rk4  # noqa: E402
+from rig_support.jit import ENV_CACHE, ENV_JIT, compiled  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+RNG = np.random.default_rng(20261217)
+
+
+@compiled
+def _pd_many(inputs: np.ndarray, out: np.ndarray) -> None:
+    for i in range(inputs.shape[0]):
+        r = inputs[i]
+        u, e, a, f = pd_law(r[0], r[1], r[2], r[3] > 0.5, r[4], r[5], r[6], r[7], r[8], r[9])
+        out[i, 0], out[i, 1], out[i, 2], out[i, 3] = u, e, a, f
+
+
+@compiled
+def _fuzzy_many(inputs: np.ndarray, ec: np.ndarray, rc: np.ndarray, table: np.ndarray, out: np.ndarray) -> None:
+    for i in range(inputs.shape[0]):
+        r = inputs[i]
+        u, e = fuzzy_law(ec, rc, table, r[0], r[1], r[2], r[3])
+        out[i, 0], out[i, 1] = u, e
+
+
+@compiled
+def _rk4_many(states: np.ndarray, u: np.ndarray, c: tuple, out: np.ndarray) -> None:
+    z = (0.0, 0.0, 0.0)
+    for i in range(states.shape[0]):
+        s = states[i]
+        x = (s[0], s[1], s[2], s[3], s[4], s[5])
+        y = vehicle_rk4(x, (u[i, 0], u[i, 1], u[i, 2]), 1e-3, c, c, c, z, z, z, True, True)
+        for j in range(6):
+            out[i, j] = y[j]
+
+
+def test_the_pd_law_compiled_is_the_interpreted_one_bit_for_bit():
+    n = 2000
+    inputs = np.column_stack([RNG.uniform(0, 10, n), RNG.uniform(0, 1, n), RNG.choice([0.0, 0.004], n),
+                              RNG.integers(0, 2, n), *(RNG.normal(0, 1, (5, n))), RNG.choice([1e-3, 4e-3], n)])
+    out = np.empty((n, 4))
+    _pd_many(inputs, out)
+    assert _pd_many.is_compiled
+    expected = np.array([pd_law(r[0], r[1], r[2], r[3] > 0.5, r[4], r[5], r[6], r[7], r[8], r[9]) for r in inputs])
+    assert np.array_equal(out, expected)
+
+
+def test_the_fuzzy_law_compiled_is_the_interpreted_one_bit_for_bit():
+    lay = MembershipLayout()
+    n = 5000
+    # errors and rates across the universe and beyond it (the clamped shoulders)
+    inputs = np.column_stack([RNG.normal(0, 0.4, n), RNG.normal(0, 0.5, n), RNG.normal(0, 0.5, n),
+                              RNG.choice([1e-3, 1e-2], n)])
+    out = np.empty((n, 2))
+    _fuzzy_many(inputs, np.array(lay.error_centers_rad), np.array(lay.error_rate_centers_rad_s),
+                np.array(TABLE_I, dtype=float), out)
+    expected = np.array([fuzzy_law(lay.error_centers_rad, lay.error_rate_centers_rad_s, TABLE_I, *r) for r in inputs])
+    assert np.array_equal(out, expected)
+
+
+def test_the_vehicle_kernel_compiled_agrees_with_the_interpreted_one_to_1e_12():
+    """sin, cos and tan may differ in their last bits between numba's and CPython's libm
+    calls; 1e-12 (relative to the state's scale) is the stated tolerance."""
+    c = coefficients_of(load_scenario("paper-coupled").model)
+    n = 2000
+    states = np.column_stack([RNG.uniform(-1, 1, (n, 3)), RNG.uniform(-5, 5, (n, 3))])
+    u = RNG.uniform(-0.3, 0.3, (n, 3))
+    out = np.empty((n, 6))
+    _rk4_many(states, u, c, out)
+    z = (0.0, 0.0, 0.0)
+    expected = np.array([vehicle_rk4(tuple(s), tuple(v), 1e-3, c, c, c, z, z, z, True, True)
+                         for s, v in zip(states, u)])
+    np.testing.assert_allclose(out, expected, rtol=1e-12, atol=1e-12)
+
+
+RUN_CASES = textwrap.dedent("""
+    import json, sys
+    from dataclasses import replace
+    from autopilot.attitude import AutopilotConfig
+    from hil.offline.batch import simulate_batch
+    from hil.offline.simulate import simulate
+    from plant_server.scenario import load_scenario
+    s = replace(load_scenario("realistic-flight"), duration_s=0.4)
+    cases = [replace(s, physics_substeps=2, command=replace(s.command, yaw_rad=0.1 * i)) for i in range(3)]
+    out = {}
+    for kind in ("pd", "fuzzy"):
+        out[kind + ".batch"] = simulate_batch(cases, [AutopilotConfig(kind)] * 3).metrics
+        out[kind + ".scalar"] = [simulate(c, AutopilotConfig(kind)).state[-1].tolist() for c in cases]
+    json.dump(out, sys.stdout)
+""")
+
+
+def _run(code: str, cwd: Path, **env: str) -> subprocess.CompletedProcess:
+    full = {**os.environ, "PYTHONPATH": str(cwd), **env}
+    return subprocess.run([sys.executable, "-c", code], cwd=cwd, env=full, capture_output=True, text=True,
+                          timeout=300)
+
+
+def _close(a, b, rel: float) -> bool:
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(_close(a[k], b[k], rel) for k in a)
+    if isinstance(a, list):
+        return len(a) == len(b) and all(_close(x, y, rel) for x, y in zip(a, b))
+    if isinstance(a, float) and isinstance(b, float):
+        return math.isclose(a, b, rel_tol=rel, abs_tol=1e-12)
+    return a == b
+
+
+def test_without_numba_everything_runs_interpreted_with_the_same_numbers(tmp_path):
+    """LAUNCH_HIL_JIT=0 is what a machine without numba runs: the plant's period, the batch
+    lanes and the controllers all interpreted. Same figures as compiled, to 1e-12."""
+    interpreted = _run(RUN_CASES, ROOT, **{ENV_JIT: "0"})
+    assert interpreted.returncode == 0, interpreted.stderr
+    compiled_run = _run(RUN_CASES, ROOT, **{ENV_CACHE: str(tmp_path / "cache")})
+    assert compiled_run.returncode == 0, compiled_run.stderr
+    a, b = json.loads(interpreted.stdout), json.loads(compiled_run.stdout)
+    assert _close(a, b, 1e-12)
+    assert a["pd.batch"][0]["pitch.overshoot"] is not None
+
+
+def test_an_unwritable_cache_compiles_in_memory_and_says_so_once(tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a directory\n")
+    run = _run(RUN_CASES, ROOT, **{ENV_CACHE: str(blocker / "cache")})
+    assert run.returncode == 0, run.stderr
+    assert run.stderr.count("compile in memory") == 1, run.stderr
+    assert json.loads(run.stdout)["fuzzy.batch"][2]["pitch.overshoot"] is not None
+
+
+EDITED = textwrap.dedent("""
+    import json, sys
+    from rig_support.jit import compiled
+    from plant_server.vehicle import vehicle_rk4
+
+    @compiled
+    def fly(n):
+        x = (0.1, 0.2, 0.3, 0.0, 0.0, 0.0)
+        z = (0.0, 0.0, 0.0)
+        c = (40.0, 0.1, 48.0, 0.8, 91.0, 0.98, 0.0, 0.0, 0.0)
+        for _ in range(n):
+            x = vehicle_rk4(x, (0.01, 0.0, 0.0), 1e-3, c, c, c, z, z, z, True, True)
+        return x[2]
+
+    value = fly(100)
+    hits = sum(fly._impl.stats.cache_hits.values()) if hasattr(fly._impl, "stats") else -1
+    json.dump({"value": value, "hits": hits}, sys.stdout)
+""")
+
+
+def test_an_edit_to_a_kernel_in_another_file_is_picked_up_by_the_cache(tmp_path):
+    """numba keys a cached function on its own file only; the cache directory is keyed on
+    every kernel file, so editing vehicle.py recompiles a driver that lives elsewhere."""
+    copy = tmp_path / "checkout"
+    for package in ("rig_support", "plant_server", "autopilot", "hil", "logs", "protocols", "scenarios"):
+        shutil.copytree(ROOT / package, copy / package, ignore=shutil.ignore_patterns("__pycache__"))
+    (copy / "driver.py").write_text(EDITED)
+    code = "import runpy; runpy.run_path('driver.py', run_name='__main__')"
+    env = {ENV_CACHE: str(tmp_path / "cache")}
+    first = _run(code, copy, **env)
+    assert first.returncode == 0, first.stderr
+    again = _run(code, copy, **env)
+    assert json.loads(again.stdout)["hits"] >= 1, "the second run should load the cached driver"
+    assert json.loads(again.stdout)["value"] == json.loads(first.stdout)["value"]
+    vehicle = copy / "plant_server" / "vehicle.py"
+    source = vehicle.read_text()
+    edit = "dwz = -a0 * theta - a1 * wz + b * d_theta + acc[2]"
+    assert edit in source
+    vehicle.write_text(source.replace(edit, "dwz = -a0 * theta - a1 * wz + 2.0 * b * d_theta + acc[2]"))
+    edited = _run(code, copy, **env)
+    assert edited.returncode == 0, edited.stderr
+    interpreted = _run(code, copy, **{ENV_JIT: "0"})
+    assert json.loads(edited.stdout)["value"] != json.loads(first.stdout)["value"]
+    assert math.isclose(json.loads(edited.stdout)["value"], json.loads(interpreted.stdout)["value"], rel_tol=1e-12)
