@@ -42,7 +42,8 @@ test-vcan: $(STAMP)
 		$(BIN)/pytest -p no:cacheprovider --color=no $(VM_TESTS); \
 	elif command -v qemu-system-x86_64 >/dev/null 2>&1 || [ "$$(id -u)" = 0 ]; then \
 		echo "no SocketCAN here: running the vcan and two-host tests in a VM (tools/vcan-vm, a few minutes)"; \
-		tools/vcan-vm $(BIN)/pytest -p no:cacheprovider --color=no $(VM_TESTS); \
+		echo "(kernels interpreted there: compiling on the emulated CPU would take minutes, and the VM checks function, not speed)"; \
+		LAUNCH_HIL_JIT=0 tools/vcan-vm $(BIN)/pytest -p no:cacheprovider --color=no $(VM_TESTS); \
 	else \
 		echo "*******************************************************************************"; \
 		echo "*** SKIPPED the vcan and two-host tests: no vcan0 and no qemu to make one.   ***"; \

@@ -74,14 +74,15 @@ class MembershipLayout:
 def bracket(centers: tuple[float, ...], x: float) -> tuple[int, float]:
     """(i, w): x lies between centers[i] and centers[i+1] with membership 1-w in set i
     and w in set i+1; x is clamped to the universe first (outer sets saturate)."""
-    last = len(centers) - 1
     if x <= centers[0]:
         return 0, 0.0
-    if x >= centers[last]:
-        return last - 1, 1.0
-    i = 0  # bisect_right(centers, x) - 1
-    while centers[i + 1] <= x:
-        i += 1
+    if x >= centers[6]:
+        return 5, 1.0
+    # bisect_right(centers, x) - 1 inside the universe: how many inner centres are <= x
+    # (seven sets, MembershipLayout checks it; counted, not searched: a third of the
+    # interpreted autopilot's time went to a loop here).
+    i = int(x >= centers[1]) + int(x >= centers[2]) + int(x >= centers[3]) + int(x >= centers[4]) + int(
+        x >= centers[5])
     return i, (x - centers[i]) / (centers[i + 1] - centers[i])
 
 

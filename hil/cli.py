@@ -357,7 +357,7 @@ def cmd_bench_sim(args: argparse.Namespace) -> int:
     from hil.bench.sim import run_sim_benchmarks
 
     print(run_sim_benchmarks(args.scenario or ["paper-coupled", "realistic-flight"], args.controller, args.sim_seconds,
-                             profile=args.profile))
+                             profile=args.profile, compile_times=not args.no_compile_times))
     return 0
 
 
@@ -392,7 +392,8 @@ def cmd_bench_loop(args: argparse.Namespace) -> int:
 def cmd_bench_campaign(args: argparse.Namespace) -> int:
     from hil.bench.campaign import run_campaign_benchmark
 
-    print(run_campaign_benchmark(args.batch, campaign_runs=args.runs, workers=args.workers))
+    engines = ("local", "ray") if args.engine == "both" else (args.engine,)
+    print(run_campaign_benchmark(args.batch, campaign_runs=args.runs, workers=args.workers, engines=engines))
     return 0
 
 
@@ -576,6 +577,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--controller", choices=CONTROLLER_KINDS, default="fuzzy")
     b.add_argument("--sim-seconds", type=positive_float, default=10.0)
     b.add_argument("--profile", action="store_true", help="also print where the time goes")
+    b.add_argument("--no-compile-times", action="store_true",
+                   help="skip measuring the kernels' first-run compile and cached start-up (about 30 s)")
     b.set_defaults(func=cmd_bench_sim)
     b = bench.add_parser("loop", help="two-process loop latency, jitter and speed against a raw UDP floor")
     b.add_argument("--duration-s", type=positive_float, default=5.0)
@@ -589,7 +592,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "campaign's wall time")
     b.add_argument("--batch", type=positive_int, default=2048, help="lanes per batch (default 2048)")
     b.add_argument("--runs", type=int, default=10_000, help="cases of the campaign run (0: skip it)")
-    b.add_argument("--workers", type=positive_int)
+    b.add_argument("--workers", type=positive_int, help="processes (default and at most: the cores)")
+    b.add_argument("--engine", choices=("local", "ray", "both"), default="local",
+                   help="the campaign's engine; both: local, then Ray beside it (needs the cluster extra)")
     b.set_defaults(func=cmd_bench_campaign)
     b = bench.add_parser("placement", help="CPU placements of the processes under SCHED_FIFO, against each other")
     b.add_argument("--duration-s", type=positive_float, default=3.0)

@@ -13,11 +13,15 @@ from typing import Any
 def versions() -> dict[str, str]:
     """Versions of everything a recording depends on."""
     out = {"python": sys.version.split()[0], "platform": platform.platform()}
-    for dist in ("launch-hil", "numpy", "pymavlink", "python-can", "mcap", "cantools"):
+    for dist in ("launch-hil", "numpy", "pymavlink", "python-can", "mcap", "cantools", "numba"):
         try:
             out[dist] = metadata.version(dist)
         except metadata.PackageNotFoundError:
             out[dist] = "not installed"
+    from rig_support.jit import jit_enabled
+
+    # The same numbers either way (docs/kernels.md), but a reader should know which ran.
+    out["model_kernels"] = "compiled (numba)" if jit_enabled() else "interpreted"
     return out
 
 

@@ -23,6 +23,7 @@ Environment:
 from __future__ import annotations
 
 import hashlib
+import importlib.util
 import os
 import sys
 import tempfile
@@ -69,11 +70,7 @@ def jit_enabled() -> bool:
     """numba is installed and not switched off by LAUNCH_HIL_JIT=0."""
     if os.environ.get(ENV_JIT, "1").strip() in ("0", "off", "no", "false"):
         return False
-    try:
-        import numba  # noqa: F401
-    except ImportError:
-        return False
-    return True
+    return importlib.util.find_spec("numba") is not None  # without importing it (0.3 s)
 
 
 def sources_hash() -> str:

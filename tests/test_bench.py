@@ -30,9 +30,9 @@ def test_bench_quick_writes_report_json_and_histograms(tmp_path, capsys):
 @pytest.mark.timeout(120)
 def test_bench_codecs_and_sim_print_figures(capsys):
     assert hil_main(["bench", "codecs", "--n", "200"]) == 0
-    assert hil_main(["bench", "sim", "--sim-seconds", "0.5"]) == 0
+    assert hil_main(["bench", "sim", "--sim-seconds", "0.5", "--no-compile-times"]) == 0
     out = capsys.readouterr().out
-    assert "mavlink" in out and "can" in out and "real time" in out
+    assert "mavlink" in out and "can" in out and "real time" in out and "the whole loop compiled" in out
 
 
 @pytest.mark.timeout(300)

@@ -4,6 +4,7 @@ spec's errors, the engines, resume, retries, reruns; statistics against scipy.""
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -240,8 +241,11 @@ def test_an_interrupted_campaign_resumes_with_only_what_is_missing(tmp_path, sma
     assert hil_main(["campaign", "run", str(small), "--out", str(full), "--json"]) == 0
     capsys.readouterr()
     out = tmp_path / "cut"
+    from hil.campaign.engine import PAUSE_ENV
+
     proc = subprocess.Popen([sys.executable, "-m", "hil.cli", "campaign", "run", str(small), "--out", str(out),
-                             "--workers", "1", "--json"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                             "--workers", "1", "--json"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            env={**os.environ, PAUSE_ENV: "0.5"})
     deadline = time.monotonic() + 120
     while not list((out / "batches").glob("*.parquet")) and time.monotonic() < deadline and proc.poll() is None:
         time.sleep(0.05)  # readiness: the first finished batch on disk

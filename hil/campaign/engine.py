@@ -29,6 +29,8 @@ MANIFEST = "campaign.json"
 BATCHES = "batches"
 # Test hook: fail the first attempt of this batch id (tests of retries and reporting).
 FAIL_ONCE_ENV = "HIL_CAMPAIGN_TEST_FAIL_ONCE"
+# Test hook: each batch waits this long first (compiled batches finish faster than an interrupt lands).
+PAUSE_ENV = "HIL_CAMPAIGN_TEST_BATCH_PAUSE_S"
 
 
 @dataclass(frozen=True)
@@ -65,6 +67,8 @@ def run_batch(spec: CampaignSpec, batch: Batch, fail_marker: str | None = None) 
     whose model diverged, is a row with failed and its error)."""
     from hil.offline.batch import simulate_batch
 
+    if os.environ.get(PAUSE_ENV):
+        time.sleep(float(os.environ[PAUSE_ENV]))
     if fail_marker and batch.id == os.environ.get(FAIL_ONCE_ENV) and not Path(fail_marker).exists():
         Path(fail_marker).write_text("failed once\n")
         raise RuntimeError(f"injected failure of batch {batch.id}")
@@ -193,7 +197,9 @@ def _execute_local(spec: CampaignSpec, todo: list[Batch], out: Path, columns: li
                    marker: str, report: dict[str, Any], bar: Any) -> None:
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    workers = workers or os.cpu_count() or 1
+    cores = len(os.sched_getaffinity(0))
+    # One compiled thread per process, never more processes than cores.
+    workers = min(workers or cores, cores)
     with ProcessPoolExecutor(max_workers=workers) as pool:
         pending = {pool.submit(run_batch, spec, b, marker): b for b in todo}
         try:
