@@ -70,7 +70,10 @@ def jit_enabled() -> bool:
     """numba is installed and not switched off by LAUNCH_HIL_JIT=0."""
     if os.environ.get(ENV_JIT, "1").strip() in ("0", "off", "no", "false"):
         return False
-    return importlib.util.find_spec("numba") is not None  # without importing it (0.3 s)
+    try:
+        return importlib.util.find_spec("numba") is not None  # without importing it (0.3 s)
+    except (ImportError, ValueError):  # ValueError: an import of it was blocked (sys.modules entry None)
+        return False
 
 
 def sources_hash() -> str:
@@ -88,7 +91,7 @@ def cache_dir() -> Path:
 
     base = os.environ.get(ENV_CACHE) or os.path.join(
         os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache"), "launch-hil", "numba")
-    return Path(base) / f"numba-{numba.__version__}-opt{numba.config.OPT}-{sources_hash()}"
+    return Path(base) / f"numba-{numba.__version__}-opt{os.environ.get('NUMBA_OPT', 'default')}-{sources_hash()}"
 
 
 def _setup() -> bool:

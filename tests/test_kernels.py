@@ -191,3 +191,29 @@ def test_an_edit_to_a_kernel_in_another_file_is_picked_up_by_the_cache(tmp_path)
     interpreted = _run(code, copy, **{ENV_JIT: "0"})
     assert json.loads(edited.stdout)["value"] != json.loads(first.stdout)["value"]
     assert math.isclose(json.loads(edited.stdout)["value"], json.loads(interpreted.stdout)["value"], rel_tol=1e-12)
+
+
+AUTOPILOT_ALONE = textwrap.dedent("""
+    import json, sys
+    sys.modules["numba"] = None  # as on a flight computer without it: any import of numba fails
+    from autopilot.attitude import AttitudeAutopilot, AutopilotConfig
+    import autopilot.cli, autopilot.node  # the whole deployable package
+    out = {}
+    for kind in ("pd", "fuzzy"):
+        ap = AttitudeAutopilot(AutopilotConfig(kind))
+        out[kind] = [ap((1.0, 0.2, -0.1), (0.01 * k, 0.002 * k, -0.001 * k), 1e-3) for k in range(50)]
+    json.dump({"out": out, "plant_imported": any(m.startswith("plant_server") for m in sys.modules)}, sys.stdout)
+""")
+
+
+def test_the_autopilot_runs_without_numba_or_the_plant_with_the_same_commands(tmp_path):
+    from autopilot.attitude import AttitudeAutopilot, AutopilotConfig
+
+    run = _run(AUTOPILOT_ALONE, ROOT)
+    assert run.returncode == 0, run.stderr
+    doc = json.loads(run.stdout)
+    assert not doc["plant_imported"]
+    for kind in ("pd", "fuzzy"):
+        ap = AttitudeAutopilot(AutopilotConfig(kind))
+        here = [list(ap((1.0, 0.2, -0.1), (0.01 * k, 0.002 * k, -0.001 * k), 1e-3)) for k in range(50)]
+        assert doc["out"][kind] == here  # bit for bit (JSON keeps a float's repr)
