@@ -131,20 +131,34 @@ def test_without_numba_everything_runs_interpreted_with_the_same_numbers(tmp_pat
     lanes and the controllers all interpreted. Same figures as compiled, to 1e-12."""
     interpreted = _run(RUN_CASES, ROOT, **{ENV_JIT: "0"})
     assert interpreted.returncode == 0, interpreted.stderr
-    compiled_run = _run(RUN_CASES, ROOT, **{ENV_CACHE: str(tmp_path / "cache")})
+    compiled_run = _run(RUN_CASES, ROOT)  # the user's cache: the suite's earlier tests filled it
     assert compiled_run.returncode == 0, compiled_run.stderr
     a, b = json.loads(interpreted.stdout), json.loads(compiled_run.stdout)
     assert _close(a, b, 1e-12)
     assert a["pd.batch"][0]["pitch.overshoot"] is not None
 
 
+SCALAR_RUN = textwrap.dedent("""
+    import json, sys
+    from dataclasses import replace
+    from autopilot.attitude import AutopilotConfig
+    from hil.offline.simulate import simulate
+    from plant_server.scenario import load_scenario
+    s = replace(load_scenario("paper-coupled"), duration_s=0.4)
+    json.dump([simulate(s, AutopilotConfig("pd")).state[-1].tolist() for _ in range(2)], sys.stdout)
+""")
+
+
 def test_an_unwritable_cache_compiles_in_memory_and_says_so_once(tmp_path):
+    """A read-only home or checkout: the plant (here two runs in one process) still flies."""
     blocker = tmp_path / "a-file"
     blocker.write_text("not a directory\n")
-    run = _run(RUN_CASES, ROOT, **{ENV_CACHE: str(blocker / "cache")})
+    run = _run(SCALAR_RUN, ROOT, **{ENV_CACHE: str(blocker / "cache")})
     assert run.returncode == 0, run.stderr
     assert run.stderr.count("compile in memory") == 1, run.stderr
-    assert json.loads(run.stdout)["fuzzy.batch"][2]["pitch.overshoot"] is not None
+    first, second = json.loads(run.stdout)
+    interpreted = _run(SCALAR_RUN, ROOT, **{ENV_JIT: "0"})
+    assert first == second and _close(first, json.loads(interpreted.stdout)[0], 1e-12)
 
 
 EDITED = textwrap.dedent("""

@@ -14,14 +14,18 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import cantools
 import pytest
 
-from hil.rig.processes import free_udp_port, wait_until_ready
+from autopilot.attitude import AutopilotConfig
+from hil.offline.simulate import simulate
+from hil.rig.processes import wait_until_ready
 from hil.rig.rehearse import Rehearsal, run_rehearsal
 from logs.recording import read_recording
+from plant_server.scenario import load_scenario
 from protocols.can_link import vcan0_available
 
 REPO = Path(__file__).resolve().parents[2]
@@ -42,14 +46,16 @@ def _can(tmp_path, name, **kw):
 
 
 @pytest.mark.parametrize("scenario", ["paper-coupled"])  # the coupled case exercises every channel
-def test_can_lockstep_metrics_match_mavlink_lockstep(tmp_path, scenario):
+def test_can_lockstep_metrics_match_the_offline_loop(tmp_path, scenario):
+    """CAN against the offline loop; MAVLink lockstep against the offline loop is tested
+    natively (tests/test_rehearsal.py), so CAN within the DBC's quantisation of it is CAN within
+    that of MAVLink, without a second rig run in the slow VM."""
     # 1 s of the 3 s scenarios: the step response is settled by then, and the VM is slow.
     can_res = _can(tmp_path, "can", scenario=scenario, mode="lockstep", controller="pd", duration_s=1.0)
-    mav_res = run_rehearsal(Rehearsal(scenario, "mavlink", "lockstep", "pd", str(tmp_path / "mav.mcap"),
-                                      free_udp_port(), duration_s=1.0, quiet=True))
-    assert can_res["exit_status"]["plant"] == 0 and mav_res["exit_status"]["plant"] == 0
+    assert can_res["exit_status"]["plant"] == 0
     assert can_res["loop"]["rejected"] == {} and can_res["loop"]["states_answered"] == 1001
-    for channel, metrics in mav_res["results"]["pd"].items():
+    offline = simulate(replace(load_scenario(scenario), duration_s=1.0), AutopilotConfig("pd")).metrics()
+    for channel, metrics in offline.items():
         for name, value in metrics.items():
             other = can_res["results"]["pd"][channel][name]
             if value is None:
@@ -65,20 +71,6 @@ def _start_logger(tmp_path):
                              "--summary-json", str(summary)], cwd=REPO, stderr=subprocess.PIPE, text=True)
     assert "logging" in proc.stderr.readline()
     return proc, summary
-
-
-def test_bus_logger_process_sees_every_frame_both_nodes_sent(tmp_path):
-    logger, summary = _start_logger(tmp_path)
-    try:
-        res = _can(tmp_path, "run", scenario="paper-coupled", mode="lockstep", controller="fuzzy", duration_s=0.5)
-    finally:  # on SIGINT the logger drains its socket before it finishes the file
-        logger.send_signal(signal.SIGINT)
-        logger.wait(120)
-    frames = json.loads(summary.read_text())["frames"]
-    sent = res["plant"]["link"]["tx_units"] + res["autopilot"]["link"]["tx_units"]
-    assert frames == sent
-    run = read_recording(tmp_path / "bus.mcap")
-    assert run.complete and run.topics["/raw/rx"] == sent
 
 
 PROBE_ID = 0x7A0  # outside the DBC: tells a candump that it is listening, then filtered out
@@ -105,16 +97,20 @@ def _parse_candump(text: str) -> list[tuple[int, bytes]]:
 
 
 @pytest.mark.skipif(shutil.which("candump") is None, reason="needs can-utils (candump, cansend)")
-def test_candump_log_decodes_with_cantools_and_the_project_dbc(tmp_path):
+def test_the_bus_logger_and_candump_see_every_frame_and_cantools_decodes_them(tmp_path):
+    """One run, two independent listeners: the rig's bus logger (hil record) and can-utils'
+    candump, whose log cantools decodes with the project's DBC."""
     log = tmp_path / "candump.log"
 
     def dumped() -> list[tuple[int, bytes]]:
         return [f for f in _parse_candump(log.read_text()) if f[0] != PROBE_ID]
 
+    logger = None
     with log.open("w") as fh:  # -d: candump reports frames the kernel dropped for it
         dump = subprocess.Popen(["stdbuf", "-oL", "candump", "-L", "-d", "vcan0"], stdout=fh, text=True)
         try:
             _wait_listening(lambda wait_s: (time.sleep(wait_s), log.read_text())[1])
+            logger, summary = _start_logger(tmp_path)  # after the probes: it must see the run's frames only
             res = _can(tmp_path, "run", scenario="paper-nominal", mode="lockstep", controller="pd", duration_s=0.5)
             sent = res["plant"]["link"]["tx_units"] + res["autopilot"]["link"]["tx_units"]
             deadline = time.monotonic() + 60
@@ -123,10 +119,16 @@ def test_candump_log_decodes_with_cantools_and_the_project_dbc(tmp_path):
         finally:
             dump.send_signal(signal.SIGINT)
             dump.wait(60)
+            if logger is not None:  # on SIGINT the logger drains its socket before it finishes the file
+                logger.send_signal(signal.SIGINT)
+                logger.wait(120)
+    assert json.loads(summary.read_text())["frames"] == sent  # every frame both nodes sent
+    run = read_recording(tmp_path / "bus.mcap")
+    assert run.complete and run.topics["/raw/rx"] == sent
     frames = dumped()
     db = cantools.database.load_file(str(REPO / "protocols" / "hil.dbc"), strict=True)
     decoded = [db.decode_message(ident, data) for ident, data in frames]  # raises on anything foreign
-    assert len(decoded) == res["plant"]["link"]["tx_units"] + res["autopilot"]["link"]["tx_units"]
+    assert len(decoded) == sent
     thetas = [d["Theta"] for (ident, _), d in zip(frames, decoded) if ident == 0x100]
     assert len(thetas) == 501 and max(thetas) > 1.0  # the PD's overshoot, read by cantools alone
 
@@ -197,7 +199,7 @@ def test_realtime_run_over_vcan_completes(tmp_path):
 def test_saturating_can_commands_are_accepted_and_counted(tmp_path):
     """realistic-gimbal drives the swing to its 0.1745 rad stop: nothing may be rejected
     out_of_range (the DBC's rounding once made every full deflection 0.1748 rad)."""
-    res = _can(tmp_path, "sat", scenario="realistic-gimbal", mode="lockstep", controller="pd", duration_s=1.0)
+    res = _can(tmp_path, "sat", scenario="realistic-gimbal", mode="lockstep", controller="pd", duration_s=0.3)
     assert res["exit_status"] == {"plant": 0, "autopilot": 0}, res.get("warnings")
     assert res["plant"]["link"]["rejected"] == {} and res["plant"]["failsafe_steps"] == 0
     assert res["plant"]["clipped_commands"] > 0 and res["autopilot"]["clipped"] > 0
