@@ -66,8 +66,17 @@ def kernel(fn: Callable[..., Any]) -> Callable[..., Any]:
     return fn
 
 
+def freeze_choice() -> bool:
+    """Decide compiled or interpreted for this process now, whatever LAUNCH_HIL_JIT becomes
+    later (the test suite sets it for the processes it starts, not for itself)."""
+    _state["enabled"] = jit_enabled()
+    return _state["enabled"]
+
+
 def jit_enabled() -> bool:
     """numba is installed and not switched off by LAUNCH_HIL_JIT=0."""
+    if "enabled" in _state:
+        return _state["enabled"]
     if os.environ.get(ENV_JIT, "1").strip() in ("0", "off", "no", "false"):
         return False
     try:

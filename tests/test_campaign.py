@@ -23,6 +23,7 @@ from hil.cli import main as hil_main
 from hil.offline.batch import simulate_batch
 from hil.offline.simulate import simulate
 from plant_server.scenario import load_scenario
+from rig_support.jit import ENV_JIT
 
 REPO = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.timeout(300)
@@ -245,7 +246,7 @@ def test_an_interrupted_campaign_resumes_with_only_what_is_missing(tmp_path, sma
 
     proc = subprocess.Popen([sys.executable, "-m", "hil.cli", "campaign", "run", str(small), "--out", str(out),
                              "--workers", "1", "--json"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            env={**os.environ, PAUSE_ENV: "0.5"})
+                            env={**os.environ, PAUSE_ENV: "0.5", ENV_JIT: "1"})  # compiled, as `full`: bit for bit
     deadline = time.monotonic() + 120
     while not list((out / "batches").glob("*.parquet")) and time.monotonic() < deadline and proc.poll() is None:
         time.sleep(0.05)  # readiness: the first finished batch on disk
@@ -262,8 +263,9 @@ def test_an_interrupted_campaign_resumes_with_only_what_is_missing(tmp_path, sma
     assert pq.read_table(out / "cases.parquet").equals(pq.read_table(full / "cases.parquet"))
 
 
-def test_the_ray_engine_equals_the_local_engine_bit_for_bit(tmp_path, small, capsys):
+def test_the_ray_engine_equals_the_local_engine_bit_for_bit(tmp_path, small, capsys, monkeypatch):
     ray = pytest.importorskip("ray", reason="Ray is the [cluster] extra; make test installs it")
+    monkeypatch.setenv(ENV_JIT, "1")  # Ray's workers compiled, as this process (bit for bit)
     local, remote = tmp_path / "local", tmp_path / "ray"
     assert hil_main(["campaign", "run", str(small), "--out", str(local), "--json"]) == 0
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, _node_ip_address="127.0.0.1")

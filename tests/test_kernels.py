@@ -131,7 +131,7 @@ def test_without_numba_everything_runs_interpreted_with_the_same_numbers(tmp_pat
     lanes and the controllers all interpreted. Same figures as compiled, to 1e-12."""
     interpreted = _run(RUN_CASES, ROOT, **{ENV_JIT: "0"})
     assert interpreted.returncode == 0, interpreted.stderr
-    compiled_run = _run(RUN_CASES, ROOT)  # the user's cache: the suite's earlier tests filled it
+    compiled_run = _run(RUN_CASES, ROOT, **{ENV_JIT: "1"})  # the user's cache: earlier tests filled it
     assert compiled_run.returncode == 0, compiled_run.stderr
     a, b = json.loads(interpreted.stdout), json.loads(compiled_run.stdout)
     assert _close(a, b, 1e-12)
@@ -153,7 +153,7 @@ def test_an_unwritable_cache_compiles_in_memory_and_says_so_once(tmp_path):
     """A read-only home or checkout: the plant (here two runs in one process) still flies."""
     blocker = tmp_path / "a-file"
     blocker.write_text("not a directory\n")
-    run = _run(SCALAR_RUN, ROOT, **{ENV_CACHE: str(blocker / "cache")})
+    run = _run(SCALAR_RUN, ROOT, **{ENV_JIT: "1", ENV_CACHE: str(blocker / "cache")})
     assert run.returncode == 0, run.stderr
     assert run.stderr.count("compile in memory") == 1, run.stderr
     first, second = json.loads(run.stdout)
@@ -189,7 +189,7 @@ def test_an_edit_to_a_kernel_in_another_file_is_picked_up_by_the_cache(tmp_path)
         shutil.copytree(ROOT / package, copy / package, ignore=shutil.ignore_patterns("__pycache__"))
     (copy / "driver.py").write_text(EDITED)
     code = "import runpy; runpy.run_path('driver.py', run_name='__main__')"
-    env = {ENV_CACHE: str(tmp_path / "cache")}
+    env = {ENV_JIT: "1", ENV_CACHE: str(tmp_path / "cache")}
     first = _run(code, copy, **env)
     assert first.returncode == 0, first.stderr
     again = _run(code, copy, **env)

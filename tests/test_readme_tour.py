@@ -3,6 +3,7 @@ by hand, run here as written (from the checkout, as a reader types them)."""
 
 from __future__ import annotations
 
+import os
 import re
 import shlex
 import shutil
@@ -14,6 +15,8 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 README = (REPO / "README.md").read_text(encoding="utf-8")
+# As a reader runs them: the kernels compiled (the suite's other processes run them interpreted).
+AS_TYPED = {**os.environ, "LAUNCH_HIL_JIT": "1"}
 
 
 def _block_after(heading: str, nth: int = 0) -> list[str]:
@@ -39,7 +42,7 @@ def test_every_tour_command_runs_as_written():
     shutil.rmtree(REPO / "out" / "tour-campaign", ignore_errors=True)
     for line in TOUR:
         started = time.monotonic()
-        done = subprocess.run(shlex.split(line), cwd=REPO, capture_output=True, text=True, timeout=600)
+        done = subprocess.run(shlex.split(line), cwd=REPO, capture_output=True, text=True, timeout=600, env=AS_TYPED)
         assert done.returncode == 0, f"{line}\n(exit {done.returncode})\n{done.stdout[-1500:]}\n{done.stderr[-1500:]}"
         print(f"{time.monotonic() - started:6.1f} s  {line}")
 
@@ -48,11 +51,11 @@ def test_every_tour_command_runs_as_written():
 def test_the_two_processes_by_hand():
     plant_line, autopilot_line = _block_after("The two processes by hand")
     plant = subprocess.Popen(shlex.split(plant_line), cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                             text=True)
+                             text=True, env=AS_TYPED)
     try:
         # In either order: the autopilot heartbeats every second until a plant answers.
         autopilot = subprocess.run(shlex.split(autopilot_line), cwd=REPO, capture_output=True, text=True,
-                                   timeout=240)
+                                   timeout=240, env=AS_TYPED)
         assert autopilot.returncode == 0, autopilot.stderr[-1500:]
         plant.wait(timeout=60)
         assert plant.returncode == 0, plant.stderr.read()[-1500:] if plant.stderr else ""

@@ -40,9 +40,13 @@ pytestmark = [
 METRIC_TOLERANCE = 5e-3
 
 
+# Under emulation an autopilot can take longer than the default 30 s to import and say hello.
+EMULATED_WAIT = ("--wait-s", "120")
+
+
 def _can(tmp_path, name, **kw):
     return run_rehearsal(Rehearsal(transport="can", can_interface="socketcan", can_channel="vcan0",
-                                   out=str(tmp_path / f"{name}.mcap"), quiet=True, **kw))
+                                   out=str(tmp_path / f"{name}.mcap"), quiet=True, plant_args=EMULATED_WAIT, **kw))
 
 
 @pytest.mark.parametrize("scenario", ["paper-coupled"])  # the coupled case exercises every channel
