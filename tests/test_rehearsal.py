@@ -138,8 +138,10 @@ def _step_records(path):
 
 def test_autopilot_killed_then_restarted_failsafe_and_recovery(procs, tmp_path, free_udp_port):
     stale_after = 5
+    # 9 s: the restarted autopilot's start-up (1-1.5 s here under load) must leave most of the
+    # run flown normally, or the plant rightly ends with exit 4 (over half in failsafe).
     plant, ap, rec, summary = _start_pair(procs, free_udp_port, tmp_path, "--mode", "realtime", "--rate-hz", "200",
-                                          "--duration-s", "6", "--stale-after-periods", str(stale_after))
+                                          "--duration-s", "9", "--stale-after-periods", str(stale_after))
     time.sleep(2.0)
     ap.send_signal(signal.SIGKILL)
     ap.wait(10)
@@ -160,7 +162,7 @@ def test_autopilot_killed_then_restarted_failsafe_and_recovery(procs, tmp_path, 
     kinds = [e["kind"] for e in run.events]
     assert kinds.index("watchdog_stale") < kinds.index("failsafe_engaged") < kinds.index("failsafe_cleared")
     s = json.loads(summary.read_text())
-    assert s["failsafe_engaged"] >= 1 and s["steps"] == 1200
+    assert s["failsafe_engaged"] >= 1 and s["steps"] == 1800
     assert np.all(np.isfinite(run.states["theta_rad"]))
     # hold policy: while in failsafe the plant applied the last valid command
     held = steps[first]["applied_rad"]
