@@ -27,6 +27,7 @@ AXES = ("pitch", "yaw", "roll")
 # (pitch, yaw, roll) one after the other: a 27-tuple.
 AXIS_FIELDS = ("step_rad_s2", "step_time_s", "ramp_rad_s3", "ramp_start_s", "gust_amplitude_rad_s2", "gust_start_s",
                "gust_duration_s", "turbulence_rms_rad_s2", "turbulence_time_constant_s")
+NO_DISTURBANCE = (0.0,) * (3 * len(AXIS_FIELDS))  # what the kernels take for an undisturbed run
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from plant_server.actuator import ActuatorConfig, Servos, SwingLimiter
-from plant_server.disturbance import Disturbance, DisturbanceConfig
+from plant_server.disturbance import NO_DISTURBANCE, Disturbance, DisturbanceConfig
 from plant_server.period import fly_period
 from plant_server.schedule import NO_SCHEDULE, CoefficientSchedule
 from plant_server.sensors import SensorConfig, Sensors
@@ -36,8 +36,6 @@ from plant_server.vehicle import (
     check_domain,
     coefficients_of,
 )
-
-NO_DISTURBANCE = (0.0,) * 27
 
 
 def is_paper(actuator: ActuatorConfig, disturbance: DisturbanceConfig, schedule: CoefficientSchedule | None) -> bool:

@@ -28,7 +28,6 @@ import os
 import sys
 import tempfile
 import threading
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -170,20 +169,3 @@ def compiled(fn: Callable[..., Any]) -> _Driver:
     """Mark a driver Python calls: njit(cache=True) where numba is, else the plain function."""
     return _Driver(fn)
 
-
-def warm_up(call: Callable[[], Any]) -> float:
-    """Run `call` once (compiling or loading the drivers it uses); seconds it took."""
-    t0 = time.perf_counter()
-    call()
-    return time.perf_counter() - t0
-
-
-def describe() -> str:
-    """One line for a run's log: compiled (and where the cache is) or interpreted."""
-    if not jit_enabled():
-        why = f"{ENV_JIT}=0" if os.environ.get(ENV_JIT) else "numba is not installed"
-        return f"model kernels: interpreted ({why})"
-    import numba
-
-    where = f"cache {cache_dir()}" if _state.get("cache", True) else "compiled in memory (cache not writable)"
-    return f"model kernels: compiled by numba {numba.__version__} ({where})"

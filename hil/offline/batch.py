@@ -21,7 +21,7 @@ from hil.offline.lanes import FUZZY, PD, fly_lanes
 from logs.step_metrics import METRIC_NAMES, step_metrics
 from plant_server.actuator import SERVO_KINDS, servo_numbers
 from plant_server.command_timing import ModelledTiming
-from plant_server.plant import NO_DISTURBANCE
+from plant_server.disturbance import NO_DISTURBANCE
 from plant_server.scenario import Scenario
 from plant_server.schedule import NO_SCHEDULE
 from plant_server.sensors import draw_widths, sensor_numbers
