@@ -7,7 +7,9 @@ Two decorators, both free of numba at import (the autopilot deploys without it):
              interpreted; called from a compiled driver it is compiled into it
              (numba's `register_jitable`).
   @compiled  a driver Python calls (the plant's period, the batch engine's lane loop): numba's
-             `njit(cache=True)` on first call, or the plain function without numba.
+             `njit(cache=True)` on first call, or the plain function without numba. A driver
+             allocates no arrays: its caller hands it every one (scratch space included),
+             which lets it run without numba's reference counting (below).
 
 The cache never runs stale code. numba keys a cached driver on its own file only, so an edit
 to a kernel in another file would go unnoticed (tests/test_kernels.py shows it would). The
@@ -45,6 +47,7 @@ KERNEL_FILES = (
     "autopilot/pd.py",
     "autopilot/fuzzy.py",
     "hil/offline/lanes.py",
+    "logs/step_metrics.py",
 )
 ENV_JIT = "LAUNCH_HIL_JIT"
 ENV_CACHE = "LAUNCH_HIL_NUMBA_CACHE"
@@ -151,7 +154,12 @@ class _Driver:
 
                     cache = _setup()
                     _register_kernels()
-                    self._impl = numba.njit(cache=cache, nogil=True)(self.py_func)
+                    # Without the runtime's reference counts: each array passed down a call
+                    # that LLVM does not inline costs an atomic increment and decrement, and
+                    # the period passes five. Measured: a coupled period 347 -> 221 ns. The
+                    # price is that a driver cannot allocate (numba refuses to compile one
+                    # that does), so callers pass scratch arrays.
+                    self._impl = numba.njit(cache=cache, nogil=True, _nrt=False)(self.py_func)
                 else:
                     self._impl = self.py_func
             return self._impl

@@ -22,7 +22,7 @@ from hil.campaign.spec import load_spec
 from hil.cli import main as hil_main
 from hil.offline.batch import simulate_batch
 from hil.offline.simulate import simulate
-from plant_server.scenario import load_scenario
+from plant_server.scenario import ScenarioError, load_scenario
 from rig_support.jit import ENV_JIT
 
 REPO = Path(__file__).resolve().parents[1]
@@ -149,6 +149,48 @@ def test_200_dispersed_cases_with_every_realism_feature_equal_hil_simulate_lane_
     shapes = {structure_of(realism_spec.case(realism_spec.draws(c), "pd")[0]) for c in cases}
     assert len(shapes) == 1  # one batch of 200 lanes, each with its own numbers and noise streams
     assert _lanes_against_scalar(realism_spec, cases, "pd") <= 1e-9
+
+
+def _another_value(kind: str, base):
+    """A valid value of a scenario key's kind other than its base value."""
+    if kind == "bool":
+        return not base
+    if kind.startswith("int"):
+        return (base or 0) + 1
+    if kind == "lat":
+        return 10.0
+    if kind in ("pos", "nonneg", "any"):
+        return 0.5 if not base else base * 1.1
+    return None  # a choice of names (servo kind, attitude kind): structural anyway
+
+
+@pytest.mark.parametrize("preset", ["paper-coupled", "realistic-flight"])
+def test_a_campaign_dispersing_no_structural_key_keeps_its_base_structure(tmp_path, preset):
+    """plan() builds no case when no dispersed key is structural: check that every other
+    dispersible key leaves structure_of as the base has it."""
+    from hil.campaign.spec import dispersible_keys
+    from hil.offline.batch import is_structural, structure_of
+
+    (tmp_path / "s.toml").write_text(f'scenario = "{preset}"\nruns = 1\n')
+    spec = load_spec(tmp_path / "s.toml")
+    flat = spec.base.to_dict()
+    base_structure = structure_of(spec.base)
+    checked = 0
+    for key, kind in dispersible_keys().items():
+        if is_structural(key) or key.startswith("autopilot."):
+            continue
+        section, _, name = key.partition(".")
+        value = _another_value(kind, flat.get(section, {}).get(name))
+        if value is None:
+            continue
+        try:
+            scenario, _ = spec.case({key: value}, "pd")
+        except ScenarioError:  # refused with this value (a jitter larger than its delay): a batch reports it
+            continue
+        assert structure_of(scenario) == base_structure, key
+        checked += 1
+    assert checked >= 40
+    assert is_structural("run.rate_hz") and is_structural("sensors.seed") and not is_structural("command.yaw_rad")
 
 
 def test_fuzzy_lanes_equal_hil_simulate_on_the_coupled_case(small):

@@ -1,6 +1,6 @@
 """`hil campaign run|resume|show|compare|rerun|scenario`: dispersion campaigns.
 
-Cases are grouped into batches of lanes that share a structure (plant_server/batch.py) and
+Cases are grouped into batches of lanes that share a structure (hil/offline/batch.py) and
 flown by the batch engine (hil/offline/batch.py), each case by each controller. A manifest
 (DIR/campaign.json) lists the batches; each finished batch is one Parquet file in
 DIR/batches/, so an interrupted campaign (Ctrl-C, a lost node) resumes by running only the
@@ -42,16 +42,21 @@ class Batch:
 
 def plan(spec: CampaignSpec) -> list[Batch]:
     """Deterministic batches: cases in order, grouped by controller and structure, chunked."""
-    from hil.offline.batch import structure_of
+    from hil.offline.batch import is_structural, structure_of
 
     groups: dict[Any, list[int]] = defaultdict(list)
-    for case in range(spec.runs):
-        try:
-            scenario, _ = spec.case(spec.draws(case), spec.controllers[0])
-            key = repr(structure_of(scenario))
-        except (ScenarioError, ValueError):
-            key = "invalid"  # reported per case by the batch
-        groups[key].append(case)
+    if not any(is_structural(k) for k in spec.dispersions):
+        # One structure, the base's: no case need be built here (a case the scenario refuses
+        # is still reported by its batch).
+        groups[repr(structure_of(spec.base))] = list(range(spec.runs))
+    else:
+        for case in range(spec.runs):
+            try:
+                scenario, _ = spec.case(spec.draws(case), spec.controllers[0])
+                key = repr(structure_of(scenario))
+            except (ScenarioError, ValueError):
+                key = "invalid"  # reported per case by the batch
+            groups[key].append(case)
     batches = []
     for controller in spec.controllers:
         for gi, key in enumerate(sorted(groups)):
@@ -282,8 +287,11 @@ def collect(out: Path, spec: CampaignSpec, batches: list[Batch]) -> Any:
               if (out / BATCHES / f"{b.id}.parquet").exists()]
     table = pa.concat_tables(tables, promote_options="permissive") if tables else pa.table({})
     if table.num_rows:
-        order = sorted(range(table.num_rows), key=lambda i: (table["case"][i].as_py(),
-                                                             spec.controllers.index(table["controller"][i].as_py())))
+        import pyarrow.compute as pc
+
+        rank = pc.index_in(table["controller"], value_set=pa.array(list(spec.controllers)))
+        order = pc.sort_indices(pa.table({"case": table["case"], "rank": rank}),
+                                sort_keys=[("case", "ascending"), ("rank", "ascending")])
         table = table.take(order)
     pq.write_table(table, out / "cases.parquet")
     return table

@@ -13,6 +13,7 @@ import hashlib
 import math
 import tomllib
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -132,19 +133,25 @@ class CampaignSpec:
             return self
         return replace(self, margins=True, text="margins = true\n" + self.text)
 
+    @cached_property
+    def _base_dict(self) -> dict[str, Any]:
+        return self.base.to_dict()
+
+    @cached_property
+    def _streams(self) -> tuple[tuple[str, Distribution, int, Any], ...]:
+        """Per dispersion: name, distribution, stream key and base value (worked out once)."""
+        return tuple((name, dist, _key_id(name), _base_value(self._base_dict, name))
+                     for name, dist in self.dispersions.items())
+
     def draws(self, case: int) -> dict[str, Any]:
         """The dispersed values of case `case`, each from its own stream."""
-        out = {}
-        flat = self.base.to_dict()
-        for name, dist in self.dispersions.items():
-            rng = np.random.default_rng(np.random.SeedSequence([self.seed, case, _key_id(name)]))
-            out[name] = dist.draw(rng, _base_value(flat, name))
-        return out
+        return {name: dist.draw(np.random.default_rng(np.random.SeedSequence([self.seed, case, key])), base)
+                for name, dist, key, base in self._streams}
 
     def case(self, values: dict[str, Any], controller: str) -> tuple[Scenario, AutopilotConfig]:
         """The scenario and autopilot of one case (raises ScenarioError for a drawn value the
         scenario refuses, e.g. a negative control effectiveness)."""
-        data = self.base.to_dict()
+        data = dict(self._base_dict)  # _set copies each table it writes into
         gains, layout = PDGains(), MembershipLayout()
         for name, value in values.items():
             if name.startswith("autopilot.pd."):
@@ -174,10 +181,13 @@ def _base_value(flat: dict[str, Any], name: str) -> Any:
 
 
 def _set(data: dict[str, Any], name: str, value: Any) -> None:
+    """data[a][b]... = value for the dotted name, copying each table on the way (data's own
+    tables may be shared with the base scenario's dict)."""
     parts = name.split(".")
     node = data
     for part in parts[:-1]:
-        node = node.setdefault(part, {})
+        node[part] = dict(node.get(part, {}))
+        node = node[part]
     node[parts[-1]] = value
 
 

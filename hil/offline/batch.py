@@ -4,12 +4,14 @@
 This module is the lane loop's shell: it lays the lanes' numbers out as arrays, draws each
 lane's random numbers from its own seeds in the scalar run's order (sensors, turbulence, the
 modelled command delay), hands the loop blocks of lanes, and turns its outputs into rows.
-Memory stays bounded: a block's random numbers are drawn when it flies, and the true angles
-(n x B x 3 floats, for the step metrics) are returned only when asked.
+Memory stays bounded: a block's random numbers are drawn when it flies, the step metrics are
+computed in the loop, lane by lane, and the true angles (n x B x 3 floats) are kept only when
+asked.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -18,7 +20,7 @@ import numpy as np
 from autopilot.attitude import AutopilotConfig
 from autopilot.fuzzy import TABLE_I
 from hil.offline.lanes import FUZZY, PD, fly_lanes
-from logs.step_metrics import METRIC_NAMES, step_metrics
+from logs.step_metrics import METRIC_NAMES
 from plant_server.actuator import SERVO_KINDS, servo_numbers
 from plant_server.command_timing import ModelledTiming
 from plant_server.disturbance import NO_DISTURBANCE
@@ -27,8 +29,20 @@ from plant_server.schedule import NO_SCHEDULE
 from plant_server.sensors import draw_widths, sensor_numbers
 from plant_server.vehicle import coefficients_of
 
-CHANNELS = (("pitch", 2), ("yaw", 1), ("roll", 0))  # name, index in (phi, psi, theta)
+CHANNELS = ("pitch", "yaw", "roll")  # the lane loop's metrics, in this order
 BLOCK_LANES = 256  # lanes per call of the compiled loop (their random numbers are drawn together)
+
+
+# The scenario keys (dotted, as campaigns name them; a trailing dot: a whole table) that
+# structure_of reads. Cases that disperse none of them share their base's structure
+# (tests/test_campaign.py changes every other dispersible key and checks it).
+STRUCTURAL_KEYS = ("coupling.inertia", "coupling.kinematic", "coupling.earth_rotation", "run.rate_hz",
+                   "run.duration_s", "run.physics_substeps", "actuator.servo", "actuator.delay_periods", "sensors.",
+                   "vehicle.schedule.")
+
+
+def is_structural(key: str) -> bool:
+    return any(key == k or (k.endswith(".") and key.startswith(k)) for k in STRUCTURAL_KEYS)
 
 
 def structure_of(s: Scenario) -> tuple:
@@ -71,7 +85,10 @@ def simulate_batch(scenarios: list[Scenario], configs: list[AutopilotConfig],
     controller = PD if kinds.pop() == "pd" else FUZZY
     b = len(scenarios)
     n = first.steps + 1
-    angles = np.zeros((b, n, 3))
+    dt = 1.0 / first.rate_hz
+    t = np.arange(n) * dt
+    angles = np.zeros((b if keep_trajectories else 1, n, 3))
+    metrics = np.full((b, len(CHANNELS), len(METRIC_NAMES)), np.nan)
     peak = np.zeros(b)
     rate_periods = np.zeros((b, 3), dtype=np.int64)
     stop_periods = np.zeros((b, 3), dtype=np.int64)
@@ -79,11 +96,9 @@ def simulate_batch(scenarios: list[Scenario], configs: list[AutopilotConfig],
     failed_psi = np.zeros(b)
     for lo in range(0, b, BLOCK_LANES):
         hi = min(b, lo + BLOCK_LANES)
-        _fly_block(scenarios[lo:hi], configs[lo:hi], controller, n, angles[lo:hi], peak[lo:hi],
+        _fly_block(scenarios[lo:hi], configs[lo:hi], controller, n, t,
+                   angles[lo:hi] if keep_trajectories else angles, keep_trajectories, metrics[lo:hi], peak[lo:hi],
                    rate_periods[lo:hi], stop_periods[lo:hi], failed_at[lo:hi], failed_psi[lo:hi])
-    dt = 1.0 / first.rate_hz
-    t = np.arange(n) * dt
-    ref = np.array([s.command.as_tuple() for s in scenarios], dtype=float)
     rows = []
     for i in range(b):
         failed = failed_at[i] >= 0
@@ -93,10 +108,9 @@ def simulate_batch(scenarios: list[Scenario], configs: list[AutopilotConfig],
             error = (f"left the model's domain in the period from t = {k * dt:.4f} s (step {k}): "
                      f"psi {failed_psi[i]:.3f} rad")
         row: dict[str, Any] = {"failed": bool(failed), "error": error}
-        for ci, (ch, idx) in enumerate(CHANNELS):
-            m = dict.fromkeys(METRIC_NAMES, None) if failed else step_metrics(t, angles[i, :, idx], float(ref[i, ci]))
-            for name, value in m.items():
-                row[f"{ch}.{name}"] = value
+        for ci, ch in enumerate(CHANNELS):
+            for name, value in zip(METRIC_NAMES, metrics[i, ci].tolist()):
+                row[f"{ch}.{name}"] = None if failed or math.isnan(value) else value
             row[f"{ch}.rate_limit_s"] = float(rate_periods[i, ci]) * dt
             row[f"{ch}.position_limit_s"] = float(stop_periods[i, ci]) * dt
         row["swing.peak_rad"] = None if failed else float(peak[i])
@@ -105,7 +119,7 @@ def simulate_batch(scenarios: list[Scenario], configs: list[AutopilotConfig],
 
 
 def _fly_block(scenarios: list[Scenario], configs: list[AutopilotConfig], controller: int, n: int,
-               *outputs: np.ndarray) -> None:
+               t_s: np.ndarray, angles: np.ndarray, keep: bool, metrics: np.ndarray, *outputs: np.ndarray) -> None:
     first = scenarios[0]
     b = len(scenarios)
     rate_hz = first.rate_hz
@@ -151,9 +165,15 @@ def _fly_block(scenarios: list[Scenario], configs: list[AutopilotConfig], contro
     error_centers = np.array([c.fuzzy_layout.error_centers_rad for c in configs], dtype=float)
     rate_centers = np.array([c.fuzzy_layout.error_rate_centers_rad_s for c in configs], dtype=float)
     table = np.array(TABLE_I, dtype=float)
+    # The loop's scratch space (a compiled driver allocates nothing).
+    measured = np.zeros((n if sensing and z.delay_periods else 0, 6))
+    answers = np.zeros((n, 3))
+    offsets = np.zeros(act_offset.shape[2] if timed else 1)
+    commands = np.zeros((offsets.size, 3))
     c = first.coupling
     fly_lanes(b, n, period_s, first.physics_substeps, SERVO_KINDS.index(first.actuator.servo), c.inertia,
               c.kinematic, coefficients, servo, start_time, *schedule, disturbed, dist, decay, rms,
               turbulence_draws, sensing, z.attitude == "integrated", z.delay_periods if sensing else 0, sensors,
               bias0, sensor_draws, first.actuator.delay_periods, timed, act_n, act_offset, act_seq, controller,
-              reference, pd_numbers, error_centers, rate_centers, table, *outputs)
+              reference, pd_numbers, error_centers, rate_centers, table, t_s, measured, answers, offsets, commands,
+              angles, keep, metrics, *outputs)

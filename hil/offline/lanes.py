@@ -5,7 +5,8 @@ Per lane and sample k, in the order of the scalar loop: the true angles are kept
 metrics; the sensors measure (`sense`, with the lane's pre-drawn standard normals); the
 controller answers (`pd_law` / `fuzzy_law`, per channel); the command is guarded (a
 non-finite channel holds its last value) and clipped to the swing limit; and the period is
-flown (`period`) with the commands that take effect in it. Random numbers are drawn outside,
+flown (`period`) with the commands that take effect in it; at the end, the lane's step
+metrics (`step_metric_numbers`). Random numbers are drawn outside,
 per lane from its own seeds in the scalar run's order, so a lane is its case alone
 (tests/test_batch_equals_scalar.py ties them to 1e-9).
 
@@ -20,6 +21,7 @@ import numpy as np
 
 from autopilot.fuzzy import fuzzy_law
 from autopilot.pd import pd_law
+from logs.step_metrics import step_metric_numbers
 from plant_server.disturbance import turbulence_step
 from plant_server.period import period
 from plant_server.sensors import sense
@@ -66,9 +68,12 @@ def fly_lane(i: int, n: int, period_s: float, substeps: int, servo_kind: int, in
              sensor_numbers: np.ndarray, bias0: np.ndarray, sensor_draws: np.ndarray, actuator_delay: int,
              timed: bool, act_n: np.ndarray, act_offset: np.ndarray, act_seq: np.ndarray, controller: int,
              reference: np.ndarray, pd_numbers: np.ndarray, error_centers: np.ndarray, rate_centers: np.ndarray,
-             table: np.ndarray, angles: np.ndarray, peak: np.ndarray, rate_periods: np.ndarray,
-             stop_periods: np.ndarray, failed_at: np.ndarray, failed_psi: np.ndarray) -> None:
-    """Fly lane i for n samples, writing its outputs (angles[i], peak[i], ...)."""
+             table: np.ndarray, t_s: np.ndarray, measured: np.ndarray, answers: np.ndarray, offsets: np.ndarray,
+             commands: np.ndarray, angles: np.ndarray, metrics: np.ndarray, peak: np.ndarray,
+             rate_periods: np.ndarray, stop_periods: np.ndarray, failed_at: np.ndarray,
+             failed_psi: np.ndarray) -> None:
+    """Fly lane i for n samples, writing its outputs (metrics[i], peak[i], ...). `angles` is
+    the lane's (n, 3) trajectory; `measured`, `answers`, `offsets` and `commands` are scratch."""
     c = _coefficients(coefficients, i)
     sv = _row6(servo, i)
     d = _disturbance(dist, i)
@@ -96,16 +101,10 @@ def fly_lane(i: int, n: int, period_s: float, substeps: int, servo_kind: int, in
     a0 = a1 = a2 = 0.0
     f0 = f1 = f2 = 0.0
     last = (0.0, 0.0, 0.0)
-    measured = np.empty((n if sensor_delay else 0, 6))
-    answers = np.empty((n, 3))
-    max_commands = act_offset.shape[2] if timed else 1
-    offsets = np.zeros(max(1, max_commands))
-    commands = np.zeros((max(1, max_commands), 3))
-    rate_count = np.zeros(3, dtype=np.int64)
-    stop_count = np.zeros(3, dtype=np.int64)
+    rate0 = rate1 = rate2 = stop0 = stop1 = stop2 = 0
     top = 0.0
     for k in range(n):
-        angles[i, k, 0], angles[i, k, 1], angles[i, k, 2] = x[0], x[1], x[2]
+        angles[k, 0], angles[k, 1], angles[k, 2] = x[0], x[1], x[2]
         m = x
         if sensing:
             m, bias, attitude = sense(x, bias, attitude, sensor_draws[i, k], sn, integrated, period_s)
@@ -143,9 +142,13 @@ def fly_lane(i: int, n: int, period_s: float, substeps: int, servo_kind: int, in
         x, pos, vel, deflection, acting, limited = period(
             x, pos, vel, acting, offsets, commands, count, k * period_s, period_s, substeps, servo_kind, sv, inertia,
             kinematic, c, start_time_s[i], times, values, scheduled, lane_disturbed, d, turbulence)
-        for q in range(3):
-            rate_count[q] += (limited >> q) & 1
-            stop_count[q] += (limited >> (q + 3)) & 1
+        if limited:
+            rate0 += limited & 1
+            rate1 += (limited >> 1) & 1
+            rate2 += (limited >> 2) & 1
+            stop0 += (limited >> 3) & 1
+            stop1 += (limited >> 4) & 1
+            stop2 += (limited >> 5) & 1
         top = max(top, abs(deflection[0]), abs(deflection[1]), abs(deflection[2]))
         if turbulent:
             turbulence = turbulence_step(turbulence, dec, rm, _row3(turbulence_draws[i], k + 1))
@@ -154,9 +157,12 @@ def fly_lane(i: int, n: int, period_s: float, substeps: int, servo_kind: int, in
             failed_psi[i] = x[1]
             return
     peak[i] = top
-    for q in range(3):
-        rate_periods[i, q] = rate_count[q]
-        stop_periods[i, q] = stop_count[q]
+    rate_periods[i, 0], rate_periods[i, 1], rate_periods[i, 2] = rate0, rate1, rate2
+    stop_periods[i, 0], stop_periods[i, 1], stop_periods[i, 2] = stop0, stop1, stop2
+    for ci in range(3):  # pitch, yaw, roll: theta, psi, phi
+        numbers = step_metric_numbers(t_s, angles[:, 2 - ci], ref[ci])
+        for q in range(len(numbers)):
+            metrics[i, ci, q] = numbers[q]
 
 
 @compiled
@@ -167,13 +173,17 @@ def fly_lanes(n_lanes: int, n: int, period_s: float, substeps: int, servo_kind: 
               sensor_delay: int, sensor_numbers: np.ndarray, bias0: np.ndarray, sensor_draws: np.ndarray,
               actuator_delay: int, timed: bool, act_n: np.ndarray, act_offset: np.ndarray, act_seq: np.ndarray,
               controller: int, reference: np.ndarray, pd_numbers: np.ndarray, error_centers: np.ndarray,
-              rate_centers: np.ndarray, table: np.ndarray, angles: np.ndarray, peak: np.ndarray,
-              rate_periods: np.ndarray, stop_periods: np.ndarray, failed_at: np.ndarray,
-              failed_psi: np.ndarray) -> None:
-    """Every lane of a block, one after the other (a lane's numbers stay in cache)."""
+              rate_centers: np.ndarray, table: np.ndarray, t_s: np.ndarray, measured: np.ndarray,
+              answers: np.ndarray, offsets: np.ndarray, commands: np.ndarray, angles: np.ndarray, keep: bool,
+              metrics: np.ndarray, peak: np.ndarray, rate_periods: np.ndarray, stop_periods: np.ndarray,
+              failed_at: np.ndarray, failed_psi: np.ndarray) -> None:
+    """Every lane of a block, one after the other (a lane's numbers stay in cache). With
+    `keep`, angles is (n_lanes, n, 3) and keeps every trajectory; else (1, n, 3), reused."""
     for i in range(n_lanes):
+        lane_angles = angles[i if keep else 0]
         fly_lane(i, n, period_s, substeps, servo_kind, inertia, kinematic, coefficients, servo, start_time_s, times,
                  values, scheduled, disturbed, dist, decay, rms, turbulence_draws, sensing, integrated, sensor_delay,
                  sensor_numbers, bias0, sensor_draws, actuator_delay, timed, act_n, act_offset, act_seq, controller,
-                 reference, pd_numbers, error_centers, rate_centers, table, angles, peak, rate_periods,
-                 stop_periods, failed_at, failed_psi)
+                 reference, pd_numbers, error_centers, rate_centers, table, t_s, measured, answers, offsets,
+                 commands, lane_angles, metrics, peak, rate_periods, stop_periods, failed_at,
+                 failed_psi)
