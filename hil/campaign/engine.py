@@ -17,7 +17,7 @@ import os
 import sys
 import time
 from collections import defaultdict
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -70,6 +70,25 @@ def plan(spec: CampaignSpec) -> list[Batch]:
 def run_batch(spec: CampaignSpec, batch: Batch, fail_marker: str | None = None) -> list[dict[str, Any]]:
     """Fly one batch; one row per case (a case whose drawn values the scenario refuses, or
     whose model diverged, is a row with failed and its error)."""
+    return _fly(spec, batch, _build_cases(spec, batch.cases), fail_marker)
+
+
+def _build_cases(spec: CampaignSpec, cases: tuple[int, ...]) -> list[tuple[int, dict[str, Any], Any]]:
+    """Per case: its drawn values and its (scenario, config) or the scenario's refusal. The
+    config is built for the spec's first controller; _fly swaps in the batch's."""
+    built = []
+    for case in cases:
+        values = spec.draws(case)
+        try:
+            made: Any = spec.case(values, spec.controllers[0])
+        except (ScenarioError, ValueError) as exc:
+            made = f"invalid case: {exc}"
+        built.append((case, values, made))
+    return built
+
+
+def _fly(spec: CampaignSpec, batch: Batch, built: list[tuple[int, dict[str, Any], Any]],
+         fail_marker: str | None) -> list[dict[str, Any]]:
     from hil.offline.batch import simulate_batch
 
     if os.environ.get(PAUSE_ENV):
@@ -79,17 +98,14 @@ def run_batch(spec: CampaignSpec, batch: Batch, fail_marker: str | None = None) 
         raise RuntimeError(f"injected failure of batch {batch.id}")
     rows: dict[int, dict[str, Any]] = {}
     lanes, scenarios, configs = [], [], []
-    for case in batch.cases:
-        values = spec.draws(case)
+    for case, values, made in built:
         rows[case] = {"case": case, "controller": batch.controller, **values}
-        try:
-            scenario, config = spec.case(values, batch.controller)
-        except (ScenarioError, ValueError) as exc:
-            rows[case].update(failed=True, error=f"invalid case: {exc}")
+        if isinstance(made, str):
+            rows[case].update(failed=True, error=made)
             continue
         lanes.append(case)
-        scenarios.append(scenario)
-        configs.append(config)
+        scenarios.append(made[0])
+        configs.append(replace(made[1], controller=batch.controller))
     if lanes:
         result = simulate_batch(scenarios, configs)
         for case, metrics in zip(lanes, result.metrics):
@@ -102,11 +118,27 @@ def run_batch(spec: CampaignSpec, batch: Batch, fail_marker: str | None = None) 
     return [rows[c] for c in batch.cases]
 
 
+def run_and_write(spec: CampaignSpec, batches: list[Batch], out: Path, columns: list[str],
+                  fail_marker: str | None = None) -> list[str | None]:
+    """The local engine's task: batches over the same cases (one per controller), each case
+    drawn and built once, each batch's file written here. Per batch: None, or its error (the
+    engine retries that batch alone)."""
+    built = _build_cases(spec, batches[0].cases)
+    errors: list[str | None] = []
+    for b in batches:
+        try:
+            _write_batch(out, b, _fly(spec, b, built, fail_marker), columns)
+            errors.append(None)
+        except Exception as exc:  # reported to the engine, which retries this batch
+            errors.append(f"{type(exc).__name__}: {exc}")
+    return errors
+
+
 def _write_batch(out: Path, batch: Batch, rows: list[dict[str, Any]], columns: list[str]) -> None:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    table = pa.Table.from_pylist([{c: r.get(c) for c in columns} for r in rows], schema=_schema(columns, rows))
+    table = pa.Table.from_pydict({c: [r.get(c) for r in rows] for c in columns}, schema=_schema(columns, rows))
     tmp = out / BATCHES / f".{batch.id}.parquet.tmp"
     pq.write_table(table, tmp)
     tmp.replace(out / BATCHES / f"{batch.id}.parquet")  # whole files only: a batch is done or absent
@@ -205,26 +237,30 @@ def _execute_local(spec: CampaignSpec, todo: list[Batch], out: Path, columns: li
     cores = len(os.sched_getaffinity(0))
     # One compiled thread per process, never more processes than cores.
     workers = min(workers or cores, cores)
+    units: dict[tuple[int, ...], list[Batch]] = defaultdict(list)  # the controllers' batches of the same cases
+    for b in todo:
+        units[b.cases].append(b)
     with ProcessPoolExecutor(max_workers=workers) as pool:
-        pending = {pool.submit(run_batch, spec, b, marker): b for b in todo}
+        pending = {pool.submit(run_and_write, spec, unit, out, columns, marker): unit for unit in units.values()}
         try:
             while pending:
                 retry = {}
                 for future in as_completed(pending):
-                    b = pending[future]
+                    unit = pending[future]
                     try:
-                        rows = future.result()
-                    except Exception as exc:  # the local engine retries once, as Ray would
-                        if b.id in report["retried"]:
-                            report["failed"][b.id] = f"{type(exc).__name__}: {exc}"
-                            continue
-                        report["retried"].append(b.id)
-                        retry[pool.submit(run_batch, spec, b, marker)] = b
-                        continue
-                    _write_batch(out, b, rows, columns)
-                    report["ran"].append(b.id)
-                    if bar is not None:
-                        bar.update(len(b.cases))
+                        errors = future.result()
+                    except Exception as exc:  # the worker itself failed: every batch of the unit did
+                        errors = [f"{type(exc).__name__}: {exc}"] * len(unit)
+                    for b, error in zip(unit, errors):
+                        if error is None:
+                            report["ran"].append(b.id)
+                            if bar is not None:
+                                bar.update(len(b.cases))
+                        elif b.id in report["retried"]:
+                            report["failed"][b.id] = error
+                        else:  # the local engine retries once, as Ray would
+                            report["retried"].append(b.id)
+                            retry[pool.submit(run_and_write, spec, [b], out, columns, marker)] = [b]
                 pending = retry
         except KeyboardInterrupt:
             for f in pending:
