@@ -17,6 +17,7 @@ import pytest
 
 numba = pytest.importorskip("numba")
 
+from autopilot.attitude import AutopilotConfig  # noqa: E402
 from autopilot.fuzzy import TABLE_I, MembershipLayout, fuzzy_law  # noqa: E402
 from autopilot.pd import pd_law  # noqa: E402
 from plant_server.scenario import load_scenario  # noqa: E402
@@ -124,6 +125,31 @@ def _close(a, b, rel: float) -> bool:
     if isinstance(a, float) and isinstance(b, float):
         return math.isclose(a, b, rel_tol=rel, abs_tol=1e-12)
     return a == b
+
+
+def test_the_drivers_run_without_reference_counts_and_cannot_allocate():
+    """Drivers are compiled with _nrt=False (docs/kernels.md): the plant's period, the lane
+    loop and the step metrics have it, and a driver that allocates is refused."""
+    from hil.offline.batch import simulate_batch
+    from logs.step_metrics import step_metrics
+    from plant_server.period import fly_period
+
+    s = load_scenario("paper-coupled")
+    simulate_batch([s], [AutopilotConfig("fuzzy")])
+    s.plant()  # loads the period
+    step_metrics([0.0, 1.0], [0.0, 1.0], 1.0)
+    from hil.offline.lanes import fly_lanes
+    from logs.step_metrics import _step_metric_numbers
+
+    for driver in (fly_lanes, fly_period, _step_metric_numbers):
+        assert driver.is_compiled and driver._impl.targetoptions.get("_nrt") is False, driver.__name__
+
+    @compiled
+    def allocates(n):
+        return np.zeros(n).sum()
+
+    with pytest.raises(numba.core.errors.TypingError):
+        allocates(3)
 
 
 def test_without_numba_everything_runs_interpreted_with_the_same_numbers(tmp_path):
