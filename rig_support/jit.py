@@ -134,6 +134,40 @@ def _register_kernels() -> None:
         if id(fn) not in _registered:
             register_jitable(fn)
             _registered.add(id(fn))
+    _inline_kernels()
+
+
+def _inline_kernels() -> None:
+    """Mark every kernel's compiled body `alwaysinline` for LLVM, once per process.
+
+    LLVM's cost model leaves the kernels as calls (numba's own inlining threshold cannot be
+    raised: llvmlite 0.50 keeps only its low 8 bits), and each call copies its tuples through
+    the stack: the period passes some 75 floats. Inlined, the lane loop is one function.
+    Measured (hil bench campaign's lanes): 1.2-1.6x faster, first compile a few seconds longer.
+    The hook is numba's CPUCodeLibrary.add_ir_module, an internal the lock pins; where it is
+    missing the kernels stay calls, the same numbers only slower. LLVM inlining changes no
+    arithmetic (no fast-math), so the numbers are the same either way (tests/test_kernels.py)."""
+    if _state.get("inlining"):
+        return
+    _state["inlining"] = True
+    try:
+        from numba.core.codegen import CPUCodeLibrary
+    except ImportError:
+        return
+    original = getattr(CPUCodeLibrary, "add_ir_module", None)
+    if original is None:
+        return
+    # numba's mangled names start _ZN<len><module part>...<len><function name>.
+    prefixes = tuple("_ZN" + "".join(f"{len(part)}{part}" for part in [*fn.__module__.split("."), fn.__name__])
+                     for fn in _kernels)
+
+    def add_ir_module(library: Any, ir_module: Any) -> Any:
+        for function in ir_module.functions:
+            if not function.is_declaration and function.name.startswith(prefixes):
+                function.attributes.add("alwaysinline")
+        return original(library, ir_module)
+
+    CPUCodeLibrary.add_ir_module = add_ir_module
 
 
 class _Driver:

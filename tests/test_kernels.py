@@ -128,8 +128,9 @@ def _close(a, b, rel: float) -> bool:
 
 
 def test_the_drivers_run_without_reference_counts_and_cannot_allocate():
-    """Drivers are compiled with _nrt=False (docs/kernels.md): the plant's period, the lane
-    loop and the step metrics have it, and a driver that allocates is refused."""
+    """Drivers are compiled with _nrt=False and the kernels inlined into them (docs/kernels.md):
+    the plant's period, the lane loop and the step metrics have it, and a driver that
+    allocates is refused."""
     from hil.offline.batch import simulate_batch
     from logs.step_metrics import step_metrics
     from plant_server.period import fly_period
@@ -143,6 +144,10 @@ def test_the_drivers_run_without_reference_counts_and_cannot_allocate():
 
     for driver in (fly_lanes, fly_period, _step_metric_numbers):
         assert driver.is_compiled and driver._impl.targetoptions.get("_nrt") is False, driver.__name__
+    # and the kernels are inlined into them: the hook on numba's code library is in place
+    from numba.core.codegen import CPUCodeLibrary
+
+    assert "_inline_kernels" in CPUCodeLibrary.add_ir_module.__qualname__
 
     @compiled
     def allocates(n):

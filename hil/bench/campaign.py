@@ -89,7 +89,8 @@ def run_campaign_benchmark(batch: int = 2048, scalar_cases: int = 10, campaign_r
         from hil.campaign.engine import collect, execute, plan, write_manifest
         from hil.campaign.spec import load_spec
 
-        spec = replace(load_spec(ROOT / "campaigns" / "coupled-dispersions.toml", campaign_runs), batch_size=batch)
+        # `make campaign` scaled: the shipped file as it is (its batch size too), more runs.
+        spec = load_spec(ROOT / "campaigns" / "coupled-dispersions.toml", campaign_runs)
         scale = campaign_runs / TARGET_RUNS
         target, stretch = TARGET_CAMPAIGN_S * scale, STRETCH_CAMPAIGN_S * scale
         n = campaign_runs * len(spec.controllers)
@@ -103,7 +104,8 @@ def run_campaign_benchmark(batch: int = 2048, scalar_cases: int = 10, campaign_r
                 collect(out, spec, batches)
                 wall = time.perf_counter() - t0
             lines.append(
-                f"campaign coupled-dispersions, {campaign_runs} cases x {len(spec.controllers)} controllers, {engine} "
+                f"campaign coupled-dispersions, {campaign_runs} cases x {len(spec.controllers)} controllers "
+                f"({spec.batch_size} cases a batch), {engine} "
                 f"engine: {wall:.1f} s wall ({n / wall:.0f} cases/s; target {target:g} s, stretch {stretch:g} s"
                 + (f" (scaled from {TARGET_RUNS} cases)" if campaign_runs != TARGET_RUNS else "")
                 + f": {_verdict(wall, target, stretch, larger_is_better=False)})")
