@@ -51,7 +51,7 @@ test-vcan: $(STAMP)
 		echo "*******************************************************************************"; \
 	fi
 
-# The second main job: a 10,000-case dispersion campaign, PD against fuzzy (15-25 s here).
+# The second main job: a 10,000-case dispersion campaign, PD against fuzzy (about 15 s here).
 # Each run replaces the previous results in out/campaigns/coupled-dispersions.
 campaign: $(STAMP)
 	rm -rf out/campaigns/coupled-dispersions

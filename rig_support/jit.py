@@ -143,7 +143,7 @@ def _inline_kernels() -> None:
     LLVM's cost model leaves the kernels as calls (numba's own inlining threshold cannot be
     raised: llvmlite 0.50 keeps only its low 8 bits), and each call copies its tuples through
     the stack: the period passes some 75 floats. Inlined, the lane loop is one function.
-    Measured (hil bench campaign's lanes): 1.2-1.6x faster, first compile a few seconds longer.
+    Measured (hil bench campaign's lanes): 1.1-1.5x faster; the first compile 2-4 s longer.
     The hook is numba's CPUCodeLibrary.add_ir_module, an internal the lock pins; where it is
     missing the kernels stay calls, the same numbers only slower. LLVM inlining changes no
     arithmetic (no fast-math), so the numbers are the same either way (tests/test_kernels.py)."""

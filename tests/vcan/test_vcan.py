@@ -194,10 +194,10 @@ def test_injected_bad_frames_are_rejected_counted_and_recorded(tmp_path, free_ru
 
 def test_realtime_run_over_vcan_completes(tmp_path):
     """Realtime under emulation: only completion is checked; its timings are not figures."""
-    res = _can(tmp_path, "rt", scenario="paper-nominal", mode="realtime", controller="pd", duration_s=1.0,
+    res = _can(tmp_path, "rt", scenario="paper-nominal", mode="realtime", controller="pd", duration_s=2.0,
                rate_hz=50.0)
-    assert res["exit_status"]["plant"] == 0
-    assert res["plant"]["outcome"] == "completed" and res["plant"]["steps"] == 50
+    assert res["exit_status"]["plant"] == 0, res.get("plant")  # 1 s once spent too much of itself starting up
+    assert res["plant"]["outcome"] == "completed" and res["plant"]["steps"] == 100
 
 
 def test_saturating_can_commands_are_accepted_and_counted(tmp_path):
