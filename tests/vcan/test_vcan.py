@@ -193,11 +193,16 @@ def test_injected_bad_frames_are_rejected_counted_and_recorded(tmp_path, free_ru
 
 
 def test_realtime_run_over_vcan_completes(tmp_path):
-    """Realtime under emulation: only completion is checked; its timings are not figures."""
+    """Realtime under emulation: only completion is checked; its timings are not figures. The
+    emulated CPU's timing may leave a share of the run in failsafe (an autopilot slow to start)
+    or the recorder behind: the plant rightly warns and exits 4 for those, and only for those."""
     res = _can(tmp_path, "rt", scenario="paper-nominal", mode="realtime", controller="pd", duration_s=2.0,
                rate_hz=50.0)
-    assert res["exit_status"]["plant"] == 0, res.get("plant")  # 1 s once spent too much of itself starting up
     assert res["plant"]["outcome"] == "completed" and res["plant"]["steps"] == 100
+    assert res["loop"]["states_answered"] > 0  # the loop closed over the bus
+    warnings = res["plant"].get("warnings", [])
+    timing_only = all("flown in failsafe" in w or "recorder fell behind" in w for w in warnings)
+    assert res["exit_status"]["plant"] == (4 if warnings else 0) and timing_only, warnings
 
 
 def test_saturating_can_commands_are_accepted_and_counted(tmp_path):
