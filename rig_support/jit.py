@@ -58,6 +58,7 @@ os.environ.setdefault("NUMBA_OPT", "max")
 
 _kernels: list[Callable[..., Any]] = []
 _registered: set[int] = set()
+_inline_prefixes: list[str] = []  # the registered kernels' mangled-name prefixes
 _lock = threading.Lock()
 _state: dict[str, Any] = {}
 
@@ -134,6 +135,9 @@ def _register_kernels() -> None:
         if id(fn) not in _registered:
             register_jitable(fn)
             _registered.add(id(fn))
+            # numba's mangled names start _ZN<len><module part>...<len><function name>.
+            _inline_prefixes.append("_ZN" + "".join(f"{len(part)}{part}"
+                                                    for part in [*fn.__module__.split("."), fn.__name__]))
     _inline_kernels()
 
 
@@ -157,11 +161,10 @@ def _inline_kernels() -> None:
     original = getattr(CPUCodeLibrary, "add_ir_module", None)
     if original is None:
         return
-    # numba's mangled names start _ZN<len><module part>...<len><function name>.
-    prefixes = tuple("_ZN" + "".join(f"{len(part)}{part}" for part in [*fn.__module__.split("."), fn.__name__])
-                     for fn in _kernels)
 
     def add_ir_module(library: Any, ir_module: Any) -> Any:
+        # Read at each call: kernels imported after the first driver was built count too.
+        prefixes = tuple(_inline_prefixes)
         for function in ir_module.functions:
             if not function.is_declaration and function.name.startswith(prefixes):
                 function.attributes.add("alwaysinline")
