@@ -16,8 +16,9 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass
+from typing import Any
 
-from rig_support.jit import kernel
+from rig_support.jit import compiled, kernel
 
 SET_NAMES = ("NB", "NM", "NS", "ZE", "PS", "PM", "PB")
 
@@ -121,6 +122,15 @@ def fuzzy_law(error_centers: tuple[float, ...], rate_centers: tuple[float, ...],
     error = angle_rad - reference_rad
     rate = (error - previous_error_rad) / dt_s
     return rule_surface(error_centers, rate_centers, table, error, rate), error
+
+
+@compiled
+def surface_values(error_centers: tuple[float, ...], rate_centers: tuple[float, ...],
+                   table: tuple[tuple[float, ...], ...], e: Any, de: Any, out: Any) -> None:
+    """out[i] = F(e[i], de[i]) for arrays of points: the surface over a grid in one call (the
+    describing function asks for 300,000 points; interpreted, one call each took 20 s)."""
+    for i in range(e.shape[0]):
+        out[i] = rule_surface(error_centers, rate_centers, table, e[i], de[i])
 
 
 def fuzzy_surface(layout: MembershipLayout, table: tuple[tuple[float, ...], ...], e: float, de: float) -> float:

@@ -20,7 +20,8 @@ period follows the rule too: the clock starts as state 0 is taken. Each step rec
 every command that took effect in the period with its offset and actuation delay.
 
 Watchdog: the command is stale when the newest one answers a state more than
-`stale_after_periods` old (realtime: event `watchdog_stale`) or did not come in time
+`stale_after_periods` old (realtime: event `watchdog_stale`; before the first command,
+the run's start counts as one) or did not come in time
 (lockstep: `command_timeout`). The failsafe then applies, `hold` (the last valid
 command) or `neutral` (zero swing), from the next step on; it clears as soon as a
 fresh command arrives. Both edges are events. A command that arrives answering an
@@ -327,8 +328,10 @@ class PlantServer:
         due = self._arrivals.take(start_ns, end_ns)
         if not fresh:
             return self._failsafe_actuation(k)
+        if self._latched is None:
+            return []  # nothing commanded yet: the actuators stay at rest
         if self.config.command_timing == "deadline":
-            return self._fresh(k, [(0.0, self._latched.command)])  # type: ignore[union-attr]
+            return self._fresh(k, [(0.0, self._latched.command)])
         return self._fresh(k, [(a.offset_s / 1e9, a.command) for a in due])  # type: ignore[misc]
 
     def _lockstep_actuations(self, k: int, cmd: SwingCommand) -> list[Actuation]:
@@ -433,11 +436,14 @@ class PlantServer:
         if late > pacer.tolerance_ns:
             self._event("deadline_miss", seq=k, detail=f"{late / 1e3:.0f} us late")
         latched = self._latched
-        age = None if latched is None else k - latched.command.state_seq
-        fresh = age is not None and age <= self.config.stale_after_periods
-        if age is not None and not fresh and not self._failsafe:
+        # Until the first command the run's start stands for one (answering "state -1"): a first
+        # answer that needs a period or two is the autopilot starting, not a stale link.
+        age = k + 1 if latched is None else k - latched.command.state_seq
+        fresh = age <= self.config.stale_after_periods
+        if not fresh and not self._failsafe:
             self.stats.watchdog_stale += 1
-            self._event("watchdog_stale", seq=k, detail=f"newest command answers state {k - age}")
+            self._event("watchdog_stale", seq=k, detail=f"newest command answers state {k - age}"
+                        if latched is not None else f"no command in the first {k} periods")
         self._step(k, self._realtime_actuations(k, fresh), late)
         if not housekept:
             self._periodic()  # no answer this period: heartbeats must go on all the same

@@ -11,9 +11,10 @@ import math
 import struct
 from dataclasses import dataclass, field
 from importlib import resources
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import cantools
+if TYPE_CHECKING:
+    import cantools
 
 from protocols.e2e import COUNTER_MODULUS, CounterCheck, frame_crc
 from protocols.link import Ignored, Rejection
@@ -44,6 +45,8 @@ COUNTERS_FRAME = {Node.PLANT: "PLANT_COUNTERS", Node.AUTOPILOT: "AP_COUNTERS"}
 
 def load_database() -> cantools.database.can.Database:
     """The project's DBC, loaded strictly (overlaps and overruns are errors)."""
+    import cantools  # here, not at the top: a MAVLink-only process never pays its 0.15 s import
+
     text = (resources.files("protocols") / "hil.dbc").read_text(encoding="utf-8")
     return cantools.database.load_string(text, database_format="dbc", strict=True)
 

@@ -92,8 +92,11 @@ def test_every_fault_is_detected_counted_and_nothing_is_lost(campaign):
             assert row["detected_by"], f"{name} went unnoticed"
     base = campaign["none (baseline)"]
     # Without a fault nothing fires, unless this 2-core machine itself stalled a process for
-    # longer than the watchdog's window (5 periods at 250 Hz = 20 ms), which the run shows.
-    stalled = max(base["latency_max_us"] or 0, base["step_lateness_max_us"] or 0) >= 5 * 4000
+    # longer than the watchdog's window (5 periods at 250 Hz = 20 ms), which the run shows: as a
+    # late answer, a late step, or a silence on the command path (an autopilot that wakes from a
+    # stall answers only the newest state, so its latencies stay short).
+    stalled = max(base["latency_max_us"] or 0, base["step_lateness_max_us"] or 0,
+                  base["command_silence_max_us"] or 0) >= 5 * 4000
     assert base["detected_by"] == {} or (stalled and set(base["detected_by"]) <= {
         "watchdog_stale", "failsafe_engaged", "unanswered states"}), base
 

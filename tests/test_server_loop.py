@@ -96,6 +96,21 @@ def test_lockstep_command_timeout_engages_failsafe_and_steps_on():
     assert server.plant.state == (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # neutral swing from rest: nothing moved
 
 
+def test_realtime_watchdog_counts_from_the_start_until_the_first_command():
+    # Alive but silent: the first stale_after_periods periods are the autopilot starting (the
+    # actuators at rest, no failsafe); the next one is stale, and the failsafe holds from there.
+    scenario = replace(load_scenario("paper-nominal"), duration_s=0.05)  # 50 periods at 1 kHz
+    plant_link, ap_link = MemoryLink.pair()
+    ap_link.send(Heartbeat(Node.AUTOPILOT, Mode.WAITING, Health.OK))
+    server = PlantServer(scenario, plant_link, ServerConfig(mode="realtime", stale_after_periods=5,
+                                                            failsafe="neutral"))
+    summary = server.run()
+    assert summary["steps"] == 50
+    assert summary["watchdog_stale"] == 1 and summary["failsafe_engaged"] == 1
+    assert summary["failsafe_steps"] == 50 - 5
+    assert server.plant.state == (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+
 def test_bus_logger_sees_every_frame_both_nodes_sent(tmp_path):
     from hil.rig.bus_logger import record_bus
 

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from autopilot.attitude import AutopilotConfig
-from autopilot.fuzzy import TABLE_I, fuzzy_surface
+from autopilot.fuzzy import TABLE_I, fuzzy_surface, surface_values
 from plant_server.scenario import Scenario
 
 CHANNELS = ("pitch", "yaw", "roll")  # the command order: delta_theta, delta_psi, delta_phi
@@ -191,14 +191,14 @@ def describing_function(config: AutopilotConfig, amplitude_rad: float, w_rad_s: 
     lay = config.fuzzy_layout
     theta = np.arange(DF_POINTS) * (2 * math.pi / DF_POINTS)
     s, c = np.sin(theta), np.cos(theta)
-    d = derivative_response(w_rad_s, period_s)
-    out = np.empty(len(w_rad_s), dtype=complex)
-    e = amplitude_rad * s
-    for k, dk in enumerate(d):
-        de = amplitude_rad * abs(dk) * np.sin(theta + np.angle(dk))
-        f = np.fromiter((fuzzy_surface(lay, TABLE_I, ei, di) for ei, di in zip(e, de)), float, DF_POINTS)
-        out[k] = (np.mean(f * s) * 2 + 1j * np.mean(f * c) * 2) / amplitude_rad
-    return out
+    d = np.atleast_1d(derivative_response(w_rad_s, period_s))
+    e = np.broadcast_to(amplitude_rad * s, (len(d), DF_POINTS))
+    de = amplitude_rad * np.abs(d)[:, None] * np.sin(theta[None, :] + np.angle(d)[:, None])
+    f = np.empty(e.size)
+    surface_values(lay.error_centers_rad, lay.error_rate_centers_rad_s, TABLE_I,
+                   np.ascontiguousarray(e).ravel(), np.ascontiguousarray(de).ravel(), f)
+    f = f.reshape(e.shape)
+    return (np.mean(f * s, axis=1) * 2 + 1j * np.mean(f * c, axis=1) * 2) / amplitude_rad
 
 
 def controller_response(config: AutopilotConfig, w_rad_s: np.ndarray, period_s: float,

@@ -138,6 +138,12 @@ def judge(case: FaultCase, rec: Path, plant_summary: dict | None, plant_status: 
     elif case.process == "kill-plant":
         lost_in_recording = 0 if run.complete else None
     metrics = doc["results"].get("pd", {}).get("pitch", {})
+    c = run.commands
+    # The longest the plant heard no command (from its first state on): what its watchdog saw,
+    # in time, whether a stalled autopilot later answered the old states or only the newest.
+    heard_ns = np.sort(np.concatenate([run.states["tx_ns"][:1], c.get("rx_ns", np.empty(0, np.int64))])) \
+        if len(run.states.get("tx_ns", ())) else np.empty(0, np.int64)
+    silence_us = float(np.diff(heard_ns).max()) / 1e3 if heard_ns.size > 1 else None
     return {
         "fault": case.name, "specs": [*case.plant_faults, *[f"autopilot {f}" for f in case.autopilot_faults]],
         "process": case.process, "plant_status": plant_status, "recording_complete": run.complete,
@@ -147,6 +153,7 @@ def judge(case: FaultCase, rec: Path, plant_summary: dict | None, plant_status: 
         "lost_in_recording": lost_in_recording,
         "latency_p50_us": loop["latency"]["p50_us"], "latency_max_us": loop["latency"]["max_us"],
         "step_lateness_max_us": (loop.get("lateness") or {}).get("max_us"),
+        "command_silence_max_us": silence_us,
         "pitch": {k: metrics.get(k) for k in ("sse", "overshoot")},
         "plant_faults_applied": (plant_summary or {}).get("faults"),
     }

@@ -19,9 +19,6 @@ pytestmark = [pytest.mark.skipif(bool(_missing), reason=f"this kernel lacks {', 
 
 DELAY_MS, JITTER_MS, LOSS_PCT = 20.0, 1.0, 5
 NETEM = f"delay {DELAY_MS:g}ms {JITTER_MS:g}ms loss {LOSS_PCT}%"
-# Run-to-run spread of the latency median under the VM's CPU emulation: the same two runs with
-# 10 ms of netem grew it by 8.3 ms once and by 19.9 ms another time.
-VM_SPREAD_MS = 4.0
 # A lost command must not hold each lockstep step for the default second.
 FAST_TIMEOUT = ("--command-timeout-s", "0.2")
 
@@ -38,15 +35,17 @@ def test_netem_one_way_shows_in_latency_actuation_delay_and_wire_counters(tmp_pa
     base = _run(tmp_path, "base", **kw)
     lossy = _run(tmp_path, "netem", netem=NETEM, **kw)
     b, n = base["loop"], lossy["loop"]
-    # One way only (the commands): no answer can come back sooner than netem holds it ...
-    fastest_ms = latencies_ns(read_recording(lossy["recording"])).min() / 1e6
-    assert fastest_ms >= DELAY_MS - JITTER_MS, fastest_ms
-    # ... and the medians of latency and actuation delay grow by the delay (less its jitter and
-    # the emulation's spread).
-    grew_ms = (n["latency"]["p50_us"] - b["latency"]["p50_us"]) / 1e3
-    assert grew_ms >= DELAY_MS - JITTER_MS - VM_SPREAD_MS, grew_ms
-    grew_act_ms = (n["actuation_delay"]["p50_us"] - b["actuation_delay"]["p50_us"]) / 1e3
-    assert grew_act_ms >= DELAY_MS - JITTER_MS - VM_SPREAD_MS, grew_act_ms
+    # One way only (the commands): no answer comes back sooner than netem holds it, and none acts
+    # sooner. Floors, not medians across two runs: the emulated CPU moves a median by 10 ms
+    # between runs, netem never lets a packet through early.
+    lossy_run = read_recording(lossy["recording"])
+    floor_ms = DELAY_MS - JITTER_MS
+    assert latencies_ns(lossy_run).min() / 1e6 >= floor_ms
+    delays_ms = lossy_run.actuations["delay_ns"] / 1e6
+    acted_ms = delays_ms[delays_ms >= 0]  # (negative: the failsafe's)
+    assert acted_ms.size and acted_ms.min() >= floor_ms, acted_ms.min()
+    # Without netem the fastest answer beats that floor, so the floor is netem's doing.
+    assert latencies_ns(read_recording(base["recording"])).min() / 1e6 < floor_ms
     # Loss: netem dropped packets, the plant saw the gaps in the autopilot's MAVLink sequence.
     dropped = lossy["two_hosts"]["netem_counters"]["dropped"]
     assert dropped > 0
