@@ -27,9 +27,12 @@ lock: $(STAMP)
 rehearse: $(STAMP)
 	$(BIN)/hil rehearse --scenario paper-nominal --transport mavlink --mode realtime --rt auto --out out/rehearsal.mcap
 
+# The tests that measure no time run on every core first (tests/conftest.py: PARALLEL_MODULES),
+# then the rest one at a time; `pytest` alone runs them all one at a time.
 test: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/pytest
+	$(BIN)/pytest -m parallel -n auto --dist loadfile
+	$(BIN)/pytest -m "not parallel"
 	@$(MAKE) --no-print-directory test-vcan
 
 # The vcan and two-host tests: natively where the kernel has vcan0 (and veth, bridge, vxcan,

@@ -6,6 +6,7 @@ from typing import Any
 
 import numpy as np
 
+from logs.flags import failsafe_flags
 from logs.percentiles import percentiles_us
 from logs.recording import RunData
 from logs.step_metrics import StepMetrics, step_metrics
@@ -14,13 +15,6 @@ CHANNEL_ANGLE = {"pitch": "theta_rad", "yaw": "psi_rad", "roll": "phi_rad"}
 CHANNEL_DEFLECTION = {"pitch": "delta_theta_rad", "yaw": "delta_psi_rad", "roll": "delta_phi_rad"}
 TIMELINE_KINDS = ("autopilot_connected", "watchdog_stale", "late_command", "command_timeout", "failsafe_engaged",
                   "failsafe_cleared", "heartbeat_lost", "heartbeat_recovered", "model_domain_error")
-
-
-def failsafe_flags(failsafe_steps: int, steps: int) -> list[str]:
-    """Any time flown in failsafe, with its share: said, whatever the exit status says."""
-    if not failsafe_steps or not steps:
-        return []
-    return [f"{failsafe_steps} of {steps} steps ({100 * failsafe_steps / steps:.1f} %) flown in failsafe"]
 
 
 def _unique(a: np.ndarray) -> np.ndarray:

@@ -43,7 +43,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, TextIO
 
-from logs.loop_metrics import failsafe_flags
+from logs.flags import failsafe_flags
 from logs.percentiles import percentiles_us
 from logs.recorder import Recorder
 from logs.schemas import StepRecord, actuation, true_state_document

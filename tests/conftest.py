@@ -15,8 +15,33 @@ from rig_support.jit import ENV_JIT, freeze_choice
 # the in-memory lockstep), so the processes the suite starts run the kernels interpreted
 # (docs/kernels.md: the same numbers). A test that needs them compiled says so in its
 # subprocess's environment (the README tour runs what a reader runs).
+# pytest-xdist's workers inherit this process's environment after the default below: each
+# starts from the value the suite was given instead.
+_GIVEN = os.environ.setdefault("LAUNCH_HIL_JIT_GIVEN_TO_SUITE", os.environ.get(ENV_JIT, "unset"))
+if _GIVEN == "unset":
+    os.environ.pop(ENV_JIT, None)
+else:
+    os.environ[ENV_JIT] = _GIVEN
 freeze_choice()
 os.environ.setdefault(ENV_JIT, "0")
+
+
+# Modules whose tests measure no time and fly no realtime loop (lockstep and offline only, ports
+# their own): `make test` runs them first on every core (pytest -m parallel -n auto), then the
+# rest one test at a time, since a realtime loop sharing this 2-core machine misses deadlines.
+PARALLEL_MODULES = frozenset({
+    "test_batch_equals_scalar", "test_campaign", "test_can", "test_command_timing", "test_controllers",
+    "test_kernels", "test_lock", "test_long_lived_autopilot", "test_mavlink", "test_pipe_records",
+    "test_quaternion", "test_realism", "test_recording_reader", "test_scenarios_cli", "test_step_metrics",
+    "test_streaming_stats", "test_vehicle",
+})
+
+
+@pytest.hookimpl(tryfirst=True)  # before -m selects by marker
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    for item in items:
+        if item.path.stem in PARALLEL_MODULES:
+            item.add_marker(pytest.mark.parallel)
 
 
 @pytest.fixture

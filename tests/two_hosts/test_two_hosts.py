@@ -17,7 +17,9 @@ pytestmark = [pytest.mark.skipif(bool(_missing), reason=f"this kernel lacks {', 
                                                         "`make test-vcan` runs these in the VM"),
               pytest.mark.timeout(900)]
 
-DELAY_MS, JITTER_MS, LOSS_PCT = 20.0, 1.0, 5
+# 8 % loss: the realtime run sends some 78 packets through netem (75 commands, 3 heartbeats),
+# and at 5 % one run in 55 would lose none of them (0.95^78); at 8 %, one in 670.
+DELAY_MS, JITTER_MS, LOSS_PCT = 20.0, 1.0, 8
 NETEM = f"delay {DELAY_MS:g}ms {JITTER_MS:g}ms loss {LOSS_PCT}%"
 # A lost command must not hold each lockstep step for the default second.
 FAST_TIMEOUT = ("--command-timeout-s", "0.2")
@@ -63,7 +65,9 @@ def test_lockstep_across_netem_answers_every_state_but_what_it_lost(tmp_path):
                plant_args=FAST_TIMEOUT)
     loop = res["loop"]
     unanswered = loop["states_sent"] - loop["states_answered"]
-    assert 0 <= unanswered <= res["two_hosts"]["netem_counters"]["dropped"]
+    # (+ 1: with the failsafe engaged the plant waits only about twice the last latency for an
+    # answer, so the last state's answer can still be in netem's queue when the run ends.)
+    assert 0 <= unanswered <= res["two_hosts"]["netem_counters"]["dropped"] + 1
     # Each state whose answer was lost was flown in failsafe (so may one whose answer came late).
     assert res["plant"]["failsafe_steps"] >= unanswered
 

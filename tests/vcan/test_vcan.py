@@ -18,6 +18,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import cantools
+import numpy as np
 import pytest
 
 from autopilot.attitude import AutopilotConfig
@@ -103,7 +104,10 @@ def _parse_candump(text: str) -> list[tuple[int, bytes]]:
 @pytest.mark.skipif(shutil.which("candump") is None, reason="needs can-utils (candump, cansend)")
 def test_the_bus_logger_and_candump_see_every_frame_and_cantools_decodes_them(tmp_path):
     """One run, two independent listeners: the rig's bus logger (hil record) and can-utils'
-    candump, whose log cantools decodes with the project's DBC."""
+    candump, whose log cantools decodes with the project's DBC. The run is realistic-gimbal,
+    which drives the swing to its 0.1745 rad stop: nothing may be rejected out_of_range (the
+    DBC's rounding once made every full deflection 0.1748 rad). One rig run for both checks:
+    each costs the emulated CPU half a minute of start-up."""
     log = tmp_path / "candump.log"
 
     def dumped() -> list[tuple[int, bytes]]:
@@ -115,7 +119,8 @@ def test_the_bus_logger_and_candump_see_every_frame_and_cantools_decodes_them(tm
         try:
             _wait_listening(lambda wait_s: (time.sleep(wait_s), log.read_text())[1])
             logger, summary = _start_logger(tmp_path)  # after the probes: it must see the run's frames only
-            res = _can(tmp_path, "run", scenario="paper-nominal", mode="lockstep", controller="pd", duration_s=0.5)
+            res = _can(tmp_path, "run", scenario="realistic-gimbal", mode="lockstep", controller="pd",
+                       duration_s=0.5)
             sent = res["plant"]["link"]["tx_units"] + res["autopilot"]["link"]["tx_units"]
             deadline = time.monotonic() + 60
             while len(dumped()) < sent and time.monotonic() < deadline:
@@ -126,15 +131,24 @@ def test_the_bus_logger_and_candump_see_every_frame_and_cantools_decodes_them(tm
             if logger is not None:  # on SIGINT the logger drains its socket before it finishes the file
                 logger.send_signal(signal.SIGINT)
                 logger.wait(120)
-    assert json.loads(summary.read_text())["frames"] == sent  # every frame both nodes sent
+    # Saturating commands: accepted, and counted as clipped at both ends.
+    assert res["exit_status"] == {"plant": 0, "autopilot": 0}, res.get("warnings")
+    assert res["plant"]["link"]["rejected"] == {} and res["plant"]["failsafe_steps"] == 0
+    assert res["plant"]["clipped_commands"] > 0 and res["autopilot"]["clipped"] > 0
+    # The bus logger and candump saw every frame both nodes sent.
+    assert json.loads(summary.read_text())["frames"] == sent
     run = read_recording(tmp_path / "bus.mcap")
     assert run.complete and run.topics["/raw/rx"] == sent
     frames = dumped()
     db = cantools.database.load_file(str(REPO / "protocols" / "hil.dbc"), strict=True)
     decoded = [db.decode_message(ident, data) for ident, data in frames]  # raises on anything foreign
     assert len(decoded) == sent
-    thetas = [d["Theta"] for (ident, _), d in zip(frames, decoded) if ident == 0x100]
-    assert len(thetas) == 501 and max(thetas) > 1.0  # the PD's overshoot, read by cantools alone
+    # Read by cantools alone, the pitch angle of every state is the one the plant recorded.
+    thetas = np.array([d["Theta"] for (ident, _), d in zip(frames, decoded) if ident == 0x100])
+    recorded = read_recording(res["recording"]).states["theta_rad"]
+    resolution = db.get_message_by_frame_id(0x100).get_signal_by_name("Theta").scale
+    assert thetas.size == recorded.size == 501
+    assert np.abs(thetas - recorded).max() <= resolution, np.abs(thetas - recorded).max()
 
 
 @pytest.mark.skipif(shutil.which("cansend") is None, reason="needs can-utils (candump, cansend)")
@@ -203,12 +217,3 @@ def test_realtime_run_over_vcan_completes(tmp_path):
     warnings = res["plant"].get("warnings", [])
     timing_only = all("flown in failsafe" in w or "recorder fell behind" in w for w in warnings)
     assert res["exit_status"]["plant"] == (4 if warnings else 0) and timing_only, warnings
-
-
-def test_saturating_can_commands_are_accepted_and_counted(tmp_path):
-    """realistic-gimbal drives the swing to its 0.1745 rad stop: nothing may be rejected
-    out_of_range (the DBC's rounding once made every full deflection 0.1748 rad)."""
-    res = _can(tmp_path, "sat", scenario="realistic-gimbal", mode="lockstep", controller="pd", duration_s=0.3)
-    assert res["exit_status"] == {"plant": 0, "autopilot": 0}, res.get("warnings")
-    assert res["plant"]["link"]["rejected"] == {} and res["plant"]["failsafe_steps"] == 0
-    assert res["plant"]["clipped_commands"] > 0 and res["autopilot"]["clipped"] > 0
