@@ -18,7 +18,7 @@ import pytest
 numba = pytest.importorskip("numba")
 
 from autopilot.attitude import AutopilotConfig  # noqa: E402
-from autopilot.fuzzy import TABLE_I, MembershipLayout, fuzzy_law  # noqa: E402
+from autopilot.fuzzy import TABLE_I, MembershipLayout, fuzzy_law, fuzzy_surface, surface_values  # noqa: E402
 from autopilot.pd import pd_law  # noqa: E402
 from plant_server.scenario import load_scenario  # noqa: E402
 from plant_server.vehicle import coefficients_of, vehicle_rk4  # noqa: E402
@@ -64,6 +64,16 @@ def test_the_pd_law_compiled_is_the_interpreted_one_bit_for_bit():
     assert _pd_many.is_compiled
     expected = np.array([pd_law(r[0], r[1], r[2], r[3] > 0.5, r[4], r[5], r[6], r[7], r[8], r[9]) for r in inputs])
     assert np.array_equal(out, expected)
+
+
+def test_the_fuzzy_surface_over_a_grid_compiled_is_the_interpreted_surface_bit_for_bit():
+    # The margins' describing function asks surface_values for 300,000 points at once.
+    lay = MembershipLayout.uniform(0.3, 12.0)
+    e, de = RNG.normal(0, 0.3, 4000), RNG.normal(0, 12.0, 4000)
+    out = np.empty(e.size)
+    surface_values(lay.error_centers_rad, lay.error_rate_centers_rad_s, TABLE_I, e, de, out)
+    assert surface_values.is_compiled
+    assert np.array_equal(out, [fuzzy_surface(lay, TABLE_I, a, b) for a, b in zip(e, de)])
 
 
 def test_the_fuzzy_law_compiled_is_the_interpreted_one_bit_for_bit():
