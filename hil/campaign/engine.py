@@ -67,12 +67,6 @@ def plan(spec: CampaignSpec) -> list[Batch]:
     return batches
 
 
-def run_batch(spec: CampaignSpec, batch: Batch, fail_marker: str | None = None) -> list[dict[str, Any]]:
-    """Fly one batch; one row per case (a case whose drawn values the scenario refuses, or
-    whose model diverged, is a row with failed and its error)."""
-    return _fly(spec, batch, _build_cases(spec, batch.cases), fail_marker)
-
-
 def _build_cases(spec: CampaignSpec, cases: tuple[int, ...]) -> list[tuple[int, dict[str, Any], Any]]:
     """Per case: its drawn values and its (scenario, config) or the scenario's refusal. The
     config is built for the spec's first controller; _fly swaps in the batch's."""
@@ -89,6 +83,8 @@ def _build_cases(spec: CampaignSpec, cases: tuple[int, ...]) -> list[tuple[int, 
 
 def _fly(spec: CampaignSpec, batch: Batch, built: list[tuple[int, dict[str, Any], Any]],
          fail_marker: str | None) -> list[dict[str, Any]]:
+    """Fly one batch over its built cases; one row per case (a case whose drawn values the
+    scenario refuses, or whose model diverged, is a row with failed and its error)."""
     from hil.offline.batch import simulate_batch
 
     if os.environ.get(PAUSE_ENV):
@@ -118,20 +114,51 @@ def _fly(spec: CampaignSpec, batch: Batch, built: list[tuple[int, dict[str, Any]
     return [rows[c] for c in batch.cases]
 
 
+def _fly_unit(spec: CampaignSpec, unit: list[Batch], fail_marker: str | None) -> list[tuple[list | None, str | None]]:
+    """Batches over the same cases (one per controller), each case drawn and built once. Per
+    batch: its rows, or its error (the engine retries that batch alone)."""
+    built = _build_cases(spec, unit[0].cases)
+    out: list[tuple[list | None, str | None]] = []
+    for b in unit:
+        try:
+            out.append((_fly(spec, b, built, fail_marker), None))
+        except Exception as exc:  # reported to the engine, which retries this batch
+            out.append((None, f"{type(exc).__name__}: {exc}"))
+    return out
+
+
 def run_and_write(spec: CampaignSpec, batches: list[Batch], out: Path, columns: list[str],
                   fail_marker: str | None = None) -> list[str | None]:
-    """The local engine's task: batches over the same cases (one per controller), each case
-    drawn and built once, each batch's file written here. Per batch: None, or its error (the
-    engine retries that batch alone)."""
-    built = _build_cases(spec, batches[0].cases)
+    """The local engine's task: a unit flown (_fly_unit), each batch's file written here. Per
+    batch: None, or its error."""
     errors: list[str | None] = []
-    for b in batches:
-        try:
-            _write_batch(out, b, _fly(spec, b, built, fail_marker), columns)
-            errors.append(None)
-        except Exception as exc:  # reported to the engine, which retries this batch
-            errors.append(f"{type(exc).__name__}: {exc}")
+    for b, (rows, error) in zip(batches, _fly_unit(spec, batches, fail_marker)):
+        if rows is not None:
+            _write_batch(out, b, rows, columns)
+        errors.append(error)
     return errors
+
+
+def _units(todo: list[Batch]) -> list[list[Batch]]:
+    """The controllers' batches of the same cases, together: one task each."""
+    units: dict[tuple[int, ...], list[Batch]] = defaultdict(list)
+    for b in todo:
+        units[b.cases].append(b)
+    return list(units.values())
+
+
+def _settle(b: Batch, error: str | None, report: dict[str, Any], bar: Any) -> bool:
+    """Book one batch's outcome; True when it failed for the first time (retry it alone)."""
+    if error is None:
+        report["ran"].append(b.id)
+        if bar is not None:
+            bar.update(len(b.cases))
+        return False
+    if b.id in report["retried"]:
+        report["failed"][b.id] = error
+        return False
+    report["retried"].append(b.id)  # both engines retry a failed batch once
+    return True
 
 
 def _write_batch(out: Path, batch: Batch, rows: list[dict[str, Any]], columns: list[str]) -> None:
@@ -237,11 +264,8 @@ def _execute_local(spec: CampaignSpec, todo: list[Batch], out: Path, columns: li
     cores = len(os.sched_getaffinity(0))
     # One compiled thread per process, never more processes than cores.
     workers = min(workers or cores, cores)
-    units: dict[tuple[int, ...], list[Batch]] = defaultdict(list)  # the controllers' batches of the same cases
-    for b in todo:
-        units[b.cases].append(b)
     with ProcessPoolExecutor(max_workers=workers) as pool:
-        pending = {pool.submit(run_and_write, spec, unit, out, columns, marker): unit for unit in units.values()}
+        pending = {pool.submit(run_and_write, spec, unit, out, columns, marker): unit for unit in _units(todo)}
         try:
             while pending:
                 retry = {}
@@ -252,14 +276,7 @@ def _execute_local(spec: CampaignSpec, todo: list[Batch], out: Path, columns: li
                     except Exception as exc:  # the worker itself failed: every batch of the unit did
                         errors = [f"{type(exc).__name__}: {exc}"] * len(unit)
                     for b, error in zip(unit, errors):
-                        if error is None:
-                            report["ran"].append(b.id)
-                            if bar is not None:
-                                bar.update(len(b.cases))
-                        elif b.id in report["retried"]:
-                            report["failed"][b.id] = error
-                        else:  # the local engine retries once, as Ray would
-                            report["retried"].append(b.id)
+                        if _settle(b, error, report, bar):
                             retry[pool.submit(run_and_write, spec, [b], out, columns, marker)] = [b]
                 pending = retry
         except KeyboardInterrupt:
@@ -282,36 +299,38 @@ def _execute_ray(spec: CampaignSpec, todo: list[Batch], out: Path, columns: list
         else:  # no cluster: a local Ray on this machine's cores, on loopback only
             ray.init(num_cpus=workers or os.cpu_count(), include_dashboard=False, log_to_driver=False,
                      _node_ip_address="127.0.0.1")
-    remote = ray.remote(max_retries=2, retry_exceptions=True)(_ray_batch)
+    # Ray retries a task whose worker died; a batch that raised comes back as an error and is
+    # retried alone, as the local engine does. Rows come back to the driver, which writes them
+    # (a cluster's nodes need not share its disk).
+    remote = ray.remote(max_retries=2)(_ray_unit)
     spec_ref = ray.put(spec)
-    refs = {remote.remote(spec_ref, b, marker, os.environ.get(FAIL_ONCE_ENV)): b for b in todo}
+    fail_once = os.environ.get(FAIL_ONCE_ENV)
+    refs = {remote.remote(spec_ref, unit, marker, fail_once): unit for unit in _units(todo)}
     try:
         while refs:
             ready, _ = ray.wait(list(refs), num_returns=1)
             for ref in ready:
-                b = refs.pop(ref)
+                unit = refs.pop(ref)
                 try:
-                    rows, attempts = ray.get(ref)
+                    results = ray.get(ref)
                 except Exception as exc:  # retries exhausted
-                    report["failed"][b.id] = f"{type(exc).__name__}: {exc}"
-                    continue
-                if attempts > 1:
-                    report["retried"].append(b.id)
-                _write_batch(out, b, rows, columns)
-                report["ran"].append(b.id)
-                if bar is not None:
-                    bar.update(len(b.cases))
+                    results = [(None, f"{type(exc).__name__}: {exc}")] * len(unit)
+                for b, (rows, error) in zip(unit, results):
+                    if rows is not None:
+                        _write_batch(out, b, rows, columns)
+                    if _settle(b, error, report, bar):
+                        refs[remote.remote(spec_ref, [b], marker, fail_once)] = [b]
     except KeyboardInterrupt:
         for ref in refs:
             ray.cancel(ref, force=True)
         raise
 
 
-def _ray_batch(spec: CampaignSpec, batch: Batch, marker: str, fail_once: str | None) -> tuple[list, int]:
+def _ray_unit(spec: CampaignSpec, unit: list[Batch], marker: str,
+              fail_once: str | None) -> list[tuple[list | None, str | None]]:
     if fail_once:
         os.environ[FAIL_ONCE_ENV] = fail_once
-    attempts = 2 if Path(marker).exists() and batch.id == fail_once else 1
-    return run_batch(spec, batch, marker), attempts
+    return _fly_unit(spec, unit, marker)
 
 
 def collect(out: Path, spec: CampaignSpec, batches: list[Batch]) -> Any:

@@ -152,7 +152,7 @@ class CampaignSpec:
         """The scenario and autopilot of one case (raises ScenarioError for a drawn value the
         scenario refuses, e.g. a negative control effectiveness)."""
         data = dict(self._base_dict)  # _set copies each table it writes into
-        gains, layout = PDGains(), MembershipLayout()
+        gains, layout = _DEFAULT_GAINS, _DEFAULT_LAYOUT
         for name, value in values.items():
             if name.startswith("autopilot.pd."):
                 gains = replace(gains, **{name.removeprefix("autopilot.pd."): float(value)})
@@ -165,6 +165,10 @@ class CampaignSpec:
                 _set(data, name, value)
         scenario = scenario_from_dict(data, f"{self.source} case")
         return scenario, AutopilotConfig(controller, gains, layout)
+
+
+# Frozen, so every case may start from the same ones (building them validates the layout).
+_DEFAULT_GAINS, _DEFAULT_LAYOUT = PDGains(), MembershipLayout()
 
 
 def _base_value(flat: dict[str, Any], name: str) -> Any:

@@ -132,7 +132,9 @@ def _fly_block(scenarios: list[Scenario], configs: list[AutopilotConfig], contro
     dist = np.array([s.disturbance.numbers if s.disturbance.active else NO_DISTURBANCE for s in scenarios])
     decay = np.array([s.disturbance.decay(rate_hz) for s in scenarios])
     rms = np.array([s.disturbance.rms for s in scenarios])
-    turbulence_draws = np.zeros((b, n, 3))
+    # The lane loop reads a lane's draws only when it is turbulent: without one, no n x b x 3 block.
+    turbulent = any(s.disturbance.active and s.disturbance.turbulent for s in scenarios)
+    turbulence_draws = np.zeros((b, n if turbulent else 1, 3))
     for i, s in enumerate(scenarios):
         if s.disturbance.active and s.disturbance.turbulent:
             turbulence_draws[i] = np.random.default_rng(s.disturbance.seed).standard_normal((n, 3))
