@@ -329,7 +329,7 @@ class PlantServer:
         if not fresh:
             return self._failsafe_actuation(k)
         if self._latched is None:
-            return []  # nothing commanded yet: the actuators stay at rest
+            return self._fresh(k, [])  # nothing commanded yet: the actuators stay at rest
         if self.config.command_timing == "deadline":
             return self._fresh(k, [(0.0, self._latched.command)])
         return self._fresh(k, [(a.offset_s / 1e9, a.command) for a in due])  # type: ignore[misc]
@@ -443,7 +443,7 @@ class PlantServer:
         if not fresh and not self._failsafe:
             self.stats.watchdog_stale += 1
             self._event("watchdog_stale", seq=k, detail=f"newest command answers state {k - age}"
-                        if latched is not None else f"no command in the first {k} periods")
+                        if latched is not None else f"no command in the first {k + 1} periods")
         self._step(k, self._realtime_actuations(k, fresh), late)
         if not housekept:
             self._periodic()  # no answer this period: heartbeats must go on all the same

@@ -279,6 +279,31 @@ def test_a_failing_batch_is_retried_and_reported(tmp_path, small, monkeypatch, c
     assert pq.read_table(out / "cases.parquet").num_rows == 80
 
 
+def test_a_worker_that_dies_fails_its_batches_and_resume_flies_them(tmp_path, small, monkeypatch, capsys):
+    import multiprocessing
+
+    from hil.campaign import engine
+
+    if multiprocessing.get_start_method() != "fork":
+        pytest.skip("the workers must inherit the patched _fly (fork)")
+    died = tmp_path / "died"
+    fly = engine._fly
+
+    def dying(spec, batch, built, marker):
+        if batch.id == "pd-000-00001" and not died.exists():
+            died.write_text("")
+            os._exit(9)  # as a worker killed by the OOM killer would
+        return fly(spec, batch, built, marker)
+
+    monkeypatch.setattr(engine, "_fly", dying)
+    out = tmp_path / "died-run"
+    assert hil_main(["campaign", "run", str(small), "--out", str(out), "--json"]) == 1
+    failed = json.loads(capsys.readouterr().out)["failed_batches"]
+    assert "pd-000-00001" in failed and "BrokenProcessPool" in failed["pd-000-00001"]
+    assert hil_main(["campaign", "resume", str(out), "--json"]) == 0
+    assert pq.read_table(out / "cases.parquet").num_rows == 80
+
+
 def test_an_interrupted_campaign_resumes_with_only_what_is_missing(tmp_path, small, capsys):
     full = tmp_path / "full"
     assert hil_main(["campaign", "run", str(small), "--out", str(full), "--json"]) == 0

@@ -96,18 +96,27 @@ def test_lockstep_command_timeout_engages_failsafe_and_steps_on():
     assert server.plant.state == (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # neutral swing from rest: nothing moved
 
 
-def test_realtime_watchdog_counts_from_the_start_until_the_first_command():
-    # Alive but silent: the first stale_after_periods periods are the autopilot starting (the
-    # actuators at rest, no failsafe); the next one is stale, and the failsafe holds from there.
+@pytest.mark.parametrize("command_timing", ["arrival", "deadline"])
+def test_realtime_watchdog_counts_from_the_start_until_the_first_command(command_timing):
+    # Alive but silent. Arrival: the first stale_after_periods periods are the autopilot starting
+    # (the actuators at rest, no failsafe); the next one is stale, and the failsafe holds from
+    # there. Deadline: period 0 waits for its answer as lockstep does (the clock starts once the
+    # loop is closed), times out and engages the failsafe at once; every period after is counted
+    # in it, commanded or not.
     scenario = replace(load_scenario("paper-nominal"), duration_s=0.05)  # 50 periods at 1 kHz
     plant_link, ap_link = MemoryLink.pair()
     ap_link.send(Heartbeat(Node.AUTOPILOT, Mode.WAITING, Health.OK))
     server = PlantServer(scenario, plant_link, ServerConfig(mode="realtime", stale_after_periods=5,
-                                                            failsafe="neutral"))
+                                                            failsafe="neutral", command_timing=command_timing,
+                                                            command_timeout_s=0.05))
     summary = server.run()
-    assert summary["steps"] == 50
-    assert summary["watchdog_stale"] == 1 and summary["failsafe_engaged"] == 1
-    assert summary["failsafe_steps"] == 50 - 5
+    assert summary["steps"] == 50 and summary["failsafe_engaged"] == 1
+    if command_timing == "arrival":
+        assert summary["watchdog_stale"] == 1 and summary["command_timeouts"] == 0
+        assert summary["failsafe_steps"] == 50 - 5
+    else:
+        assert summary["command_timeouts"] == 1 and summary["watchdog_stale"] == 0
+        assert summary["failsafe_steps"] == 50
     assert server.plant.state == (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 

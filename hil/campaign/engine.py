@@ -4,9 +4,11 @@ Cases are grouped into batches of lanes that share a structure (hil/offline/batc
 flown by the batch engine (hil/offline/batch.py), each case by each controller. A manifest
 (DIR/campaign.json) lists the batches; each finished batch is one Parquet file in
 DIR/batches/, so an interrupted campaign (Ctrl-C, a lost node) resumes by running only the
-missing ones. Engines: `local` (a process pool over the machine's cores) and `ray` (the same
-batches as Ray tasks, retried by Ray). Results never depend on the engine, the worker count
-or the order of completion: each lane is its case alone.
+missing ones. Engines: `local` (a process pool over the machine's cores) and `ray` (Ray tasks,
+on a cluster or a local Ray). Either engine's task flies the controllers' batches of the same
+cases, each case drawn and built once, and retries a batch that raised once, alone. Results
+never depend on the engine, the worker count or the order of completion: each lane is its case
+alone.
 """
 
 from __future__ import annotations
@@ -260,6 +262,7 @@ def execute(spec: CampaignSpec, batches: list[Batch], out: Path, engine: str = "
 def _execute_local(spec: CampaignSpec, todo: list[Batch], out: Path, columns: list[str], workers: int | None,
                    marker: str, report: dict[str, Any], bar: Any) -> None:
     from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures.process import BrokenProcessPool
 
     cores = len(os.sched_getaffinity(0))
     # One compiled thread per process, never more processes than cores.
@@ -276,8 +279,12 @@ def _execute_local(spec: CampaignSpec, todo: list[Batch], out: Path, columns: li
                     except Exception as exc:  # the worker itself failed: every batch of the unit did
                         errors = [f"{type(exc).__name__}: {exc}"] * len(unit)
                     for b, error in zip(unit, errors):
-                        if _settle(b, error, report, bar):
+                        if not _settle(b, error, report, bar):
+                            continue
+                        try:
                             retry[pool.submit(run_and_write, spec, [b], out, columns, marker)] = [b]
+                        except BrokenProcessPool as exc:  # a worker died: no retry here; resume runs it
+                            report["failed"][b.id] = f"{error} (not retried: {exc})"
                 pending = retry
         except KeyboardInterrupt:
             for f in pending:
@@ -340,7 +347,9 @@ def collect(out: Path, spec: CampaignSpec, batches: list[Batch]) -> Any:
 
     tables = [pq.read_table(out / BATCHES / f"{b.id}.parquet") for b in batches
               if (out / BATCHES / f"{b.id}.parquet").exists()]
-    table = pa.concat_tables(tables, promote_options="permissive") if tables else pa.table({})
+    # No batch finished (all failed): an empty table with the columns, so the summary says so.
+    table = pa.concat_tables(tables, promote_options="permissive") if tables else \
+        _schema(columns_of(spec), []).empty_table()
     if table.num_rows:
         import pyarrow.compute as pc
 

@@ -72,7 +72,7 @@ def summarise(table: Any, spec: CampaignSpec, run_info: dict[str, Any]) -> dict[
                            **run_info, "per_controller": {}}
     numeric = [k for k in spec.dispersions if _is_numeric(table, k)]
     for c in spec.controllers:
-        mask = np.array([x == c for x in controllers])
+        mask = np.array([x == c for x in controllers], dtype=bool)
         n = int(mask.sum())
         doc: dict[str, Any] = {"cases": n, "failed": int((failed & mask).sum()), "metrics": {}, "requirements": {},
                                "sensitivity": {}}
@@ -239,7 +239,7 @@ def _figures(out: Path, table: Any, spec: CampaignSpec, summary: dict[str, Any])
         _, key, metric, rho = best
         fig, ax = plt.subplots(figsize=(7, 4))
         for c in spec.controllers:
-            mask = np.array([x == c for x in controllers])
+            mask = np.array([x == c for x in controllers], dtype=bool)
             ax.scatter(_column(table, key, mask), _column(table, metric, mask), s=4, alpha=0.4, label=c)
         ax.set_xlabel(key)
         ax.set_ylabel(metric)

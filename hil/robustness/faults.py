@@ -117,13 +117,13 @@ def judge(case: FaultCase, rec: Path, plant_summary: dict | None, plant_status: 
     if loop.get("unanswered_states"):
         detection["unanswered states"] = loop["unanswered_states"]
     engaged_after = recovered_s = None
+    c = run.commands
     if failsafe.any():
         first = int(np.argmax(failsafe))
         seqs, cmd_seq = st["seq"], st["command_seq"]
         fresh = np.nonzero((cmd_seq == seqs)[:first])[0]  # steps applying the answer to their own state
         engaged_after = int(first - fresh[-1]) if fresh.size else None
         cleared = [e["log_time"] for e in run.events if e["kind"] == "failsafe_cleared"]
-        c = run.commands
         returned = c["rx_ns"][c["state_seq"] >= seqs[first]] if len(c["state_seq"]) else np.empty(0)
         back_ns = int(returned.min()) if returned.size else None
         after = [t for t in cleared if back_ns is not None and t >= back_ns]
@@ -138,11 +138,12 @@ def judge(case: FaultCase, rec: Path, plant_summary: dict | None, plant_status: 
     elif case.process == "kill-plant":
         lost_in_recording = 0 if run.complete else None
     metrics = doc["results"].get("pd", {}).get("pitch", {})
-    c = run.commands
-    # The longest the plant heard no command (from its first state on): what its watchdog saw,
-    # in time, whether a stalled autopilot later answered the old states or only the newest.
-    heard_ns = np.sort(np.concatenate([run.states["tx_ns"][:1], c.get("rx_ns", np.empty(0, np.int64))])) \
-        if len(run.states.get("tx_ns", ())) else np.empty(0, np.int64)
+    # The longest the plant heard no command, from its first state to its last: what its
+    # watchdog saw, in time, whether a stalled autopilot later answered the old states or not.
+    # None without a command at all (a dead autopilot is no stall of the machine's).
+    tx = run.states.get("tx_ns", np.empty(0, np.int64))
+    rx = c.get("rx_ns", np.empty(0, np.int64))
+    heard_ns = np.sort(np.concatenate([tx[:1], rx, tx[-1:]])) if tx.size and rx.size else np.empty(0)
     silence_us = float(np.diff(heard_ns).max()) / 1e3 if heard_ns.size > 1 else None
     return {
         "fault": case.name, "specs": [*case.plant_faults, *[f"autopilot {f}" for f in case.autopilot_faults]],
