@@ -192,12 +192,12 @@ def describing_function(config: AutopilotConfig, amplitude_rad: float, w_rad_s: 
     theta = np.arange(DF_POINTS) * (2 * math.pi / DF_POINTS)
     s, c = np.sin(theta), np.cos(theta)
     d = np.atleast_1d(derivative_response(w_rad_s, period_s))
-    e = np.broadcast_to(amplitude_rad * s, (len(d), DF_POINTS))
-    de = amplitude_rad * np.abs(d)[:, None] * np.sin(theta[None, :] + np.angle(d)[:, None])
+    # One row of DF_POINTS samples per frequency, evaluated in one call.
+    e = np.tile(amplitude_rad * s, len(d))
+    de = (amplitude_rad * np.abs(d)[:, None] * np.sin(theta + np.angle(d)[:, None])).ravel()
     f = np.empty(e.size)
-    surface_values(lay.error_centers_rad, lay.error_rate_centers_rad_s, TABLE_I,
-                   np.ascontiguousarray(e).ravel(), np.ascontiguousarray(de).ravel(), f)
-    f = f.reshape(e.shape)
+    surface_values(lay.error_centers_rad, lay.error_rate_centers_rad_s, TABLE_I, e, de, f)
+    f = f.reshape(len(d), DF_POINTS)
     return (np.mean(f * s, axis=1) * 2 + 1j * np.mean(f * c, axis=1) * 2) / amplitude_rad
 
 
