@@ -13,7 +13,7 @@ from autopilot.config import ConfigError
 from logs.tables import format_metrics
 from plant_server.command_timing import COMMAND_TIMINGS
 from plant_server.scenario import ScenarioError, load_scenario
-from rig_support.cli_types import port_number, positive_float, positive_int
+from rig_support.cli_types import nonneg_int, port_number, positive_float, positive_int
 
 EXIT_USAGE = 2
 
@@ -400,7 +400,7 @@ def cmd_bench_campaign(args: argparse.Namespace) -> int:
 def cmd_bench_placement(args: argparse.Namespace) -> int:
     from hil.bench.placement import run_placement_benchmark
 
-    print(run_placement_benchmark(args.duration_s, args.runs))
+    print(run_placement_benchmark(args.duration_s, args.runs, hog=args.hog))
     return 0
 
 
@@ -419,7 +419,7 @@ def cmd_bench_profile(args: argparse.Namespace) -> int:
 def cmd_bench_soak(args: argparse.Namespace) -> int:
     from hil.bench.soak import format_soak, run_soak
 
-    s = run_soak(args.minutes, args.sample_s, rt=not args.no_rt, out=args.out)
+    s = run_soak(args.minutes, args.sample_s, rt=not args.no_rt, out=args.out, hog=args.hog)
     if args.json:
         print(json.dumps(s, indent=2, default=str))
     else:
@@ -599,6 +599,8 @@ def build_parser() -> argparse.ArgumentParser:
     b = bench.add_parser("placement", help="CPU placements of the processes under SCHED_FIFO, against each other")
     b.add_argument("--duration-s", type=positive_float, default=3.0)
     b.add_argument("--runs", type=positive_int, default=3)
+    b.add_argument("--hog", type=nonneg_int, default=0, metavar="N",
+                   help="N busy processes beside every run (a loaded machine; $(nproc): one per core)")
     b.set_defaults(func=cmd_bench_placement)
     b = bench.add_parser("profile", help="where one lockstep period goes in both processes, sampled by py-spy")
     b.add_argument("--sim-seconds", type=positive_float, default=30.0, help="simulated seconds at 1 kHz (default 30)")
@@ -610,6 +612,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--minutes", type=positive_float, default=20.0, help="length of the run (default 20)")
     b.add_argument("--sample-s", type=positive_float, default=10.0, help="memory sampling period (default 10 s)")
     b.add_argument("--no-rt", action="store_true", help="default scheduling instead of --rt auto")
+    b.add_argument("--hog", type=nonneg_int, default=0, metavar="N",
+                   help="N busy processes beside the run (a loaded machine; $(nproc): one per core)")
     b.add_argument("--out", default="out/bench/soak.mcap", help="the run's recording")
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=cmd_bench_soak)

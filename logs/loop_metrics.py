@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 
-from logs.flags import failsafe_flags
+from logs.flags import failsafe_flags, timing_flags
 from logs.percentiles import percentiles_us
 from logs.recording import RunData
 from logs.step_metrics import StepMetrics, step_metrics
@@ -183,6 +183,9 @@ def run_results(run: RunData) -> dict[str, Any]:
     scenario = run.scenario
     results = step_results(run)
     loop = loop_results(run)
+    rate, realtime = _rate_hz(run), run.run.get("mode") == "realtime"
+    timing = timing_flags(loop["deadline_misses"], loop["steps"], loop["latency"]["p99_us"], 1e6 / rate) \
+        if realtime and rate else []
     return {
         "scenario": scenario["name"] if scenario else run.metadata.get("scenario", {}).get("name"),
         "metrics_on": run.judged_states[1],
@@ -190,5 +193,5 @@ def run_results(run: RunData) -> dict[str, Any]:
         "loop": loop,
         "events": timeline(run),
         "warnings": list(run.warnings),
-        "flags": failsafe_flags(loop["failsafe_steps"], loop["steps"]),
+        "flags": failsafe_flags(loop["failsafe_steps"], loop["steps"]) + timing,
     }

@@ -147,6 +147,7 @@ class Recorder:
         self.max_backlog_bytes = max_backlog_bytes
         self.written = 0  # records accepted for the file
         self.dropped = 0  # records refused because the backlog was full
+        self.backlog_max_bytes = 0  # the most the pipe left with the loop process after a commit
         self._dropped_reported = 0
         self.failed: str | None = None
         self._held: list[tuple[Callable[..., bytes], tuple[Any, ...]]] = []  # handed over, not yet packed
@@ -219,13 +220,17 @@ class Recorder:
             self._offset = 0
             return
         self._offset += n
+        self.backlog_max_bytes = max(self.backlog_max_bytes, len(self._buffer) - self._offset)
         if self._offset >= len(self._buffer):
             self._buffer.clear()
             self._offset = 0
             if self.dropped > self._dropped_reported:  # the backlog drained: say what it cost
                 lost, self._dropped_reported = self.dropped - self._dropped_reported, self.dropped
                 self.event(time.monotonic_ns(), "recorder_overflow", detail=f"{lost} records dropped")
-        elif self._offset > COMPACT_BYTES:
+        elif self._offset > COMPACT_BYTES and 2 * self._offset >= len(self._buffer):
+            # Only once the written part is at least half: each compaction then moves no more
+            # than was written since the last, where compacting every MiB moved the whole backlog
+            # (tens of MiB, milliseconds in the loop) each time a starved recorder took one.
             del self._buffer[:self._offset]
             self._offset = 0
 

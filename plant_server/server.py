@@ -43,7 +43,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, TextIO
 
-from logs.flags import failsafe_flags
+from logs.flags import MISS_FLAG_SHARE, RECORDER_BEHIND_BYTES, failsafe_flags, recorder_flags, timing_flags
 from logs.percentiles import percentiles_us
 from logs.recorder import Recorder
 from logs.schemas import StepRecord, actuation, true_state_document
@@ -129,6 +129,8 @@ class RunStats:
     late_commands: int = 0  # arrived answering an older state than one already applied: discarded
     watchdog_stale: int = 0  # realtime: the newest command was too old; failsafe engaged
     clipped_commands: int = 0  # applied commands the autopilot flagged as clipped to full scale (CAN)
+    behind_windows: int = 0  # realtime status windows with more than MISS_FLAG_SHARE of their periods late
+    windows: int = 0
     # Per channel: periods saturated (at the position limit, or commanded at full scale).
     saturated: dict[str, int] = field(default_factory=lambda: dict.fromkeys(CHANNELS, 0))
 
@@ -166,7 +168,9 @@ class PlantServer:
         self._next_guidance = 0.0
         self._next_status = 0.0
         self._status_latency: list[int] = []
-        self._status_mark = (time.monotonic(), 0)
+        self._status_mark = (time.monotonic(), 0, 0)  # (when, step, deadline misses) at the last status
+        self._behind = False
+        self._recorder_behind = False
         self._cpu_s = 0.0
         self._pacer = RealtimePacer(self.period_s)
         percentiles_us([0])  # its first call loads numpy's percentile code: about 7 ms, not in the loop
@@ -205,22 +209,42 @@ class PlantServer:
         if now >= self._next_guidance:
             self._next_guidance = now + self.config.guidance_period_s
             self.link.send(self.guidance)
-        if self.log is not None and now >= self._next_status:
+        if now >= self._next_status:
             self._next_status = now + self.config.status_period_s
-            self._print_status(now)
+            self._status_window(now)
 
-    def _print_status(self, now: float) -> None:
-        t0, k0 = self._status_mark
-        self._status_mark = (now, self.plant.step_index)
-        rate = (self.plant.step_index - k0) / (now - t0) if now > t0 else 0.0
+    def _status_window(self, now: float) -> None:
+        """Once a status period: judge the window just flown (behind its clock? the recorder
+        behind the plant?) while the run goes on, and print the status line."""
+        t0, k0, m0 = self._status_mark
+        k, misses = self.plant.step_index, self._pacer.stats.misses
+        self._status_mark = (now, k, misses)
+        window_misses = misses - m0
+        if self.config.mode == "realtime" and k > k0:
+            self.stats.windows += 1
+            behind = window_misses > MISS_FLAG_SHARE * (k - k0)
+            self.stats.behind_windows += behind
+            if behind != self._behind:
+                self._behind = behind
+                self._event("falling_behind" if behind else "caught_up", seq=k,
+                            detail=f"{window_misses} of the last {k - k0} periods missed their deadline")
+        backlog = self.recorder.backlog_bytes if self.recorder is not None else 0
+        if (backlog >= RECORDER_BEHIND_BYTES) != self._recorder_behind:
+            self._recorder_behind = not self._recorder_behind
+            self._event("recorder_behind" if self._recorder_behind else "recorder_caught_up", seq=k,
+                        detail=f"backlog {backlog / 2**20:.1f} MiB held in the plant")
+        if self.log is None:
+            return
+        rate = (k - k0) / (now - t0) if now > t0 else 0.0
         p50, p99 = percentiles_us(self._status_latency)
         self._status_latency.clear()
-        misses = self._pacer.stats.misses if self.config.mode == "realtime" else 0
         lat = "-" if p50 is None else f"{p50:.0f}/{p99:.0f} us"
-        print(f"plant-server: t={self.plant.time_s:7.3f} s step {self.plant.step_index:7d} "
-              f"rate {rate:8.1f} Hz misses {misses} latency p50/p99 {lat} "
+        behind_note = " BEHIND" if self._behind else ""
+        rec = f" rec backlog {backlog >> 10} KiB" if backlog >= RECORDER_BEHIND_BYTES else ""
+        print(f"plant-server: t={self.plant.time_s:7.3f} s step {k:7d} "
+              f"rate {rate:8.1f} Hz misses {misses} (+{window_misses}){behind_note} latency p50/p99 {lat} "
               f"rejected {self.link.counters.rejected_total} late {self.stats.late_commands} "
-              f"stale {self.stats.watchdog_stale} failsafe {'ON' if self._failsafe else 'off'}",
+              f"stale {self.stats.watchdog_stale} failsafe {'ON' if self._failsafe else 'off'}{rec}",
               file=self.log, flush=True)
 
     # -- receiving ---------------------------------------------------------------------
@@ -452,7 +476,7 @@ class PlantServer:
         """Wait for the autopilot, run the scenario, return the summary (raises NoAutopilot)."""
         self.wait_for_autopilot()
         self._next_status = time.monotonic() + self.config.status_period_s
-        self._status_mark = (time.monotonic(), 0)
+        self._status_mark = (time.monotonic(), 0, 0)
         self.mode = Mode.RUNNING
         self.link.send(Heartbeat(Node.PLANT, self.mode, Health.OK))
         n = self.scenario.steps
@@ -532,6 +556,10 @@ class PlantServer:
             "failsafe_engaged": self.stats.failsafe_engaged, "failsafe_steps": self.stats.failsafe_steps,
             "command_timeouts": self.stats.command_timeouts, "late_commands": self.stats.late_commands,
             "watchdog_stale": self.stats.watchdog_stale,
+            # Realtime: the share of status windows (one a status period) with more than
+            # MISS_FLAG_SHARE of their periods late, i.e. how much of the run was flown behind.
+            "behind_windows": self.stats.behind_windows, "status_windows": self.stats.windows,
+            "recorder_backlog_max_bytes": self.recorder.backlog_max_bytes if self.recorder is not None else 0,
             "non_finite_commands": self.plant.non_finite_counts,
             "saturation_counts": dict(self.stats.saturated),
             "position_limit_counts": self.plant.saturation_counts,
@@ -540,8 +568,20 @@ class PlantServer:
             "link": self.link.counters.as_dict(),
             "faults": self.link.fault_counters,
             "warnings": self.warnings(),
-            "flags": failsafe_flags(self.stats.failsafe_steps, self.stats.steps),
+            "flags": self.flags(p99),
         }
+
+    def flags(self, latency_p99_us: float | None) -> list[str]:
+        """What a reader of this run's figures must know; the exit status does not change."""
+        out = failsafe_flags(self.stats.failsafe_steps, self.stats.steps)
+        if self.config.mode == "realtime":
+            out += timing_flags(self._pacer.stats.misses, self.stats.steps, latency_p99_us, self.period_s * 1e6)
+            if self.stats.behind_windows:
+                out.append(f"flown behind its clock in {self.stats.behind_windows} of {self.stats.windows} "
+                           f"status windows ({self.config.status_period_s:g} s each)")
+        if self.recorder is not None:
+            out += recorder_flags(self.recorder.backlog_max_bytes)
+        return out
 
     def warnings(self) -> list[str]:
         """What makes this run unfit to judge the autopilot by; the CLI exits non-zero on any."""

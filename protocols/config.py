@@ -25,6 +25,7 @@ class LinkConfig:
     # MAVLink, plant side: obey only this autopilot (else the first whose heartbeat arrives).
     peer_system_id: int | None = None
     peer_address: tuple[str, int | None] | None = None  # port None: any port of that host
+    signing: bool = True  # False: unsigned whatever key the environment holds
 
     def __post_init__(self) -> None:
         if self.transport not in TRANSPORTS:
@@ -37,6 +38,8 @@ def add_link_arguments(p: argparse.ArgumentParser, default_url: str) -> None:
     p.add_argument("--mavlink", metavar="URL", help=f"pymavlink connection string (default {default_url})")
     p.add_argument("--signing-key-file", metavar="FILE", help="MAVLink 2 signing key (else $HIL_MAVLINK_KEY)")
     p.add_argument("--allow-unsigned", action="store_true", help="with a key: accept (and count) unsigned packets")
+    p.add_argument("--no-signing", action="store_true",
+                   help="an unsigned MAVLink link: ignore $HIL_MAVLINK_KEY (for a peer that does not sign)")
     p.add_argument("--can-interface", help="python-can interface (default: python-can config, then socketcan)")
     p.add_argument("--can-channel", help="python-can channel (default: python-can config, then vcan0)")
     p.add_argument("--can-bitrate", type=positive_int)
@@ -47,8 +50,10 @@ def add_link_arguments(p: argparse.ArgumentParser, default_url: str) -> None:
 
 
 def link_config(args: argparse.Namespace) -> LinkConfig:
+    if args.no_signing and args.signing_key_file:
+        raise ValueError("--no-signing and --signing-key-file contradict each other: give one")
     return LinkConfig(args.transport, args.mavlink, args.signing_key_file, args.allow_unsigned,
-                      args.can_interface, args.can_channel, args.can_bitrate)
+                      args.can_interface, args.can_channel, args.can_bitrate, signing=not args.no_signing)
 
 
 def open_link(role: Node | None, config: LinkConfig, tap: Tap | None = None) -> Link:
@@ -58,7 +63,7 @@ def open_link(role: Node | None, config: LinkConfig, tap: Tap | None = None) -> 
 
         if role is None:
             raise ValueError("a listen-only monitor is available on CAN only")
-        key = load_key(config.signing_key_file)
+        key = load_key(config.signing_key_file) if config.signing else None
         return MavlinkLink(role, config.mavlink_url, tap=tap, signing_key=key,
                            require_signed=not config.allow_unsigned, peer_system_id=config.peer_system_id,
                            peer_address=config.peer_address)

@@ -264,12 +264,14 @@ class MavlinkCodec:
         if isinstance(pkt, mavlink2.MAVLink_unknown):
             return Rejection("unknown_id", f"MAVLink message id {pkt.get_msgId()}")
         buf = bytes(pkt.get_msgbuf())
+        header = pkt.get_header()
+        peer = (header.srcSystem, header.srcComponent)
         if self.verifier is not None:
             problem = self.verifier.check(buf)
             if problem is not None:
+                if self.binding is not None and isinstance(pkt, mavlink2.MAVLink_heartbeat_message):
+                    self.binding.refused_by_signing(Peer(*peer, self.rx_address), pkt.type, problem)
                 return Rejection(problem, pkt.get_type())
-        header = pkt.get_header()
-        peer = (header.srcSystem, header.srcComponent)
         problem = self._check_sequence(peer, header.seq)
         if problem is not None:
             return problem

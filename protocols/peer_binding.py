@@ -68,6 +68,7 @@ class PeerBinding:
     rebinds: int = 0
     # Heartbeats that could not bind, for the "no autopilot" message: text -> count.
     ignored: Counter[str] = field(default_factory=Counter)
+    signing_refusals: int = 0  # heartbeats refused by the signature check, before any binding
 
     def candidate_problem(self, sender: Peer, mav_type: int | None) -> str | None:
         """Why a heartbeat from `sender` cannot bind (None: it can)."""
@@ -107,11 +108,22 @@ class PeerBinding:
         why = "no peer bound yet" if bound is None else f"bound to {bound}"
         return Rejection("unexpected_sender", f"{type(message).__name__} from {sender}: {why}")
 
+    def refused_by_signing(self, sender: Peer, mav_type: int | None, reason: str) -> None:
+        """A heartbeat the signature check refused ("unsigned", "bad_signature", "replay"):
+        heard, so the timeout message must not say nothing was."""
+        self.signing_refusals += 1
+        self.ignored[f"HEARTBEAT (MAV_TYPE {mav_type}) from {sender}: refused as {reason}"] += 1
+
     def report(self) -> str:
         """What was heard and refused, most frequent first (for a timeout message)."""
         if not self.ignored:
             return "no heartbeat heard at all"
-        return "; ".join(f"{text} (x{n})" for text, n in self.ignored.most_common(5))
+        heard = "; ".join(f"{text} (x{n})" for text, n in self.ignored.most_common(5))
+        if self.signing_refusals:
+            heard += ("; signing is on at this end (a key from $HIL_MAVLINK_KEY or --signing-key-file): give the "
+                      "peer the same key, or run both ends unsigned (plant-server and autopilot --no-signing, "
+                      "or unset HIL_MAVLINK_KEY; hil rehearse --no-signing)")
+        return heard
 
 
 # A ground station (MAVProxy, QGroundControl) heartbeats on the same port; binding it

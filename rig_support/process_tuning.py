@@ -5,7 +5,10 @@ Shared by the plant server, the autopilot, the recorder and the benches' floor, 
 which applies its own settings at start and says what took effect. `--rt` (hil rehearse,
 hil bench) gives the plant the highest priority, the autopilot the next and the recorder the
 lowest, and places them as measured best on this 2-core machine (`hil bench placement`;
-docs/realtime.md): the autopilot alone on one core, the plant and the recorder on the other. The
+docs/realtime.md): the plant alone on one core, the autopilot and the recorder on the other. The
+plant's core is the busy one (it integrates, spins the last 200 us of each period, and takes the
+most work per period); a recorder below it there was starved whenever the plant needed most of
+its core (a slow machine), and its records then piled up in the plant (issue 31). The
 plant also holds the CPU latency QoS at 0 us for the run, so an idle CPU polls instead of
 halting and a wake-up (a datagram, a deadline) is not delayed by the way back out of idle.
 """
@@ -27,7 +30,7 @@ class RtPlan:
     recorder_priority: int = 30
     plant_cpu: int | None = 1
     autopilot_cpu: int | None = 0
-    recorder_cpu: int | None = 1
+    recorder_cpu: int | None = 0  # the autopilot's core: it has the slack (see the docstring)
     cpu_latency_us: int | None = 0
 
     def describe(self) -> str:

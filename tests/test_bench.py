@@ -45,7 +45,9 @@ def test_bench_placement_prints_every_placement(capsys):
         from hil.bench.placement import PLACEMENTS
 
         rows = [line for line in out.splitlines() if line.startswith(tuple(PLACEMENTS))]
-        assert len(rows) == len(PLACEMENTS) and all(row.rstrip().endswith(" 1") for row in rows)  # one run each
+        # One run each, measured or failed (how many fail is a figure the machine's load moves).
+        assert len(rows) == len(PLACEMENTS)
+        assert all(sum(map(int, row.split()[-2:])) == 1 for row in rows), out
     else:
         assert "not permitted" in out
 

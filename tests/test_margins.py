@@ -139,23 +139,41 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, args, needle):
     assert len(lines) == 1 and needle in lines[0], p.stderr
 
 
+def test_the_decay_rate_of_a_damped_oscillation_is_its_closed_form_sigma():
+    """x = c + A exp(sigma t) sin(w t + p): the fitted rate is sigma, of either sign, whatever the
+    level it oscillates about; a settled or non-finite signal is the decay's or growth's limit."""
+    from hil.margins.rig import decay_rate_per_s
+
+    t = np.arange(5000) / 1000.0
+    for sigma in (-0.3, -0.1, 0.1, 0.4, 1.5):
+        x = 0.87 + 0.01 * np.exp(sigma * t) * np.sin(22.9 * t + 0.3)
+        assert decay_rate_per_s(x, 1000.0) == pytest.approx(sigma, abs=0.02), sigma
+    assert decay_rate_per_s(np.full(5000, 0.87), 1000.0) == -np.inf
+    assert decay_rate_per_s(np.r_[np.zeros(4000), np.nan, np.zeros(999)], 1000.0) == np.inf
+
+
 def test_the_rig_confirms_the_delay_margin_within_a_period(tmp_path):
     """Lockstep (modelled delay) and realtime (a command-path delay fault): five periods either
-    side of the PD's delay margin on paper-nominal, judged from the recordings. (hil margins --rig
-    flies 1.5; in full-suite runs realtime's own jitter made the run 1.5 periods below the margin
-    grow once, and the run 3 periods below it (2.2 ms below, as flown) once more, so the test
-    keeps clear of it.)"""
+    side of the PD's delay margin on paper-nominal, each judged from its recording by the damping
+    it shows against the model's at the delay it really flew (realtime flies the fault's delay plus
+    the loop's own). A last-quarter envelope rule judged a realtime run five periods below the
+    margin growing on a stranger's machine; a fit of the peaks' decay is not moved by one late
+    period."""
     from hil.margins.rig import rig_check
 
     s, c = load_scenario("paper-nominal"), AutopilotConfig("pd")
     rows = m.analyse(s, c)
     boundary = _row(rows, "pitch")["dm_ms"]
     runs = rig_check(s, "pd", boundary, 5.0, out_dir=str(tmp_path), offsets_periods=(-5.0, 5.0))
-    assert [(r["mode"], r["grows"]) for r in runs] == [("lockstep", False), ("lockstep", True),
-                                                       ("realtime", False), ("realtime", True)]
-    assert all(r["agrees"] for r in runs)
+    # Lockstep is deterministic; in realtime load can only add delay, so the run above the margin
+    # grows whatever the machine, and the one below is judged against the delay it flew.
+    assert [(r["mode"], r["grows"]) for r in runs if r["mode"] == "lockstep" or r["delay_asked_ms"] > boundary] \
+        == [("lockstep", False), ("lockstep", True), ("realtime", True)]
+    assert [r["mode"] for r in runs] == ["lockstep", "lockstep", "realtime", "realtime"]
+    assert all(r["agrees"] for r in runs), runs
     # Not asserted (timing): in realtime the delay flown is the fault's plus the loop's own.
-    print("\nrig runs:", [(r["mode"], round(r["delay_asked_ms"], 3), r["actuation_delay_p50_ms"]) for r in runs])
+    print("\nrig runs:", [(r["mode"], round(r["delay_asked_ms"], 3), r["actuation_delay_p50_ms"],
+                           round(r["sigma_per_s"], 3), round(r["model_sigma_per_s"], 3)) for r in runs])
 
 
 def test_the_loop_measured_in_the_rig_equals_the_analysis(tmp_path):

@@ -215,3 +215,33 @@ def test_rogue_client_beside_the_autopilot_changes_nothing(tmp_path, free_udp_po
     rejected = json.loads(capsys.readouterr().out)["loop"]["rejected"]
     reason = "unsigned" if signing else "unexpected_sender"
     assert rejected.get(reason, 0) > 100, rejected
+
+
+def test_a_plant_with_a_key_names_the_unsigned_heartbeats_it_refused(free_udp_port):
+    """Issue 27: it said "no heartbeat heard at all" while refusing every heartbeat as unsigned."""
+    port = free_udp_port
+    with MavlinkLink(Node.PLANT, f"udpin:127.0.0.1:{port}", signing_key=bytes(range(32))) as plant, \
+            MavlinkLink(Node.AUTOPILOT, f"udpout:127.0.0.1:{port}") as ap:
+        deadline = time.monotonic() + 10
+        while not plant.counters.rejected.get("unsigned") and time.monotonic() < deadline:
+            ap.send(BEAT)
+            plant.recv(0.05)
+        report = plant.unbound_report()
+    assert plant.binding.peer is None
+    assert "refused as unsigned" in report and "HEARTBEAT" in report, report
+    assert "--no-signing" in report and "no heartbeat heard" not in report
+
+
+def test_plant_server_no_signing_ignores_the_environment_key(monkeypatch, capsys, free_udp_port):
+    from plant_server.cli import main as plant_main
+    from protocols.config import LinkConfig, open_link
+
+    monkeypatch.setenv("HIL_MAVLINK_KEY", "11" * 32)
+    port = free_udp_port
+    with open_link(Node.PLANT, LinkConfig(mavlink_url=f"udpin:127.0.0.1:{port}", signing=False)) as link:
+        assert link.codec.verifier is None
+    with open_link(Node.PLANT, LinkConfig(mavlink_url=f"udpin:127.0.0.1:{port}")) as link:
+        assert link.codec.verifier is not None
+    assert plant_main(["--no-signing", "--signing-key-file", "/nonexistent", "--mavlink",
+                       f"udpin:127.0.0.1:{port}"]) == 2
+    assert "contradict" in capsys.readouterr().err

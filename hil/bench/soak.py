@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from hil.bench.hog import CpuHog
 from hil.rig.processes import free_udp_port
 from hil.rig.rehearse import Rehearsal, run_rehearsal
 from logs.tables import format_table
@@ -98,7 +99,8 @@ class MemoryTrace:
 
 
 def run_soak(minutes: float = 20.0, sample_s: float = 10.0, rt: bool = True, out: str = "out/bench/soak.mcap",
-             scenario: str = SOAK_SCENARIO, controller: str = SOAK_CONTROLLER) -> dict[str, Any]:
+             scenario: str = SOAK_SCENARIO, controller: str = SOAK_CONTROLLER, hog: int = 0) -> dict[str, Any]:
+    """hog: busy processes beside the run (a loaded machine); they are not sampled."""
     plan = RtPlan() if rt and rt_permitted()[0] else None
     duration_s = minutes * 60.0
     r = Rehearsal(scenario, "mavlink", "realtime", controller, out, free_udp_port(), duration_s=duration_s,
@@ -113,12 +115,14 @@ def run_soak(minutes: float = 20.0, sample_s: float = 10.0, rt: bool = True, out
 
     trace = MemoryTrace()
     flight = threading.Thread(target=fly, daemon=True)
-    t0 = time.monotonic()
-    flight.start()
-    while flight.is_alive():
-        trace.sample(time.monotonic() - t0)
-        flight.join(sample_s)
+    with CpuHog(hog) as load:
+        t0 = time.monotonic()
+        flight.start()
+        while flight.is_alive():
+            trace.sample(time.monotonic() - t0)
+            flight.join(sample_s)
     return {"minutes": minutes, "rt": plan is not None, "scenario": scenario, "controller": controller,
+            "load": load.describe(), "hog": hog,
             "memory": trace.slopes(min(WARMUP_S, duration_s / 3)), "recording": out,
             "recording_bytes": Path(out).stat().st_size if Path(out).exists() else None, **result}
 
@@ -136,7 +140,7 @@ def format_soak(s: dict[str, Any]) -> str:
     rate_hz = rate.get("steps", 0) / rate["sim_time_s"] if rate.get("sim_time_s") else None
     lines = [f"soak: {s['minutes']:g} min realtime, {s['scenario']}, {s['controller']}, MAVLink, "
              f"{'-' if rate_hz is None else f'{rate_hz:g} Hz'}, recording on, "
-             f"--rt {'on' if s['rt'] else 'off'}",
+             f"--rt {'on' if s['rt'] else 'off'}, {s.get('load', 'idle machine')}",
              format_table(["process", "RSS first [MiB]", "RSS last [MiB]", "slope after warm-up [KiB/min]",
                            f"< {TARGET_KIB_PER_MIN:g} KiB/min"], rows)]
     run = s.get("run") or {}
@@ -157,6 +161,12 @@ def format_soak(s: dict[str, Any]) -> str:
         mib_per_h = s["recording_bytes"] / 2**20 / (s["minutes"] / 60)
         lines.append(f"recording {s['recording']}: {s['recording_bytes'] / 2**20:.0f} MiB, "
                      f"{mib_per_h:.0f} MiB per hour (24 h: {mib_per_h * 24 / 1024:.1f} GiB)")
+    if plant:
+        backlog_mib = plant.get("recorder_backlog_max_bytes", 0) / 2**20
+        lines.append(f"recorder backlog held by the plant: at most {backlog_mib:.2f} MiB; flown behind its clock "
+                     f"in {plant.get('behind_windows', 0)} of {plant.get('status_windows', 0)} one-second windows")
     for w in run.get("warnings", []):
         lines.append(f"warning: {w}")
+    for f in (plant or {}).get("flags", []):
+        lines.append(f"flag: {f}")
     return "\n".join(lines)

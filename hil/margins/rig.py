@@ -4,9 +4,13 @@ Around the offline boundary (the frequency-domain delay margin, confirmed by the
 engine), the scenario is flown by `hil rehearse`: in lockstep with the modelled command delay,
 and in realtime with a command-path delay fault on the plant (`rx:delay=...`), so that the
 delay the vehicle feels is the fault's plus the loop's own. Each run is judged from its
-recording alone, by the same envelope rule as the offline sweep, against the delay it really
-flew (the recorded actuation delay's median). Delays of many periods would trip the plant's
-watchdog (a command older than `stale_after_periods`): the sweep raises it for the run.
+recording alone by the damping it shows: the decay rate of the oscillation's peaks over the
+second half of the run (a least-squares line through the logarithms of its peaks, the
+logarithmic decrement per second), against the model's own decay rate at the delay the run
+really flew (the recorded actuation delay's median), flown offline and measured the same way.
+A fixed envelope rule (the last quarter against the one before) let one late period of a
+realtime run read as growth. Delays of many periods would trip the plant's watchdog (a command
+older than `stale_after_periods`): the sweep raises it for the run.
 """
 
 from __future__ import annotations
@@ -19,25 +23,74 @@ from typing import Any
 
 import numpy as np
 
-from hil.margins.analysis import CHANNELS, _grows
+from hil.margins.analysis import CHANNELS, EXCURSION_RAD
 from plant_server.command_timing import CommandDelay
 from plant_server.scenario import Scenario, to_toml
 
 OFFSETS_PERIODS = (-1.5, 1.5)  # around the boundary: one run each side, clear of it by more than a period
 
 
-def _judge(path: Path, channels: list[int], reference: tuple[float, float, float]) -> tuple[bool, float | None]:
-    """(the envelope grows, the median actuation delay in ms) from a recording."""
+# Peaks smaller than this are rounding, not an oscillation: a loop settled that far decays.
+SETTLED_RAD = 1e-9
+MIN_PEAKS = 4
+# A run that stays in the model's domain decays when its sigma is below this (e-folding within
+# 10 s): an oscillation the rate limit or the stop holds fits a sigma of about zero either side,
+# so zero itself cannot split a decaying run from a limit cycle. Rig and model share the rule.
+DECAYING_PER_S = -0.1
+
+
+def decay_rate_per_s(angle_rad: np.ndarray, rate_hz: float) -> float:
+    """The oscillation's growth rate sigma (1/s; < 0 decays, > 0 grows) over the second half
+    of a trajectory: a line through log|peak| against time, the peaks taken about the half's
+    mean (the level it settles to). -inf where it settled to rounding or has too few peaks
+    to fit (no oscillation left to grow)."""
+    x = np.asarray(angle_rad, dtype=float)[len(angle_rad) // 2:]
+    if not np.all(np.isfinite(x)):
+        return math.inf
+    dev = x - x.mean()
+    mag = np.abs(dev)
+    inner = mag[1:-1]
+    peaks = np.flatnonzero((inner >= mag[:-2]) & (inner > mag[2:]) & (inner > SETTLED_RAD)) + 1
+    if peaks.size < MIN_PEAKS:
+        return -math.inf
+    slope = np.polyfit(peaks / rate_hz, np.log(mag[peaks]), 1)[0]
+    return float(slope)
+
+
+def judge_angles(angles_rad: list[np.ndarray], reference_rad: list[float], rate_hz: float) -> tuple[bool, float]:
+    """(it grows, the fastest-growing channel's sigma in 1/s) of one angle per judged channel:
+    it grows when it went more than EXCURSION_RAD from its reference (the loop has left the small
+    signal: a sigma fitted there means nothing) or does not decay (DECAYING_PER_S)."""
+    sigma = max(decay_rate_per_s(a, rate_hz) for a in angles_rad)
+    with np.errstate(invalid="ignore"):
+        away = any(not np.all(np.abs(a - r) <= EXCURSION_RAD) for a, r in zip(angles_rad, reference_rad))
+    return away or sigma >= DECAYING_PER_S, sigma
+
+
+def _judge(path: Path, channels: list[int], reference: tuple[float, float, float],
+           rate_hz: float) -> tuple[bool, float, float | None]:
+    """(it grows, sigma, the median actuation delay in ms) from a recording; a run cut short grows."""
     from logs.recording import read_recording
 
     run = read_recording(path)
     states, _ = run.judged_states
     order = np.argsort(states["seq"], kind="stable")
-    angles = np.column_stack([states[k][order] for k in ("phi_rad", "psi_rad", "theta_rad")])[:, None, :]
-    grows = any(bool(_grows(angles, i, reference[i])[0]) for i in channels) or not run.complete
+    angles = [states[("theta_rad", "psi_rad", "phi_rad")[i]][order] for i in channels]  # command order
+    grows, sigma = judge_angles(angles, [reference[i] for i in channels], rate_hz)
     delay = run.actuations.get("delay_ns", np.empty(0))
     delay = delay[delay >= 0]
-    return grows, (float(np.median(delay)) / 1e6 if delay.size else None)
+    return grows or not run.complete, sigma, (float(np.median(delay)) / 1e6 if delay.size else None)
+
+
+def model_judgement(scenario: Scenario, controller: str, delay_ms: float, channels: list[int]) -> tuple[bool, float]:
+    """(it grows, sigma) of the model at a constant command delay: the scenario flown offline and
+    judged as the rig's recordings are."""
+    from autopilot.attitude import AutopilotConfig
+    from hil.offline.simulate import simulate
+
+    traj = simulate(replace(scenario, command_delay=CommandDelay(delay_ms / 1e3)), AutopilotConfig(controller))
+    ref = scenario.command.as_tuple()
+    return judge_angles([traj.angle(CHANNELS[i]) for i in channels], [ref[i] for i in channels], scenario.rate_hz)
 
 
 def rig_check(scenario: Scenario, controller: str, boundary_ms: float, duration_s: float,
@@ -70,10 +123,13 @@ def rig_check(scenario: Scenario, controller: str, boundary_ms: float, duration_
                 res = run_rehearsal(Rehearsal(str(path), "mavlink", mode, controller, str(folder / f"{name}.mcap"),
                                               free_udp_port(), quiet=True,
                                               plant_args=("--stale-after-periods", str(stale))))
-                grows, flown_ms = _judge(folder / f"{name}.mcap", excited, scenario.command.as_tuple())
+                grows, sigma, flown_ms = _judge(folder / f"{name}.mcap", excited, scenario.command.as_tuple(),
+                                                scenario.rate_hz)
                 diverged = (res.get("plant") or {}).get("outcome", "").startswith("diverged")
-                expected = (flown_ms if flown_ms is not None else delay_ms) > boundary_ms
+                at_ms = flown_ms if flown_ms is not None else delay_ms
+                expected, model_sigma = model_judgement(flown, controller, at_ms, excited)
                 rows.append({"mode": mode, "delay_asked_ms": delay_ms, "actuation_delay_p50_ms": flown_ms,
+                             "sigma_per_s": sigma, "model_sigma_per_s": model_sigma,
                              "grows": grows or diverged, "expected_to_grow": expected,
                              "agrees": (grows or diverged) == expected, "stale_after_periods": stale,
                              "channels_judged": [CHANNELS[i] for i in excited]})

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from hil.rig.processes import free_udp_port, python_module, session_signing_env, start, stop, wait_until_ready
-from logs.loop_metrics import run_results
+from logs.loop_metrics import latencies_ns, run_results
 from logs.recording import read_recording
 from logs.tables import format_table
 from logs.topics import RAW_RX_TOPIC, RAW_TX_TOPIC
@@ -152,6 +152,7 @@ def judge(case: FaultCase, rec: Path, plant_summary: dict | None, plant_status: 
         "failsafe_steps": int(failsafe.sum()), "recovered_after_s": recovered_s,
         "recovered": bool(failsafe.any() and not failsafe[-1]) if failsafe.any() else None,
         "lost_in_recording": lost_in_recording,
+        "latency_min_us": float(latencies_ns(run).min()) / 1e3 if loop["latency"]["samples"] else None,
         "latency_p50_us": loop["latency"]["p50_us"], "latency_max_us": loop["latency"]["max_us"],
         "step_lateness_max_us": (loop.get("lateness") or {}).get("max_us"),
         "command_silence_max_us": silence_us,

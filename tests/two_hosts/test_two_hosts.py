@@ -68,8 +68,10 @@ def test_lockstep_across_netem_answers_every_state_but_what_it_lost(tmp_path):
     # (+ 1: with the failsafe engaged the plant waits only about twice the last latency for an
     # answer, so the last state's answer can still be in netem's queue when the run ends.)
     assert 0 <= unanswered <= res["two_hosts"]["netem_counters"]["dropped"] + 1
-    # Each state whose answer was lost was flown in failsafe (so may one whose answer came late).
-    assert res["plant"]["failsafe_steps"] >= unanswered
+    # Each state whose answer was lost was flown in failsafe (so may one whose answer came late),
+    # but for the final state (t = duration): it is published and never flown, so an answer to it
+    # lost or still in netem's queue leaves it unanswered without a step (a CI run saw 24 >= 25).
+    assert res["plant"]["failsafe_steps"] >= unanswered - 1
 
 
 def test_can_over_a_vxcan_pair_closes_the_loop(tmp_path):
