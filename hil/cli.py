@@ -163,6 +163,10 @@ def _print_rehearsal(results: dict[str, Any]) -> None:
         from hil.rig.review import format_timing_budget
 
         print(format_timing_budget(results["timing_budget"]))
+    if "explanation" in results:
+        from hil.rig.explain import format_explanation
+
+        print(format_explanation(results["explanation"]))
     for w in results.get("warnings", []):
         print(f"warning: {w}")
     for f in results.get("flags", []):

@@ -69,7 +69,8 @@ def _finish(out: Path, spec: Any, batches: list, report: dict[str, Any], engine:
 
     info = {"engine": engine, "versions": versions(), "wall_s": report.get("wall_s"), "cases_per_s":
             (report["cases"] / report["wall_s"]) if report.get("wall_s") else None,
-            "failed_batches": report["failed"], "retried_batches": report["retried"]}
+            "failed_batches": report["failed"], "retried_batches": report["retried"],
+            **({"ray_nodes": report["ray_nodes"]} if "ray_nodes" in report else {})}
     summary = summarise(table, spec, info)
     write_summary(out, summary)
     write_report(out, table, spec, summary)

@@ -302,7 +302,7 @@ def _execute_ray(spec: CampaignSpec, todo: list[Batch], out: Path, columns: list
     address = address or os.environ.get("RAY_ADDRESS")
     if not ray.is_initialized():
         if address:
-            ray.init(address=address, log_to_driver=False)
+            ray.init(address=address, log_to_driver=False, **_loopback_driver(address))
         else:  # no cluster: a local Ray on this machine's cores, on loopback only
             ray.init(num_cpus=workers or os.cpu_count(), include_dashboard=False, log_to_driver=False,
                      _node_ip_address="127.0.0.1")
@@ -319,7 +319,9 @@ def _execute_ray(spec: CampaignSpec, todo: list[Batch], out: Path, columns: list
             for ref in ready:
                 unit = refs.pop(ref)
                 try:
-                    results = ray.get(ref)
+                    node, results = ray.get(ref)
+                    nodes = report.setdefault("ray_nodes", {})  # which node flew how many units
+                    nodes[node] = nodes.get(node, 0) + 1
                 except Exception as exc:  # retries exhausted
                     results = [(None, f"{type(exc).__name__}: {exc}")] * len(unit)
                 for b, (rows, error) in zip(unit, results):
@@ -333,11 +335,28 @@ def _execute_ray(spec: CampaignSpec, todo: list[Batch], out: Path, columns: list
         raise
 
 
+def _loopback_driver(address: str) -> dict[str, str]:
+    """A cluster on this host's loopback (127.0.0.2:6379, say): the driver names itself by that
+    address. Ray otherwise takes this node's IP from the route to the outside world and looks
+    for a raylet there (and rewrites 127.0.0.1 and localhost to that IP), off the loopback."""
+    import ipaddress
+
+    host = address.rsplit(":", 1)[0].strip("[]")
+    try:
+        loopback = ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        loopback = host == "localhost"
+    return {"_node_ip_address": host} if loopback and host not in ("127.0.0.1", "localhost", "::1") else {}
+
+
 def _ray_unit(spec: CampaignSpec, unit: list[Batch], marker: str,
-              fail_once: str | None) -> list[tuple[list | None, str | None]]:
+              fail_once: str | None) -> tuple[str, list[tuple[list | None, str | None]]]:
+    """(the Ray node that flew it, the unit's results)."""
+    import ray
+
     if fail_once:
         os.environ[FAIL_ONCE_ENV] = fail_once
-    return _fly_unit(spec, unit, marker)
+    return ray.get_runtime_context().get_node_id(), _fly_unit(spec, unit, marker)
 
 
 def collect(out: Path, spec: CampaignSpec, batches: list[Batch]) -> Any:

@@ -20,7 +20,7 @@ from autopilot.config import autopilot_config_from_text
 from logs.loop_metrics import CHANNEL_ANGLE
 from logs.recording import RunData
 from logs.step_metrics import StepMetrics, step_metrics
-from plant_server.scenario import scenario_from_dict
+from plant_server.scenario import Scenario, scenario_from_dict
 
 ANGLE_INDEX = {"phi_rad": 0, "psi_rad": 1, "theta_rad": 2}
 
@@ -62,18 +62,25 @@ class Replay:
                 "recorded_metrics": self.recorded_metrics}
 
 
-def replay(run: RunData) -> Replay:
+def recorded_setup(run: RunData) -> tuple[Scenario, AutopilotConfig, str, str]:
+    """(scenario, controller configuration, controller name, "defaults" or "recorded") of a run,
+    from its recording's metadata alone."""
     scenario_doc = run.scenario
     if scenario_doc is None:
         raise ReplayError("the recording has no scenario metadata: nothing to re-fly")
-    st, acts = run.steps, run.actuations
-    if not len(st.get("seq", ())) or not len(acts.get("step_seq", ())):
-        raise ReplayError("the recording has no actuation records (made before command timing was recorded)")
     scenario = scenario_from_dict(scenario_doc, source=f"{run.path} (recorded scenario)")
     controller = run.run.get("label.controller", "pd")
     text = run.run.get("label.autopilot_config")
     config = AutopilotConfig(controller) if text is None else autopilot_config_from_text(
         text, controller, f"{run.path} (recorded autopilot config)")
+    return scenario, config, controller, "defaults" if text is None else "recorded"
+
+
+def replay(run: RunData) -> Replay:
+    st, acts = run.steps, run.actuations
+    scenario, config, controller, config_source = recorded_setup(run)
+    if not len(st.get("seq", ())) or not len(acts.get("step_seq", ())):
+        raise ReplayError("the recording has no actuation records (made before command timing was recorded)")
     plant = scenario.plant()
     autopilot = AttitudeAutopilot(config)
     ref = scenario.command.as_tuple()
@@ -128,5 +135,4 @@ def replay(run: RunData) -> Replay:
         rec[seqs[keep], i] = recorded_states[name][order][keep]
     metrics = {ch: step_metrics(t, state[:, ANGLE_INDEX[f]], r) for (ch, f), r in zip(CHANNEL_ANGLE.items(), ref)}
     rec_metrics = {ch: step_metrics(t, rec[:, ANGLE_INDEX[f]], r) for (ch, f), r in zip(CHANNEL_ANGLE.items(), ref)}
-    return Replay(t, state, rec, metrics, rec_metrics, controller,
-                  "defaults" if text is None else "recorded")
+    return Replay(t, state, rec, metrics, rec_metrics, controller, config_source)

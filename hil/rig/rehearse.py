@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from hil.rig.explain import explain
 from hil.rig.processes import python_module, session_signing_env, start, stop, wait_until_ready
 from logs.loop_metrics import run_results
 from logs.recording import read_recording
@@ -136,6 +137,10 @@ def run_rehearsal(r: Rehearsal) -> dict[str, Any]:
     if r.record and out.exists():
         run = read_recording(out)
         results = run_results(run)
+        explanation = explain(run)
+        if explanation is not None:
+            results["explanation"] = explanation
+            results["flags"] += explanation["flags"]
         if r.latency_budget is not None:
             from hil.margins.report import budget_for_run
 

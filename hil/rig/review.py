@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from hil.rig.explain import explain, format_explanation
 from logs.loop_metrics import run_results
 from logs.recording import NotARecording, RunData, read_recording
 from logs.tables import format_metrics, format_table
@@ -29,6 +30,10 @@ def load(path: str | Path, latency_budget: float | None = None) -> tuple[RunData
     doc = run_results(run)
     doc["recording"] = {"path": str(path), "complete": run.complete, "run": run.run,
                         "messages": sum(run.topics.values())}
+    explanation = explain(run)
+    if explanation is not None:
+        doc["explanation"] = explanation
+        doc["flags"] += explanation["flags"]
     if latency_budget is not None:
         from hil.margins.report import budget_for_run
 
@@ -129,6 +134,8 @@ def format_review(doc: dict[str, Any]) -> str:
     if "timing_budget" in doc:
         parts.append(format_timing_budget(doc["timing_budget"]))
     parts += [format_events(doc["events"])]
+    if "explanation" in doc:
+        parts.append(format_explanation(doc["explanation"]))
     parts += [f"warning: {w}" for w in doc["warnings"]]
     parts += [f"flag: {f}" for f in doc.get("flags", [])]
     return "\n".join(parts)
