@@ -230,6 +230,9 @@ def cmd_rehearse(args: argparse.Namespace) -> int:
     except (ScenarioError, ValueError) as exc:  # a bad scenario or config, a port another process holds
         print(f"hil rehearse: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    except RuntimeError as exc:  # a plant that never started listening
+        print(f"hil rehearse: {exc}", file=sys.stderr)
+        return 1
     status = results["exit_status"]
     if args.json:
         print(json.dumps(results, indent=2, allow_nan=False, default=str))

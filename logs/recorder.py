@@ -40,7 +40,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
 
-from mcap.writer import CompressionType, Writer
+from mcap.writer import CompressionType, IndexType, Writer
 
 from logs import pipe_records
 from logs.schemas import (
@@ -76,12 +76,17 @@ def clock_metadata() -> dict[str, str]:
     }
 
 
-# Each chunk leaves an index entry (about 0.9 KiB) in the writer until the file is finished,
-# so the chunk count sets the recorder's memory growth: one chunk a flush, never cut earlier
-# by size at 1 kHz (about 0.6 MiB a second of records), is about 55 KiB a minute. A crash
-# loses at most the last flush interval.
+# Each chunk leaves an index entry in the writer until the file is finished, so the chunk count
+# sets the recorder's memory growth: one chunk a flush, never cut earlier by size at 1 kHz (about
+# 0.6 MiB a second of records). With per-channel message indexes an entry held 1.1 KiB (a dict of
+# the rig's 14 channels' offsets: about 68 KiB a minute); without them 0.27 KiB (16 KiB a minute).
+# Message indexes only let a reader skip chunks by topic without opening them: this project's
+# reader goes front to back, and MCAP readers (the mcap library's, Foxglove) scan a chunk that
+# has none, so the chunk index (time ranges, offsets) and the statistics stay and they go.
+# A crash loses at most the last flush interval.
 FLUSH_INTERVAL_S = 1.0
 CHUNK_BYTES = 8 * 1024 * 1024
+INDEX_TYPES = IndexType.ALL & ~IndexType.MESSAGE
 
 
 def _glibc_trim() -> Any:
@@ -298,7 +303,8 @@ class McapSink:
         self.live = live  # logs.live.LiveView, or None
         self.gcs = gcs  # protocols.gcs_stream.GcsStream, or None
         self._file = path.open("wb")
-        self._writer = Writer(self._file, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
+        self._writer = Writer(self._file, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD,
+                              index_types=INDEX_TYPES)
         self._writer.start(profile=PROFILE, library="launch-hil recorder")
         self._channels: dict[tuple[str, str], int] = {}
         self._schemas: dict[str, int] = {}
@@ -485,7 +491,12 @@ def main() -> int:
             live.close()
         if gcs is not None:
             gcs.close()
-    print(count, flush=True)
+    try:
+        print(count, flush=True)  # the loop process reads it as the count it reports
+    except BrokenPipeError:
+        # The loop process is gone (killed): the file is finished all the same, and nobody is
+        # left to tell. Point stdout at /dev/null so the interpreter's exit flush raises nothing.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
     return 0
 
 

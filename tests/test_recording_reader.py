@@ -58,3 +58,36 @@ def test_a_file_cut_inside_a_chunk_yields_the_chunks_before_it_then_stops(tmp_pa
         expected = [(m.channel_id, m.log_time, m.data) for _, _, m in make_reader(f).iter_messages(
             log_time_order=False)]
     assert 0 < len(got) < len(expected) and got == expected[: len(got)]  # a prefix, every message intact
+
+
+def test_the_recorders_file_without_message_indexes_reads_by_topic_and_its_index_stays_small(tmp_path):
+    """The recorder writes no per-channel message indexes (issue 27: they were most of its memory
+    growth). The mcap library's seeking reader still finds every message of a topic, in time order,
+    and what the writer keeps per chunk until the summary is a fraction of a KiB."""
+    import tracemalloc
+
+    from logs.recorder import McapSink
+
+    sink = McapSink(tmp_path / "run.mcap", flush_interval_s=1.0)
+    topics = [f"/tx/T{i}" for i in range(12)] + ["/events", "/plant/step"]
+
+    def chunk(c: int) -> None:
+        for i, topic in enumerate(topics):
+            sink.handle(("j", topic, c * 100 + i, {"kind": "x", "c": c}))
+        sink.flush()
+
+    for c in range(20):
+        chunk(c)
+    tracemalloc.start()
+    base = tracemalloc.get_traced_memory()[0]
+    for c in range(20, 320):
+        chunk(c)
+    per_chunk = (tracemalloc.get_traced_memory()[0] - base) / 300
+    tracemalloc.stop()
+    sink.finish()
+    assert per_chunk < 512, per_chunk  # 1.1 KiB a chunk with message indexes, for these 14 channels
+    with (tmp_path / "run.mcap").open("rb") as f:
+        reader = make_reader(f)
+        assert all(not ci.message_index_offsets for ci in reader.get_summary().chunk_indexes)
+        got = [m.log_time for _, _, m in reader.iter_messages(topics=["/events"])]
+    assert got == [c * 100 + 12 for c in range(320)]

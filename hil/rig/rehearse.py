@@ -20,6 +20,30 @@ DEFAULT_PORT = 14560
 STARTUP_MARGIN_S = 60.0
 
 
+# A plant that compiles its kernels without a cache under software emulation (tools/vcan-vm) can
+# take minutes to listen: it is waited for, and said so, up to this long.
+STARTUP_LIMIT_S = 1800.0
+STARTUP_NOTE_EVERY_S = 30.0
+
+
+def _await_plant(plant: subprocess.Popen, ready: Path, quiet: bool) -> None:
+    """Wait for the plant to listen while it is alive (it may be compiling), saying so now and then."""
+    import sys
+    import time
+
+    t0 = time.monotonic()
+    while not wait_until_ready(plant, ready, STARTUP_NOTE_EVERY_S):
+        waited = time.monotonic() - t0
+        if plant.poll() is not None:
+            return  # it exited: its status and message say why
+        if waited >= STARTUP_LIMIT_S:
+            stop(plant)
+            raise RuntimeError(f"the plant did not start listening within {STARTUP_LIMIT_S:g} s: stopped")
+        if not quiet:
+            print(f"hil rehearse: the plant is still starting after {waited:.0f} s (compiling its kernels, "
+                  "no cache or an emulated CPU?); waiting", file=sys.stderr, flush=True)
+
+
 @dataclass(frozen=True)
 class Rehearsal:
     scenario: str = "paper-nominal"
@@ -118,7 +142,7 @@ def run_rehearsal(r: Rehearsal) -> dict[str, Any]:
         env = session_signing_env(r.signing and r.transport == "mavlink" and not r.signing_key_file)
         plant = start(plant_argv, env)
         # Start the autopilot once the plant listens, or its first messages go nowhere.
-        wait_until_ready(plant, ready, STARTUP_MARGIN_S)
+        _await_plant(plant, ready, quiet=r.quiet)
         autopilot = start(ap_argv, env)
         try:
             plant_status = plant.wait(timeout=duration * 20 + STARTUP_MARGIN_S)
