@@ -202,7 +202,9 @@ def format_summary(s: dict) -> str:
         f"{s['wall_time_s']:.3f} s ({s['realtime_factor']:.2f}x real time, {s['achieved_rate_hz']:.1f} Hz)",
         f"  latency p50 {us(s['latency_p50_us'])}, p99 {us(s['latency_p99_us'])}, max {us(s['latency_max_us'])}"
         f" over {s['latency_samples']} samples",
-        f"  deadline misses {s['deadline_misses']}, overruns {s['overruns']}, lateness p99 {us(s['lateness_p99_us'])}",
+        f"  deadline misses {s['deadline_misses']} ({100 * s['deadline_misses'] / max(1, s['steps']):.2f} % of the "
+        f"periods flown late; behind its clock in {s['behind_windows']} of {s['status_windows']} one-second windows), "
+        f"overruns {s['overruns']}, lateness p99 {us(s['lateness_p99_us'])}",
         f"  failsafe engaged {s['failsafe_engaged']}x ({s['failsafe_steps']} steps), command timeouts "
         f"{s['command_timeouts']}, watchdog stale {s['watchdog_stale']}, late commands discarded "
         f"{s['late_commands']}",

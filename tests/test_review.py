@@ -45,6 +45,8 @@ def synthetic(path: Path, theta, psi, tx_ns, rx_ns, *, scenario=True, mode="real
         sink.json("/plant/step", tx + 500_000, {"seq": k, "sim_time_us": k * 1000, "applied_rad": [1.0, 0.0, 0.0],
                                                 "command_seq": k, "failsafe": False, "saturated": False,
                                                 "late_ns": 0})
+        if k % 1000 == 999:
+            sink.flush()  # a chunk a simulated second, as the recorder cuts them
     if end:  # the plant's stop record, which a finished run has
         sink.json("/events", int(tx_ns[-1]) + 1_000_000, {"kind": "run_end", "detail": "completed",
                                                          "steps": len(theta), "planned_steps": len(theta)})
