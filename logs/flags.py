@@ -6,6 +6,8 @@ from __future__ import annotations
 # A realtime run with more of its periods late than this was flown behind its clock: its
 # figures describe a loop slower than the one specified (issue 27: flagged, exit unchanged).
 MISS_FLAG_SHARE = 0.01
+# About two seconds of 1 kHz traffic: a recorder that far behind is starved, not just late.
+RECORDER_BEHIND_BYTES = 1 << 20
 
 
 def failsafe_flags(failsafe_steps: int, steps: int) -> list[str]:
@@ -35,6 +37,3 @@ def recorder_flags(backlog_max_bytes: int) -> list[str]:
     return [f"the recorder fell behind: the plant held up to {backlog_max_bytes / 2**20:.1f} MiB of records for "
             "it (its memory grows while it does; past the backlog limit records are dropped)"]
 
-
-# About two seconds of 1 kHz traffic: a recorder that far behind is starved, not just late.
-RECORDER_BEHIND_BYTES = 1 << 20

@@ -86,7 +86,12 @@ def test_every_fault_is_detected_counted_and_nothing_is_lost(campaign):
     for name, row in campaign.items():
         assert row["lost_in_recording"] == 0, name
         assert row["recording_complete"], name
-        if row["process"] != "kill-plant":
+        if row["process"] == "kill-autopilot":
+            # The run completes; whether more than half of it was flown in failsafe (exit 4)
+            # depends on how long the restarted autopilot takes to start, which load moves (it
+            # did under a busy process on each core). Its recovery is asserted below.
+            assert row["plant_status"] in (0, 4), name
+        elif row["process"] != "kill-plant":
             assert row["plant_status"] == 0, name
         if name != "none (baseline)":
             assert row["detected_by"], f"{name} went unnoticed"

@@ -155,25 +155,30 @@ def test_the_decay_rate_of_a_damped_oscillation_is_its_closed_form_sigma():
 def test_the_rig_confirms_the_delay_margin_within_a_period(tmp_path):
     """Lockstep (modelled delay) and realtime (a command-path delay fault): five periods either
     side of the PD's delay margin on paper-nominal, each judged from its recording by the damping
-    it shows against the model's at the delay it really flew (realtime flies the fault's delay plus
-    the loop's own). A last-quarter envelope rule judged a realtime run five periods below the
-    margin growing on a stranger's machine; a fit of the peaks' decay is not moved by one late
-    period."""
+    it shows against the model's at the delays it really flew (the recording re-flown offline, each
+    command at its recorded offset: realtime flies the fault's delay plus the loop's own, which load
+    stretches by milliseconds). A last-quarter envelope rule judged a realtime run five periods below
+    the margin growing on a stranger's machine; a fit of the peaks' decay is not moved by one late
+    period, and under a busy process on each core the median delay alone did not predict the run."""
     from hil.margins.rig import rig_check
 
     s, c = load_scenario("paper-nominal"), AutopilotConfig("pd")
     rows = m.analyse(s, c)
     boundary = _row(rows, "pitch")["dm_ms"]
     runs = rig_check(s, "pd", boundary, 5.0, out_dir=str(tmp_path), offsets_periods=(-5.0, 5.0))
-    # Lockstep is deterministic; in realtime load can only add delay, so the run above the margin
-    # grows whatever the machine, and the one below is judged against the delay it flew.
-    assert [(r["mode"], r["grows"]) for r in runs if r["mode"] == "lockstep" or r["delay_asked_ms"] > boundary] \
-        == [("lockstep", False), ("lockstep", True), ("realtime", True)]
+    # Lockstep is deterministic. In realtime load moves the delays flown (by milliseconds) and can
+    # open the loop (failsafe periods hold a command): under a busy process on each core the run
+    # five periods above the margin decayed, and its re-flight with it. So each realtime run is
+    # judged against the model at the delays it flew, not against a pattern.
+    assert [(r["mode"], r["grows"]) for r in runs if r["mode"] == "lockstep"] == [("lockstep", False),
+                                                                                  ("lockstep", True)]
     assert [r["mode"] for r in runs] == ["lockstep", "lockstep", "realtime", "realtime"]
+    assert all(r["expected_from"] == "re-flight" for r in runs)
     assert all(r["agrees"] for r in runs), runs
     # Not asserted (timing): in realtime the delay flown is the fault's plus the loop's own.
     print("\nrig runs:", [(r["mode"], round(r["delay_asked_ms"], 3), r["actuation_delay_p50_ms"],
-                           round(r["sigma_per_s"], 3), round(r["model_sigma_per_s"], 3)) for r in runs])
+                           round(r["sigma_per_s"], 3), r["reflown_sigma_per_s"], round(r["model_sigma_per_s"], 3))
+                          for r in runs])
 
 
 def test_the_loop_measured_in_the_rig_equals_the_analysis(tmp_path):

@@ -18,7 +18,7 @@ AMPLITUDES_RAD = (1e-3, 0.01, 0.05, 0.1, 0.2, 0.5, 1.0)
 
 
 def _f(v: float | None, digits: int = 1) -> str:
-    return "-" if v is None else ("inf" if math.isinf(v) else f"{v:.{digits}f}")
+    return "-" if v is None else (("inf" if v > 0 else "-inf") if math.isinf(v) else f"{v:.{digits}f}")
 
 
 def format_rows(rows: list[dict[str, Any]]) -> str:
@@ -216,11 +216,15 @@ def format_limit_cycle(lc: dict[str, Any]) -> str:
 
 def format_rig(rig: dict[str, Any]) -> str:
     rows = [[r["mode"], f"{r['delay_asked_ms']:.2f}", _f(r["actuation_delay_p50_ms"], 2),
-             "grows" if r["grows"] else "decays", "grows" if r["expected_to_grow"] else "decays",
+             f"{'grows' if r['grows'] else 'decays'} ({_f(r.get('sigma_per_s'), 3)})",
+             f"{'grows' if r['expected_to_grow'] else 'decays'} ({_f(r.get('reflown_sigma_per_s'), 3)}, "
+             f"{r.get('expected_from', 'median delay')})", _f(r.get("model_sigma_per_s"), 3),
              "yes" if r["agrees"] else "NO", str(r["stale_after_periods"])] for r in rig["runs"]]
-    return (f"the rig around the delay margin ({rig['boundary_ms']:.2f} ms; judged from each recording):\n"
-            + format_table(["mode", "delay asked [ms]", "actuation delay p50 [ms]", "envelope", "expected",
-                            "agrees", "watchdog raised to [periods]"], rows))
+    return (f"the rig around the delay margin ({rig['boundary_ms']:.2f} ms; judged from each recording by the "
+            "decay rate sigma [1/s] of its peaks):\n"
+            + format_table(["mode", "delay asked [ms]", "actuation delay p50 [ms]", "flown (sigma)",
+                            "model at the delays flown (sigma)", "model at the p50 delay: sigma", "agrees",
+                            "watchdog raised to [periods]"], rows))
 
 
 def format_measured(r: dict[str, Any]) -> str:

@@ -7,7 +7,8 @@ delay the vehicle feels is the fault's plus the loop's own. Each run is judged f
 recording alone by the damping it shows: the decay rate of the oscillation's peaks over the
 second half of the run (a least-squares line through the logarithms of its peaks, the
 logarithmic decrement per second), against the model's own decay rate at the delay the run
-really flew (the recorded actuation delay's median), flown offline and measured the same way.
+really flew (each command at the period and offset the plant recorded, re-flown offline, and
+measured the same way; the model at the median delay is reported beside it).
 A fixed envelope rule (the last quarter against the one before) let one late period of a
 realtime run read as growth. Delays of many periods would trip the plant's watchdog (a command
 older than `stale_after_periods`): the sweep raises it for the run.
@@ -82,6 +83,25 @@ def _judge(path: Path, channels: list[int], reference: tuple[float, float, float
     return grows or not run.complete, sigma, (float(np.median(delay)) / 1e6 if delay.size else None)
 
 
+def reflown_judgement(path: Path, channels: list[int], reference: tuple[float, float, float],
+                      rate_hz: float) -> tuple[bool, float] | None:
+    """(it grows, sigma) of the model flown at the delays the run really flew, each command at the
+    period and offset the plant recorded (hil/offline/replay.py): jitter, late answers and
+    failsafe periods included. None where the recording cannot be re-flown."""
+    from hil.offline.replay import ReplayError, replay
+    from logs.recording import read_recording
+    from plant_server.vehicle import ModelDomainError
+
+    try:
+        re = replay(read_recording(path))
+    except ModelDomainError:
+        return True, math.inf  # the model left its domain at those delays, as a diverged run does
+    except (ReplayError, ValueError):
+        return None
+    angles = [re.state[:, (2, 1, 0)[i]] for i in channels]  # command order to (phi, psi, theta)
+    return judge_angles(angles, [reference[i] for i in channels], rate_hz)
+
+
 def model_judgement(scenario: Scenario, controller: str, delay_ms: float, channels: list[int]) -> tuple[bool, float]:
     """(it grows, sigma) of the model at a constant command delay: the scenario flown offline and
     judged as the rig's recordings are."""
@@ -127,9 +147,17 @@ def rig_check(scenario: Scenario, controller: str, boundary_ms: float, duration_
                                                 scenario.rate_hz)
                 diverged = (res.get("plant") or {}).get("outcome", "").startswith("diverged")
                 at_ms = flown_ms if flown_ms is not None else delay_ms
-                expected, model_sigma = model_judgement(flown, controller, at_ms, excited)
+                model_grows, model_sigma = model_judgement(flown, controller, at_ms, excited)
+                reflown = reflown_judgement(folder / f"{name}.mcap", excited, scenario.command.as_tuple(),
+                                            scenario.rate_hz)
+                # The model at the delays really flown: the re-flight where the recording allows
+                # it (a realtime run's delays vary, and under load by milliseconds), else the
+                # model at the median delay.
+                expected = model_grows if reflown is None else reflown[0]
                 rows.append({"mode": mode, "delay_asked_ms": delay_ms, "actuation_delay_p50_ms": flown_ms,
                              "sigma_per_s": sigma, "model_sigma_per_s": model_sigma,
+                             "reflown_sigma_per_s": None if reflown is None else reflown[1],
+                             "expected_from": "median delay" if reflown is None else "re-flight",
                              "grows": grows or diverged, "expected_to_grow": expected,
                              "agrees": (grows or diverged) == expected, "stale_after_periods": stale,
                              "channels_judged": [CHANNELS[i] for i in excited]})

@@ -51,6 +51,9 @@ def explain(run: RunData) -> dict[str, Any] | None:
     except (ReplayError, ValueError) as exc:
         out["replay_error"] = str(exc)
         re = None
+    except Exception as exc:  # an odd recording: the explanation says so, the review goes on
+        out["replay_error"] = f"{type(exc).__name__}: {exc}"
+        re = None
     if re is not None:
         out.update(flown=re.recorded_metrics, reflown=re.metrics, max_angle_error_rad=re.max_angle_error_rad,
                    tolerance_rad=tolerance, agrees=re.max_angle_error_rad <= tolerance)

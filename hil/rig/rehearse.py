@@ -23,6 +23,10 @@ STARTUP_MARGIN_S = 60.0
 # A plant that compiles its kernels without a cache under software emulation (tools/vcan-vm) can
 # take minutes to listen: it is waited for, and said so, up to this long.
 STARTUP_LIMIT_S = 1800.0
+# The plant waits this long for the autopilot that the rehearsal starts once the plant listens:
+# an autopilot importing its libraries on an emulated or loaded CPU needed more than the plant's
+# own default of 30 s (a caller's --wait-s in plant_args wins).
+AUTOPILOT_WAIT_S = 120.0
 STARTUP_NOTE_EVERY_S = 30.0
 
 
@@ -133,7 +137,8 @@ def run_rehearsal(r: Rehearsal) -> dict[str, Any]:
             "--command-timing", r.command_timing, "--ready-file", str(ready),
             *(["--duration-s", str(r.duration_s)] if r.duration_s else []),
             *(["--rate-hz", str(r.rate_hz)] if r.rate_hz else []),
-            *(["--quiet"] if r.quiet else []), *(r.rt.plant_args() if r.rt else []), *r.plant_args])]
+            *(["--quiet"] if r.quiet else []), *(r.rt.plant_args() if r.rt else []),
+            "--wait-s", str(AUTOPILOT_WAIT_S), *r.plant_args])]
         ap_argv = [*r.autopilot_wrapper, *python_module("autopilot.cli", [
             *_link_args(r, "autopilot"), "--controller", r.controller, "--summary-json", str(ap_summary),
             "--max-runtime-s", str(duration * 20 + STARTUP_MARGIN_S),
