@@ -159,7 +159,8 @@ def test_injected_bad_frames_are_rejected_counted_and_recorded(tmp_path, free_ru
     plant = subprocess.Popen([sys.executable, "-m", "plant_server.cli", "--transport", "can", "--can-interface",
                               "socketcan", "--can-channel", "vcan0", "--mode", "lockstep", "--duration-s",
                               str(free_run_seconds), "--record", str(rec), "--summary-json", str(summary),
-                              "--ready-file", str(ready), "--quiet"], cwd=REPO)
+                              # An emulated autopilot under load took more than the default 30 s.
+                              "--ready-file", str(ready), "--quiet", "--wait-s", "120"], cwd=REPO)
     assert wait_until_ready(plant, ready, 60), "plant-server did not come up"
     # Catch the autopilot's first counters frame (0x1E1) as it goes by, to replay it.
     catch = subprocess.Popen(["stdbuf", "-oL", "candump", "-L", f"vcan0,1E1:7FF,{PROBE_ID:03X}:7FF"],
