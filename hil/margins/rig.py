@@ -25,6 +25,8 @@ from typing import Any
 import numpy as np
 
 from hil.margins.analysis import CHANNELS, EXCURSION_RAD
+from logs.loop_metrics import CHANNEL_ANGLE
+from logs.recording import RunData, read_recording
 from plant_server.command_timing import CommandDelay
 from plant_server.scenario import Scenario, to_toml
 
@@ -68,37 +70,33 @@ def judge_angles(angles_rad: list[np.ndarray], reference_rad: list[float], rate_
     return away or sigma >= DECAYING_PER_S, sigma
 
 
-def _judge(path: Path, channels: list[int], reference: tuple[float, float, float],
+def _judge(run: RunData, channels: list[int], reference: tuple[float, float, float],
            rate_hz: float) -> tuple[bool, float, float | None]:
-    """(it grows, sigma, the median actuation delay in ms) from a recording; a run cut short grows."""
-    from logs.recording import read_recording
-
-    run = read_recording(path)
+    """(it grows, sigma, the median actuation delay in ms) of a recorded run; a run cut short grows."""
     states, _ = run.judged_states
     order = np.argsort(states["seq"], kind="stable")
-    angles = [states[("theta_rad", "psi_rad", "phi_rad")[i]][order] for i in channels]  # command order
+    angles = [states[CHANNEL_ANGLE[CHANNELS[i]]][order] for i in channels]
     grows, sigma = judge_angles(angles, [reference[i] for i in channels], rate_hz)
     delay = run.actuations.get("delay_ns", np.empty(0))
     delay = delay[delay >= 0]
     return grows or not run.complete, sigma, (float(np.median(delay)) / 1e6 if delay.size else None)
 
 
-def reflown_judgement(path: Path, channels: list[int], reference: tuple[float, float, float],
+def reflown_judgement(run: RunData, channels: list[int], reference: tuple[float, float, float],
                       rate_hz: float) -> tuple[bool, float] | None:
     """(it grows, sigma) of the model flown at the delays the run really flew, each command at the
     period and offset the plant recorded (hil/offline/replay.py): jitter, late answers and
     failsafe periods included. None where the recording cannot be re-flown."""
-    from hil.offline.replay import ReplayError, replay
-    from logs.recording import read_recording
+    from hil.offline.replay import ANGLE_INDEX, ReplayError, replay
     from plant_server.vehicle import ModelDomainError
 
     try:
-        re = replay(read_recording(path))
+        re = replay(run)
     except ModelDomainError:
         return True, math.inf  # the model left its domain at those delays, as a diverged run does
     except (ReplayError, ValueError):
         return None
-    angles = [re.state[:, (2, 1, 0)[i]] for i in channels]  # command order to (phi, psi, theta)
+    angles = [re.state[:, ANGLE_INDEX[CHANNEL_ANGLE[CHANNELS[i]]]] for i in channels]
     return judge_angles(angles, [reference[i] for i in channels], rate_hz)
 
 
@@ -143,13 +141,12 @@ def rig_check(scenario: Scenario, controller: str, boundary_ms: float, duration_
                 res = run_rehearsal(Rehearsal(str(path), "mavlink", mode, controller, str(folder / f"{name}.mcap"),
                                               free_udp_port(), quiet=True,
                                               plant_args=("--stale-after-periods", str(stale))))
-                grows, sigma, flown_ms = _judge(folder / f"{name}.mcap", excited, scenario.command.as_tuple(),
-                                                scenario.rate_hz)
+                run = read_recording(folder / f"{name}.mcap")  # once, for the judgement and the re-flight
+                grows, sigma, flown_ms = _judge(run, excited, scenario.command.as_tuple(), scenario.rate_hz)
                 diverged = (res.get("plant") or {}).get("outcome", "").startswith("diverged")
                 at_ms = flown_ms if flown_ms is not None else delay_ms
                 model_grows, model_sigma = model_judgement(flown, controller, at_ms, excited)
-                reflown = reflown_judgement(folder / f"{name}.mcap", excited, scenario.command.as_tuple(),
-                                            scenario.rate_hz)
+                reflown = reflown_judgement(run, excited, scenario.command.as_tuple(), scenario.rate_hz)
                 # The model at the delays really flown: the re-flight where the recording allows
                 # it (a realtime run's delays vary, and under load by milliseconds), else the
                 # model at the median delay.

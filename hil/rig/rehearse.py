@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import json
 import subprocess
+import sys
 import tempfile
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -32,9 +34,6 @@ STARTUP_NOTE_EVERY_S = 30.0
 
 def _await_plant(plant: subprocess.Popen, ready: Path, quiet: bool) -> None:
     """Wait for the plant to listen while it is alive (it may be compiling), saying so now and then."""
-    import sys
-    import time
-
     t0 = time.monotonic()
     while not wait_until_ready(plant, ready, STARTUP_NOTE_EVERY_S):
         waited = time.monotonic() - t0
