@@ -1,10 +1,11 @@
 """The autopilot process loop: answer every state with a swing command.
 
 It holds no scenario: the plant announces the full scale and loop rate and sends
-the guidance (reference angles) on the link. Watchdog: when no state has arrived
-for `stale_after_s` the node reports FAILSAFE in its heartbeat (there is no state
-to answer, so it sends no commands) and logs the event; when states return it
-restarts its controllers bumplessly and reports RUNNING again. While running, its
+the guidance (reference angles) on the link; each state is answered on the guidance that
+applies to it (autopilot/guidance.py: the countdown's before T-0, the step's from T-0's
+state). Watchdog: when no state has arrived for `stale_after_s` the node reports FAILSAFE
+in its heartbeat (there is no state to answer, so it sends no commands) and logs the event;
+when states return it restarts its controllers bumplessly and reports RUNNING again. While running, its
 heartbeat goes out right after an answer, never ahead of one.
 
 A run ends when the plant says so (its heartbeat reports STOPPED) or a plant starts anew
@@ -20,6 +21,7 @@ from dataclasses import dataclass, field
 from typing import Any, TextIO
 
 from autopilot.attitude import AttitudeAutopilot, AutopilotConfig
+from autopilot.guidance import GuidanceSchedule
 from protocols.link import Link
 from protocols.messages import (
     CommandFlags,
@@ -64,7 +66,7 @@ class AutopilotNode:
         self.config = config
         self.log = log
         self.autopilot = AttitudeAutopilot(controller)
-        self.reference: tuple[float, float, float] | None = None
+        self.guidance = GuidanceSchedule()
         self.full_scale_rad: float | None = None
         self.rate_hz: float | None = None
         self.mode = Mode.WAITING
@@ -92,22 +94,33 @@ class AutopilotNode:
         c = self.link.counters
         self.link.send(Counters(Node.AUTOPILOT, c.sent_total + 1, c.received_total, c.rejected_total))
 
+    @property
+    def reference(self) -> tuple[float, float, float] | None:
+        """The reference in effect for the last state (or, before any, for time 0)."""
+        return self.guidance.reference_at(self._last_state.sim_time_us if self._last_state else 0)
+
+    @reference.setter
+    def reference(self, value: tuple[float, float, float]) -> None:
+        self.guidance.clear()
+        self.guidance.add(Guidance(*value))
+
     def _answer(self, state: VehicleState) -> None:
-        assert self.reference is not None and self.full_scale_rad is not None
+        reference = self.guidance.reference_at(state.sim_time_us)
+        assert reference is not None and self.full_scale_rad is not None
         angles = state.angles_rad
         prev = self._last_state
         if not self._primed:
             # A run starts at rest on a zero reference, so sample 0 keeps the paper's
             # derivative kick; joining later (or after a failsafe) starts bumplessly.
             if state.seq != 0:
-                self.autopilot.prime(self.reference, angles)
+                self.autopilot.prime(reference, angles)
             self._primed = True
         if prev is not None and state.sim_time_us > prev.sim_time_us:
             dt = (state.sim_time_us - prev.sim_time_us) * 1e-6
         else:
             dt = 1.0 / self.rate_hz if self.rate_hz else 1e-3
         t0 = time.perf_counter_ns()
-        deltas = self.autopilot(self.reference, angles, dt)
+        deltas = self.autopilot(reference, angles, dt)
         compute_ns = time.perf_counter_ns() - t0
         self._last_state = state
         if not all(math.isfinite(d) for d in deltas):
@@ -134,6 +147,7 @@ class AutopilotNode:
             return
         self.autopilot = AttitudeAutopilot(self.controller_config)
         self._last_state = None
+        self.guidance.clear()  # the next run's plant sends its own
         self._primed = False
         self._say("the plant's run ended: controllers reset for the next run")
 
@@ -166,7 +180,7 @@ class AutopilotNode:
                 continue
             msg = got.message
             if isinstance(msg, VehicleState):
-                if self.reference is None or self.full_scale_rad is None:
+                if self.guidance.reference_at(msg.sim_time_us) is None or self.full_scale_rad is None:
                     continue  # cannot answer before the plant said what to track and how to scale
                 if self.mode is not Mode.RUNNING:
                     if self.mode is Mode.FAILSAFE:
@@ -178,7 +192,7 @@ class AutopilotNode:
                 # In the slack after the answer: sent before it, the heartbeat would delay it.
                 self._heartbeat(self._last_state_mono)
             elif isinstance(msg, Guidance):
-                self.reference = msg.as_tuple()
+                self.guidance.add(msg)
             elif isinstance(msg, PlantAnnouncement):
                 self.full_scale_rad, self.rate_hz = msg.swing_full_scale_rad, msg.rate_hz
             elif isinstance(msg, Heartbeat) and msg.node is Node.PLANT and msg.mode in _RUN_OVER:

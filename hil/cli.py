@@ -13,7 +13,7 @@ from autopilot.config import ConfigError
 from logs.tables import format_metrics
 from plant_server.command_timing import COMMAND_TIMINGS
 from plant_server.scenario import ScenarioError, load_scenario
-from rig_support.cli_types import nonneg_int, port_number, positive_float, positive_int
+from rig_support.cli_types import nonneg_float, nonneg_int, port_number, positive_float, positive_int
 
 EXIT_USAGE = 2
 
@@ -219,7 +219,8 @@ def cmd_rehearse(args: argparse.Namespace) -> int:
         print(f"hil rehearse: --fault: {exc}", file=sys.stderr)
         return EXIT_USAGE
     r = Rehearsal(args.scenario, args.transport, args.mode, args.controller, args.out, args.port,
-                  args.can_interface, args.can_channel, args.duration_s, args.rate_hz, quiet=args.json,
+                  args.can_interface, args.can_channel, args.duration_s, args.rate_hz, countdown_s=args.countdown_s,
+                  quiet=args.json,
                   signing=not args.no_signing, live=args.live, gcs=args.gcs, rt=rt,
                   autopilot_config=args.config, command_timing=args.command_timing,
                   latency_budget=args.latency_budget,
@@ -243,6 +244,20 @@ def cmd_rehearse(args: argparse.Namespace) -> int:
         print(f"hil rehearse: plant-server exited with status {status['plant']}", file=sys.stderr)
         return 1
     return 0
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from hil.rig.wire_replay import ReplayInputError, format_wire_replay, replay_over_wire
+    from protocols.mavlink_link import refuse_a_held_port
+
+    try:
+        refuse_a_held_port(f"udpin:127.0.0.1:{args.port}")
+        result = replay_over_wire(args.recording, args.autopilot, args.port, args.tolerance_rad)
+    except (ReplayInputError, ScenarioError, ValueError) as exc:
+        print(f"hil replay: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    print(json.dumps(result.as_dict(), indent=2) if args.json else format_wire_replay(result))
+    return 0 if result.passed else 1
 
 
 def cmd_review(args: argparse.Namespace) -> int:
@@ -465,6 +480,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--can-channel", help="CAN channel (default vcan0)")
     p.add_argument("--duration-s", type=positive_float)
     p.add_argument("--rate-hz", type=positive_float)
+    p.add_argument("--countdown-s", type=nonneg_float,
+                   help="the terminal count before T-0, the loop closed on the vehicle held (default: the "
+                        "scenario's [run] countdown_s, else 1 s in realtime and none in lockstep)")
     p.add_argument("--config", metavar="FILE", help="the autopilot's TOML ([pd] gains, [fuzzy] layout); recorded")
     p.add_argument("--latency-budget", type=positive_float, default=0.10, metavar="SHARE",
                    help="flag when the actuation delay's p99 uses more than this share of a channel's delay "
@@ -538,6 +556,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help="re-fly the run offline with each command acting at its recorded offset, and compare "
                         "(exit 1 if the recorded trajectory differs from it by more than float32 explains)")
     p.set_defaults(func=cmd_review)
+
+    p = sub.add_parser("replay", help="a recording's states sent to another autopilot build over MAVLink; its "
+                                      "answers compared with the recorded commands")
+    p.add_argument("recording", metavar="RUN.mcap")
+    p.add_argument("--autopilot", required=True, metavar='"CMD ..."',
+                   help="the build to run; {url} or {port} in it are replaced, else "
+                        "'--transport mavlink --mavlink udpout:127.0.0.1:PORT' is appended")
+    p.add_argument("--port", type=port_number, default=14570, help="UDP port on 127.0.0.1 (default 14570)")
+    p.add_argument("--tolerance-rad", type=positive_float,
+                   help="largest difference allowed per command (default: full scale x 2^-23, two float32 steps "
+                        "of the largest control)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_replay)
 
     p = sub.add_parser("faults", help="fault-injection campaign: detection, failsafe, recovery, loss per fault")
     p.add_argument("--quick", action="store_true", help="fewer faults, shorter runs (about a minute)")

@@ -8,7 +8,7 @@ import numpy as np
 
 from logs.flags import failsafe_flags, timing_flags
 from logs.percentiles import percentiles_us
-from logs.recording import RunData
+from logs.recording import Countdown, RunData
 from logs.step_metrics import StepMetrics, step_metrics
 
 CHANNEL_ANGLE = {"pitch": "theta_rad", "yaw": "psi_rad", "roll": "phi_rad"}
@@ -51,7 +51,7 @@ def _pcts(values_ns: np.ndarray) -> dict[str, float | None]:
     return dict(zip(("p50_us", "p95_us", "p99_us", "max_us"), percentiles_us(values_ns, (50, 95, 99, 100))))
 
 
-def latencies_ns(run: RunData) -> np.ndarray:
+def latencies_ns(run: RunData | Countdown) -> np.ndarray:
     """Per answered sample: command received minus the answered state sent."""
     s, c = run.states, run.commands
     if not len(s.get("seq", ())) or not len(c.get("state_seq", ())):
@@ -117,7 +117,7 @@ def loop_results(run: RunData) -> dict[str, Any]:
                        "out_of_order": v.out_of_order} for k, v in sorted(run.wire_sequence.items())}
     steps = len(st.get("seq", ()))
     out["steps"] = steps
-    misses = sum(1 for e in run.events if e.get("kind") == "deadline_miss")
+    misses = sum(1 for e in run.events if e.get("kind") == "deadline_miss" and (e.get("seq") or 0) >= 0)
     out["deadline_misses"] = misses
     out["deadline_miss_rate"] = misses / steps if steps else None
     late = st["late_ns"][st["late_ns"] >= 0] if steps else np.empty(0)
@@ -136,7 +136,24 @@ def loop_results(run: RunData) -> dict[str, Any]:
             rejected[reason] = rejected.get(reason, 0) + 1
     out["rejected"] = dict(sorted(rejected.items()))
     out["event_counts"] = dict(sorted(counts.items()))
+    if run.countdown is not None:
+        out["countdown"] = countdown_results(run)
     return out
+
+
+def countdown_results(run: RunData) -> dict[str, Any]:
+    """The exchanges before T-0, on their own: states sent and answered, latency, misses."""
+    cd = run.countdown
+    assert cd is not None
+    lat = latencies_ns(cd)
+    sent = _unique(cd.states["seq"]) if len(cd.states.get("seq", ())) else np.empty(0, dtype=np.int64)
+    answered = _unique(cd.commands["state_seq"]) if len(cd.commands.get("state_seq", ())) \
+        else np.empty(0, dtype=np.int64)
+    return {"periods": cd.periods, "duration_s": cd.periods / cd.rate_hz, "states_sent": int(sent.size),
+            "states_answered": int(np.intersect1d(sent, answered, assume_unique=True).size),
+            "latency": {**_pcts(lat), "samples": int(lat.size)},
+            "deadline_misses": sum(1 for e in run.events if e.get("kind") == "deadline_miss"
+                                   and (e.get("seq") or 0) < 0)}
 
 
 def saturation_counts(run: RunData) -> dict[str, int]:

@@ -188,6 +188,16 @@ class SequenceStats:
 
 
 @dataclass
+class Countdown:
+    """The exchanges before T-0, seq and times counted from T-0 (negative)."""
+
+    periods: int
+    rate_hz: float
+    states: dict[str, np.ndarray]
+    commands: dict[str, np.ndarray]
+
+
+@dataclass
 class RunData:
     path: Path
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
@@ -199,7 +209,8 @@ class RunData:
     actuations: dict[str, np.ndarray] = field(default_factory=dict)  # ACTUATION_FIELDS: when each command acted
     true_states: dict[str, np.ndarray] = field(default_factory=dict)  # STATE_FIELDS + log_time, with a sensor model
     stream_times: dict[str, np.ndarray] = field(default_factory=dict)  # other decoded topics: log times
-    guidance: tuple[float, float, float] | None = None
+    guidance: tuple[float, float, float] | None = None  # the last the plant sent (the flight's)
+    countdown: Countdown | None = None
     events: list[dict[str, Any]] = field(default_factory=list)
     wire_sequence: dict[str, SequenceStats] = field(default_factory=dict)  # per sender, from raw rx units
     rejected_records: Counter[str] = field(default_factory=Counter)  # per topic: documents that did not parse
@@ -389,14 +400,14 @@ def _fill(run: RunData, f: Any) -> None:
                     else:
                         run.events.append({**event, "log_time": log_time})
                 elif kind == GUIDANCE:
-                    if run.guidance is None:
-                        d = _document(data)
-                        ref = None if d is None else tuple(d.get(k) for k in ("pitch_rad", "yaw_rad", "roll_rad"))
-                        if ref is None or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
-                                                  for v in ref):
-                            run.rejected_records[channels[cid].topic] += 1
-                        else:
-                            run.guidance = ref  # type: ignore[assignment]
+                    # Every one (2 Hz): with a countdown the first is the initial attitude's.
+                    d = _document(data)
+                    ref = None if d is None else tuple(d.get(k) for k in ("pitch_rad", "yaw_rad", "roll_rad"))
+                    if ref is None or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                              for v in ref):
+                        run.rejected_records[channels[cid].topic] += 1
+                    else:
+                        run.guidance = ref  # type: ignore[assignment]
                     target.append(log_time)
             elif isinstance(record, Channel):
                 if record.id not in channels:
@@ -421,6 +432,43 @@ def _fill(run: RunData, f: Any) -> None:
             run.rejected_records[topic] += cols.rejected
     run.stream_times = {t: np.frombuffer(a, dtype=np.int64).copy() for t, a in others.items() if len(a)}
     run.wire_sequence = seqs.stats
+    _split_countdown(run)
+
+
+def _select(cols: dict[str, np.ndarray], keep: np.ndarray) -> dict[str, np.ndarray]:
+    return {k: v[keep] for k, v in cols.items()}
+
+
+def _from_t0(cols: dict[str, np.ndarray], seq_field: str, time_field: str, n: int, rate_hz: float) -> None:
+    cols[seq_field] = cols[seq_field] - n
+    cols[time_field] = np.round(cols[seq_field] * (1e6 / rate_hz)).astype(np.int64)
+
+
+def _split_countdown(run: RunData) -> None:
+    """The wire counts states from the countdown's first (the run metadata's countdown_periods
+    before T-0): the countdown's exchanges go to `run.countdown`, the rest counts from T-0."""
+    try:
+        n = int(run.run.get("countdown_periods", 0))
+        rate_hz = float(run.run["rate_hz"]) if n else 0.0
+    except (KeyError, ValueError):
+        run.warnings.append("run metadata's countdown_periods or rate_hz does not read: states counted as sent")
+        return
+    if n <= 0:
+        return
+    parts = {}
+    for name, seq_field, time_field in (("states", "seq", "sim_time_us"), ("commands", "state_seq", "state_time_us"),
+                                        ("true_states", "seq", "sim_time_us")):
+        cols = getattr(run, name)
+        if not len(cols.get(seq_field, ())):
+            parts[name] = cols
+            continue
+        before = cols[seq_field] < n
+        parts[name] = _select(cols, before)
+        flight = _select(cols, ~before)
+        _from_t0(parts[name], seq_field, time_field, n, rate_hz)
+        _from_t0(flight, seq_field, time_field, n, rate_hz)
+        setattr(run, name, flight)
+    run.countdown = Countdown(n, rate_hz, parts["states"], parts["commands"])
 
 
 

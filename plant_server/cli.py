@@ -19,7 +19,7 @@ from protocols.config import add_link_arguments, link_config, open_link
 from protocols.mavlink_signing import SigningKeyError
 from protocols.messages import Node
 from protocols.peer_binding import parse_address
-from rig_support.cli_types import nonneg_int, positive_float, positive_int, rt_priority
+from rig_support.cli_types import nonneg_float, nonneg_int, positive_float, positive_int, rt_priority
 from rig_support.process_tuning import hold_cpu_latency, tune_process
 
 # 4: the run finished but did not test the autopilot (loop never closed, mostly failsafe,
@@ -39,6 +39,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=MODES, default="realtime")
     p.add_argument("--rate-hz", type=positive_float, help="override the scenario's loop rate")
     p.add_argument("--duration-s", type=positive_float, help="override the scenario's duration")
+    p.add_argument("--countdown-s", type=nonneg_float,
+                   help="override the scenario's [run] countdown_s: the terminal count before T-0 "
+                        "(default 1 s in realtime, none in lockstep)")
     p.add_argument("--record", metavar="FILE.mcap", help="record all traffic to this MCAP file")
     p.add_argument("--live", metavar="[HOST:]PORT", nargs="?", const="127.0.0.1:8765",
                    help="serve the run live over the Foxglove WebSocket protocol (default 127.0.0.1:8765; "
@@ -96,6 +99,9 @@ def main(argv: list[str] | None = None) -> int:
             scenario = replace(scenario, rate_hz=args.rate_hz)
         if args.duration_s is not None:
             scenario = replace(scenario, duration_s=args.duration_s)
+        if args.countdown_s is not None:
+            scenario = scenario.with_countdown(args.countdown_s)
+        scenario.countdown_periods(args.mode)  # its own one-line error, before anything starts
         scenario.check_transport(args.transport)
         if args.mode == "realtime" and scenario.command_delay.active:
             raise ScenarioError(f"{scenario.source}: [run] command_delay_s models the delay of lockstep and offline "
@@ -137,6 +143,7 @@ def main(argv: list[str] | None = None) -> int:
         meta = run_metadata("plant-server", scenario=scenario, mode=args.mode, transport=args.transport, run={
             "failsafe": args.failsafe, "stale_after_periods": args.stale_after_periods, "faults": faults,
             "command_timing": command_timing_label(scenario.command_delay, args.mode, args.command_timing),
+            "countdown_periods": scenario.countdown_periods(args.mode),
             **labels})
         try:
             recorder = Recorder(args.record, meta, live=args.live, gcs=args.gcs, gcs_rate_hz=args.gcs_rate_hz,
@@ -211,6 +218,13 @@ def format_summary(s: dict) -> str:
         f"  sent {sum(link['sent'].values())}, received {sum(link['received'].values())}, "
         f"rejected {dict(link['rejected']) or 0}, saturation {s['saturation_counts']}",
     ]
+    cd = s.get("countdown")
+    if cd:
+        misses = "" if cd["deadline_misses"] is None else f", deadline misses {cd['deadline_misses']}"
+        lines.append(f"  countdown {cd['duration_s']:.3f} s before T-0: answered {cd['answered']} of {cd['periods']} "
+                     f"states, latency p50 {us(cd['latency_p50_us'])}, p99 {us(cd['latency_p99_us'])}, "
+                     f"max {us(cd['latency_max_us'])}{misses}"
+                     + ("; it drew its own sensor samples" if cd["sensor_samples_drawn"] else ""))
     if "recording" in s:
         lines.append(f"  recording {s['recording']['path']} ({s['recording']['messages']} messages)")
     lines += [f"plant-server: WARNING: {w}" for w in s.get("warnings", [])]

@@ -56,6 +56,8 @@ class Scenario:
     physics_substeps: int = 1
     # When a command acts in lockstep, offline and in the batch engine (plant_server/command_timing.py).
     command_delay: CommandDelay = CommandDelay()
+    # The terminal count before T-0 (docs/countdown.md); None: the mode's default.
+    countdown_s: float | None = None
     # Link-layer faults of the plant's link (protocols/faults.py): ("rx:drop=0.1", ...).
     faults: tuple[str, ...] = ()
     fault_seed: int = 0
@@ -95,6 +97,15 @@ class Scenario:
     def steps(self) -> int:
         return round(self.duration_s * self.rate_hz)
 
+    def with_countdown(self, countdown_s: float, where: str = "--countdown-s") -> Scenario:
+        """This scenario with another countdown (ScenarioError naming `where` if out of range)."""
+        _check_value(where, "countdown", countdown_s)
+        return replace(self, countdown_s=float(countdown_s))
+
+    def countdown_periods(self, mode: str) -> int:
+        """Periods flown before T-0 in `mode` ("realtime", "lockstep" or "offline")."""
+        return countdown_periods(self.countdown_s, mode, self.rate_hz)
+
     def to_dict(self) -> dict[str, Any]:
         """The scenario as the TOML-shaped dict it was loaded from (for recordings)."""
         c = self.coupling
@@ -123,6 +134,7 @@ class Scenario:
                 if v != getattr(AxisDisturbance(), k)}},
             "run": {"duration_s": self.duration_s, "rate_hz": self.rate_hz,
                     "physics_substeps": self.physics_substeps,
+                    **({"countdown_s": self.countdown_s} if self.countdown_s is not None else {}),
                     **({"command_delay_s": self.command_delay.delay_s,
                         "command_delay_jitter_s": self.command_delay.jitter_s,
                         "command_delay_seed": self.command_delay.seed} if self.command_delay.active else {})},
@@ -163,12 +175,32 @@ _SCHEMA: dict[str, dict[str, str]] = {
         ("gust_amplitude_rad_s2", "any"), ("gust_start_s", "nonneg"), ("gust_duration_s", "nonneg"),
         ("turbulence_rms_rad_s2", "nonneg"), ("turbulence_time_constant_s", "pos"))}},
     "run": {"duration_s": "pos", "rate_hz": "pos", "physics_substeps": "int_pos", "command_delay_s": "nonneg",
-            "command_delay_jitter_s": "nonneg", "command_delay_seed": "int"},
+            "command_delay_jitter_s": "nonneg", "command_delay_seed": "int", "countdown_s": "countdown"},
     "faults": {"specs": "fault_list", "seed": "int"},
 }
 _TOP_LEVEL_STRINGS = ("name", "description")
 
 PRESET_PACKAGE = "scenarios"
+
+
+# Realtime runs start on a warm loop: a second of exchanges before T-0 (docs/countdown.md).
+DEFAULT_REALTIME_COUNTDOWN_S = 1.0
+MAX_COUNTDOWN_S = 600.0  # a terminal count of ten minutes is a scenario, longer is a typo
+
+
+def countdown_periods(countdown_s: float | None, mode: str, rate_hz: float) -> int:
+    """Countdown periods: at least countdown_s, rounded up so T-0 falls on a whole millisecond
+    of the wire's time (MAVLink carries a guidance's start time in milliseconds)."""
+    if countdown_s is None:
+        countdown_s = DEFAULT_REALTIME_COUNTDOWN_S if mode == "realtime" else 0.0
+    n = math.ceil(countdown_s * rate_hz - 1e-9)
+    if n <= 0:
+        return 0
+    for periods in range(n, n + 1001):
+        if round(periods * 1e6 / rate_hz) % 1000 == 0:
+            return periods
+    raise ScenarioError(f"[run] countdown_s: no countdown near {countdown_s:g} s ends on a whole millisecond "
+                        f"at {rate_hz:g} Hz")
 
 
 def _check_value(where: str, kind: str, value: Any) -> Any:
@@ -211,6 +243,8 @@ def _check_value(where: str, kind: str, value: Any) -> Any:
     value = float(value)
     if not math.isfinite(value):
         raise ScenarioError(f"{where}: must be finite, got {value}")
+    if kind == "countdown" and not 0.0 <= value <= MAX_COUNTDOWN_S:
+        raise ScenarioError(f"{where}: must be within [0, {MAX_COUNTDOWN_S:g}] s, got {value:g}")
     if kind == "pos" and value <= 0.0:
         raise ScenarioError(f"{where}: must be positive, got {value}")
     if kind == "nonneg" and value < 0.0:
@@ -307,6 +341,7 @@ def scenario_from_dict(data: dict[str, Any], source: str = "<dict>") -> Scenario
         swing_limit_rad=s.get("actuator", {}).get("swing_limit_rad", base.swing_limit_rad),
         duration_s=duration_s,
         command_delay=delay,
+        countdown_s=run.get("countdown_s", base.countdown_s),
         rate_hz=run.get("rate_hz", base.rate_hz),
         physics_substeps=run.get("physics_substeps", base.physics_substeps),
         faults=s.get("faults", {}).get("specs", base.faults),

@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, TextIO
 
 from logs.flags import MISS_FLAG_SHARE, RECORDER_BEHIND_BYTES, failsafe_flags, recorder_flags, timing_flags
@@ -49,7 +49,7 @@ from logs.recorder import Recorder
 from logs.schemas import StepRecord, actuation, true_state_document
 from plant_server.actuator import CHANNELS
 from plant_server.command_timing import COMMAND_TIMINGS, Actuation, ActuationQueue, ModelledTiming, timed
-from plant_server.pacing import RealtimePacer
+from plant_server.pacing import PacerStats, RealtimePacer
 from plant_server.scenario import Scenario
 from plant_server.vehicle import ModelDomainError
 from protocols.link import Link
@@ -120,6 +120,24 @@ class _Latched:
 
 
 @dataclass
+class CountdownStats:
+    """The exchanges before T-0: reviewed on their own, never in the step metrics."""
+
+    periods: int = 0
+    answered: int = 0
+    timeouts: int = 0  # lockstep: countdown states left unanswered within the timeout
+    latency_ns: StreamingQuantiles = field(default_factory=StreamingQuantiles)
+    pacer: PacerStats | None = None  # realtime: the countdown's deadlines
+
+    def summary(self, period_s: float) -> dict[str, Any]:
+        p50, p99, pmax = self.latency_ns.percentiles_us((50, 99, 100))
+        pacer = self.pacer
+        return {"periods": self.periods, "duration_s": self.periods * period_s, "answered": self.answered,
+                "timeouts": self.timeouts, "latency_p50_us": p50, "latency_p99_us": p99, "latency_max_us": pmax,
+                "deadline_misses": pacer.misses if pacer is not None else None}
+
+
+@dataclass
 class RunStats:
     steps: int = 0
     latency_ns: StreamingQuantiles = field(default_factory=StreamingQuantiles)
@@ -146,7 +164,19 @@ class PlantServer:
         self.plant = scenario.plant()
         self.period_s = self.plant.period_s
         self._period_ns = round(self.period_s * 1e9)
-        self.guidance = Guidance(*scenario.command.as_tuple())
+        # The countdown: states -n .. -1 of the vehicle held at its initial state, answered and
+        # never flown; on the link each state's seq counts from the countdown's first (seq =
+        # k + n, time_usec from it), so the wire's numbers never go negative.
+        self.countdown_periods = scenario.countdown_periods(config.mode)
+        self.countdown = CountdownStats()
+        n = self.countdown_periods
+        self._wire_t0_us = round(n * 1e6 / scenario.rate_hz)
+        # MAVLink carries when the flight's guidance applies; on CAN it is sent just before T-0.
+        self._flight_guidance = Guidance(*scenario.command.as_tuple(),
+                                         self._wire_t0_us if link.guidance_carries_time else 0)
+        s0 = self.plant.state
+        self.guidance = Guidance(s0[2], s0[1], s0[0]) if n else self._flight_guidance
+        self._k = -n  # the period being flown (negative: the countdown)
         self.stats = RunStats()
         self.stop_requested: str | None = None
         self.mode = Mode.INIT
@@ -170,6 +200,7 @@ class PlantServer:
         self._status_latency: list[int] = []
         self._status_mark = (time.monotonic(), 0, 0)  # (when, step, deadline misses) at the last status
         self._behind = False
+        self._countdown_silent = False  # the last countdown state went unanswered
         self._recorder_behind = False
         self._cpu_s = 0.0
         self._pacer = RealtimePacer(self.period_s)
@@ -192,6 +223,8 @@ class PlantServer:
         self.link.send(Heartbeat(Node.PLANT, self.mode, Health.DEGRADED if self._failsafe else Health.OK))
         self.link.send(PlantAnnouncement(self.scenario.swing_limit_rad, self.scenario.rate_hz))
         self.link.send(self.guidance)
+        if self._k < 0 and self.link.guidance_carries_time:
+            self.link.send(self._flight_guidance)
 
     def _periodic(self) -> None:
         now = time.monotonic()
@@ -209,6 +242,8 @@ class PlantServer:
         if now >= self._next_guidance:
             self._next_guidance = now + self.config.guidance_period_s
             self.link.send(self.guidance)
+            if self._k < 0 and self.link.guidance_carries_time:
+                self.link.send(self._flight_guidance)  # ahead: it applies from T-0's state only
         if now >= self._next_status:
             self._next_status = now + self.config.status_period_s
             self._status_window(now)
@@ -217,7 +252,7 @@ class PlantServer:
         """Once a status period: judge the window just flown (behind its clock? the recorder
         behind the plant?) while the run goes on, and print the status line."""
         t0, k0, m0 = self._status_mark
-        k, misses = self.plant.step_index, self._pacer.stats.misses
+        k, misses = self._k, self._pacer.stats.misses
         self._status_mark = (now, k, misses)
         window_misses = misses - m0
         if self.config.mode == "realtime" and k > k0:
@@ -241,7 +276,7 @@ class PlantServer:
         lat = "-" if p50 is None else f"{p50:.0f}/{p99:.0f} us"
         behind_note = " BEHIND" if self._behind else ""
         rec = f" rec backlog {backlog >> 10} KiB" if backlog >= RECORDER_BEHIND_BYTES else ""
-        print(f"plant-server: t={self.plant.time_s:7.3f} s step {k:7d} "
+        print(f"plant-server: t={k * self.period_s:7.3f} s step {k:7d} "
               f"rate {rate:8.1f} Hz misses {misses} (+{window_misses}){behind_note} latency p50/p99 {lat} "
               f"rejected {self.link.counters.rejected_total} late {self.stats.late_commands} "
               f"stale {self.stats.watchdog_stale} failsafe {'ON' if self._failsafe else 'off'}{rec}",
@@ -255,6 +290,8 @@ class PlantServer:
             return None
         msg = got.message
         if isinstance(msg, SwingCommand):
+            if self.countdown_periods:
+                msg = replace(msg, state_seq=msg.state_seq - self.countdown_periods)  # from T-0
             latched = self._latched
             if latched is not None and msg.state_seq <= latched.command.state_seq:
                 self.stats.late_commands += 1
@@ -265,11 +302,11 @@ class PlantServer:
             if tx is not None:
                 lat = got.rx_time_ns - tx
                 self._last_latency_ns = lat
-                self.stats.latency_ns.add(lat)
+                (self.stats if msg.state_seq >= 0 else self.countdown).latency_ns.add(lat)
                 if self.log is not None:  # only the status line drains this
                     self._status_latency.append(lat)
             self._latched = _Latched(msg, got.rx_time_ns)
-            if self._pacer.deadline_ns:  # realtime, past the first period
+            if self._pacer.deadline_ns and msg.state_seq >= 0:  # realtime, past the first period; not the countdown's
                 self._arrivals.add(got.rx_time_ns, msg.state_seq, msg)  # type: ignore[arg-type]
             return msg
         if isinstance(msg, Heartbeat) and msg.node is Node.AUTOPILOT:
@@ -296,9 +333,10 @@ class PlantServer:
         self._send_announcements()
 
     # -- stepping ----------------------------------------------------------------------
-    def _publish(self) -> int:
-        k = self.plant.step_index
-        t_us = round(k * 1e6 / self.scenario.rate_hz)
+    def _publish(self, k: int) -> None:
+        self._k = k
+        wire_seq = k + self.countdown_periods
+        t_us = round(wire_seq * 1e6 / self.scenario.rate_hz)
         s = self.plant.measure()  # what the autopilot's sensors give it (the true state without a model)
         # Plain ints: IntFlag arithmetic costs microseconds a period.
         flags = _LOCKSTEP_FLAG if self.config.mode == "lockstep" else 0
@@ -306,16 +344,15 @@ class PlantServer:
             flags |= _FAILSAFE_FLAG
         if any(self.plant.limits_active[1]):
             flags |= _SATURATED_FLAG
-        state = VehicleState(k, t_us, s[0], s[1], s[2], s[3], s[4], s[5], flags)
+        state = VehicleState(wire_seq, t_us, s[0], s[1], s[2], s[3], s[4], s[5], flags)
         if self.recorder is not None and self.scenario.sensors.enabled:
-            self.recorder.true_state(time.monotonic_ns(), true_state_document(k, t_us, self.plant.state))
+            self.recorder.true_state(time.monotonic_ns(), true_state_document(wire_seq, t_us, self.plant.state))
         t = self.link.send(state)
         if self.recorder is not None:
             self.recorder.commit()  # now, while the autopilot computes its answer (never blocks)
         self._state_tx_ns[k] = t
         if len(self._state_tx_ns) > 4096:
             self._state_tx_ns.pop(next(iter(self._state_tx_ns)))
-        return k
 
     def _fresh(self, k: int, commands: list[tuple[float, SwingCommand]]) -> list[Actuation]:
         """Valid commands taking effect in period k at their offsets (none: the one in effect holds)."""
@@ -352,8 +389,8 @@ class PlantServer:
         due = self._arrivals.take(start_ns, end_ns)
         if not fresh:
             return self._failsafe_actuation(k)
-        if self._latched is None:
-            return self._fresh(k, [])  # nothing commanded yet: the actuators stay at rest
+        if self._latched is None or self._latched.command.state_seq < 0:
+            return self._fresh(k, [])  # nothing commanded yet (a countdown answer never acts): at rest
         if self.config.command_timing == "deadline":
             return self._fresh(k, [(0.0, self._latched.command)])
         return self._fresh(k, [(a.offset_s / 1e9, a.command) for a in due])  # type: ignore[misc]
@@ -377,6 +414,27 @@ class PlantServer:
         self._uninjected = actuations[-1].command
         return [Actuation(a.offset_s, (a.command[0] + d, a.command[1], a.command[2]), a.state_seq)
                 for a in actuations]
+
+    def _hold(self, k: int, answered: bool) -> None:
+        """A countdown period: the vehicle stays as it is (no integration, no disturbance, no
+        step record); the answer, if it came, is counted and never acts."""
+        self.countdown.periods += 1
+        self.countdown.answered += answered
+        self._countdown_silent = not answered
+        if self._period_start_ns:  # realtime, arrival rule: the next period starts at this deadline
+            self._period_start_ns = self._pacer.deadline_ns - self._pacer.period_ns
+
+    def _lift_off(self) -> None:
+        """T-0: the flight's guidance from this state on (sent just before it: on a link that
+        carries no start time it applies from the next state read), the deadlines' count
+        starts again, and the vehicle is released by the next step."""
+        self.guidance = self._flight_guidance
+        self.link.send(self.guidance)
+        if self.config.mode == "realtime":
+            self.countdown.pacer, self._pacer.stats = self._pacer.stats, PacerStats()
+        self._status_mark = (self._status_mark[0], 0, 0)
+        self._event("lift_off", seq=0, detail=f"after a countdown of {self.countdown_periods} periods, "
+                                               f"{self.countdown.answered} answered")
 
     def _step(self, k: int, actuations: list[Actuation], late_ns: int | None) -> None:
         if self.config.multisine:
@@ -413,18 +471,28 @@ class PlantServer:
         return min(self.config.command_timeout_s, max(self.period_s, 2e-9 * self._last_latency_ns))
 
     def _lockstep_period(self, k: int) -> None:
-        timeout = self._failsafe_wait_s() if self._failsafe else self.config.command_timeout_s
+        silent = self._failsafe or (k < 0 and self._countdown_silent)
+        timeout = self._failsafe_wait_s() if silent else self.config.command_timeout_s
         deadline = time.monotonic() + timeout
         while True:
             # In slices: a stop must not wait out a long command timeout.
             cmd = self._handle_one(min(STOP_POLL_S, max(0.0, deadline - time.monotonic())))
             if cmd is not None and cmd.state_seq == k:
-                self._step(k, self._lockstep_actuations(k, cmd), None)
+                if k < 0:
+                    self._hold(k, True)
+                else:
+                    self._step(k, self._lockstep_actuations(k, cmd), None)
                 return
             if self.stop_requested:
                 return  # a stop is not a lost command
             if time.monotonic() >= deadline:
                 break
+        if k < 0:
+            if not self._countdown_silent:
+                self._event("countdown_timeout", seq=k, detail=f"no answer to countdown state {k} within {timeout:g} s")
+            self.countdown.timeouts += 1
+            self._hold(k, False)
+            return
         if not self._failsafe:
             self.stats.command_timeouts += 1
             self._event("command_timeout", seq=k, detail=f"no command for state {k} within {timeout:g} s")
@@ -459,6 +527,11 @@ class PlantServer:
         late = pacer.mark_step()
         if late > pacer.tolerance_ns:
             self._event("deadline_miss", seq=k, detail=f"{late / 1e3:.0f} us late")
+        if k < 0:
+            self._hold(k, answered)
+            if not housekept:
+                self._periodic()
+            return
         latched = self._latched
         # Until the first command the run's start stands for one (answering "state -1"): a first
         # answer that needs a period or two is the autopilot starting, not a stale link.
@@ -484,22 +557,26 @@ class PlantServer:
         start = time.monotonic()
         cpu_start = time.process_time()
         if self.config.mode == "realtime" and self.config.command_timing == "arrival":
-            # The clock starts as state 0 is taken, so its answer acts at its own latency
-            # like every other (a cold first answer shows, as it would on the bench).
+            # The clock starts as the first state is taken (the countdown's, if any), so its
+            # answer acts at its own latency like every other (a cold first answer shows, as it
+            # would on the bench; the countdown is there so that none is cold at T-0).
             self._period_start_ns = self._pacer.start() - self._pacer.period_ns
         try:
-            for i in range(n):
+            for k in range(-self.countdown_periods, n):
                 if self.stop_requested:
                     outcome = f"stopped by {self.stop_requested}"
                     break
                 if self.recorder is not None and self.recorder.failed:
                     outcome = f"recording failed: {self.recorder.failed}"
                     break
-                k = self._publish()
+                if k == 0 and self.countdown_periods:
+                    self._lift_off()
+                    start, cpu_start = time.monotonic(), time.process_time()
+                self._publish(k)
                 if self.config.mode == "lockstep":
                     self._lockstep_period(k)
                     self._periodic()
-                elif i == 0 and not self._pacer.deadline_ns:
+                elif k == -self.countdown_periods and not self._pacer.deadline_ns:
                     # The deadline rule: the real-time clock starts once the loop is closed,
                     # or a cold first answer would miss the deadline and hold the first
                     # command (the PD's kick) twice.
@@ -508,7 +585,7 @@ class PlantServer:
                 else:
                     self._realtime_period(k)
             else:
-                self._publish()  # the final state, so the recording ends on t = duration
+                self._publish(n)  # the final state, so the recording ends on t = duration
         except ModelDomainError as exc:
             outcome = f"diverged: {exc}"
             self._event("model_domain_error", seq=self.plant.step_index, detail=str(exc))
@@ -565,6 +642,11 @@ class PlantServer:
             "position_limit_counts": self.plant.saturation_counts,
             "rate_limit_counts": self.plant.rate_limit_counts,
             "clipped_commands": self.stats.clipped_commands,
+            "countdown": {**self.countdown.summary(self.period_s),
+                          # Its measurements draw from the sensors' noise: from T-0 a run with a
+                          # countdown then measures other samples than one without.
+                          "sensor_samples_drawn": self.scenario.sensors.enabled}
+            if self.countdown_periods else None,
             "link": self.link.counters.as_dict(),
             "faults": self.link.fault_counters,
             "warnings": self.warnings(),
@@ -581,6 +663,10 @@ class PlantServer:
                            f"status windows ({self.config.status_period_s:g} s each)")
         if self.recorder is not None:
             out += recorder_flags(self.recorder.backlog_max_bytes)
+        cd = self.countdown
+        if cd.periods and cd.answered < cd.periods:
+            out.append(f"the autopilot answered {cd.answered} of the countdown's {cd.periods} states: "
+                       "the loop was not warm at T-0")
         return out
 
     def warnings(self) -> list[str]:

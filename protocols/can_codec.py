@@ -163,6 +163,8 @@ class CanCodec:
                 ("AP_SWING_B", {"Seq": seq, "DeltaPhi": d[2], "ComputeTime": message.compute_time_us}),
             ], message.flags, CommandFlags.CLIPPED)
         if isinstance(message, Guidance):
+            if message.from_time_us:
+                raise ValueError("PLANT_GUIDANCE carries no time: send the guidance just before its first state")
             signals = {"PitchRef": message.pitch_rad, "YawRef": message.yaw_rad, "RollRef": message.roll_rad}
             if self._clip("PLANT_GUIDANCE", signals):
                 # A clipped reference would be a different command, silently: refuse to send it.

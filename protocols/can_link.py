@@ -121,6 +121,7 @@ ECHOING_INTERFACES = frozenset({"udp_multicast"})
 
 class CanLink(Link):
     transport = "can"
+    guidance_carries_time = False  # PLANT_GUIDANCE has no room for it: sent in order instead
 
     def __init__(self, role: Node | None, *, tap: Tap | None = None, interface: str | None = None,
                  channel: str | None = None, bitrate: int | None = None, bus: can.BusABC | None = None,

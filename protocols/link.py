@@ -139,6 +139,10 @@ class Link(ABC):
     """Send and receive typed messages; see the module docstring for the split of work."""
 
     transport: str = "abstract"
+    # Whether Guidance.from_time_us travels (MAVLink: time_boot_ms). Where it does not (CAN),
+    # a guidance applies from the first state after it, so the plant sends a change just
+    # before the state it applies from.
+    guidance_carries_time: bool = True
 
     def __init__(self, role: Node | None, tap: Tap | None = None,
                  clock: Callable[[], int] = time.monotonic_ns) -> None:

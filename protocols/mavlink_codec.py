@@ -5,7 +5,8 @@
 | VehicleState       | HIL_STATE_QUATERNION: time_usec = sim time, attitude_quaternion       |
 |                    | (w, x, y, z) launch->body, rollspeed = w_x, pitchspeed = w_z,         |
 |                    | yawspeed = w_y; plus ATTITUDE every `attitude_every` states (display) |
-| Guidance           | SET_ATTITUDE_TARGET: q in the same convention, rates/thrust ignored   |
+| Guidance           | SET_ATTITUDE_TARGET: q in the same convention, rates/thrust ignored;  |
+|                    | time_boot_ms = from_time_us / 1000 (the state time it applies from)   |
 | SwingCommand       | HIL_ACTUATOR_CONTROLS: time_usec echoes the state, controls[0..2] =   |
 |                    | delta_theta, delta_psi, delta_phi / full scale; controls[15] =         |
 |                    | compute time [s]; flags 0 (the autopilot does not know the plant's mode) |
@@ -30,7 +31,6 @@ from __future__ import annotations
 import hashlib
 import math
 import struct
-import time
 
 from pymavlink.dialects.v20 import common as mavlink2
 
@@ -122,7 +122,6 @@ class MavlinkCodec:
             self._encoder.signing.link_id = link_id
             self._encoder.signing.timestamp = signing_timestamp_now()
             self.verifier = SignatureVerifier(signing_key, require_signed)
-        self.boot_ns = time.monotonic_ns()
         # The plant sets its own; the autopilot learns them from the plant's announcement.
         self.swing_full_scale_rad: float | None = None
         self.rate_hz: float | None = None
@@ -158,9 +157,6 @@ class MavlinkCodec:
         raw = msg.pack(self._encoder)
         self._encoder.seq = (self._encoder.seq + 1) % 256
         return bytes(raw)
-
-    def _time_boot_ms(self) -> int:
-        return ((time.monotonic_ns() - self.boot_ns) // 1_000_000) & 0xFFFFFFFF
 
     def encode(self, message: Message) -> list[bytes]:
         m = mavlink2
@@ -198,8 +194,12 @@ class MavlinkCodec:
                 message.state_time_us, controls, m.MAV_MODE_FLAG_HIL_ENABLED, flags))]
         if isinstance(message, Guidance):
             q = euler_to_quaternion(message.roll_rad, message.yaw_rad, message.pitch_rad)
+            # time_boot_ms carries the sim time the target applies from, in the states'
+            # time base (HIL_STATE_QUATERNION.time_usec): whole milliseconds only.
+            if message.from_time_us % 1000:
+                raise ValueError(f"guidance from {message.from_time_us} us: not a whole millisecond")
             return [self._pack(m.MAVLink_set_attitude_target_message(
-                self._time_boot_ms(), DEFAULT_SYSTEM_ID[self.role.peer], COMPONENT_ID,
+                (message.from_time_us // 1000) & 0xFFFFFFFF, DEFAULT_SYSTEM_ID[self.role.peer], COMPONENT_ID,
                 ATTITUDE_ONLY_TYPE_MASK, q, 0.0, 0.0, 0.0, 0.0))]
         if isinstance(message, Heartbeat):
             status = _STATUS_OF_MODE[message.mode]
@@ -365,7 +365,7 @@ class MavlinkCodec:
                 roll, yaw, pitch = quaternion_to_euler(pkt.q)
             except ValueError as exc:
                 return Rejection("out_of_range", str(exc))
-            return Guidance(pitch, yaw, roll)
+            return Guidance(pitch, yaw, roll, pkt.time_boot_ms * 1000)
         if kind == "HEARTBEAT":
             node = _NODE_OF_TYPE.get(pkt.type)
             if self.role is Node.PLANT:

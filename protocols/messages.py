@@ -69,11 +69,18 @@ class VehicleState:
 
 @dataclass(frozen=True, slots=True)
 class Guidance:
-    """Reference angles the autopilot tracks (sent before the first state, then repeated)."""
+    """Reference angles the autopilot tracks (sent before the first state, then repeated).
+
+    `from_time_us`: the first state it applies to is the first whose `sim_time_us` is at
+    least this (0: at once). The plant sends the flight's step this way ahead of T-0 while the
+    countdown's guidance (the initial attitude) is in effect; an autopilot tracks, for each
+    state, the guidance with the latest `from_time_us` not after the state's time.
+    """
 
     pitch_rad: float
     yaw_rad: float
     roll_rad: float
+    from_time_us: int = 0
 
     def as_tuple(self) -> tuple[float, float, float]:
         return (self.pitch_rad, self.yaw_rad, self.roll_rad)

@@ -47,7 +47,7 @@ def _command(m: SwingCommand, limit: float | None) -> str | None:
 def _guidance(m: Guidance, _limit: float | None) -> str | None:
     if not _finite(m.pitch_rad, m.yaw_rad, m.roll_rad):
         return "non_finite"
-    if max(abs(m.pitch_rad), abs(m.yaw_rad), abs(m.roll_rad)) > MAX_ABS_ANGLE_RAD:
+    if max(abs(m.pitch_rad), abs(m.yaw_rad), abs(m.roll_rad)) > MAX_ABS_ANGLE_RAD or m.from_time_us < 0:
         return "out_of_range"
     return None
 

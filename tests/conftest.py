@@ -31,9 +31,9 @@ os.environ.setdefault(ENV_JIT, "0")
 # rest one test at a time, since a realtime loop sharing this 2-core machine misses deadlines.
 PARALLEL_MODULES = frozenset({
     "test_batch_equals_scalar", "test_campaign", "test_can", "test_command_timing", "test_controllers",
-    "test_kernels", "test_lock", "test_long_lived_autopilot", "test_mavlink", "test_pipe_records",
+    "test_countdown", "test_kernels", "test_lock", "test_long_lived_autopilot", "test_mavlink", "test_pipe_records",
     "test_quaternion", "test_realism", "test_recording_reader", "test_scenarios_cli", "test_step_metrics",
-    "test_streaming_stats", "test_vehicle",
+    "test_streaming_stats", "test_vehicle", "test_wire_replay",
 })
 
 

@@ -71,7 +71,7 @@ def _node_thread(ap_link, **kw):
 
 
 def test_realtime_watchdog_engages_when_the_autopilot_stops_and_a_signal_stops_the_run():
-    scenario = replace(load_scenario("paper-nominal"), rate_hz=200.0, duration_s=30.0)
+    scenario = replace(load_scenario("paper-nominal"), rate_hz=200.0, duration_s=30.0, countdown_s=0.0)
     plant_link, ap_link = MemoryLink.pair()
     node, t, _ = _node_thread(ap_link, exit_on_plant_stop=False)
     server = PlantServer(scenario, plant_link, ServerConfig(mode="realtime", stale_after_periods=5))

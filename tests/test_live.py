@@ -172,7 +172,11 @@ def test_ground_station_stream_attitude_statustext_and_nothing_applied(procs, tm
     assert len(times) > 50 and np.all(np.diff(times) % 40 == 0)  # 25 Hz of sim time (minus the stall)
     assert np.median(np.diff(times)) == 40
     run = read_recording(tmp_path / "run.mcap")
-    by_ms = dict(zip((run.states["sim_time_us"] // 1000).tolist(), run.states["theta_rad"].tolist()))
+    # The stream's times are the wire's, counted from the first state sent (the countdown's).
+    n = run.countdown.periods if run.countdown is not None else 0
+    parts = [run.countdown.states] if run.countdown is not None else []
+    by_ms = {(seq + n) * 4: theta for part in [*parts, run.states]  # 250 Hz: 4 ms a period
+             for seq, theta in zip(part["seq"].tolist(), part["theta_rad"].tolist())}
     for a in attitude:
         assert a.pitch == pytest.approx(by_ms[a.time_boot_ms], abs=1e-6)  # float32 on the wire
     assert any("failsafe engaged" in t for t in texts) and any("failsafe cleared" in t for t in texts), texts

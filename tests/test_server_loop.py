@@ -103,7 +103,7 @@ def test_realtime_watchdog_counts_from_the_start_until_the_first_command(command
     # there. Deadline: period 0 waits for its answer as lockstep does (the clock starts once the
     # loop is closed), times out and engages the failsafe at once; every period after is counted
     # in it, commanded or not.
-    scenario = replace(load_scenario("paper-nominal"), duration_s=0.05)  # 50 periods at 1 kHz
+    scenario = replace(load_scenario("paper-nominal"), duration_s=0.05, countdown_s=0.0)  # 50 periods at 1 kHz
     plant_link, ap_link = MemoryLink.pair()
     ap_link.send(Heartbeat(Node.AUTOPILOT, Mode.WAITING, Health.OK))
     server = PlantServer(scenario, plant_link, ServerConfig(mode="realtime", stale_after_periods=5,

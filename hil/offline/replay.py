@@ -98,6 +98,21 @@ def replay(run: RunData) -> Replay:
     previous_time_s: float | None = None
     states = []
     period = plant.period_s
+    cd = run.countdown
+    if cd is not None:
+        # The terminal count as the autopilot flew it: on the initial attitude, the vehicle
+        # held; its answers never acted, but they leave the controller where T-0 found it.
+        s0 = plant.state
+        cd_answered = set(cd.commands["state_seq"].tolist()) if len(cd.commands.get("state_seq", ())) else set()
+        for k in range(-cd.periods, 0):
+            m = plant.measure()
+            if k in cd_answered:
+                angles = (m[2], m[1], m[0])
+                if previous_time_s is None and k != -cd.periods:
+                    autopilot.prime((s0[2], s0[1], s0[0]), angles)
+                dt = k * period - previous_time_s if previous_time_s is not None else period
+                autopilot((s0[2], s0[1], s0[0]), angles, dt)
+                previous_time_s = k * period
     for k in range(n_steps + 1):
         states.append(plant.state)
         m = plant.measure()

@@ -4,7 +4,8 @@ Sampling is that of the real loop: at t_k the autopilot reads the state, and its
 command acts from t_k plus the scenario's modelled command delay (default zero: held
 over [t_k, t_k+1)), as the lockstep plant applies it (plant_server/command_timing.py).
 The same Plant and controller objects serve the two-process rehearsal, so differences
-between the two are the link's.
+between the two are the link's. A countdown ([run] countdown_s, none by default offline) is
+flown as the plant flies it: the vehicle held, every state answered, no answer acting.
 """
 
 from __future__ import annotations
@@ -81,6 +82,12 @@ def simulate(scenario: Scenario, config: AutopilotConfig, delay_steps: int = 0) 
     pending: deque[tuple[float, float, float]] = deque([(0.0, 0.0, 0.0)] * delay_steps)
     timing = ModelledTiming(scenario.command_delay, dt) if scenario.command_delay.active else None
     actuations: list[tuple[tuple[float, int], ...]] = []
+    s0 = plant.state
+    for _ in range(scenario.countdown_periods("offline")):
+        # The terminal count ([run] countdown_s): the vehicle held, the autopilot answering on
+        # the initial attitude; its answers never act.
+        m = plant.measure()
+        autopilot((s0[2], s0[1], s0[0]), (m[2], m[1], m[0]), dt)
     for k in range(n):
         states.append(plant.state)
         m = plant.measure()

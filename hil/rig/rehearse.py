@@ -59,6 +59,7 @@ class Rehearsal:
     can_channel: str | None = None
     duration_s: float | None = None
     rate_hz: float | None = None
+    countdown_s: float | None = None  # None: the scenario's (default: 1 s in realtime, none in lockstep)
     plant_args: tuple[str, ...] = ()
     autopilot_args: tuple[str, ...] = ()
     quiet: bool = False
@@ -106,6 +107,9 @@ def run_rehearsal(r: Rehearsal) -> dict[str, Any]:
     """Run both processes to the end of the scenario; returns results, summaries and exit codes."""
     scenario = load_scenario(r.scenario)  # fail here, with the scenario's own message, not in a child
     scenario.check_transport(r.transport)
+    if r.countdown_s is not None:
+        scenario = scenario.with_countdown(r.countdown_s)
+    scenario.countdown_periods(r.mode)
     # Before any process starts: one line, not one from each process.
     if r.transport == "mavlink":
         from protocols.mavlink_link import refuse_a_held_port
@@ -135,6 +139,7 @@ def run_rehearsal(r: Rehearsal) -> dict[str, Any]:
             "--summary-json", str(plant_summary), "--label", f"controller={r.controller}", *config_label,
             "--command-timing", r.command_timing, "--ready-file", str(ready),
             *(["--duration-s", str(r.duration_s)] if r.duration_s else []),
+            *(["--countdown-s", str(r.countdown_s)] if r.countdown_s is not None else []),
             *(["--rate-hz", str(r.rate_hz)] if r.rate_hz else []),
             *(["--quiet"] if r.quiet else []), *(r.rt.plant_args() if r.rt else []),
             "--wait-s", str(AUTOPILOT_WAIT_S), *r.plant_args])]

@@ -108,6 +108,13 @@ def format_loop(loop: dict[str, Any]) -> str:
         rows.append(["time in rate / position limit [s]", ", ".join(
             f"{ch} {v['rate_limit_s']:.3f} / {v['position_limit_s']:.3f}" for ch, v in limits.items())])
     rows.append(["rejected", ", ".join(f"{k} {v}" for k, v in loop.get("rejected", {}).items()) or "0"])
+    cd = loop.get("countdown")
+    if cd:
+        cl = cd["latency"]
+        rows.append([f"countdown ({cd['duration_s']:.3f} s, not in the above)",
+                     f"states sent / answered {cd['states_sent']} / {cd['states_answered']}  latency p50 "
+                     f"{_us(cl['p50_us'])}  p99 {_us(cl['p99_us'])}  max {_us(cl['max_us'])} us  "
+                     f"deadline misses {cd['deadline_misses']}"])
     return format_table(["loop", "value"], rows)
 
 

@@ -1,0 +1,209 @@
+"""`hil replay`: a recorded flight's states sent to another autopilot build over the real wire.
+
+A regression check for a team's flight software, open loop: the recording's states (the
+countdown's too, as the autopilot saw them: measured, not true) go out in order over MAVLink
+in lockstep pacing, after the announcement and the guidance the plant sent; each answer is
+compared per channel with the command the recording holds for that state. The result names
+the largest difference per channel and the first state where any channel differs by more
+than the tolerance, with the state and both commands. Nothing of the autopilot's code is
+needed: it is a process that speaks the wire contract (docs/wire-contract.md).
+
+The default tolerance is two float32 steps of the largest control (full scale x 2^-23): what
+the wire itself can move a command by. A build that computes the same numbers in double
+precision passes with a difference of 0.
+"""
+
+from __future__ import annotations
+
+import os
+import shlex
+import subprocess
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hil.offline.replay import ReplayError, recorded_setup
+from logs.recording import NotARecording, read_recording
+from protocols.messages import Guidance, Health, Heartbeat, Mode, Node, PlantAnnouncement, SwingCommand, VehicleState
+
+CHANNELS = ("pitch", "yaw", "roll")
+COMMAND_FIELDS = ("delta_theta_rad", "delta_psi_rad", "delta_phi_rad")
+STATE_FIELDS = ("phi_rad", "psi_rad", "theta_rad", "w_x_rad_s", "w_y_rad_s", "w_z_rad_s")
+HEARTBEAT_WAIT_S = 30.0
+ANSWER_TIMEOUT_S = 1.0
+
+
+class ReplayInputError(ValueError):
+    """What `hil replay` cannot start with (one line, exit 2)."""
+
+
+@dataclass
+class Divergence:
+    seq: int  # from T-0 (negative: the countdown)
+    state: dict[str, float]
+    recorded: tuple[float, float, float]
+    replayed: tuple[float, float, float]
+
+
+@dataclass
+class WireReplay:
+    states: int = 0
+    answered: int = 0
+    unanswered: list[int] = field(default_factory=list)
+    max_difference_rad: dict[str, float] = field(default_factory=lambda: dict.fromkeys(CHANNELS, 0.0))
+    first_divergence: Divergence | None = None
+    tolerance_rad: float = 0.0
+
+    @property
+    def passed(self) -> bool:
+        return self.first_divergence is None and not self.unanswered and self.answered > 0
+
+    def as_dict(self) -> dict[str, Any]:
+        d = self.first_divergence
+        return {"passed": self.passed, "states": self.states, "answered": self.answered,
+                "unanswered": len(self.unanswered), "first_unanswered": self.unanswered[0] if self.unanswered else None,
+                "tolerance_rad": self.tolerance_rad, "max_difference_rad": self.max_difference_rad,
+                "first_divergence": None if d is None else vars(d)}
+
+
+def _recorded_exchanges(path: Path) -> tuple[Any, int, list[tuple[int, tuple[float, ...]]],
+                                            dict[int, tuple[float, ...]]]:
+    """(scenario, countdown periods, states in order as (seq from T-0, the six values sent),
+    commands by seq)."""
+    try:
+        run = read_recording(path)
+    except NotARecording as exc:
+        raise ReplayInputError(str(exc)) from None
+    try:
+        scenario = recorded_setup(run)[0]
+    except ReplayError as exc:
+        raise ReplayInputError(str(exc)) from None
+    parts = [run.countdown] if run.countdown is not None else []
+    states: dict[int, tuple[float, ...]] = {}
+    commands: dict[int, tuple[float, ...]] = {}
+    for part in [*parts, run]:
+        s, c = part.states, part.commands
+        for i, seq in enumerate(s.get("seq", np.empty(0)).tolist()):
+            states.setdefault(seq, tuple(float(s[f][i]) for f in STATE_FIELDS))
+        for i, seq in enumerate(c.get("state_seq", np.empty(0)).tolist()):
+            commands.setdefault(seq, tuple(float(c[f][i]) for f in COMMAND_FIELDS))
+    if not commands:
+        raise ReplayInputError(f"{path}: the recording holds no commands: nothing to compare a build with")
+    return scenario, run.countdown.periods if run.countdown else 0, sorted(states.items()), commands
+
+
+def _autopilot_argv(command: str, url: str) -> list[str]:
+    """The build's command line: `{url}` (or `{port}`) replaced; without either, the rig's own
+    flags are appended (`--transport mavlink --mavlink URL`, as the Python autopilot takes)."""
+    if "{url}" in command or "{port}" in command:
+        return shlex.split(command.replace("{url}", url).replace("{port}", url.rsplit(":", 1)[1]))
+    return [*shlex.split(command), "--transport", "mavlink", "--mavlink", url]
+
+
+def replay_over_wire(path: str | Path, autopilot: str, port: int, tolerance_rad: float | None = None,
+                     log: Any = None) -> WireReplay:
+    """Send the recording's states to the autopilot started by `autopilot`, compare its answers."""
+    from protocols.mavlink_link import MavlinkLink
+
+    path = Path(path)
+    if not path.exists():
+        raise ReplayInputError(f"{path}: no such file")
+    scenario, n_cd, states, recorded = _recorded_exchanges(path)
+    rate = scenario.rate_hz
+    fs = scenario.swing_limit_rad
+    result = WireReplay(tolerance_rad=fs * 2.0**-23 if tolerance_rad is None else tolerance_rad)
+    link = MavlinkLink(Node.PLANT, f"udpin:127.0.0.1:{port}")
+    env = {k: v for k, v in os.environ.items() if k != "HIL_MAVLINK_KEY"}  # unsigned: a build may not sign
+    argv = _autopilot_argv(autopilot, f"udpout:127.0.0.1:{port}")
+    # Its output to a file, not a pipe: a build that logs every state would fill a pipe and stall.
+    err = tempfile.TemporaryFile(mode="w+")  # noqa: SIM115 - closed in the finally below
+    try:
+        proc = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=err, text=True)
+    except OSError as exc:
+        link.close()
+        err.close()
+        raise ReplayInputError(f"the autopilot command does not start: {argv[0]}: {exc.strerror}") from None
+    try:
+        _await_heartbeat(link, proc, err)
+        link.announce(fs, rate)
+        link.send(Heartbeat(Node.PLANT, Mode.RUNNING, Health.OK))
+        link.send(PlantAnnouncement(fs, rate))
+        t0_us = round(n_cd * 1e6 / rate)
+        flight = Guidance(*scenario.command.as_tuple(), t0_us)
+        if n_cd:
+            s0 = scenario.plant().state
+            link.send(Guidance(s0[2], s0[1], s0[0]))
+        link.send(flight)
+        for seq, values in states:
+            wire_seq = seq + n_cd
+            result.states += 1
+            link.send(VehicleState(wire_seq, round(wire_seq * 1e6 / rate), *values, 0))
+            answer = _await_answer(link, wire_seq)
+            if answer is None:
+                result.unanswered.append(seq)
+                continue
+            result.answered += 1
+            want = recorded.get(seq)
+            if want is None:
+                continue  # the recording lost this one's command: nothing to compare with
+            got = answer.deltas_rad
+            for ch, a, b in zip(CHANNELS, got, want):
+                result.max_difference_rad[ch] = max(result.max_difference_rad[ch], abs(a - b))
+            if result.first_divergence is None and any(abs(a - b) > result.tolerance_rad for a, b in zip(got, want)):
+                result.first_divergence = Divergence(seq, dict(zip(STATE_FIELDS, values)), want, got)
+        for _ in range(3):
+            link.send(Heartbeat(Node.PLANT, Mode.STOPPED, Health.OK))
+    finally:
+        try:
+            proc.wait(timeout=5.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5.0)
+        link.close()
+        err.close()
+    return result
+
+
+def _await_heartbeat(link: Any, proc: subprocess.Popen, stderr: Any) -> None:
+    deadline = time.monotonic() + HEARTBEAT_WAIT_S
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            stderr.seek(0)
+            err = stderr.read().strip().splitlines()
+            raise ReplayInputError(f"the autopilot exited with status {proc.returncode} before its first heartbeat"
+                                   + (f": {err[-1]}" if err else ""))
+        got = link.recv(0.1)
+        if got is not None and isinstance(got.message, Heartbeat) and got.message.node is Node.AUTOPILOT:
+            return
+    raise ReplayInputError(f"no heartbeat from the autopilot within {HEARTBEAT_WAIT_S:g} s")
+
+
+def _await_answer(link: Any, wire_seq: int) -> SwingCommand | None:
+    deadline = time.monotonic() + ANSWER_TIMEOUT_S
+    while (remaining := deadline - time.monotonic()) > 0:
+        got = link.recv(remaining)
+        if got is not None and isinstance(got.message, SwingCommand) and got.message.state_seq == wire_seq:
+            return got.message
+    return None
+
+
+def format_wire_replay(r: WireReplay) -> str:
+    lines = [f"replayed {r.states} states, answered {r.answered}"
+             + (f", {len(r.unanswered)} unanswered (first: state {r.unanswered[0]})" if r.unanswered else ""),
+             "largest difference per channel [rad]: "
+             + ", ".join(f"{ch} {v:.3g}" for ch, v in r.max_difference_rad.items())
+             + f" (tolerance {r.tolerance_rad:.3g})"]
+    d = r.first_divergence
+    if d is None:
+        lines.append("PASS: every answer within the tolerance of the recorded command" if r.passed else
+                     "FAIL: not every state was answered")
+    else:
+        state = ", ".join(f"{k} {v:.6g}" for k, v in d.state.items())
+        recorded = ", ".join(f"{v:.9g}" for v in d.recorded)
+        replayed = ", ".join(f"{v:.9g}" for v in d.replayed)
+        lines.append(f"FAIL: first diverging state {d.seq} ({state}): recorded {recorded}, replayed {replayed}")
+    return "\n".join(lines)
