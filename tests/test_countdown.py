@@ -149,3 +149,52 @@ def test_a_realtime_countdown_stays_out_of_the_flight(tmp_path, free_udp_port):
     summary = res["plant"]["countdown"]
     assert summary["periods"] == 200 and summary["answered"] <= 200
     assert res["plant"]["steps"] == 300
+
+
+def _fly_in_process(scenario, plant_link, ap_link):
+    """Plant and autopilot on two threads over the given pair; the states the plant sent."""
+    import threading
+
+    from autopilot.node import AutopilotNode, NodeConfig
+    from plant_server.server import PlantServer, ServerConfig
+
+    sent = []
+    plant_link.tap = lambda rec: sent.extend(m for m in rec.decoded if rec.direction == "tx"
+                                             and type(m).__name__ == "VehicleState")
+    node = AutopilotNode(ap_link, AutopilotConfig("pd"), NodeConfig(max_runtime_s=60))
+    t = threading.Thread(target=node.run, daemon=True)
+    t.start()
+    summary = PlantServer(scenario, plant_link, ServerConfig(mode="lockstep")).run()
+    t.join(30)
+    assert summary["outcome"] == "completed" and not t.is_alive()
+    return summary, sent
+
+
+@pytest.mark.parametrize("transport", ["memory", "can"])
+def test_the_step_applies_from_t0_on_a_link_without_a_guidance_time_too(transport):
+    """CAN's guidance frame has no room for a start time: the plant sends the step just before
+    the T-0 state. Over python-can's virtual bus (and the exact memory link, which carries the
+    time) the states from T-0 equal a run without a countdown."""
+    import uuid
+
+    from protocols.can_link import CanLink
+    from protocols.memory import MemoryLink
+
+    def pair():
+        if transport == "memory":
+            return MemoryLink.pair()
+        channel = f"cd-{uuid.uuid4().hex[:8]}"
+        return (CanLink(Node.PLANT, interface="virtual", channel=channel),
+                CanLink(Node.AUTOPILOT, interface="virtual", channel=channel))
+
+    base = replace(load_scenario("paper-nominal"), duration_s=0.3)
+    flights = {}
+    for countdown_s in (0.0, 0.05):
+        plant_link, ap_link = pair()
+        with plant_link, ap_link:
+            summary, sent = _fly_in_process(base.with_countdown(countdown_s), plant_link, ap_link)
+        n = summary["countdown"]["periods"] if summary["countdown"] else 0
+        assert [s.seq for s in sent] == list(range(n + 301))  # the wire counts from the first state
+        flights[countdown_s] = [(s.seq - n, s.phi_rad, s.psi_rad, s.theta_rad, s.w_z_rad_s) for s in sent[n:]]
+        assert all(s.theta_rad == 0.0 for s in sent[:n + 1])  # held through the countdown, up to T-0
+    assert flights[0.05] == flights[0.0]
