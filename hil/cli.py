@@ -260,6 +260,21 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return 0 if result.passed else 1
 
 
+def cmd_conformance(args: argparse.Namespace) -> int:
+    from hil.rig.conformance import format_conformance, run_conformance
+    from hil.rig.foreign import ForeignStartError
+    from protocols.mavlink_link import refuse_a_held_port
+
+    try:
+        refuse_a_held_port(f"udpin:127.0.0.1:{args.port}")
+        result = run_conformance(args.autopilot, args.port)
+    except (ForeignStartError, ValueError) as exc:
+        print(f"hil conformance: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    print(json.dumps(result.as_dict(), indent=2) if args.json else format_conformance(result))
+    return 0 if result.passed else 1
+
+
 def cmd_review(args: argparse.Namespace) -> int:
     from hil.rig import review
 
@@ -569,6 +584,17 @@ def build_parser() -> argparse.ArgumentParser:
                         "of the largest control)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_replay)
+
+    p = sub.add_parser("conformance", help="another autopilot build flown through the wire contract, clause by "
+                                           "clause (MAVLink)")
+    p.add_argument("--autopilot", required=True, metavar='"CMD ..."',
+                   help="the build to run; {url} or {port} in it are replaced, else "
+                        "'--transport mavlink --mavlink udpout:127.0.0.1:PORT' is appended")
+    p.add_argument("--transport", choices=["mavlink"], default="mavlink",
+                   help="MAVLink only so far (CAN: not built yet)")
+    p.add_argument("--port", type=port_number, default=14580, help="UDP port on 127.0.0.1 (default 14580)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_conformance)
 
     p = sub.add_parser("faults", help="fault-injection campaign: detection, failsafe, recovery, loss per fault")
     p.add_argument("--quick", action="store_true", help="fewer faults, shorter runs (about a minute)")

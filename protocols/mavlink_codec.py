@@ -73,6 +73,7 @@ _MODE_OF_STATUS = {mavlink2.MAV_STATE_UNINIT: Mode.INIT, mavlink2.MAV_STATE_BOOT
                    mavlink2.MAV_STATE_ACTIVE: Mode.RUNNING, mavlink2.MAV_STATE_CRITICAL: Mode.FAILSAFE,
                    mavlink2.MAV_STATE_EMERGENCY: Mode.FAILSAFE, mavlink2.MAV_STATE_POWEROFF: Mode.STOPPED,
                    mavlink2.MAV_STATE_FLIGHT_TERMINATION: Mode.STOPPED}
+MAX_SEQUENCE_STREAMS = 256
 _BAD_DATA_REASONS = (("Bad prefix", "garbage"), ("invalid MAVLink CRC", "bad_crc"),
                      ("invalid MAVLink message length", "wrong_length"), ("invalid incompat_flags", "bad_header"),
                      ("Invalid signature", "bad_signature"))
@@ -126,7 +127,9 @@ class MavlinkCodec:
         self.swing_full_scale_rad: float | None = None
         self.rate_hz: float | None = None
         self._states_sent = 0
-        self._last_seq: dict[tuple[int, int], CounterCheck] = {}
+        # Per sender and per source address: a rogue with the peer's ids at another address is
+        # another stream, and must not make the real peer's next packets look repeated.
+        self._last_seq: dict[tuple[int, int, Address], CounterCheck] = {}
         self.peer_events: list[tuple[str, str, int]] = []  # (peer, event, n), drained by the link
         # Set by the link: who may be obeyed, and the address the unit being decoded came from.
         self.binding: PeerBinding | None = None
@@ -339,9 +342,12 @@ class MavlinkCodec:
     def _check_sequence(self, peer: tuple[int, int], seq: int) -> Rejection | None:
         """Per-peer packet sequence: duplicates and late packets refused, gaps counted; a peer
         that restarted (its sequence advancing from elsewhere) is followed after 3 packets."""
-        check = self._last_seq.get(peer)
+        key = (*peer, self.rx_address)
+        check = self._last_seq.get(key)
         if check is None:
-            check = self._last_seq[peer] = CounterCheck(modulus=256, max_jump=128)
+            if len(self._last_seq) >= MAX_SEQUENCE_STREAMS:  # a flood of forged addresses stays bounded
+                self._last_seq.pop(next(iter(self._last_seq)))
+            check = self._last_seq[key] = CounterCheck(modulus=256, max_jump=128)
         name = f"mavlink:{peer[0]}/{peer[1]}"
         last = check.last
         reason, lost = check.check(seq)

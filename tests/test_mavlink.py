@@ -317,3 +317,21 @@ def test_fast_encoder_writes_the_bytes_pymavlink_writes(t_us, phi, psi, theta, w
     expected = ref2.hil_actuator_controls_encode(t_us, controls, reference_dialect.MAV_MODE_FLAG_HIL_ENABLED,
                                                  0).pack(ref2)
     assert ap.encode(SwingCommand(0, t_us, d, 0.0, 0.5 * FULL_SCALE, 7))[0] == bytes(expected)
+
+
+def test_a_rogue_with_the_plants_ids_elsewhere_does_not_make_the_plants_packets_look_repeated():
+    """Found by hil conformance: the packet sequence was tracked per (system, component) only,
+    so a rogue plant on another port, sending first, made the real plant's first packets
+    'duplicate' at the autopilot. It is tracked per source address too."""
+    from protocols.mavlink_codec import MavlinkCodec
+    from protocols.messages import Health, Heartbeat, Mode, Node
+
+    autopilot = MavlinkCodec(Node.AUTOPILOT)
+    rogue, plant = MavlinkCodec(Node.PLANT), MavlinkCodec(Node.PLANT)
+    beat = Heartbeat(Node.PLANT, Mode.RUNNING, Health.OK)
+    autopilot.rx_address = ("127.0.0.1", 40000)
+    for _ in range(4):
+        assert isinstance(autopilot.decode_datagram(rogue.encode(beat)[0])[0], Heartbeat)
+    autopilot.rx_address = ("127.0.0.1", 14560)
+    got = [autopilot.decode_datagram(plant.encode(beat)[0])[0] for _ in range(4)]
+    assert all(isinstance(g, Heartbeat) for g in got), got

@@ -15,10 +15,6 @@ precision passes with a difference of 0.
 
 from __future__ import annotations
 
-import os
-import shlex
-import subprocess
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from hil.offline.replay import ReplayError, recorded_setup
+from hil.rig.foreign import ForeignAutopilot, ForeignStartError, start_autopilot
 from logs.recording import NotARecording, read_recording
 from protocols.messages import Guidance, Health, Heartbeat, Mode, Node, PlantAnnouncement, SwingCommand, VehicleState
 
@@ -96,14 +93,6 @@ def _recorded_exchanges(path: Path) -> tuple[Any, int, list[tuple[int, tuple[flo
     return scenario, run.countdown.periods if run.countdown else 0, sorted(states.items()), commands
 
 
-def _autopilot_argv(command: str, url: str) -> list[str]:
-    """The build's command line: `{url}` (or `{port}`) replaced; without either, the rig's own
-    flags are appended (`--transport mavlink --mavlink URL`, as the Python autopilot takes)."""
-    if "{url}" in command or "{port}" in command:
-        return shlex.split(command.replace("{url}", url).replace("{port}", url.rsplit(":", 1)[1]))
-    return [*shlex.split(command), "--transport", "mavlink", "--mavlink", url]
-
-
 def replay_over_wire(path: str | Path, autopilot: str, port: int, tolerance_rad: float | None = None,
                      log: Any = None) -> WireReplay:
     """Send the recording's states to the autopilot started by `autopilot`, compare its answers."""
@@ -117,18 +106,13 @@ def replay_over_wire(path: str | Path, autopilot: str, port: int, tolerance_rad:
     fs = scenario.swing_limit_rad
     result = WireReplay(tolerance_rad=fs * 2.0**-23 if tolerance_rad is None else tolerance_rad)
     link = MavlinkLink(Node.PLANT, f"udpin:127.0.0.1:{port}")
-    env = {k: v for k, v in os.environ.items() if k != "HIL_MAVLINK_KEY"}  # unsigned: a build may not sign
-    argv = _autopilot_argv(autopilot, f"udpout:127.0.0.1:{port}")
-    # Its output to a file, not a pipe: a build that logs every state would fill a pipe and stall.
-    err = tempfile.TemporaryFile(mode="w+")  # noqa: SIM115 - closed in the finally below
     try:
-        proc = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=err, text=True)
-    except OSError as exc:
+        build = start_autopilot(autopilot, port)
+    except ForeignStartError as exc:
         link.close()
-        err.close()
-        raise ReplayInputError(f"the autopilot command does not start: {argv[0]}: {exc.strerror}") from None
+        raise ReplayInputError(str(exc)) from None
     try:
-        _await_heartbeat(link, proc, err)
+        await_heartbeat(link, build)
         link.announce(fs, rate)
         link.send(Heartbeat(Node.PLANT, Mode.RUNNING, Health.OK))
         link.send(PlantAnnouncement(fs, rate))
@@ -158,28 +142,23 @@ def replay_over_wire(path: str | Path, autopilot: str, port: int, tolerance_rad:
         for _ in range(3):
             link.send(Heartbeat(Node.PLANT, Mode.STOPPED, Health.OK))
     finally:
-        try:
-            proc.wait(timeout=5.0)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5.0)
+        build.stop()
         link.close()
-        err.close()
     return result
 
 
-def _await_heartbeat(link: Any, proc: subprocess.Popen, stderr: Any) -> None:
-    deadline = time.monotonic() + HEARTBEAT_WAIT_S
+def await_heartbeat(link: Any, build: ForeignAutopilot, timeout_s: float = HEARTBEAT_WAIT_S) -> None:
+    """Until the build's first heartbeat (ReplayInputError if it exits or stays silent)."""
+    deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            stderr.seek(0)
-            err = stderr.read().strip().splitlines()
-            raise ReplayInputError(f"the autopilot exited with status {proc.returncode} before its first heartbeat"
-                                   + (f": {err[-1]}" if err else ""))
+        if build.process.poll() is not None:
+            words = build.last_words()
+            raise ReplayInputError(f"the autopilot exited with status {build.process.returncode} before its first "
+                                   "heartbeat" + (f": {words}" if words else ""))
         got = link.recv(0.1)
         if got is not None and isinstance(got.message, Heartbeat) and got.message.node is Node.AUTOPILOT:
             return
-    raise ReplayInputError(f"no heartbeat from the autopilot within {HEARTBEAT_WAIT_S:g} s")
+    raise ReplayInputError(f"no heartbeat from the autopilot within {timeout_s:g} s")
 
 
 def _await_answer(link: Any, wire_seq: int) -> SwingCommand | None:

@@ -1,0 +1,50 @@
+"""The Python autopilot with one clause of the wire contract broken on purpose, for the
+conformance tests: `python broken_autopilot.py KIND AUTOPILOT-ARGS...`."""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import replace
+
+import autopilot.guidance
+import autopilot.node
+from autopilot.cli import main
+
+kind = sys.argv.pop(1)
+node = autopilot.node.AutopilotNode
+answer = node._answer
+
+if kind == "answers-twice":
+    def twice(self, state):
+        answer(self, state)
+        answer(self, state)
+    node._answer = twice
+elif kind == "no-clip":
+    def unclipped(self, state):
+        fs = self.full_scale_rad
+        self.full_scale_rad = 1e9  # clips to a full scale of its own, then scales by the announced one
+        try:
+            answer(self, state)
+        finally:
+            self.full_scale_rad = fs
+    node._answer = unclipped
+elif kind == "guidance-at-once":
+    add = autopilot.guidance.GuidanceSchedule.add
+    autopilot.guidance.GuidanceSchedule.add = lambda self, g: add(self, replace(g, from_time_us=0))
+elif kind == "binds-to-anyone":
+    import protocols.mavlink_link
+
+    init = protocols.mavlink_link.MavlinkLink.__init__
+
+    def any_plant(self, *args, **kw):
+        init(self, *args, **kw)
+        self.binding.expect_address = None  # the first plant heartbeat from anywhere
+    protocols.mavlink_link.MavlinkLink.__init__ = any_plant
+elif kind == "accepts-duplicates":
+    import protocols.mavlink_codec
+
+    protocols.mavlink_codec.MavlinkCodec._check_sequence = lambda self, peer, seq: None
+else:
+    raise SystemExit(f"unknown break {kind!r}")
+
+sys.exit(main())
