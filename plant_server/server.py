@@ -177,6 +177,7 @@ class PlantServer:
         s0 = self.plant.state
         self.guidance = Guidance(s0[2], s0[1], s0[0]) if n else self._flight_guidance
         self._k = -n  # the period being flown (negative: the countdown)
+        self._scratch = scenario.plant() if n else None  # flown through the countdown to keep its path warm
         self.stats = RunStats()
         self.stop_requested: str | None = None
         self.mode = Mode.INIT
@@ -421,15 +422,30 @@ class PlantServer:
         self.countdown.periods += 1
         self.countdown.answered += answered
         self._countdown_silent = not answered
+        self._keep_warm()
         if self._period_start_ns:  # realtime, arrival rule: the next period starts at this deadline
             self._period_start_ns = self._pacer.deadline_ns - self._pacer.period_ns
 
+    def _keep_warm(self) -> None:
+        """Fly a scratch plant's period, split by a command as T-0's will be, and discard it: a
+        step path left unused through the countdown ran its first period some 80-300 us slower
+        (cold caches), which lengthened the first command in effect: the PD's 357 rad kick."""
+        try:
+            self._scratch.step_timed(((0.5 * self.period_s, (0.0, 0.0, 0.0)),))
+        except ModelDomainError:
+            self._scratch = self.scenario.plant()
+
     def _lift_off(self) -> None:
-        """T-0: the flight's guidance from this state on (sent just before it: on a link that
-        carries no start time it applies from the next state read), the deadlines' count
-        starts again, and the vehicle is released by the next step."""
+        """T-0, before its state goes out: the flight's guidance from this state on. A link that
+        carries a guidance's start time (MAVLink) has had it since the countdown; on one that
+        does not (CAN) it goes now, just before the state, and applies from the next state read.
+        Nothing else here: whatever delays the T-0 state lengthens the first command in effect."""
         self.guidance = self._flight_guidance
-        self.link.send(self.guidance)
+        if not self.link.guidance_carries_time:
+            self.link.send(self.guidance)
+
+    def _lifted_off(self) -> None:
+        """T-0, its state sent: the deadlines' count starts again from T-0's period."""
         if self.config.mode == "realtime":
             self.countdown.pacer, self._pacer.stats = self._pacer.stats, PacerStats()
         self._status_mark = (self._status_mark[0], 0, 0)
@@ -573,6 +589,8 @@ class PlantServer:
                     self._lift_off()
                     start, cpu_start = time.monotonic(), time.process_time()
                 self._publish(k)
+                if k == 0 and self.countdown_periods:
+                    self._lifted_off()
                 if self.config.mode == "lockstep":
                     self._lockstep_period(k)
                     self._periodic()
