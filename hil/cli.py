@@ -246,33 +246,35 @@ def cmd_rehearse(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_replay(args: argparse.Namespace) -> int:
-    from hil.rig.wire_replay import ReplayInputError, format_wire_replay, replay_over_wire
+def _check_a_build(command: str, args: argparse.Namespace, check: Any, text: Any) -> int:
+    """hil replay and hil conformance: the port refused if held, the check run, its result
+    printed (text or JSON); exit 0 passed, 1 failed, 2 for what stopped it from starting."""
+    from hil.rig.foreign import ForeignStartError
+    from hil.rig.wire_replay import ReplayInputError
     from protocols.mavlink_link import refuse_a_held_port
 
     try:
         refuse_a_held_port(f"udpin:127.0.0.1:{args.port}")
-        result = replay_over_wire(args.recording, args.autopilot, args.port, args.tolerance_rad)
-    except (ReplayInputError, ScenarioError, ValueError) as exc:
-        print(f"hil replay: {exc}", file=sys.stderr)
+        result = check()
+    except (ForeignStartError, ReplayInputError, ScenarioError, ValueError) as exc:
+        print(f"hil {command}: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    print(json.dumps(result.as_dict(), indent=2) if args.json else format_wire_replay(result))
+    print(json.dumps(result.as_dict(), indent=2) if args.json else text(result))
     return 0 if result.passed else 1
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from hil.rig.wire_replay import format_wire_replay, replay_over_wire
+
+    return _check_a_build("replay", args, lambda: replay_over_wire(args.recording, args.autopilot, args.port,
+                                                                   args.tolerance_rad), format_wire_replay)
 
 
 def cmd_conformance(args: argparse.Namespace) -> int:
     from hil.rig.conformance import format_conformance, run_conformance
-    from hil.rig.foreign import ForeignStartError
-    from protocols.mavlink_link import refuse_a_held_port
 
-    try:
-        refuse_a_held_port(f"udpin:127.0.0.1:{args.port}")
-        result = run_conformance(args.autopilot, args.port)
-    except (ForeignStartError, ValueError) as exc:
-        print(f"hil conformance: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    print(json.dumps(result.as_dict(), indent=2) if args.json else format_conformance(result))
-    return 0 if result.passed else 1
+    return _check_a_build("conformance", args, lambda: run_conformance(args.autopilot, args.port),
+                          format_conformance)
 
 
 def cmd_review(args: argparse.Namespace) -> int:
