@@ -37,3 +37,9 @@ def recorder_flags(backlog_max_bytes: int) -> list[str]:
     return [f"the recorder fell behind: the plant held up to {backlog_max_bytes / 2**20:.1f} MiB of records for "
             "it (its memory grows while it does; past the backlog limit records are dropped)"]
 
+
+
+def wrap_flags(transport: str, times: int) -> list[str]:
+    """The attitude sent past what the wire carries as itself (the plant's attitude_wrapped)."""
+    return [f"the attitude left what {transport} carries as itself {times} time(s) (a half turn: "
+            "docs/wire-contract.md): the autopilot saw it 2 pi away and flew on that"] if times else []

@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 
-from logs.flags import failsafe_flags, timing_flags
+from logs.flags import failsafe_flags, timing_flags, wrap_flags
 from logs.percentiles import percentiles_us
 from logs.recording import Countdown, RunData
 from logs.step_metrics import StepMetrics, step_metrics
@@ -14,7 +14,8 @@ from logs.step_metrics import StepMetrics, step_metrics
 CHANNEL_ANGLE = {"pitch": "theta_rad", "yaw": "psi_rad", "roll": "phi_rad"}
 CHANNEL_DEFLECTION = {"pitch": "delta_theta_rad", "yaw": "delta_psi_rad", "roll": "delta_phi_rad"}
 TIMELINE_KINDS = ("autopilot_connected", "watchdog_stale", "late_command", "command_timeout", "failsafe_engaged",
-                  "failsafe_cleared", "heartbeat_lost", "heartbeat_recovered", "model_domain_error")
+                  "failsafe_cleared", "heartbeat_lost", "heartbeat_recovered", "model_domain_error",
+                  "attitude_wrapped", "lift_off")
 
 
 def _unique(a: np.ndarray) -> np.ndarray:
@@ -210,5 +211,6 @@ def run_results(run: RunData) -> dict[str, Any]:
         "loop": loop,
         "events": timeline(run),
         "warnings": list(run.warnings),
-        "flags": failsafe_flags(loop["failsafe_steps"], loop["steps"]) + timing,
+        "flags": failsafe_flags(loop["failsafe_steps"], loop["steps"]) + timing + wrap_flags(
+            run.run.get("transport", "the wire"), sum(1 for e in run.events if e.get("kind") == "attitude_wrapped")),
     }

@@ -43,7 +43,14 @@ import time
 from dataclasses import dataclass, field, replace
 from typing import Any, TextIO
 
-from logs.flags import MISS_FLAG_SHARE, RECORDER_BEHIND_BYTES, failsafe_flags, recorder_flags, timing_flags
+from logs.flags import (
+    MISS_FLAG_SHARE,
+    RECORDER_BEHIND_BYTES,
+    failsafe_flags,
+    recorder_flags,
+    timing_flags,
+    wrap_flags,
+)
 from logs.percentiles import percentiles_us
 from logs.recorder import Recorder
 from logs.schemas import StepRecord, actuation, true_state_document
@@ -66,6 +73,7 @@ from protocols.messages import (
     SwingCommand,
     VehicleState,
 )
+from protocols.validate import attitude_leaves_the_wire
 from rig_support.streaming_stats import StreamingQuantiles
 
 MODES = ("realtime", "lockstep")
@@ -147,6 +155,7 @@ class RunStats:
     late_commands: int = 0  # arrived answering an older state than one already applied: discarded
     watchdog_stale: int = 0  # realtime: the newest command was too old; failsafe engaged
     clipped_commands: int = 0  # applied commands the autopilot flagged as clipped to full scale (CAN)
+    attitude_wrapped: int = 0  # times the sent attitude left the range the wire carries as itself
     behind_windows: int = 0  # realtime status windows with more than MISS_FLAG_SHARE of their periods late
     windows: int = 0
     # Per channel: periods saturated (at the position limit, or commanded at full scale).
@@ -202,6 +211,7 @@ class PlantServer:
         self._status_mark = (time.monotonic(), 0, 0)  # (when, step, deadline misses) at the last status
         self._behind = False
         self._countdown_silent = False  # the last countdown state went unanswered
+        self._wrapped = False  # the attitude just sent is beyond what the wire carries as itself
         self._recorder_behind = False
         self._cpu_s = 0.0
         self._pacer = RealtimePacer(self.period_s)
@@ -351,6 +361,12 @@ class PlantServer:
         t = self.link.send(state)
         if self.recorder is not None:
             self.recorder.commit()  # now, while the autopilot computes its answer (never blocks)
+        if attitude_leaves_the_wire(self.link.transport, s[0], s[1], s[2]) != self._wrapped:
+            self._wrapped = not self._wrapped
+            if self._wrapped:
+                self.stats.attitude_wrapped += 1
+                self._event("attitude_wrapped", seq=k, detail=f"phi/psi/theta {s[0]:.3f}/{s[1]:.3f}/{s[2]:.3f} rad: "
+                            f"past what {self.link.transport} carries as itself, the autopilot sees it 2 pi away")
         self._state_tx_ns[k] = t
         if len(self._state_tx_ns) > 4096:
             self._state_tx_ns.pop(next(iter(self._state_tx_ns)))
@@ -660,6 +676,7 @@ class PlantServer:
             "position_limit_counts": self.plant.saturation_counts,
             "rate_limit_counts": self.plant.rate_limit_counts,
             "clipped_commands": self.stats.clipped_commands,
+            "attitude_wrapped": self.stats.attitude_wrapped,
             "countdown": {**self.countdown.summary(self.period_s),
                           # Its measurements draw from the sensors' noise: from T-0 a run with a
                           # countdown then measures other samples than one without.
@@ -681,6 +698,7 @@ class PlantServer:
                            f"status windows ({self.config.status_period_s:g} s each)")
         if self.recorder is not None:
             out += recorder_flags(self.recorder.backlog_max_bytes)
+        out += wrap_flags(self.link.transport, self.stats.attitude_wrapped)
         cd = self.countdown
         if cd.periods and cd.answered < cd.periods:
             out.append(f"the autopilot answered {cd.answered} of the countdown's {cd.periods} states: "

@@ -96,3 +96,28 @@ def guidance_problem(transport: str, pitch_rad: float, yaw_rad: float, roll_rad:
             span = f"within (-{limit:.4f}, {limit:.4f})" if strict else f"within [-{limit:.4f}, {limit:.4f}]"
             return key, f"{value:g} rad cannot travel on {transport} as itself: it must be {span}"
     return None
+
+
+def angles_as_carried(transport: str, phi_rad: float, psi_rad: float, theta_rad: float) -> tuple[float, float, float]:
+    """(phi, psi, theta) as the autopilot receives them over `transport`, to float64: MAVLink
+    carries the attitude as a quaternion, so the angles come back from its Euler decomposition
+    (theta and phi in (-pi, pi], psi in [-pi/2, pi/2]); CAN wraps each angle to [-pi, pi); the
+    in-memory link carries them as they are. A vehicle that pitches past pi is seen 2 pi away."""
+    if transport == "mavlink":
+        from protocols.quaternion import euler_to_quaternion, quaternion_to_euler
+
+        return quaternion_to_euler(euler_to_quaternion(phi_rad, psi_rad, theta_rad))
+    if transport == "can":
+        from protocols.can_codec import wrap_angle
+
+        return wrap_angle(phi_rad), wrap_angle(psi_rad), wrap_angle(theta_rad)
+    return phi_rad, psi_rad, theta_rad
+
+
+def attitude_leaves_the_wire(transport: str, phi_rad: float, psi_rad: float, theta_rad: float) -> bool:
+    """Whether the wire cannot carry this attitude as itself (cheap: the plant asks every period)."""
+    if transport == "memory":
+        return False
+    half_turn = math.pi
+    yaw_limit = math.pi / 2 if transport == "mavlink" else math.pi
+    return abs(theta_rad) > half_turn or abs(phi_rad) > half_turn or abs(psi_rad) > yaw_limit

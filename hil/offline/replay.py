@@ -4,8 +4,9 @@ The check that the realtime plant did what it says: the scenario and the control
 configuration, when the rehearsal recorded one) come from the recording's metadata; the
 autopilot is re-run on the states it answered, in the order and with the time steps it saw;
 each of its commands takes effect in the period and at the offset the plant recorded, failsafe
-commands included. The replayed trajectory must equal the recorded one to the precision of
-the wire (float32 on MAVLink and CAN).
+commands included. It sees the angles as the wire carried them (wrapped past a half turn). The
+replayed trajectory must equal the recorded one to the precision of the wire (float32 on
+MAVLink and CAN).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from logs.loop_metrics import CHANNEL_ANGLE
 from logs.recording import RunData
 from logs.step_metrics import StepMetrics, step_metrics
 from plant_server.scenario import Scenario, scenario_from_dict
+from protocols.validate import angles_as_carried
 
 ANGLE_INDEX = {"phi_rad": 0, "psi_rad": 1, "theta_rad": 2}
 
@@ -113,9 +115,12 @@ def replay(run: RunData) -> Replay:
                 dt = k * period - previous_time_s if previous_time_s is not None else period
                 autopilot((s0[2], s0[1], s0[0]), angles, dt)
                 previous_time_s = k * period
+    transport = run.run.get("transport", "memory")
     for k in range(n_steps + 1):
         states.append(plant.state)
         m = plant.measure()
+        # What the autopilot received: past a half turn the wire's Euler angles wrap.
+        m = (*angles_as_carried(transport, m[0], m[1], m[2]), *m[3:])
         if k in answered_set:
             # As the autopilot node: sample 0 keeps the derivative kick, joining later primes.
             if previous_time_s is None and k != 0:

@@ -59,6 +59,7 @@ def explain(run: RunData) -> dict[str, Any] | None:
                    tolerance_rad=tolerance, agrees=re.max_angle_error_rad <= tolerance)
     out["seconds"] = time.perf_counter() - t0
     ref = dict(zip(CHANNEL_ANGLE, scenario.command.as_tuple()))
+    out["wrapped"] = any(e.get("kind") == "attitude_wrapped" for e in run.events)
     out["lines"] = [_line(ch, out) for ch in CHANNEL_ANGLE if ref[ch] != 0.0 and offline[ch]["overshoot"] is not None]
     out["flags"] = [] if re is None or out["agrees"] else [
         f"flown and re-flown at the recorded delays disagree by {re.max_angle_error_rad:.3g} rad (the wire's "
@@ -76,7 +77,9 @@ def _line(channel: str, e: dict[str, Any]) -> str:
     verdict = f"agrees to {e['max_angle_error_rad']:.1g} rad" if e["agrees"] else \
         f"DISAGREES by {e['max_angle_error_rad']:.3g} rad"
     return (f"{channel} overshoot: flown {flown:.4f}; re-flown at the recorded delays {reflown:.4f} ({verdict}); "
-            f"offline, no delay {off:.4f}: the loop's timing moved the overshoot by {reflown - off:+.4f}")
+            f"offline, no delay {off:.4f}: " + (
+                f"the attitude wrapped on the wire, which the offline run does not model ({reflown - off:+.4f})"
+                if e.get("wrapped") else f"the loop's timing moved the overshoot by {reflown - off:+.4f}"))
 
 
 def format_explanation(e: dict[str, Any]) -> str:
