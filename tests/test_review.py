@@ -170,7 +170,10 @@ def test_truncated_mid_chunk_keeps_the_chunks_before(tmp_path, capsys, free_udp_
     from hil.rig.rehearse import Rehearsal, run_rehearsal
 
     rec = tmp_path / "run.mcap"
-    run_rehearsal(Rehearsal("paper-nominal", "mavlink", "lockstep", "pd", str(rec), free_udp_port, quiet=True))
+    # Realtime, so the run lasts its 2.5 s of wall time whatever the machine (a chunk a second):
+    # a lockstep run on a fast idle machine ended inside its first chunk.
+    run_rehearsal(Rehearsal("paper-nominal", "mavlink", "realtime", "pd", str(rec), free_udp_port,
+                            duration_s=2.5, quiet=True))
     from mcap.reader import make_reader
 
     with rec.open("rb") as f:
@@ -181,7 +184,7 @@ def test_truncated_mid_chunk_keeps_the_chunks_before(tmp_path, capsys, free_udp_
     cut.write_bytes(rec.read_bytes()[: second.chunk_start_offset + second.chunk_length // 2])
     status, doc = review_json(capsys, cut)
     assert status == EXIT_PARTIAL and doc["loop"]["latency"]["samples"] > 0
-    assert doc["loop"]["states_sent"] < 3001
+    assert doc["loop"]["states_sent"] < 2501
 
 
 @pytest.mark.parametrize(("content", "status", "message"), [
