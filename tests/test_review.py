@@ -178,10 +178,10 @@ def test_truncated_mid_chunk_keeps_the_chunks_before(tmp_path, capsys, free_udp_
 
     with rec.open("rb") as f:
         chunks = make_reader(f).get_summary().chunk_indexes
-    assert len(chunks) >= 2
-    second = chunks[1]
+    assert len(chunks) >= 3  # the countdown's second, then the flight's
+    third = chunks[2]
     cut = tmp_path / "cut.mcap"
-    cut.write_bytes(rec.read_bytes()[: second.chunk_start_offset + second.chunk_length // 2])
+    cut.write_bytes(rec.read_bytes()[: third.chunk_start_offset + third.chunk_length // 2])
     status, doc = review_json(capsys, cut)
     assert status == EXIT_PARTIAL and doc["loop"]["latency"]["samples"] > 0
     assert doc["loop"]["states_sent"] < 2501
