@@ -25,7 +25,7 @@ def conformance(command: str, port: int) -> tuple[int, dict]:
 
 def test_the_python_autopilot_passes_every_clause(free_udp_port):
     status, doc = conformance(AUTOPILOT, free_udp_port)
-    assert len(doc["clauses"]) == 8
+    assert len(doc["clauses"]) == 9
     # The answers' timing is a figure load can move (a busy machine can hold a median answer past
     # a period): that alone may fail; every other clause must pass.
     failed = [c for c in doc["clauses"] if not c["passed"]]
@@ -40,6 +40,7 @@ def test_the_python_autopilot_passes_every_clause(free_udp_port):
     ("guidance-at-once", "follows a guidance change"),
     ("binds-to-anyone", "binds to its plant only"),
     ("accepts-duplicates", "survives lost, duplicated and reordered states"),
+    ("never-follows-a-restart", "follows a plant restart"),
     ("keep-running", "stops on the plant's STOPPED"),
 ])
 def test_a_broken_autopilot_fails_the_clause_it_breaks(free_udp_port, kind, clause):

@@ -59,11 +59,22 @@ class _Plant:
     """The rig's side: a plant link, the states it sent, the answers it got."""
 
     def __init__(self, port: int) -> None:
-        from protocols.mavlink_link import MavlinkLink
-
-        self.link = MavlinkLink(Node.PLANT, f"udpin:127.0.0.1:{port}")
+        self.port = port
+        self.link = self._open()
         self.seq = 0  # the next state to send
         self.last_latency_ns = 0
+
+    def _open(self) -> Any:
+        from protocols.mavlink_link import MavlinkLink
+
+        return MavlinkLink(Node.PLANT, f"udpin:127.0.0.1:{self.port}")
+
+    def restart(self) -> None:
+        """As a plant process that died and was started again: a new socket on the same port,
+        its packet sequence from 0, its states from 0, no peer bound yet."""
+        self.link.close()
+        self.link = self._open()
+        self.seq = 0
 
     def state(self, seq: int, theta_rad: float = 0.0) -> VehicleState:
         return VehicleState(seq, round(seq * 1e6 / RATE_HZ), 0.0, 0.0, theta_rad, 0.0, 0.0, 0.0)
@@ -267,6 +278,30 @@ def _malformed(_build: ForeignAutopilot, plant: _Plant) -> Clause:
                      f"answers to {moved}" if moved else "the next valid state went unanswered"))
 
 
+def _restart(build: ForeignAutopilot, plant: _Plant) -> Clause:
+    """The plant dies mid-run (no STOPPED) and a new one starts on the same port: heartbeats in
+    WAITING, the announcement, the guidance, then states from 0; they must be answered."""
+    name = "follows a plant restart"
+    plant.restart()
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline and plant.link.binding.peer is None:
+        got = plant.link.recv(0.2)  # the build heartbeats at 1 Hz: the new plant binds to it
+        if got is None or not isinstance(got.message, Heartbeat):
+            continue
+    if plant.link.binding.peer is None:
+        return Clause(name, False, "no heartbeat from the build within 5 s of the restart")
+    for _ in range(4):  # a restarted sender's packets count from 0: a receiver follows after a few
+        plant.link.send(Heartbeat(Node.PLANT, Mode.WAITING, Health.OK))
+        time.sleep(0.02)
+    _announce(plant)
+    got = [plant.exchange(k) for k in range(5)]
+    plant.seq = 5
+    answered = [k for k, c in enumerate(got) if c is not None]
+    ok = answered[-3:] == [2, 3, 4] if answered else False
+    return Clause(name, ok, f"states 0-4 of the new run: answered {answered}" + ("" if ok else
+                  ": it did not take up the new plant's run"))
+
+
 def _stops(build: ForeignAutopilot, plant: _Plant) -> Clause:
     name = "stops on the plant's STOPPED"
     for _ in range(3):
@@ -284,7 +319,8 @@ def _stops(build: ForeignAutopilot, plant: _Plant) -> Clause:
 
 
 CLAUSES: tuple[Callable[[ForeignAutopilot, _Plant], Clause], ...] = (
-    _heartbeat, _rogue, _every_state, _full_scale, _guidance_change, _lost_duplicated_reordered, _malformed, _stops)
+    _heartbeat, _rogue, _every_state, _full_scale, _guidance_change, _lost_duplicated_reordered, _malformed, _restart,
+    _stops)
 
 
 def run_conformance(command: str, port: int) -> Conformance:

@@ -44,6 +44,10 @@ elif kind == "accepts-duplicates":
     import protocols.mavlink_codec
 
     protocols.mavlink_codec.MavlinkCodec._check_sequence = lambda self, peer, seq: None
+elif kind == "never-follows-a-restart":
+    import protocols.e2e
+
+    protocols.e2e.RESYNC_AFTER_REJECTIONS = 10**9  # a sender whose sequence starts again is refused
 else:
     raise SystemExit(f"unknown break {kind!r}")
 
