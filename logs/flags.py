@@ -41,5 +41,7 @@ def recorder_flags(backlog_max_bytes: int) -> list[str]:
 
 def wrap_flags(transport: str, times: int) -> list[str]:
     """The attitude sent past what the wire carries as itself (the plant's attitude_wrapped)."""
+    if not times:
+        return []
     return [f"the attitude left what {transport} carries as itself {times} time(s) (a half turn: "
-            "docs/wire-contract.md): the autopilot saw it 2 pi away and flew on that"] if times else []
+            "docs/wire-contract.md): the autopilot saw other angles (2 pi away in pitch or roll) and flew on them"]

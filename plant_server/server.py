@@ -321,11 +321,15 @@ class PlantServer:
                 self._arrivals.add(got.rx_time_ns, msg.state_seq, msg)  # type: ignore[arg-type]
             return msg
         if isinstance(msg, Heartbeat) and msg.node is Node.AUTOPILOT:
-            if self._autopilot_lost:
+            was_lost = self._autopilot_lost
+            if was_lost:
                 self._autopilot_lost = False
-                self._event("heartbeat_recovered", seq=self.plant.step_index)
-            if self._autopilot_seen_ns is None or self._autopilot_lost or msg.mode in (Mode.INIT, Mode.WAITING):
-                self._send_announcements()  # a (re)started autopilot needs scale and reference
+                self._event("heartbeat_recovered", seq=self._k)
+            if self._autopilot_seen_ns is None or was_lost or msg.mode in (Mode.INIT, Mode.WAITING):
+                # A (re)started autopilot, or one back after its heartbeats stopped, needs scale
+                # and reference now. (Until 2026-12-19 the flag was cleared before this test, so
+                # one that came back got them only with the next periodic sends.)
+                self._send_announcements()
             self._autopilot_seen_ns = got.rx_time_ns
         return None
 
@@ -366,7 +370,7 @@ class PlantServer:
             if self._wrapped:
                 self.stats.attitude_wrapped += 1
                 self._event("attitude_wrapped", seq=k, detail=f"phi/psi/theta {s[0]:.3f}/{s[1]:.3f}/{s[2]:.3f} rad: "
-                            f"past what {self.link.transport} carries as itself, the autopilot sees it 2 pi away")
+                            f"past what {self.link.transport} carries as itself: the autopilot sees other angles")
         self._state_tx_ns[k] = t
         if len(self._state_tx_ns) > 4096:
             self._state_tx_ns.pop(next(iter(self._state_tx_ns)))

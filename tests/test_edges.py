@@ -119,6 +119,29 @@ def test_a_restarted_autopilot_gets_the_announcement_and_the_reference_again():
     assert heard() == [Heartbeat, PlantAnnouncement, Guidance]
 
 
+def test_an_autopilot_back_after_its_heartbeats_stopped_gets_the_announcement_at_once():
+    """Found by a read of the wire contract: the lost flag was cleared before it was tested, so
+    an autopilot whose heartbeats came back (RUNNING) waited for the periodic sends."""
+    scenario = load_scenario("paper-nominal")
+    plant_link, ap_link = MemoryLink.pair()
+    server = PlantServer(scenario, plant_link, ServerConfig(mode="lockstep"))
+
+    def heard() -> list[type]:
+        out = []
+        while (got := ap_link.recv(0.05)) is not None:
+            out.append(type(got.message))
+        return out
+
+    ap_link.send(Heartbeat(Node.AUTOPILOT, Mode.WAITING, Health.OK))
+    server._handle_one(1.0)
+    assert heard() == [Heartbeat, PlantAnnouncement, Guidance]
+    server._autopilot_lost = True  # as _periodic sets it after heartbeat_lost_after_s of silence
+    ap_link.send(Heartbeat(Node.AUTOPILOT, Mode.RUNNING, Health.OK))
+    server._handle_one(1.0)
+    assert heard() == [Heartbeat, PlantAnnouncement, Guidance]
+    assert not server._autopilot_lost
+
+
 def test_the_no_autopilot_message_names_what_was_heard(free_udp_port):
     from pymavlink import mavutil
 
