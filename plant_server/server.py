@@ -266,7 +266,8 @@ class PlantServer:
         k, misses = self._k, self._pacer.stats.misses
         self._status_mark = (now, k, misses)
         window_misses = misses - m0
-        if self.config.mode == "realtime" and k > k0:
+        # Judged from T-0 on: the countdown's deadlines are its own (CountdownStats).
+        if self.config.mode == "realtime" and k > k0 >= 0:
             self.stats.windows += 1
             behind = window_misses > MISS_FLAG_SHARE * (k - k0)
             self.stats.behind_windows += behind
@@ -468,7 +469,7 @@ class PlantServer:
         """T-0, its state sent: the deadlines' count starts again from T-0's period."""
         if self.config.mode == "realtime":
             self.countdown.pacer, self._pacer.stats = self._pacer.stats, PacerStats()
-        self._status_mark = (self._status_mark[0], 0, 0)
+        self._status_mark = (time.monotonic(), 0, 0)  # the first flight window starts here
         self._event("lift_off", seq=0, detail=f"after a countdown of {self.countdown_periods} periods, "
                                                f"{self.countdown.answered} answered")
 
@@ -585,7 +586,7 @@ class PlantServer:
         """Wait for the autopilot, run the scenario, return the summary (raises NoAutopilot)."""
         self.wait_for_autopilot()
         self._next_status = time.monotonic() + self.config.status_period_s
-        self._status_mark = (time.monotonic(), 0, 0)
+        self._status_mark = (time.monotonic(), -self.countdown_periods, 0)
         self.mode = Mode.RUNNING
         self.link.send(Heartbeat(Node.PLANT, self.mode, Health.OK))
         n = self.scenario.steps

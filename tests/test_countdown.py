@@ -198,3 +198,23 @@ def test_the_step_applies_from_t0_on_a_link_without_a_guidance_time_too(transpor
         flights[countdown_s] = [(s.seq - n, s.phi_rad, s.psi_rad, s.theta_rad, s.w_z_rad_s) for s in sent[n:]]
         assert all(s.theta_rad == 0.0 for s in sent[:n + 1])  # held through the countdown, up to T-0
     assert flights[0.05] == flights[0.0]
+
+
+def test_the_countdown_is_never_judged_as_flight_windows():
+    """The status windows (and their 'flown behind its clock' flag) count from T-0: a 2.2 s
+    countdown and 0.3 s of flight hold no whole flight window, whatever the countdown's misses."""
+    import threading
+
+    from autopilot.node import AutopilotNode, NodeConfig
+    from plant_server.server import PlantServer, ServerConfig
+    from protocols.memory import MemoryLink
+
+    plant_link, ap_link = MemoryLink.pair()
+    node = AutopilotNode(ap_link, AutopilotConfig("pd"), NodeConfig(max_runtime_s=30))
+    t = threading.Thread(target=node.run, daemon=True)
+    t.start()
+    scenario = replace(load_scenario("paper-nominal"), duration_s=0.3).with_countdown(2.2)
+    summary = PlantServer(scenario, plant_link, ServerConfig(mode="realtime")).run()
+    t.join(30)
+    assert summary["countdown"]["periods"] == 2200 and summary["steps"] == 300
+    assert summary["status_windows"] == 0 and summary["behind_windows"] == 0
