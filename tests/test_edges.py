@@ -97,26 +97,28 @@ def test_a_stop_during_a_lockstep_wait_is_not_a_lost_command():
     assert summary["command_timeouts"] == 0 and summary["failsafe_engaged"] == 0 and summary["steps"] == 0
 
 
+def _heard(link: MemoryLink) -> list[type]:
+    """The types of what arrived at `link`, until 50 ms pass with nothing."""
+    out = []
+    while (got := link.recv(0.05)) is not None:
+        out.append(type(got.message))
+    return out
+
+
 def test_a_restarted_autopilot_gets_the_announcement_and_the_reference_again():
     scenario = load_scenario("paper-nominal")
     plant_link, ap_link = MemoryLink.pair()
     server = PlantServer(scenario, plant_link, ServerConfig(mode="lockstep"))
 
-    def heard() -> list[type]:
-        out = []
-        while (got := ap_link.recv(0.05)) is not None:
-            out.append(type(got.message))
-        return out
-
     ap_link.send(Heartbeat(Node.AUTOPILOT, Mode.WAITING, Health.OK))
     server._handle_one(1.0)
-    assert heard() == [Heartbeat, PlantAnnouncement, Guidance]
+    assert _heard(ap_link) == [Heartbeat, PlantAnnouncement, Guidance]
     ap_link.send(Heartbeat(Node.AUTOPILOT, Mode.RUNNING, Health.OK))
     server._handle_one(1.0)
-    assert heard() == []  # a running autopilot is not told again
+    assert _heard(ap_link) == []  # a running autopilot is not told again
     ap_link.send(Heartbeat(Node.AUTOPILOT, Mode.WAITING, Health.OK))  # restarted: waiting again
     server._handle_one(1.0)
-    assert heard() == [Heartbeat, PlantAnnouncement, Guidance]
+    assert _heard(ap_link) == [Heartbeat, PlantAnnouncement, Guidance]
 
 
 def test_an_autopilot_back_after_its_heartbeats_stopped_gets_the_announcement_at_once():
@@ -126,19 +128,13 @@ def test_an_autopilot_back_after_its_heartbeats_stopped_gets_the_announcement_at
     plant_link, ap_link = MemoryLink.pair()
     server = PlantServer(scenario, plant_link, ServerConfig(mode="lockstep"))
 
-    def heard() -> list[type]:
-        out = []
-        while (got := ap_link.recv(0.05)) is not None:
-            out.append(type(got.message))
-        return out
-
     ap_link.send(Heartbeat(Node.AUTOPILOT, Mode.WAITING, Health.OK))
     server._handle_one(1.0)
-    assert heard() == [Heartbeat, PlantAnnouncement, Guidance]
+    assert _heard(ap_link) == [Heartbeat, PlantAnnouncement, Guidance]
     server._autopilot_lost = True  # as _periodic sets it after heartbeat_lost_after_s of silence
     ap_link.send(Heartbeat(Node.AUTOPILOT, Mode.RUNNING, Health.OK))
     server._handle_one(1.0)
-    assert heard() == [Heartbeat, PlantAnnouncement, Guidance]
+    assert _heard(ap_link) == [Heartbeat, PlantAnnouncement, Guidance]
     assert not server._autopilot_lost
 
 
