@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from autopilot.filters import NO_FILTERS, ChannelFilter, FilterConfig
 from autopilot.fuzzy import FuzzyPDController, MembershipLayout
 from autopilot.pd import PDController, PDGains
 
@@ -19,6 +20,7 @@ class AutopilotConfig:
     controller: str = "pd"
     pd_gains: PDGains = PDGains()
     fuzzy_layout: MembershipLayout = MembershipLayout()
+    filters: FilterConfig = NO_FILTERS  # structural filters on the sensed angles (autopilot/filters.py)
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLER_KINDS:
@@ -35,23 +37,32 @@ class AttitudeAutopilot:
 
     Angle order follows the command order of the wire contract:
     (pitch theta, yaw psi, roll phi) -> (delta_theta, delta_psi, delta_phi).
+    Each sensed angle passes its channel's structural filter first, designed at `rate_hz`
+    (default: the config's design rate; FilterError if a section cannot be).
     """
 
-    def __init__(self, config: AutopilotConfig = AutopilotConfig()) -> None:
+    def __init__(self, config: AutopilotConfig = AutopilotConfig(), rate_hz: float | None = None) -> None:
         self.config = config
         self.pitch = config.make_channel()
         self.yaw = config.make_channel()
         self.roll = config.make_channel()
+        self.rate_hz = config.filters.rate_hz if rate_hz is None else rate_hz
+        sos = config.filters.design(self.rate_hz)
+        self.filters = (ChannelFilter(sos[0]), ChannelFilter(sos[1]), ChannelFilter(sos[2]))
 
     def prime(self, reference_rad: tuple[float, float, float], angles_rad: tuple[float, float, float]) -> None:
-        """Bumpless (re)start: take the current errors as the previous ones."""
-        for controller, ref, angle in zip((self.pitch, self.yaw, self.roll), reference_rad, angles_rad):
+        """Bumpless (re)start: take the current errors as the previous ones, the filters
+        settled on the current angles."""
+        for controller, f, ref, angle in zip((self.pitch, self.yaw, self.roll), self.filters, reference_rad,
+                                             angles_rad):
+            f.prime(angle)
             controller.prime(ref, angle)  # type: ignore[attr-defined]
 
     def __call__(self, reference_rad: tuple[float, float, float], angles_rad: tuple[float, float, float],
                  dt_s: float) -> tuple[float, float, float]:
+        fp, fy, fr = self.filters
         return (
-            self.pitch(reference_rad[0], angles_rad[0], dt_s),
-            self.yaw(reference_rad[1], angles_rad[1], dt_s),
-            self.roll(reference_rad[2], angles_rad[2], dt_s),
+            self.pitch(reference_rad[0], fp(angles_rad[0]), dt_s),
+            self.yaw(reference_rad[1], fy(angles_rad[1]), dt_s),
+            self.roll(reference_rad[2], fr(angles_rad[2]), dt_s),
         )

@@ -8,8 +8,15 @@
     [fuzzy]
     error_centers_rad = [-0.5, -0.25, -0.125, 0.0, 0.125, 0.25, 0.5]
     error_rate_centers_rad_s = [-20.0, -10.0, -5.0, 0.0, 5.0, 10.0, 20.0]
+    [filters]
+    rate_hz = 1000.0            # the rate designed for (the plant's announced rate wins)
+    [[filters.pitch]]           # sections in order, per channel (pitch, yaw, roll)
+    kind = "notch"              # notch, low_pass, lead_lag or raw (autopilot/filters.py)
+    frequency_rad_s = 70.0
+    depth_db = 20.0
+    width = 0.5
 
-Every key defaults to the paper's value. The scenario stays with the plant.
+Every key defaults to the paper's value (no filters). The scenario stays with the plant.
 """
 
 from __future__ import annotations
@@ -21,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from autopilot.attitude import AutopilotConfig
+from autopilot.filters import FILTER_CHANNELS, FilterConfig, FilterError, FilterSection
 from autopilot.fuzzy import MembershipLayout
 from autopilot.pd import PDGains
 
@@ -64,8 +72,8 @@ def autopilot_config_from_text(text: str, controller: str, path: str) -> Autopil
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: cannot read: {exc}") from None
     for key in data:
-        if key not in ("pd", "fuzzy"):
-            raise ConfigError(f"{path}: {key}: unknown key (expected [pd] or [fuzzy])")
+        if key not in ("pd", "fuzzy", "filters"):
+            raise ConfigError(f"{path}: {key}: unknown key (expected [pd], [fuzzy] or [filters])")
     pd_in = _section(path, data, "pd", {f.name for f in fields(PDGains)})
     pd_kwargs: dict[str, Any] = {}
     for key, value in pd_in.items():
@@ -81,7 +89,62 @@ def autopilot_config_from_text(text: str, controller: str, path: str) -> Autopil
         if not isinstance(value, list):
             raise ConfigError(f"{path}: [fuzzy] {key}: expected a list of 7 numbers")
         fz_kwargs[key] = tuple(_number(f"{path}: [fuzzy] {key}", v) for v in value)
+    filters = _filters(path, data.get("filters", {}))
     try:
-        return AutopilotConfig(controller, PDGains(**pd_kwargs), MembershipLayout(**fz_kwargs))
+        return AutopilotConfig(controller, PDGains(**pd_kwargs), MembershipLayout(**fz_kwargs), filters)
     except ValueError as exc:
         raise ConfigError(f"{path}: {exc}") from None
+
+
+_SECTION_NUMBERS = ("frequency_rad_s", "depth_db", "width", "damping_ratio", "zero_rad_s", "pole_rad_s")
+_SECTION_KEYS = {"notch": ("frequency_rad_s", "depth_db", "width"), "low_pass": ("frequency_rad_s", "damping_ratio"),
+                 "lead_lag": ("zero_rad_s", "pole_rad_s"), "raw": ("b", "a")}
+
+
+def _filters(path: str, table: Any) -> FilterConfig:
+    """[filters] rate_hz and [[filters.<channel>]] sections, each designed once here so a
+    section that cannot be is refused at start-up."""
+    if not isinstance(table, dict):
+        raise ConfigError(f"{path}: filters: expected a [filters] table")
+    for key in table:
+        if key not in ("rate_hz", *FILTER_CHANNELS):
+            raise ConfigError(f"{path}: [filters] {key}: unknown key (expected rate_hz, "
+                              f"{', '.join(f'[[filters.{c}]]' for c in FILTER_CHANNELS)})")
+    rate_hz = _number(f"{path}: [filters] rate_hz", table.get("rate_hz", FilterConfig.rate_hz))
+    if rate_hz <= 0.0:
+        raise ConfigError(f"{path}: [filters] rate_hz: must be positive, got {rate_hz:g}")
+    channels: dict[str, tuple[FilterSection, ...]] = {}
+    for channel in FILTER_CHANNELS:
+        entries = table.get(channel, [])
+        if not isinstance(entries, list) or not all(isinstance(e, dict) for e in entries):
+            raise ConfigError(f"{path}: [filters] {channel}: expected [[filters.{channel}]] sections")
+        sections = []
+        for j, entry in enumerate(entries):
+            where = f"{path}: [[filters.{channel}]] section {j + 1}:"
+            kind = entry.get("kind")
+            if kind not in _SECTION_KEYS:
+                raise ConfigError(f"{where} kind: expected one of {', '.join(_SECTION_KEYS)}, got {kind!r}")
+            allowed = ("kind", *_SECTION_KEYS[kind])
+            for key in entry:
+                if key not in allowed:
+                    raise ConfigError(f"{where} {key}: not a key of a {kind} section (expected {', '.join(allowed)})")
+            for key in _SECTION_KEYS[kind]:
+                if key not in entry:
+                    raise ConfigError(f"{where} {key}: missing (a {kind} section needs {', '.join(allowed[1:])})")
+            kwargs: dict[str, Any] = {}
+            for key in _SECTION_KEYS[kind]:
+                if key in _SECTION_NUMBERS:
+                    kwargs[key] = _number(f"{where} {key}", entry[key])
+                else:
+                    value = entry[key]
+                    if not isinstance(value, list) or len(value) != 3:
+                        raise ConfigError(f"{where} {key}: expected a list of 3 numbers")
+                    kwargs[key] = tuple(_number(f"{where} {key}", v) for v in value)
+            sections.append(FilterSection(kind, **kwargs))
+        channels[channel] = tuple(sections)
+    config = FilterConfig(**channels, rate_hz=rate_hz)
+    try:
+        config.design()
+    except FilterError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+    return config

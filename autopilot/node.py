@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from typing import Any, TextIO
 
 from autopilot.attitude import AttitudeAutopilot, AutopilotConfig
+from autopilot.filters import FilterError
 from autopilot.guidance import GuidanceSchedule
 from protocols.link import Link
 from protocols.messages import (
@@ -54,6 +55,7 @@ class NodeStats:
     answered: int = 0
     clipped: int = 0
     non_finite: int = 0  # controller outputs that were not numbers: never sent
+    unfiltered: int = 0  # states left unanswered: the filters cannot be designed at the plant's rate
     failsafe_engaged: int = 0
     compute_ns: StreamingQuantiles = field(default_factory=StreamingQuantiles)
 
@@ -75,6 +77,7 @@ class AutopilotNode:
         self._last_state: VehicleState | None = None
         self._last_state_mono = 0.0
         self._primed = False
+        self._filter_problem: str | None = None
         self._next_heartbeat = 0.0
         self._cpu_start_s = time.process_time()
 
@@ -105,6 +108,9 @@ class AutopilotNode:
         self.guidance.add(Guidance(*value))
 
     def _answer(self, state: VehicleState) -> None:
+        if self._filter_problem is not None:
+            self.stats.unfiltered += 1
+            return
         reference = self.guidance.reference_at(state.sim_time_us)
         assert reference is not None and self.full_scale_rad is not None
         angles = state.angles_rad
@@ -141,11 +147,29 @@ class AutopilotNode:
         self.stats.answered += 1
         self.stats.compute_ns.add(compute_ns)
 
+    def _filters_for(self, rate_hz: float) -> None:
+        """Structural filters are designed for a rate: at another one, design them again (a
+        section that cannot be leaves the states unanswered, said once)."""
+        if not self.controller_config.filters.active or rate_hz == self.autopilot.rate_hz:
+            return
+        try:
+            self.autopilot = AttitudeAutopilot(self.controller_config, rate_hz)
+        except FilterError as exc:
+            if self._filter_problem is None:
+                self._say(f"the plant runs at {rate_hz:g} Hz, where the structural filters cannot be designed: "
+                          f"{exc}; no state is answered")
+            self._filter_problem = str(exc)
+            return
+        self._filter_problem = None
+        self._primed = False
+        self._say(f"structural filters designed for the plant's {rate_hz:g} Hz (configured for "
+                  f"{self.controller_config.filters.rate_hz:g} Hz)")
+
     def _new_run(self) -> None:
         """Forget the last run: the next state is answered as by a fresh process."""
         if self._last_state is None:
             return
-        self.autopilot = AttitudeAutopilot(self.controller_config)
+        self.autopilot = AttitudeAutopilot(self.controller_config, self.autopilot.rate_hz)
         self._last_state = None
         self.guidance.clear()  # the next run's plant sends its own
         self._primed = False
@@ -195,6 +219,7 @@ class AutopilotNode:
                 self.guidance.add(msg)
             elif isinstance(msg, PlantAnnouncement):
                 self.full_scale_rad, self.rate_hz = msg.swing_full_scale_rad, msg.rate_hz
+                self._filters_for(msg.rate_hz)
             elif isinstance(msg, Heartbeat) and msg.node is Node.PLANT and msg.mode in _RUN_OVER:
                 if msg.mode is Mode.STOPPED and self.config.exit_on_plant_stop and self.stats.answered:
                     outcome = "plant stopped"
@@ -212,6 +237,7 @@ class AutopilotNode:
             "answered": self.stats.answered,
             "clipped": self.stats.clipped,
             "non_finite": self.stats.non_finite,
+            "unfiltered": self.stats.unfiltered,
             "failsafe_engaged": self.stats.failsafe_engaged,
             "compute_p50_us": p50, "compute_p99_us": p99, "compute_max_us": pmax,
             # This process's CPU (user + system) per answer, start-up included: what answering costs.

@@ -18,6 +18,7 @@ import numpy as np
 
 from plant_server.actuator import achieved, ideal_servo, servo_constrain, servo_derivative
 from plant_server.disturbance import body_accelerations
+from plant_server.flex import modal_derivative, slosh_reaction
 from plant_server.schedule import scheduled_coefficients
 from plant_server.vehicle import Command, State, shifted, vehicle_rhs, vehicle_rk4
 from rig_support.jit import compiled, kernel
@@ -77,6 +78,70 @@ def _rk4_with_servos(t: float, x: State, pos: Command, vel: Command, cmd: Comman
 
 
 @kernel
+def _flex_stage(t: float, x: State, pos: Command, vel: Command, cmd: Command, dynamic: bool, second_order: bool,
+                servo: tuple[float, ...], inertia: bool, kinematic: bool, c: tuple[float, ...],
+                disturbed: bool, d: tuple[float, ...], turbulence: tuple[float, float, float],
+                modes: np.ndarray, q: np.ndarray, out: np.ndarray) -> tuple[State, Command, Command, int]:
+    """One RK4 stage of the vehicle, the servos (when dynamic) and the structure: the rigid and
+    servo derivatives returned, the modal ones into `out`."""
+    acc = accelerations_at(t, disturbed, d, turbulence)
+    yaw, pitch = slosh_reaction(modes, q)
+    acc = (acc[0], acc[1] + yaw, acc[2] + pitch)
+    deflection = achieved(pos, servo[0]) if dynamic else pos
+    dx = vehicle_rhs(x, deflection, c, acc, inertia, kinematic)
+    dp = dv = NONE
+    f = 0
+    if dynamic:
+        dp, dv, f = servo_derivative(pos, vel, cmd, second_order, servo)
+    modal_derivative(modes, q, dx, deflection, out)
+    return dx, dp, dv, f
+
+
+@kernel
+def _rk4_flexible(t: float, x: State, pos: Command, vel: Command, cmd: Command, h: float, dynamic: bool,
+                  second_order: bool, servo: tuple[float, ...], inertia: bool, kinematic: bool,
+                  c: tuple[float, ...], start_time_s: float, times: np.ndarray, values: np.ndarray,
+                  scheduled: np.ndarray, disturbed: bool, d: tuple[float, ...],
+                  turbulence: tuple[float, float, float], modes: np.ndarray, q: np.ndarray,
+                  work: np.ndarray) -> tuple[State, Command, Command, int]:
+    """One RK4 step of the vehicle, the servos (a dynamic one's states; an ideal one held at
+    `pos`) and the structure's states `q` (updated in place; `work` is (5, len(q)) scratch)."""
+    h2 = 0.5 * h
+    c0 = coefficients_at(t, c, start_time_s, times, values, scheduled)
+    cm = coefficients_at(t + h2, c, start_time_s, times, values, scheduled)
+    c1 = coefficients_at(t + h, c, start_time_s, times, values, scheduled)
+    k1, k2, k3, k4, qs = work[0], work[1], work[2], work[3], work[4]
+    x1, p1, v1, f1 = _flex_stage(t, x, pos, vel, cmd, dynamic, second_order, servo, inertia, kinematic, c0,
+                                 disturbed, d, turbulence, modes, q, k1)
+    for j in range(len(q)):
+        qs[j] = q[j] + h2 * k1[j]
+    x2, p2, v2, f2 = _flex_stage(t + h2, shifted(x, x1, h2), _shift3(pos, p1, h2), _shift3(vel, v1, h2), cmd,
+                                 dynamic, second_order, servo, inertia, kinematic, cm, disturbed, d, turbulence,
+                                 modes, qs, k2)
+    for j in range(len(q)):
+        qs[j] = q[j] + h2 * k2[j]
+    x3, p3, v3, f3 = _flex_stage(t + h2, shifted(x, x2, h2), _shift3(pos, p2, h2), _shift3(vel, v2, h2), cmd,
+                                 dynamic, second_order, servo, inertia, kinematic, cm, disturbed, d, turbulence,
+                                 modes, qs, k3)
+    for j in range(len(q)):
+        qs[j] = q[j] + h * k3[j]
+    x4, p4, v4, f4 = _flex_stage(t + h, shifted(x, x3, h), _shift3(pos, p3, h), _shift3(vel, v3, h), cmd,
+                                 dynamic, second_order, servo, inertia, kinematic, c1, disturbed, d, turbulence,
+                                 modes, qs, k4)
+    h6 = h / 6.0
+    for j in range(len(q)):
+        q[j] += h6 * (k1[j] + 2.0 * (k2[j] + k3[j]) + k4[j])
+    new_x = (x[0] + h6 * (x1[0] + 2.0 * (x2[0] + x3[0]) + x4[0]), x[1] + h6 * (x1[1] + 2.0 * (x2[1] + x3[1]) + x4[1]),
+             x[2] + h6 * (x1[2] + 2.0 * (x2[2] + x3[2]) + x4[2]), x[3] + h6 * (x1[3] + 2.0 * (x2[3] + x3[3]) + x4[3]),
+             x[4] + h6 * (x1[4] + 2.0 * (x2[4] + x3[4]) + x4[4]), x[5] + h6 * (x1[5] + 2.0 * (x2[5] + x3[5]) + x4[5]))
+    if not dynamic:
+        return new_x, pos, vel, 0
+    new_pos, new_vel, fc = servo_constrain(_combine3(pos, p1, p2, p3, p4, h6), _combine3(vel, v1, v2, v3, v4, h6),
+                                           servo)
+    return new_x, new_pos, new_vel, f1 | f2 | f3 | f4 | fc
+
+
+@kernel
 def _shift3(a: Command, k: Command, h: float) -> Command:
     return (a[0] + h * k[0], a[1] + h * k[1], a[2] + h * k[2])
 
@@ -91,10 +156,22 @@ def _combine3(a: Command, k1: Command, k2: Command, k3: Command, k4: Command, h6
 def fly_piece(x: State, pos: Command, vel: Command, cmd: Command, t_s: float, length_s: float, substeps: int,
               servo_kind: int, servo: tuple[float, ...], inertia: bool, kinematic: bool, c: tuple[float, ...],
               start_time_s: float, times: np.ndarray, values: np.ndarray, scheduled: np.ndarray, disturbed: bool,
-              d: tuple[float, ...], turbulence: tuple[float, float, float]) -> tuple[State, Command, Command, int]:
-    """`substeps` RK4 steps over [t, t + length) with `cmd` acting."""
+              d: tuple[float, ...], turbulence: tuple[float, float, float], modes: np.ndarray, q: np.ndarray,
+              work: np.ndarray) -> tuple[State, Command, Command, int]:
+    """`substeps` RK4 steps over [t, t + length) with `cmd` acting (and the structure's states
+    `q`, when there are `modes`, in the same steps)."""
     h = length_s / substeps
     limited = 0
+    if modes.shape[0] > 0:
+        dynamic = servo_kind != IDEAL
+        if not dynamic:
+            pos, limited = ideal_servo(pos, cmd, length_s, servo)
+        for i in range(substeps):
+            x, pos, vel, f = _rk4_flexible(t_s + i * h, x, pos, vel, cmd, h, dynamic, servo_kind == SECOND_ORDER,
+                                           servo, inertia, kinematic, c, start_time_s, times, values, scheduled,
+                                           disturbed, d, turbulence, modes, q, work)
+            limited |= f
+        return x, pos, vel, limited
     if servo_kind == IDEAL:
         pos, limited = ideal_servo(pos, cmd, length_s, servo)
         if not disturbed and len(times) == 0:  # the frozen model: nothing changes within the piece
@@ -123,9 +200,11 @@ def period(x: State, pos: Command, vel: Command, acting: Command, offsets: np.nd
            n_commands: int, t_s: float, period_s: float, substeps: int, servo_kind: int, servo: tuple[float, ...],
            inertia: bool, kinematic: bool, c: tuple[float, ...], start_time_s: float, times: np.ndarray,
            values: np.ndarray, scheduled: np.ndarray, disturbed: bool, d: tuple[float, ...],
-           turbulence: tuple[float, float, float]) -> tuple[State, Command, Command, Command, Command, int]:
+           turbulence: tuple[float, float, float], modes: np.ndarray, q: np.ndarray,
+           work: np.ndarray) -> tuple[State, Command, Command, Command, Command, int]:
     """Fly [t, t + T) with the first `n_commands` of (offsets[j], commands[j]) taking effect
-    at their offsets (ascending; clipped into the period; before the first, `acting`).
+    at their offsets (ascending; clipped into the period; before the first, `acting`). The
+    structure's states `q` (plant_server/flex.py; none without `modes`) advance in place.
 
     Returns (state, servo position, servo velocity, deflection at the end, command acting at
     the end, limited mask). An ideal servo's position is its deflection."""
@@ -137,7 +216,7 @@ def period(x: State, pos: Command, vel: Command, acting: Command, offsets: np.nd
         if end > start:
             x, pos, vel, f = fly_piece(x, pos, vel, cmd, t_s + start, end - start, substeps, servo_kind, servo,
                                        inertia, kinematic, c, start_time_s, times, values, scheduled, disturbed, d,
-                                       turbulence)
+                                       turbulence, modes, q, work)
             limited |= f
             start = end
         if j < n_commands:

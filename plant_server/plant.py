@@ -24,6 +24,7 @@ import numpy as np
 
 from plant_server.actuator import ActuatorConfig, Servos, SwingLimiter
 from plant_server.disturbance import NO_DISTURBANCE, Disturbance, DisturbanceConfig
+from plant_server.flex import NO_STRUCTURE, Structure, sensed
 from plant_server.period import fly_period
 from plant_server.schedule import NO_SCHEDULE, CoefficientSchedule
 from plant_server.sensors import SensorConfig, Sensors
@@ -55,6 +56,7 @@ class Plant:
     sensors: SensorConfig = field(default_factory=SensorConfig)
     disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
     schedule: CoefficientSchedule | None = None
+    structure: Structure = NO_STRUCTURE  # bending modes and slosh (plant_server/flex.py)
 
     def __post_init__(self) -> None:
         if not self.rate_hz > 0:
@@ -78,19 +80,24 @@ class Plant:
         self._schedule = NO_SCHEDULE if self.schedule is None else self.schedule.table
         self._start_time_s = 0.0 if self.schedule is None else self.schedule.start_time_s
         self._dist = NO_DISTURBANCE if self._disturbance is None else self._disturbance.numbers
+        self._modes = self.structure.numbers
+        self.modal_state = np.zeros(2 * len(self._modes))  # per mode: displacement, its rate
+        self._work = np.zeros((5, len(self.modal_state)))
         self._offsets = np.zeros(4)
         self._commands = np.zeros((4, 3))
-        # Compile (or load from the cache) now, not in the first period of a paced loop.
-        self._fly(self.state, 0, 0.0)
+        # Compile (or load from the cache) now, not in the first period of a paced loop (on a
+        # copy of the structure's states: the period moves them in place).
+        self._fly(self.state, 0, 0.0, self.modal_state.copy())
 
-    def _fly(self, state: State, n_commands: int, t_s: float) -> tuple:
+    def _fly(self, state: State, n_commands: int, t_s: float, modal_state: np.ndarray) -> tuple:
         sv = self.servos
         dist = self._disturbance
         turbulence = (0.0, 0.0, 0.0) if dist is None else dist.turbulence
         return fly_period(state, sv.position_rad, sv.velocity_rad_s, self._acting, self._offsets, self._commands,
                           n_commands, t_s, self.period_s, self.substeps, sv.kind, sv.numbers,
                           self.model.coupling.inertia, self.model.coupling.kinematic, self._coefficients,
-                          self._start_time_s, *self._schedule, dist is not None, self._dist, turbulence)
+                          self._start_time_s, *self._schedule, dist is not None, self._dist, turbulence, self._modes,
+                          modal_state, self._work)
 
     @property
     def time_s(self) -> float:
@@ -117,7 +124,8 @@ class Plant:
 
     def measure(self) -> State:
         """What the autopilot receives for the current sample (call once per sample)."""
-        return self.state if self._sensors is None else self._sensors.measure(self.state)
+        at_sensor = sensed(self.state, self._modes, self.modal_state)
+        return at_sensor if self._sensors is None else self._sensors.measure(at_sensor)
 
     def step(self, command: Command) -> State:
         """Apply `command` for one control period and return the new (true) state."""
@@ -139,7 +147,7 @@ class Plant:
         sv = self.servos
         try:
             state, sv.position_rad, sv.velocity_rad_s, applied, self._acting, limited = self._fly(
-                self.state, n, self.time_s)
+                self.state, n, self.time_s, self.modal_state)
             sv.end_period(limited)
             if self._disturbance is not None:
                 self._disturbance.advance()

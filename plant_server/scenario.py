@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Any
 from plant_server.actuator import SERVO_KINDS, ActuatorConfig
 from plant_server.command_timing import CommandDelay
 from plant_server.disturbance import AXES, AxisDisturbance, DisturbanceConfig
+from plant_server.flex import MODE_CHANNELS, NO_STRUCTURE, BendingMode, SloshMode, Structure
 from plant_server.schedule import POSITIVE, SCHEDULED, CoefficientSchedule
 from plant_server.sensors import ATTITUDE_SOURCES, SensorConfig
 from plant_server.vehicle import CouplingConfig, VehicleModel, VehicleParams
@@ -67,6 +68,8 @@ class Scenario:
     sensors: SensorConfig = SensorConfig()
     disturbance: DisturbanceConfig = DisturbanceConfig()
     schedule: CoefficientSchedule | None = None
+    # Bending modes and slosh ([vehicle.bending.<channel>], [vehicle.slosh.<channel>]).
+    structure: Structure = NO_STRUCTURE
     source: str = field(default="<defaults>", compare=False)
 
     @property
@@ -91,7 +94,7 @@ class Scenario:
 
         return Plant(self.model, self.rate_hz, self.swing_limit_rad, self.physics_substeps,
                      actuator=self.actuator_config, sensors=self.sensors, disturbance=self.disturbance,
-                     schedule=self.schedule)
+                     schedule=self.schedule, structure=self.structure)
 
     @property
     def steps(self) -> int:
@@ -116,7 +119,8 @@ class Scenario:
                         **({"schedule": {"time_s": list(self.schedule.time_s),
                                          "start_time_s": self.schedule.start_time_s,
                                          **{k: list(v) for k, v in self.schedule.values.items()}}}
-                           if self.schedule else {})},
+                           if self.schedule else {}),
+                        **_structure_dict(self.structure)},
             "coupling": {
                 "inertia": c.inertia,
                 "kinematic": c.kinematic,
@@ -272,6 +276,9 @@ def _validated(data: dict[str, Any], source: str) -> dict[str, dict[str, Any]]:
             if key == "vehicle" and sub == "schedule":
                 section[sub] = _schedule(f"{source}: [vehicle.schedule]", subvalue)
                 continue
+            if key == "vehicle" and sub in _MODE_KEYS:
+                section[sub] = _modes(f"{source}: [vehicle.{sub}", sub, subvalue)
+                continue
             if sub not in _SCHEMA[key]:
                 raise ScenarioError(f"{where}: unknown key (expected one of {', '.join(_SCHEMA[key])})")
             section[sub] = _check_value(where, _SCHEMA[key][sub], subvalue)
@@ -304,6 +311,60 @@ def _schedule(where: str, table: Any) -> CoefficientSchedule:
     return CoefficientSchedule(tuple(times_f), values, start)
 
 
+# Per mode kind: its keys, the check of each, and the dataclass field each fills.
+_MODE_KEYS: dict[str, dict[str, tuple[str, str]]] = {
+    "bending": {"frequency_rad_s": ("pos", "frequency_rad_s"), "damping_ratio": ("nonneg", "damping_ratio"),
+                "modal_gain_per_s2": ("any", "modal_gain_per_s2"), "slope_at_sensor": ("any", "slope_at_sensor")},
+    "slosh": {"frequency_rad_s": ("pos", "frequency_rad_s"), "damping_ratio": ("nonneg", "damping_ratio"),
+              "mass_ratio": ("nonneg", "mass_ratio")},
+}
+
+
+def _modes(where: str, kind: str, table: Any) -> tuple[BendingMode, ...] | tuple[SloshMode, ...]:
+    """[vehicle.bending.<channel>] / [vehicle.slosh.<channel>]: equal-length lists, one entry per mode."""
+    if not isinstance(table, dict):
+        raise ScenarioError(f"{where}]: expected tables per channel ({', '.join(MODE_CHANNELS)})")
+    keys = _MODE_KEYS[kind]
+    modes: list[Any] = []
+    for channel, columns in table.items():
+        at = f"{where}.{channel}]"
+        if channel not in MODE_CHANNELS:
+            raise ScenarioError(f"{at}: unknown channel (expected one of {', '.join(MODE_CHANNELS)}; "
+                                "roll torsion is not modelled)")
+        if not isinstance(columns, dict):
+            raise ScenarioError(f"{at}: expected a table of equal-length lists")
+        for key in columns:
+            if key not in keys:
+                raise ScenarioError(f"{at} {key}: unknown key (expected one of {', '.join(keys)})")
+        missing = [k for k in keys if k not in columns]
+        if missing:
+            raise ScenarioError(f"{at} {missing[0]}: missing (each mode needs {', '.join(keys)})")
+        lengths = {k: len(v) if isinstance(v, list) else None for k, v in columns.items()}
+        n = lengths["frequency_rad_s"]
+        for key, length in lengths.items():
+            if length is None or length != n or n == 0:
+                raise ScenarioError(f"{at} {key}: expected a list of {n or 'one or more'} numbers, one per mode "
+                                    f"(as frequency_rad_s), got {columns[key]!r}")
+        checked = {k: [_check_value(f"{at} {k}", keys[k][0], v) for v in columns[k]] for k in keys}
+        cls = BendingMode if kind == "bending" else SloshMode
+        for i in range(n):
+            modes.append(cls(channel=channel, **{keys[k][1]: checked[k][i] for k in keys}))
+    return tuple(modes)
+
+
+def _structure_dict(structure: Structure) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for kind, modes in (("bending", structure.bending), ("slosh", structure.slosh)):
+        by_channel: dict[str, dict[str, list[float]]] = {}
+        for m in modes:
+            columns = by_channel.setdefault(m.channel, {k: [] for k in _MODE_KEYS[kind]})
+            for key, (_, attr) in _MODE_KEYS[kind].items():
+                columns[key].append(getattr(m, attr))
+        if by_channel:
+            out[kind] = by_channel
+    return out
+
+
 def scenario_from_dict(data: dict[str, Any], source: str = "<dict>") -> Scenario:
     """Build a Scenario from a TOML-shaped dict, validating every key."""
     s = _validated(data, source)
@@ -318,6 +379,7 @@ def scenario_from_dict(data: dict[str, Any], source: str = "<dict>") -> Scenario
     run = s.get("run", {})
     vehicle = dict(s.get("vehicle", {}))
     schedule = vehicle.pop("schedule", None)
+    structure = Structure(vehicle.pop("bending", ()), vehicle.pop("slosh", ()))  # type: ignore[arg-type]
     actuator = {k: v for k, v in s.get("actuator", {}).items() if k != "swing_limit_rad"}
     dist = s.get("disturbance", {})
     axes = {axis: AxisDisturbance(**{k[len(axis) + 1:]: v for k, v in dist.items() if k.startswith(axis + "_")})
@@ -336,6 +398,7 @@ def scenario_from_dict(data: dict[str, Any], source: str = "<dict>") -> Scenario
         sensors=SensorConfig(enabled=True, **s["sensors"]) if "sensors" in s else base.sensors,
         disturbance=DisturbanceConfig(seed=dist.get("seed", 0), **axes),
         schedule=schedule,
+        structure=structure,
         coupling=coupling,
         command=replace(base.command, **s.get("command", {})),
         swing_limit_rad=s.get("actuator", {}).get("swing_limit_rad", base.swing_limit_rad),
@@ -350,28 +413,41 @@ def scenario_from_dict(data: dict[str, Any], source: str = "<dict>") -> Scenario
     )
 
 
-def to_toml(data: dict[str, Any]) -> str:
-    """A scenario dict (Scenario.to_dict()) as a TOML file that load_scenario reads back."""
+def _toml_value(v: Any) -> str:
     import json as _json
 
-    def value(v: Any) -> str:
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, str):
-            return _json.dumps(v)
-        if isinstance(v, (list, tuple)):
-            return "[" + ", ".join(value(x) for x in v) + "]"
-        return repr(v)
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return _json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    return repr(v)
 
+
+def to_toml(data: dict[str, Any]) -> str:
+    """A scenario dict (Scenario.to_dict()) as a TOML file that load_scenario reads back."""
+    value = _toml_value
     lines = [f"{k} = {value(data[k])}" for k in _TOP_LEVEL_STRINGS if k in data]
     for section, table in data.items():
         if not isinstance(table, dict) or not table:
             continue
         nested = {k: v for k, v in table.items() if isinstance(v, dict)}
         lines += ["", f"[{section}]"] + [f"{k} = {value(v)}" for k, v in table.items() if not isinstance(v, dict)]
-        for name, sub in nested.items():
-            lines += ["", f"[{section}.{name}]"] + [f"{k} = {value(v)}" for k, v in sub.items()]
+        lines += _nested_tables(section, nested)
     return "\n".join(lines) + "\n"
+
+
+def _nested_tables(prefix: str, tables: dict[str, Any]) -> list[str]:
+    lines: list[str] = []
+    for name, sub in tables.items():
+        deeper = {k: v for k, v in sub.items() if isinstance(v, dict)}
+        plain = {k: v for k, v in sub.items() if not isinstance(v, dict)}
+        if plain:
+            lines += ["", f"[{prefix}.{name}]"] + [
+                f"{k} = {_toml_value(v)}" for k, v in plain.items()]
+        lines += _nested_tables(f"{prefix}.{name}", deeper)
+    return lines
 
 
 def preset_names() -> list[str]:

@@ -44,8 +44,10 @@ KERNEL_FILES = (
     "plant_server/disturbance.py",
     "plant_server/sensors.py",
     "plant_server/period.py",
+    "plant_server/flex.py",
     "autopilot/pd.py",
     "autopilot/fuzzy.py",
+    "autopilot/filters.py",
     "hil/offline/lanes.py",
     "logs/step_metrics.py",
 )

@@ -18,12 +18,14 @@ from typing import Any
 import numpy as np
 
 from autopilot.attitude import AutopilotConfig
+from autopilot.filters import IDENTITY
 from autopilot.fuzzy import TABLE_I
 from hil.offline.lanes import FUZZY, PD, fly_lanes
 from logs.step_metrics import METRIC_NAMES
 from plant_server.actuator import SERVO_KINDS, servo_numbers
 from plant_server.command_timing import ModelledTiming
 from plant_server.disturbance import NO_DISTURBANCE
+from plant_server.flex import MODE_COLUMNS
 from plant_server.scenario import Scenario
 from plant_server.schedule import NO_SCHEDULE
 from plant_server.sensors import draw_widths, sensor_numbers
@@ -50,7 +52,8 @@ def structure_of(s: Scenario) -> tuple:
     c, a, z = s.coupling, s.actuator, s.sensors
     return (c.inertia, c.kinematic, c.earth_rotation and c.kinematic, s.rate_hz, s.steps, s.physics_substeps,
             a.servo, a.delay_periods, z.enabled, z.attitude if z.enabled else None, z.delay_periods if z.enabled else 0,
-            None if s.schedule is None else (s.schedule.time_s, tuple(sorted(s.schedule.values.items()))))
+            None if s.schedule is None else (s.schedule.time_s, tuple(sorted(s.schedule.values.items()))),
+            tuple((m.channel, type(m).__name__) for m in (*s.structure.bending, *s.structure.slosh)))
 
 
 @dataclass
@@ -167,15 +170,24 @@ def _fly_block(scenarios: list[Scenario], configs: list[AutopilotConfig], contro
     error_centers = np.array([c.fuzzy_layout.error_centers_rad for c in configs], dtype=float)
     rate_centers = np.array([c.fuzzy_layout.error_rate_centers_rad_s for c in configs], dtype=float)
     table = np.array(TABLE_I, dtype=float)
+    modes = np.array([s.structure.numbers for s in scenarios]).reshape(b, -1, len(MODE_COLUMNS))
+    designs = [cfg.filters.design(rate_hz) for cfg in configs]
+    filtered = any(cfg.filters.active for cfg in configs)
+    filters = np.tile(np.array(IDENTITY), (b, 3, max(d.shape[1] for d in designs), 1))
+    for i, d in enumerate(designs):
+        filters[i, :, :d.shape[1]] = d
     # The loop's scratch space (a compiled driver allocates nothing).
     measured = np.zeros((n if sensing and z.delay_periods else 0, 6))
     answers = np.zeros((n, 3))
     offsets = np.zeros(act_offset.shape[2] if timed else 1)
     commands = np.zeros((offsets.size, 3))
+    modal_state = np.zeros(2 * modes.shape[1])
+    work = np.zeros((5, modal_state.size))
+    filter_state = np.zeros((3, filters.shape[2], 2))
     c = first.coupling
     fly_lanes(b, n, period_s, first.physics_substeps, SERVO_KINDS.index(first.actuator.servo), c.inertia,
               c.kinematic, coefficients, servo, start_time, *schedule, disturbed, dist, decay, rms,
               turbulence_draws, sensing, z.attitude == "integrated", z.delay_periods if sensing else 0, sensors,
               bias0, sensor_draws, first.actuator.delay_periods, timed, act_n, act_offset, act_seq, controller,
-              reference, pd_numbers, error_centers, rate_centers, table, t_s, measured, answers, offsets, commands,
-              angles, keep, metrics, *outputs)
+              reference, pd_numbers, error_centers, rate_centers, table, modes, filters, filtered, t_s, measured,
+              answers, offsets, commands, modal_state, work, filter_state, angles, keep, metrics, *outputs)

@@ -19,10 +19,12 @@ import math
 
 import numpy as np
 
+from autopilot.filters import cascade
 from autopilot.fuzzy import fuzzy_law
 from autopilot.pd import pd_law
 from logs.step_metrics import step_metric_numbers
 from plant_server.disturbance import turbulence_step
+from plant_server.flex import sensed
 from plant_server.period import period
 from plant_server.sensors import sense
 from plant_server.vehicle import in_domain
@@ -68,12 +70,15 @@ def fly_lane(i: int, n: int, period_s: float, substeps: int, servo_kind: int, in
              sensor_numbers: np.ndarray, bias0: np.ndarray, sensor_draws: np.ndarray, actuator_delay: int,
              timed: bool, act_n: np.ndarray, act_offset: np.ndarray, act_seq: np.ndarray, controller: int,
              reference: np.ndarray, pd_numbers: np.ndarray, error_centers: np.ndarray, rate_centers: np.ndarray,
-             table: np.ndarray, t_s: np.ndarray, measured: np.ndarray, answers: np.ndarray, offsets: np.ndarray,
-             commands: np.ndarray, angles: np.ndarray, metrics: np.ndarray, peak: np.ndarray,
-             rate_periods: np.ndarray, stop_periods: np.ndarray, failed_at: np.ndarray,
-             failed_psi: np.ndarray) -> None:
+             table: np.ndarray, modes: np.ndarray, filters: np.ndarray, filtered: bool, t_s: np.ndarray,
+             measured: np.ndarray, answers: np.ndarray, offsets: np.ndarray, commands: np.ndarray,
+             modal_state: np.ndarray, work: np.ndarray, filter_state: np.ndarray, angles: np.ndarray,
+             metrics: np.ndarray, peak: np.ndarray, rate_periods: np.ndarray, stop_periods: np.ndarray,
+             failed_at: np.ndarray, failed_psi: np.ndarray) -> None:
     """Fly lane i for n samples, writing its outputs (metrics[i], peak[i], ...). `angles` is
-    the lane's (n, 3) trajectory; `measured`, `answers`, `offsets` and `commands` are scratch."""
+    the lane's (n, 3) trajectory; `measured`, `answers`, `offsets`, `commands`, `modal_state`,
+    `work` and `filter_state` are scratch. modes[i]: the lane's structure (plant_server/flex.py);
+    filters[i]: its structural filters, (3, sections, 5) per channel (pitch, yaw, roll)."""
     c = _coefficients(coefficients, i)
     sv = _row6(servo, i)
     d = _disturbance(dist, i)
@@ -93,6 +98,9 @@ def fly_lane(i: int, n: int, period_s: float, substeps: int, servo_kind: int, in
     kp, kd, tau, on_measurement = pd_numbers[i, 0], pd_numbers[i, 1], pd_numbers[i, 2], pd_numbers[i, 3] != 0.0
     ec, rc = error_centers[i], rate_centers[i]
     limit = sv[0]
+    lane_modes = modes[i]
+    modal_state[:] = 0.0
+    filter_state[:] = 0.0
     x = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     attitude = (0.0, 0.0, 0.0)
     pos = vel = acting = (0.0, 0.0, 0.0)
@@ -105,22 +113,27 @@ def fly_lane(i: int, n: int, period_s: float, substeps: int, servo_kind: int, in
     top = 0.0
     for k in range(n):
         angles[k, 0], angles[k, 1], angles[k, 2] = x[0], x[1], x[2]
-        m = x
+        m = sensed(x, lane_modes, modal_state)
         if sensing:
-            m, bias, attitude = sense(x, bias, attitude, sensor_draws[i, k], sn, integrated, period_s)
+            m, bias, attitude = sense(m, bias, attitude, sensor_draws[i, k], sn, integrated, period_s)
             if sensor_delay:
                 for q in range(6):
                     measured[k, q] = m[q]
                 j = max(0, k - sensor_delay)
                 m = (measured[j, 0], measured[j, 1], measured[j, 2], measured[j, 3], measured[j, 4], measured[j, 5])
+        y0, y1, y2 = m[2], m[1], m[0]  # pitch, yaw, roll
+        if filtered:
+            y0 = cascade(filters[i, 0], filter_state[0], y0)
+            y1 = cascade(filters[i, 1], filter_state[1], y1)
+            y2 = cascade(filters[i, 2], filter_state[2], y2)
         if controller == PD:
-            u0, e0, a0, f0 = pd_law(kp, kd, tau, on_measurement, e0, a0, f0, ref[0], m[2], period_s)
-            u1, e1, a1, f1 = pd_law(kp, kd, tau, on_measurement, e1, a1, f1, ref[1], m[1], period_s)
-            u2, e2, a2, f2 = pd_law(kp, kd, tau, on_measurement, e2, a2, f2, ref[2], m[0], period_s)
+            u0, e0, a0, f0 = pd_law(kp, kd, tau, on_measurement, e0, a0, f0, ref[0], y0, period_s)
+            u1, e1, a1, f1 = pd_law(kp, kd, tau, on_measurement, e1, a1, f1, ref[1], y1, period_s)
+            u2, e2, a2, f2 = pd_law(kp, kd, tau, on_measurement, e2, a2, f2, ref[2], y2, period_s)
         else:
-            u0, e0 = fuzzy_law(ec, rc, table, e0, ref[0], m[2], period_s)
-            u1, e1 = fuzzy_law(ec, rc, table, e1, ref[1], m[1], period_s)
-            u2, e2 = fuzzy_law(ec, rc, table, e2, ref[2], m[0], period_s)
+            u0, e0 = fuzzy_law(ec, rc, table, e0, ref[0], y0, period_s)
+            u1, e1 = fuzzy_law(ec, rc, table, e1, ref[1], y1, period_s)
+            u2, e2 = fuzzy_law(ec, rc, table, e2, ref[2], y2, period_s)
         last = (_clip(u0, last[0], limit), _clip(u1, last[1], limit), _clip(u2, last[2], limit))
         answers[k, 0], answers[k, 1], answers[k, 2] = last[0], last[1], last[2]
         if k + 1 == n:
@@ -141,7 +154,8 @@ def fly_lane(i: int, n: int, period_s: float, substeps: int, servo_kind: int, in
                     answers[arrived, 2]
         x, pos, vel, deflection, acting, limited = period(
             x, pos, vel, acting, offsets, commands, count, k * period_s, period_s, substeps, servo_kind, sv, inertia,
-            kinematic, c, start_time_s[i], times, values, scheduled, lane_disturbed, d, turbulence)
+            kinematic, c, start_time_s[i], times, values, scheduled, lane_disturbed, d, turbulence, lane_modes,
+            modal_state, work)
         if limited:
             rate0 += limited & 1
             rate1 += (limited >> 1) & 1
@@ -173,8 +187,9 @@ def fly_lanes(n_lanes: int, n: int, period_s: float, substeps: int, servo_kind: 
               sensor_delay: int, sensor_numbers: np.ndarray, bias0: np.ndarray, sensor_draws: np.ndarray,
               actuator_delay: int, timed: bool, act_n: np.ndarray, act_offset: np.ndarray, act_seq: np.ndarray,
               controller: int, reference: np.ndarray, pd_numbers: np.ndarray, error_centers: np.ndarray,
-              rate_centers: np.ndarray, table: np.ndarray, t_s: np.ndarray, measured: np.ndarray,
-              answers: np.ndarray, offsets: np.ndarray, commands: np.ndarray, angles: np.ndarray, keep: bool,
+              rate_centers: np.ndarray, table: np.ndarray, modes: np.ndarray, filters: np.ndarray, filtered: bool,
+              t_s: np.ndarray, measured: np.ndarray, answers: np.ndarray, offsets: np.ndarray, commands: np.ndarray,
+              modal_state: np.ndarray, work: np.ndarray, filter_state: np.ndarray, angles: np.ndarray, keep: bool,
               metrics: np.ndarray, peak: np.ndarray, rate_periods: np.ndarray, stop_periods: np.ndarray,
               failed_at: np.ndarray, failed_psi: np.ndarray) -> None:
     """Every lane of a block, one after the other (a lane's numbers stay in cache). With
@@ -184,6 +199,6 @@ def fly_lanes(n_lanes: int, n: int, period_s: float, substeps: int, servo_kind: 
         fly_lane(i, n, period_s, substeps, servo_kind, inertia, kinematic, coefficients, servo, start_time_s, times,
                  values, scheduled, disturbed, dist, decay, rms, turbulence_draws, sensing, integrated, sensor_delay,
                  sensor_numbers, bias0, sensor_draws, actuator_delay, timed, act_n, act_offset, act_seq, controller,
-                 reference, pd_numbers, error_centers, rate_centers, table, t_s, measured, answers, offsets,
-                 commands, lane_angles, metrics, peak, rate_periods, stop_periods, failed_at,
+                 reference, pd_numbers, error_centers, rate_centers, table, modes, filters, filtered, t_s, measured,
+                 answers, offsets, commands, modal_state, work, filter_state, lane_angles, metrics, peak, rate_periods, stop_periods, failed_at,
                  failed_psi)

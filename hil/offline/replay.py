@@ -84,7 +84,7 @@ def replay(run: RunData) -> Replay:
     if not len(st.get("seq", ())) or not len(acts.get("step_seq", ())):
         raise ReplayError("the recording has no actuation records (made before command timing was recorded)")
     plant = scenario.plant()
-    autopilot = AttitudeAutopilot(config)
+    autopilot = AttitudeAutopilot(config, scenario.rate_hz)
     ref = scenario.command.as_tuple()
     limit = scenario.swing_limit_rad
     hold = run.run.get("failsafe", "hold") == "hold"

@@ -68,7 +68,7 @@ def simulate(scenario: Scenario, config: AutopilotConfig, delay_steps: int = 0) 
     answers (zero command before), to show what a late command does to the loop.
     """
     plant = scenario.plant()
-    autopilot = AttitudeAutopilot(config)
+    autopilot = AttitudeAutopilot(config, scenario.rate_hz)
     ref = scenario.command.as_tuple()
     n = scenario.steps + 1
     states: list[tuple[float, ...]] = []
