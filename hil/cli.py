@@ -25,9 +25,18 @@ def _controllers(choice: str) -> list[str]:
 def cmd_simulate(args: argparse.Namespace) -> int:
     from hil.offline.simulate import simulate
 
+    from autopilot.config import load_autopilot_config
+
     scenario = load_scenario(args.scenario)
-    runs = {c: simulate(scenario, AutopilotConfig(c)) for c in _controllers(args.controller)}
+    try:
+        configs = {c: load_autopilot_config(args.config, c) for c in _controllers(args.controller)}
+    except ConfigError as exc:
+        print(f"hil simulate: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    runs = {c: simulate(scenario, cfg) for c, cfg in configs.items()}
     results = {c: tr.metrics() for c, tr in runs.items()}
+    bent = tuple(dict.fromkeys(m.channel for m in scenario.structure.bending))
+    growth = {c: tr.structure_growth(scenario.rate_hz, bent) for c, tr in runs.items()} if bent else {}
     if args.plot:
         from hil.plots import plot_attitude
 
@@ -44,7 +53,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if args.json:
         doc = {"scenario": scenario.name, "results": results,
                "saturation_counts": {c: tr.saturation_counts for c, tr in runs.items()},
-               "time_in_limits_s": {c: tr.limit_time_s() for c, tr in runs.items()}}
+               "time_in_limits_s": {c: tr.limit_time_s() for c, tr in runs.items()},
+               **({"bending_growth_per_s": growth} if growth else {})}
         print(json.dumps(doc, indent=2, allow_nan=False))
     else:
         print(f"scenario {scenario.name}: {scenario.rate_hz:g} Hz, {scenario.duration_s:g} s, "
@@ -58,6 +68,10 @@ def cmd_simulate(args: argparse.Namespace) -> int:
             if any(v["rate_limit_s"] for v in limits.values()):
                 print(f"{c}: time in rate limit / position limit [s]: " + ", ".join(
                     f"{ch} {v['rate_limit_s']:.3f} / {v['position_limit_s']:.3f}" for ch, v in limits.items()))
+            if c in growth:
+                from logs.structure_growth import describe
+
+                print(f"{c}: " + "; ".join(describe(ch, r) for ch, r in growth[c].items()))
         if args.plot:
             print(f"plot written to {args.plot}")
         for path in written:
@@ -482,6 +496,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controller", choices=[*CONTROLLER_KINDS, "both"], default="both")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     p.add_argument("--plot", metavar="FILE.png", help="write attitude against command")
+    p.add_argument("--config", metavar="FILE", help="the autopilot's TOML ([pd] gains, [fuzzy] layout, [filters])")
     p.add_argument("--out", metavar="FILE.mcap", help="record the run in the rig's format, for hil review "
                    "(with both controllers: FILE-pd.mcap and FILE-fuzzy.mcap)")
     p.set_defaults(func=cmd_simulate)

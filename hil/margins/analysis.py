@@ -30,7 +30,10 @@ from typing import Any
 import numpy as np
 
 from autopilot.attitude import AutopilotConfig
+from autopilot.filters import response as filter_response
 from autopilot.fuzzy import TABLE_I, fuzzy_surface, surface_values
+from hil.margins.modes import mode_margins, rigid, structure_modes
+from plant_server.flex import BENDING, PITCH_RATE, SLOSH, YAW_RATE
 from plant_server.scenario import Scenario
 
 CHANNELS = ("pitch", "yaw", "roll")  # the command order: delta_theta, delta_psi, delta_phi
@@ -84,7 +87,7 @@ def continuous_plant(scenario: Scenario, time_s: float = 0.0) -> tuple[np.ndarra
     c[0, 2], c[1, 1], c[2, 0] = 1.0, 1.0, 1.0
     act = scenario.actuator_config
     if act.servo == "ideal":
-        return a, bd, c
+        return with_structure(scenario, a, bd, c, np.zeros((3, 6)), np.eye(3))
     if act.servo == "first_order":
         tau = act.servo_time_constant_s
         n = 6 + 3
@@ -94,7 +97,7 @@ def continuous_plant(scenario: Scenario, time_s: float = 0.0) -> tuple[np.ndarra
         big[6:, 6:] = -np.eye(3) / tau
         bb = np.zeros((n, 3))
         bb[6:, :] = np.eye(3) / tau
-        return big, bb, np.hstack([c, np.zeros((3, 3))])
+        return with_structure(scenario, big, bb, np.hstack([c, np.zeros((3, 3))]), np.eye(n)[6:9], np.zeros((3, 3)))
     wn, zeta = act.servo_natural_frequency_rad_s, act.servo_damping_ratio
     n = 6 + 6  # position, velocity per channel
     big = np.zeros((n, n))
@@ -105,7 +108,43 @@ def continuous_plant(scenario: Scenario, time_s: float = 0.0) -> tuple[np.ndarra
     big[9:12, 9:12] = -2.0 * zeta * wn * np.eye(3)
     bb = np.zeros((n, 3))
     bb[9:12, :] = wn * wn * np.eye(3)
-    return big, bb, np.hstack([c, np.zeros((3, 6))])
+    return with_structure(scenario, big, bb, np.hstack([c, np.zeros((3, 6))]), np.eye(n)[6:9], np.zeros((3, 3)))
+
+
+def with_structure(scenario: Scenario, a: np.ndarray, b: np.ndarray, c: np.ndarray, swing_x: np.ndarray,
+                   swing_u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(A, B, C) with the bending and slosh modes' states appended (plant_server/flex.py), two per
+    mode: bending driven by the achieved swing (swing_x x + swing_u u), read by the sensors
+    through its slope; slosh driven by the body's angular acceleration and pushing back on it."""
+    modes = scenario.structure.numbers
+    if not len(modes):
+        return a, b, c
+    n0 = a.shape[0]
+    n = n0 + 2 * len(modes)
+    big = np.zeros((n, n))
+    big[:n0, :n0] = a
+    bb = np.zeros((n, 3))
+    bb[:n0] = b
+    cc = np.zeros((3, n))
+    cc[:, :n0] = c
+    rate_row = (PITCH_RATE, YAW_RATE)  # the body rate each channel's mode feels
+    for j, (channel, kind, w, zeta, gain, _) in enumerate(modes):
+        e = n0 + 2 * j
+        if kind == SLOSH:
+            big[rate_row[int(channel)], e] += gain * w * w
+    for j, (channel, kind, w, zeta, gain, slope) in enumerate(modes):
+        e, v, ch = n0 + 2 * j, n0 + 2 * j + 1, int(channel)  # pitch: swing 0, angle row 0; yaw: 1, 1
+        big[e, v] = 1.0
+        if kind == BENDING:
+            big[v, :n0] += gain * swing_x[ch]
+            bb[v] += gain * swing_u[ch]
+            cc[ch, e] += slope
+        else:
+            big[v] -= big[rate_row[ch]]
+            bb[v] -= bb[rate_row[ch]]
+        big[v, e] -= w * w
+        big[v, v] -= 2.0 * zeta * w
+    return big, bb, cc
 
 
 def _hold_integrals(a: np.ndarray, b: np.ndarray, tau: float) -> tuple[np.ndarray, np.ndarray]:
@@ -230,12 +269,23 @@ def frequency_grid(period_s: float, n: int = N_FREQUENCIES) -> np.ndarray:
 
 
 def broken_loop(p: np.ndarray, c: np.ndarray, channel: int) -> np.ndarray:
-    """L_i(w): channel i broken at its command, the other two closed (u_j = -C y_j)."""
+    """L_i(w): channel i broken at its command, the other two closed (u_j = -C_j y_j). c is one
+    controller for every channel (nw,) or one per channel (nw, 3)."""
+    per_channel = c if c.ndim == 2 else np.repeat(c[:, None], 3, axis=1)
     others = np.ones(3)
     others[channel] = 0.0
-    kd = c[:, None] * others  # (nw, 3): the diagonal of the other loops' controllers
+    kd = per_channel * others  # (nw, 3): the diagonal of the other loops' controllers
     closed = np.linalg.solve(np.eye(3) + p * kd[:, None, :], p)
-    return c * closed[:, channel, channel]
+    return per_channel[:, channel] * closed[:, channel, channel]
+
+
+def filtered_controllers(config: AutopilotConfig, c: np.ndarray, w_rad_s: np.ndarray, rate_hz: float) -> np.ndarray:
+    """(nw, 3): each channel's controller after its structural filter (or c itself, (nw,),
+    without filters)."""
+    if not config.filters.active:
+        return c
+    sos = config.filters.design(rate_hz)
+    return np.stack([c * filter_response(sos[i], w_rad_s, rate_hz) for i in range(3)], axis=1)
 
 
 def disk_margin(loop: np.ndarray) -> float:
@@ -291,8 +341,27 @@ def margins_of(loop: np.ndarray, w_rad_s: np.ndarray) -> Margins:
 def closed_loop_spectral_radius(scenario: Scenario, config: AutopilotConfig, time_s: float = 0.0,
                                 gain: float = 1.0, extra_delay_periods: int = 0,
                                 command_delay_s: float | None = None) -> float:
-    """Largest |pole| of the three loops closed, by brute-force state-space assembly (PD, or the
-    fuzzy PD's axis slopes): < 1 is stable."""
+    """Largest |pole| of the three loops closed (PD, or the fuzzy PD's axis slopes): < 1 is stable."""
+    return float(np.max(np.abs(closed_loop_poles(scenario, config, time_s, gain, extra_delay_periods,
+                                                 command_delay_s))))
+
+
+def _filter_state_space(sos: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """(A, B, C, D) of a cascade of sections (b0, b1, b2, a1, a2): the product's polynomials."""
+    from scipy.signal import tf2ss
+
+    num, den = np.array([1.0]), np.array([1.0])
+    for b0, b1, b2, a1, a2 in sos:
+        num, den = np.convolve(num, [b0, b1, b2]), np.convolve(den, [1.0, a1, a2])
+    a, b, c, d = tf2ss(num, den)
+    return a, b[:, 0], c[0], float(d[0, 0])
+
+
+def closed_loop_poles(scenario: Scenario, config: AutopilotConfig, time_s: float = 0.0, gain: float = 1.0,
+                      extra_delay_periods: int = 0, command_delay_s: float | None = None) -> np.ndarray:
+    """Every pole of the three loops closed, by brute-force state-space assembly: the plant
+    (bending and slosh included), the delays, the structural filters and the PD (or the fuzzy
+    PD's axis slopes)."""
     period = 1.0 / scenario.rate_hz
     delay = scenario.command_delay.delay_s if command_delay_s is None else command_delay_s
     ad, bd, cd, whole = discrete_plant(*continuous_plant(scenario, time_s), period, delay)
@@ -306,31 +375,48 @@ def closed_loop_spectral_radius(scenario: Scenario, config: AutopilotConfig, tim
     kp, kd = kp * gain, kd * gain
     alpha = period / (tau + period) if tau > 0 else 1.0
     n = ad.shape[0]
-    # States: plant (n), per channel a delay line (nd) of commands, the previous measurement,
-    # and the derivative filter (when tau > 0).
-    m = n + 3 * nd + 3 + (3 if tau > 0 else 0)
-    big = np.zeros((m, m))
-    big[:n, :n] = ad
+    filters = [_filter_state_space(sos) for sos in config.filters.design(scenario.rate_hz)] \
+        if config.filters.active else []
+    widths = [f[0].shape[0] for f in filters] or [0, 0, 0]
+    # States: plant (n), per channel a delay line (nd) of commands, the previous (filtered)
+    # measurement, the derivative filter (when tau > 0), and the structural filters.
     line = n
     prev = n + 3 * nd
     filt = prev + 3
+    structural = filt + (3 if tau > 0 else 0)
+    m = structural + sum(widths)
+    big = np.zeros((m, m))
+    big[:n, :n] = ad
+    starts = [structural + sum(widths[:i]) for i in range(3)]
+
+    def measured_row(i: int) -> np.ndarray:
+        """The angle the controller reads, as a row over the state (after the channel's filter)."""
+        row = np.zeros(m)
+        if not filters:
+            row[:n] = cd[i]
+            return row
+        _, _, cf, df = filters[i]
+        row[:n] = df * cd[i]
+        row[starts[i]:starts[i] + widths[i]] = cf
+        return row
 
     def command_row(i: int) -> np.ndarray:
         """u_i[k] = -(kp y + kd F D y) as a row over the state."""
+        y = measured_row(i)
         row = np.zeros(m)
-        y = cd[i]
         if tau > 0:
             # f[k] = (1 - alpha) f[k-1] + alpha (y[k] - y[k-1]) / T; u = -(kp y + kd f[k])
-            row[:n] -= kp * y + kd * alpha * y / period
+            row -= kp * y + kd * alpha * y / period
             row[prev + i] += kd * alpha / period
             row[filt + i] -= kd * (1 - alpha)
         else:
-            row[:n] -= (kp + kd / period) * y
+            row -= (kp + kd / period) * y
             row[prev + i] += kd / period
         return row
 
     for i in range(3):
         u = command_row(i)
+        y = measured_row(i)
         if nd == 0:
             big[:n] += np.outer(bd[:, i], u)
         else:
@@ -338,12 +424,17 @@ def closed_loop_spectral_radius(scenario: Scenario, config: AutopilotConfig, tim
             for j in range(1, nd):
                 big[line + i * nd + j, line + i * nd + j - 1] = 1.0
             big[:n, line + i * nd + nd - 1] += bd[:, i]
-        big[prev + i, :n] = cd[i]
+        big[prev + i] = y
         if tau > 0:
-            big[filt + i, :n] = alpha * cd[i] / period
-            big[filt + i, prev + i] = -alpha / period
-            big[filt + i, filt + i] = 1 - alpha
-    return float(np.max(np.abs(np.linalg.eigvals(big))))
+            big[filt + i] = alpha * y / period
+            big[filt + i, prev + i] -= alpha / period
+            big[filt + i, filt + i] += 1 - alpha
+        if filters:
+            af, bf, _, _ = filters[i]
+            rows = slice(starts[i], starts[i] + widths[i])
+            big[rows, starts[i]:starts[i] + widths[i]] = af
+            big[rows, :n] += np.outer(bf, cd[i])
+    return np.linalg.eigvals(big)
 
 
 # -- the report --------------------------------------------------------------------------------------
@@ -371,19 +462,28 @@ def analyse(scenario: Scenario, config: AutopilotConfig, command_delay_s: float 
     check_analysable(scenario)
     period = 1.0 / scenario.rate_hz
     w = frequency_grid(period, n_frequencies)
-    c = controller_response(config, w, period, amplitude_rad=amplitude_rad)
-    c_slopes = controller_response(config, w, period, "slopes") if config.controller == "fuzzy" else None
+    c = filtered_controllers(config, controller_response(config, w, period, amplitude_rad=amplitude_rad), w,
+                             scenario.rate_hz)
+    c_slopes = filtered_controllers(config, controller_response(config, w, period, "slopes"), w, scenario.rate_hz) \
+        if config.controller == "fuzzy" else None
+    modes = structure_modes(scenario)
+    rigid_scenario = rigid(scenario) if modes else scenario
     rows = []
     for label, t in schedule_points(scenario):
-        p = plant_response(scenario, w, t, command_delay_s)
-        radius = closed_loop_spectral_radius(scenario, config, t, command_delay_s=command_delay_s) \
-            if with_radius else None
+        p = plant_response(rigid_scenario, w, t, command_delay_s)
+        p_flex = plant_response(scenario, w, t, command_delay_s) if modes else p
+        poles = closed_loop_poles(scenario, config, t, command_delay_s=command_delay_s) if with_radius else None
+        radius = None if poles is None else float(np.max(np.abs(poles)))
         for i, ch in enumerate(CHANNELS):
             row: dict[str, Any] = {"point": label, "time_s": t, "channel": ch, "controller": config.controller,
                                    **margins_of(broken_loop(p, c, i), w).as_dict(),
                                    "closed_loop_radius": radius, "stable": None if radius is None else radius < 1.0}
             if c_slopes is not None:
                 row["slopes"] = margins_of(broken_loop(p, c_slopes, i), w).as_dict()
+            if modes:
+                loop = broken_loop(p_flex, c, i)
+                row["modes"] = [{**mode, **mode_margins(loop, w, mode["frequency_rad_s"], poles, period)}
+                                for mode in modes if mode["channel"] == ch]
             rows.append(row)
     return rows
 
@@ -392,7 +492,8 @@ def loop_for_plot(scenario: Scenario, config: AutopilotConfig, channel: int,
                   time_s: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     period = 1.0 / scenario.rate_hz
     w = frequency_grid(period)
-    return w, broken_loop(plant_response(scenario, w, time_s), controller_response(config, w, period), channel)
+    c = filtered_controllers(config, controller_response(config, w, period), w, scenario.rate_hz)
+    return w, broken_loop(plant_response(scenario, w, time_s), c, channel)
 
 
 def with_gain(config: AutopilotConfig, gain: float) -> AutopilotConfig:

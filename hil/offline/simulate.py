@@ -51,6 +51,16 @@ class Trajectory:
             for ch, ref in zip(CHANNEL_NAMES, self.reference)
         }
 
+    def structure_growth(self, rate_hz: float, channels: tuple[str, ...]) -> dict[str, float | None]:
+        """Per channel with bending: how fast the bending as sensed grows (logs/structure_growth.py)."""
+        from logs.structure_growth import growth_rate_per_s
+
+        if self.measured is None:
+            return {}
+        index = {"pitch": 2, "yaw": 1}
+        return {ch: growth_rate_per_s(self.measured[:, index[ch]], self.state[:, index[ch]], rate_hz)
+                for ch in channels}
+
     def limit_time_s(self) -> dict[str, dict[str, float]]:
         """Time each channel spent in its rate limit and its position limit."""
         dt = float(self.t_s[1] - self.t_s[0]) if len(self.t_s) > 1 else 0.0
@@ -118,7 +128,8 @@ def simulate(scenario: Scenario, config: AutopilotConfig, delay_steps: int = 0) 
     t = np.arange(n) * dt
     return Trajectory(t, np.array(states), np.array(commands), ref, plant.saturation_counts, np.array(commanded),
                       np.array(rate_limited), np.array(position_limited), plant.rate_limit_counts,
-                      np.array(measured) if scenario.sensors.enabled else None, actuations)
+                      np.array(measured) if scenario.sensors.enabled or scenario.structure.active else None,
+                      actuations)
 
 
 def record_offline(tr: Trajectory, scenario: Scenario, controller: str, path: Path) -> Path:

@@ -1,0 +1,93 @@
+"""Margins per structural mode: is each bending or slosh mode gain-stabilised or phase-stabilised,
+and by how much.
+
+A mode is judged on the broken loop in its band (its frequency / MODE_BAND to times it):
+
+  gain-stabilised    the loop's gain stays below 0 dB across the band: the margin is how far
+                     below (the attenuation at the mode's peak), and no delay moves it;
+  phase-stabilised   the loop crosses 0 dB in the band: the margin is the phase margin at the
+                     crossing(s) there, and the extra delay it bears is that phase over the
+                     crossing's frequency, which is where the rig's latency costs margin;
+  UNSTABLE           a closed-loop pole outside the unit circle at a frequency in the band.
+
+The rigid margins beside them come from the same loop with the structure taken out (the
+structural filters stay in), so they are the margins the filter leaves the rigid body.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from plant_server.flex import BENDING, MODE_CHANNELS, NO_STRUCTURE
+from plant_server.scenario import Scenario
+
+MODE_BAND = 1.5  # a mode's band: [w / 1.5, 1.5 w]; modes closer than this share their crossings
+
+
+def rigid(scenario: Scenario) -> Scenario:
+    """The scenario with its bending and slosh taken out."""
+    return replace(scenario, structure=NO_STRUCTURE)
+
+
+def structure_modes(scenario: Scenario) -> list[dict[str, Any]]:
+    """Each mode: its channel (index in the command order), kind and frequency."""
+    out = []
+    for row in scenario.structure.numbers:
+        channel, kind, w = int(row[0]), int(row[1]), float(row[2])
+        out.append({"channel": MODE_CHANNELS[channel], "kind": "bending" if kind == BENDING else "slosh",
+                    "frequency_rad_s": w})
+    return out
+
+
+def mode_margins(loop: np.ndarray, w_rad_s: np.ndarray, frequency_rad_s: float, poles: np.ndarray | None,
+                 period_s: float) -> dict[str, Any]:
+    """One mode's verdict on the broken loop (see the module's doc)."""
+    band = (w_rad_s >= frequency_rad_s / MODE_BAND) & (w_rad_s <= frequency_rad_s * MODE_BAND)
+    wb, lb = w_rad_s[band], loop[band]
+    gain = np.abs(lb)
+    i = int(np.argmax(gain))
+    out: dict[str, Any] = {"peak_db": float(20 * math.log10(gain[i])), "peak_w_rad_s": float(wb[i]),
+                           "attenuation_db": None, "pm_deg": None, "crossing_w_rad_s": None, "dm_ms": None}
+    unstable = False
+    if poles is not None:
+        frequency = np.abs(np.angle(poles)) / period_s
+        near = (frequency >= frequency_rad_s / MODE_BAND) & (frequency <= frequency_rad_s * MODE_BAND)
+        unstable = bool(np.any(np.abs(poles[near]) >= 1.0))
+    if gain[i] < 1.0:
+        out["attenuation_db"] = -out["peak_db"]
+        out["status"] = "UNSTABLE" if unstable else "gain-stabilised"
+        return out
+    # Each 0 dB crossing in the band, interpolated between grid points.
+    crossings = np.nonzero(np.diff(np.sign(gain - 1.0)))[0]
+    pms, dms, ws = [], [], []
+    for j in crossings:
+        g0, g1 = math.log(gain[j]), math.log(gain[j + 1])
+        f = -g0 / (g1 - g0)
+        wc = float(wb[j] + f * (wb[j + 1] - wb[j]))
+        phase = float(np.angle(lb[j]) + f * np.angle(lb[j + 1] / lb[j]))
+        pm = math.degrees(math.remainder(phase + math.pi, 2 * math.pi))
+        pms.append(pm)
+        ws.append(wc)
+        # A delay turns the crossing clockwise: it reaches -1 after its phase margin mod 360.
+        dms.append(math.radians(pm % 360.0) / wc)
+    k = int(np.argmin(np.abs(pms))) if pms else None
+    if k is not None:
+        out["pm_deg"], out["crossing_w_rad_s"] = pms[k], ws[k]
+        out["dm_ms"] = None if unstable else 1e3 * min(dms)
+    if poles is None:
+        unstable = bool(pms) and min(pms) <= 0.0
+    out["status"] = "UNSTABLE" if unstable else "phase-stabilised"
+    return out
+
+
+def binding_delay_margin_ms(row: dict[str, Any]) -> float | None:
+    """The smallest delay margin of a row: the rigid loop's or a phase-stabilised mode's."""
+    dms = [row["dm_ms"]] + [mode["dm_ms"] for mode in row.get("modes", []) if mode["status"] == "phase-stabilised"]
+    if row.get("modes") and any(mode["status"] == "UNSTABLE" for mode in row["modes"]):
+        return None
+    dms = [d for d in dms if d is not None]
+    return min(dms) if dms else None

@@ -1,0 +1,43 @@
+"""Whether the structure's oscillation grows, judged from what a run recorded.
+
+The bending the sensor station reads is the sent (measured) angle less the true one: each mode's
+slope times its displacement, plus the sensors' own errors. Its first difference keeps the
+modes (tens to hundreds of rad/s) and drops what drifts slowly (an integrated attitude's bias):
+the growth rate is a line through the logarithm of that difference's RMS in windows of
+WINDOW_S, from SKIP_S after T-0 (the step's own transient) to the end. An unstable mode grows
+at its closed-loop pole's rate until the servo's rate limit holds it; a stable one decays to the
+sensors' noise floor, where the line flattens: GROWS_PER_S splits the two.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+WINDOW_S = 0.25
+SKIP_S = 0.5
+GROWS_PER_S = 0.3  # e-folding within about 3 s; a stable mode's line is at or below 0
+
+
+def growth_rate_per_s(sensed_rad: np.ndarray, true_rad: np.ndarray, rate_hz: float) -> float | None:
+    """The growth rate (1/s) of the bending as sensed; None when the run is too short to fit
+    (fewer than three windows after SKIP_S)."""
+    d = np.diff(np.asarray(sensed_rad, dtype=float) - np.asarray(true_rad, dtype=float))
+    start, width = round(SKIP_S * rate_hz), max(1, round(WINDOW_S * rate_hz))
+    windows = (len(d) - start) // width
+    if windows < 3:
+        return None
+    chunks = d[start:start + windows * width].reshape(windows, width)
+    rms = np.sqrt(np.mean(chunks * chunks, axis=1))
+    if not np.all(np.isfinite(rms)) or np.any(rms <= 0.0):
+        return math.inf if not np.all(np.isfinite(rms)) else None
+    t = (start + (np.arange(windows) + 0.5) * width) / rate_hz
+    return float(np.polyfit(t, np.log(rms), 1)[0])
+
+
+def describe(channel: str, rate_per_s: float | None) -> str:
+    if rate_per_s is None:
+        return f"{channel}: too short to judge"
+    verdict = "GROWS" if rate_per_s > GROWS_PER_S else "does not grow"
+    return f"{channel} bending as sensed {verdict} ({rate_per_s:+.2f} 1/s)"
