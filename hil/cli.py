@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from autopilot.attitude import CONTROLLER_KINDS, AutopilotConfig
+from autopilot.attitude import CONTROLLER_KINDS
 from autopilot.config import ConfigError
 from logs.tables import format_metrics
 from plant_server.command_timing import COMMAND_TIMINGS
@@ -23,9 +23,8 @@ def _controllers(choice: str) -> list[str]:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from hil.offline.simulate import simulate
-
     from autopilot.config import load_autopilot_config
+    from hil.offline.simulate import simulate
 
     scenario = load_scenario(args.scenario)
     try:

@@ -128,7 +128,7 @@ def with_structure(scenario: Scenario, a: np.ndarray, b: np.ndarray, c: np.ndarr
     cc = np.zeros((3, n))
     cc[:, :n0] = c
     rate_row = (PITCH_RATE, YAW_RATE)  # the body rate each channel's mode feels
-    for j, (channel, kind, w, zeta, gain, _) in enumerate(modes):
+    for j, (channel, kind, w, _, gain, _) in enumerate(modes):
         e = n0 + 2 * j
         if kind == SLOSH:
             big[rate_row[int(channel)], e] += gain * w * w

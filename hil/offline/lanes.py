@@ -200,5 +200,5 @@ def fly_lanes(n_lanes: int, n: int, period_s: float, substeps: int, servo_kind: 
                  values, scheduled, disturbed, dist, decay, rms, turbulence_draws, sensing, integrated, sensor_delay,
                  sensor_numbers, bias0, sensor_draws, actuator_delay, timed, act_n, act_offset, act_seq, controller,
                  reference, pd_numbers, error_centers, rate_centers, table, modes, filters, filtered, t_s, measured,
-                 answers, offsets, commands, modal_state, work, filter_state, lane_angles, metrics, peak, rate_periods, stop_periods, failed_at,
-                 failed_psi)
+                 answers, offsets, commands, modal_state, work, filter_state, lane_angles, metrics, peak, rate_periods,
+                 stop_periods, failed_at, failed_psi)
