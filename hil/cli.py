@@ -48,7 +48,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         for c, tr in runs.items():
             path = out if len(runs) == 1 else out.with_name(f"{out.stem}-{c}{out.suffix}")
             path.parent.mkdir(parents=True, exist_ok=True)
-            written.append(record_offline(tr, scenario, c, path))
+            written.append(record_offline(tr, scenario, c, path,
+                                          Path(args.config).read_text(encoding="utf-8") if args.config else None))
     if args.json:
         doc = {"scenario": scenario.name, "results": results,
                "saturation_counts": {c: tr.saturation_counts for c, tr in runs.items()},
@@ -142,6 +143,9 @@ def cmd_margins(args: argparse.Namespace) -> int:
           + (f", modelled command delay {1e3 * scenario.command_delay.delay_s:g} ms" if scenario.command_delay.active
              else ""))
     print(report.format_rows([r for e in doc["controllers"].values() for r in e["rows"]]))
+    modes = report.format_modes([r for e in doc["controllers"].values() for r in e["rows"]])
+    if modes is not None:
+        print(modes)
     print("left out of the small-signal loop: " + "; ".join(LEFT_OUT))
     for name, entry in doc["controllers"].items():
         if "axis_slopes" in entry:

@@ -195,6 +195,25 @@ def timeline(run: RunData) -> list[dict[str, Any]]:
             for e in run.events if e.get("kind") in TIMELINE_KINDS]
 
 
+def bending_growth(run: RunData) -> dict[str, float | None]:
+    """Per channel the scenario bends in: how fast the bending as sensed grew (the sent angle
+    less the true one, by sample; logs/structure_growth.py). Empty without bending modes or
+    without the true state."""
+    from logs.structure_growth import growth_rate_per_s
+
+    scenario = run.scenario or {}
+    bent = [ch for ch in ("pitch", "yaw") if ch in scenario.get("vehicle", {}).get("bending", {})]
+    sent, true = run.states, run.true_states
+    if not bent or not len(true.get("seq", ())) or not len(sent.get("seq", ())):
+        return {}
+    seqs, i_sent, i_true = np.intersect1d(sent["seq"], true["seq"], return_indices=True)
+    rate = _rate_hz(run)
+    if not rate or len(seqs) < 2:
+        return {}
+    return {ch: growth_rate_per_s(sent[CHANNEL_ANGLE[ch]][i_sent], true[CHANNEL_ANGLE[ch]][i_true], rate)
+            for ch in bent}
+
+
 def run_results(run: RunData) -> dict[str, Any]:
     """The `hil simulate --json` shape (results keyed by controller) plus loop, events, warnings."""
     controller = run.run.get("label.controller", "autopilot")
@@ -204,13 +223,23 @@ def run_results(run: RunData) -> dict[str, Any]:
     rate, realtime = _rate_hz(run), run.run.get("mode") == "realtime"
     timing = timing_flags(loop["deadline_misses"], loop["steps"], loop["latency"]["p99_us"], 1e6 / rate) \
         if realtime and rate else []
+    growth = bending_growth(run)
     return {
         "scenario": scenario["name"] if scenario else run.metadata.get("scenario", {}).get("name"),
         "metrics_on": run.judged_states[1],
+        **({"bending_growth_per_s": growth} if growth else {}),
         "results": {controller: results} if results else {},
         "loop": loop,
         "events": timeline(run),
         "warnings": list(run.warnings),
         "flags": failsafe_flags(loop["failsafe_steps"], loop["steps"]) + timing + wrap_flags(
-            run.run.get("transport", "the wire"), sum(1 for e in run.events if e.get("kind") == "attitude_wrapped")),
+            run.run.get("transport", "the wire"), sum(1 for e in run.events if e.get("kind") == "attitude_wrapped"))
+        + growth_flags(growth),
     }
+
+
+def growth_flags(growth: dict[str, float | None]) -> list[str]:
+    from logs.structure_growth import GROWS_PER_S
+
+    return [f"the {ch} bending as sensed grew ({rate:+.2f} 1/s): a structural mode is unstable in this loop"
+            for ch, rate in growth.items() if rate is not None and rate > GROWS_PER_S]

@@ -361,7 +361,7 @@ class PlantServer:
         if any(self.plant.limits_active[1]):
             flags |= _SATURATED_FLAG
         state = VehicleState(wire_seq, t_us, s[0], s[1], s[2], s[3], s[4], s[5], flags)
-        if self.recorder is not None and self.scenario.sensors.enabled:
+        if self.recorder is not None and (self.scenario.sensors.enabled or self.scenario.structure.active):
             self.recorder.true_state(time.monotonic_ns(), true_state_document(wire_seq, t_us, self.plant.state))
         t = self.link.send(state)
         if self.recorder is not None:

@@ -91,3 +91,15 @@ def binding_delay_margin_ms(row: dict[str, Any]) -> float | None:
         return None
     dms = [d for d in dms if d is not None]
     return min(dms) if dms else None
+
+
+def binding_what(row: dict[str, Any]) -> str:
+    """Which margin binds in a row: "rigid", or the mode's kind and frequency."""
+    if any(mode["status"] == "UNSTABLE" for mode in row.get("modes", [])):
+        return "a mode is UNSTABLE"
+    best, what = row["dm_ms"], "rigid"
+    for mode in row.get("modes", []):
+        dm = mode["dm_ms"]
+        if mode["status"] == "phase-stabilised" and dm is not None and (best is None or dm < best):
+            best, what = dm, f"{mode['kind']} {mode['frequency_rad_s']:g} rad/s"
+    return what

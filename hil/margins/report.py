@@ -10,6 +10,7 @@ import numpy as np
 
 from autopilot.attitude import AutopilotConfig
 from hil.margins import analysis as m
+from hil.margins.modes import binding_delay_margin_ms, binding_what
 from logs.plotting import save_figure
 from logs.tables import format_table
 from plant_server.scenario import Scenario
@@ -33,6 +34,28 @@ def format_rows(rows: list[dict[str, Any]]) -> str:
                     "stable" if r["stable"] else f"UNSTABLE (|z| {r['closed_loop_radius']:.4f})"])
     return format_table(["controller", "frozen time", "channel", "GM [dB] @ [rad/s]", "PM [deg] @ [rad/s]",
                          "DM [ms]", "disk margin", "DM slopes [ms]", "small-signal loop"], out)
+
+
+def format_modes(rows: list[dict[str, Any]]) -> str | None:
+    """The structural modes' verdicts, one line per (controller, point, channel, mode)."""
+    out = []
+    for r in rows:
+        for md in r.get("modes", []):
+            margin = {"gain-stabilised": f"{_f(md['attenuation_db'])} dB below 0 dB",
+                      "phase-stabilised": f"PM {_f(md['pm_deg'])} deg @ {_f(md['crossing_w_rad_s'], 1)}"
+                      if md["pm_deg"] is not None else "above 0 dB across its band"}.get(md["status"], "-")
+            out.append([r["controller"], r["point"], r["channel"], f"{md['kind']} {md['frequency_rad_s']:g}",
+                        md["status"], f"{md['peak_db']:.1f} @ {md['peak_w_rad_s']:.0f}", margin,
+                        _f(md["dm_ms"], 2) if md["status"] == "phase-stabilised" else "-"])
+    if not out:
+        return None
+    binding = [[r["controller"], r["point"], r["channel"], _f(binding_delay_margin_ms(r), 2), binding_what(r)]
+               for r in rows if r.get("modes") is not None]
+    return ("structural modes (the loop with them in; the rigid margins above: the loop with them out, the "
+            "filters in):\n" + format_table(["controller", "frozen time", "channel", "mode [rad/s]", "verdict",
+                                             "loop peak [dB] @ [rad/s]", "margin", "DM [ms]"], out)
+            + "\nthe delay margin that binds:\n"
+            + format_table(["controller", "frozen time", "channel", "DM [ms]", "binding"], binding))
 
 
 def amplitude_study(scenario: Scenario, config: AutopilotConfig, channel: int = 0,
@@ -120,7 +143,9 @@ def timing_budget(scenario: Scenario, config: AutopilotConfig, delay_us: dict[st
     the measured delay is the loop's own). Flags p99 above `budget` of the margin, or max above it."""
     # The campaign's coarser grid and no eigenvalues: the budget needs the delay margins only,
     # and runs after every rehearsal (under the VM's emulated CPU too).
-    rows = m.analyse(replace_delay(scenario), config, n_frequencies=m.CAMPAIGN_FREQUENCIES, with_radius=False)
+    # With a structure the poles say which modes are unstable (a 0 dB crossing's phase cannot).
+    rows = m.analyse(replace_delay(scenario), config, n_frequencies=m.CAMPAIGN_FREQUENCIES,
+                     with_radius=scenario.structure.active)
     points = m.schedule_points(scenario)
     if flown_s is not None and scenario.schedule is not None:
         inside = [t for _, t in points if t <= flown_s + 1e-9] or [points[0][1]]
@@ -128,16 +153,18 @@ def timing_budget(scenario: Scenario, config: AutopilotConfig, delay_us: dict[st
     out: dict[str, Any] = {"budget": budget, "channels": {}, "flags": []}
     for ch in m.CHANNELS:
         ch_rows = [r for r in rows if r["channel"] == ch]
-        finite = [r for r in ch_rows if r["dm_ms"] is not None]
-        if not finite:
-            out["channels"][ch] = {"dm_ms": None, "point": None, "note": "no delay margin: the small-signal loop "
-                                   "is unstable"}
-            out["flags"].append(f"{ch}: the small-signal loop has no delay margin")
+        # The margin that binds: the rigid loop's or a phase-stabilised mode's (hil/margins/modes.py).
+        finite = [(dm, r) for r in ch_rows if (dm := binding_delay_margin_ms(r)) is not None]
+        if len(finite) < len(ch_rows) or not finite:
+            unstable_mode = any(md["status"] == "UNSTABLE" for r in ch_rows for md in r.get("modes", []))
+            what = "a structural mode is unstable" if unstable_mode else "the small-signal loop is unstable"
+            out["channels"][ch] = {"dm_ms": None, "point": None, "note": f"no delay margin: {what}"}
+            out["flags"].append(f"{ch}: no delay margin ({what})")
             continue
-        tight = min(finite, key=lambda r: r["dm_ms"])
-        dm_us = tight["dm_ms"] * 1e3
+        dm_ms, tight = min(finite, key=lambda f: f[0])
+        dm_us = dm_ms * 1e3
         shares = {k: (None if v is None else v / dm_us) for k, v in delay_us.items()}
-        out["channels"][ch] = {"dm_ms": tight["dm_ms"], "point": tight["point"], "share": shares}
+        out["channels"][ch] = {"dm_ms": dm_ms, "point": tight["point"], "binds": binding_what(tight), "share": shares}
         if shares.get("p99_us") is not None and shares["p99_us"] > budget:
             out["flags"].append(f"{ch}: actuation delay p99 is {100 * shares['p99_us']:.1f} % of the delay margin "
                                 f"(budget {100 * budget:g} %)")
@@ -159,12 +186,13 @@ def format_budget(b: dict[str, Any]) -> str:
     rows = []
     for ch, c in b["channels"].items():
         if c["dm_ms"] is None:
-            rows.append([ch, "-", "-", "-", "-", "-"])
+            rows.append([ch, "-", c.get("note", "-"), "-", "-", "-", "-"])
             continue
         s = c["share"]
-        rows.append([ch, f"{c['dm_ms']:.2f}", c["point"], *(f"{100 * s[k]:.2f} %" if s.get(k) is not None else "-"
-                                                             for k in ("p50_us", "p99_us", "max_us"))])
-    text = format_table(["channel", "delay margin [ms]", "tightest point", "p50 share", "p99 share", "max share"], rows)
+        rows.append([ch, f"{c['dm_ms']:.2f}", c.get("binds", "rigid"), c["point"],
+                     *(f"{100 * s[k]:.2f} %" if s.get(k) is not None else "-" for k in ("p50_us", "p99_us", "max_us"))])
+    text = format_table(["channel", "delay margin [ms]", "binding", "tightest point", "p50 share", "p99 share",
+                         "max share"], rows)
     flags = b["flags"] or [f"within budget (p99 under {100 * b['budget']:g} % of every delay margin)"]
     return "timing budget: actuation delay against the delay margin\n" + text + "\n" + "\n".join(
         f"  {'FLAG: ' if b['flags'] else ''}{f}" for f in flags)

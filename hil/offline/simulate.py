@@ -132,10 +132,12 @@ def simulate(scenario: Scenario, config: AutopilotConfig, delay_steps: int = 0) 
                       actuations)
 
 
-def record_offline(tr: Trajectory, scenario: Scenario, controller: str, path: Path) -> Path:
+def record_offline(tr: Trajectory, scenario: Scenario, controller: str, path: Path,
+                   autopilot_config: str | None = None) -> Path:
     """Write an offline run in the rig's recording format, so `hil review` reads it like a
     HIL run: states sent and commands received at the same (simulated) instant, i.e. a loop
-    with zero latency. log_time is simulated time in ns (see the "clock" metadata)."""
+    with zero latency. log_time is simulated time in ns (see the "clock" metadata). The
+    autopilot's configuration file's text, if one was flown, is recorded as a rehearsal's is."""
 
     from logs.recorder import McapSink
     from logs.run_metadata import run_metadata
@@ -149,7 +151,8 @@ def record_offline(tr: Trajectory, scenario: Scenario, controller: str, path: Pa
     sink = McapSink(path, flush_interval_s=0.5)
     sink.handle(("meta", run_metadata(
         "offline-simulator", scenario=scenario, mode="offline", transport="none",
-        run={"label.controller": controller},
+        run={"label.controller": controller,
+             **({"label.autopilot_config": autopilot_config} if autopilot_config is not None else {})},
         clock={"log_time": "simulated time in nanoseconds (offline run: no wall clock)"})))
 
     def wire(direction: str, t_ns: int, message: Message) -> None:

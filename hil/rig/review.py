@@ -138,6 +138,10 @@ def format_review(doc: dict[str, Any]) -> str:
         parts.append(f"step metrics on the {doc.get('metrics_on', 'sent states')}:")
         parts.append(format_metrics(doc["results"]))
     parts += [format_loop(doc["loop"])]
+    if doc.get("bending_growth_per_s"):
+        from logs.structure_growth import describe
+
+        parts.append("structure: " + "; ".join(describe(ch, r) for ch, r in doc["bending_growth_per_s"].items()))
     if "timing_budget" in doc:
         parts.append(format_timing_budget(doc["timing_budget"]))
     parts += [format_events(doc["events"])]

@@ -1,0 +1,100 @@
+"""`hil margins` with the structure in the loop against a pitch loop built by hand with
+python-control (rigid body with slosh, two bending modes read through their slopes, a first-order
+servo, the zero-order hold, a period of transport delay, the PD and a notch and lead/lag
+cascade): the loop within 1e-6, the margins within 0.1 dB / 0.1 deg, and each mode's verdict."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import control
+import numpy as np
+import pytest
+
+from autopilot.attitude import AutopilotConfig
+from autopilot.filters import FilterConfig, FilterSection
+from hil.margins import analysis as m
+from hil.margins.modes import MODE_BAND, rigid
+from plant_server.actuator import ActuatorConfig
+from plant_server.flex import BendingMode, SloshMode, Structure
+from plant_server.scenario import load_scenario
+
+pytestmark = [pytest.mark.timeout(300), pytest.mark.filterwarnings("ignore:stability_margins:UserWarning")]
+T = 1e-3
+TAU_S = 0.01
+BENDING = ((140.0, 0.005, 300.0, 0.15), (380.0, 0.005, 100.0, 0.10))
+SLOSH = (8.0, 0.005, 0.05)
+SECTIONS = (FilterSection("lead_lag", zero_rad_s=35.0, pole_rad_s=70.0),
+            FilterSection("notch", frequency_rad_s=140.0, depth_db=30.0, width=0.2))
+
+
+def _scenario(structure: bool = True):
+    s = load_scenario("paper-nominal")
+    s = replace(s, actuator=ActuatorConfig(servo="first_order", servo_time_constant_s=TAU_S, delay_periods=1))
+    if not structure:
+        return s
+    return replace(s, structure=Structure(tuple(BendingMode("pitch", *b) for b in BENDING),
+                                          (SloshMode("pitch", *SLOSH),)))
+
+
+def _hand_loop(config: AutopilotConfig, structure: bool = True, filtered: bool = True):
+    s = control.tf("s")
+    a0, a1, b = 40.91, 0.1264, 48.35
+    rigid_body = s * s + a1 * s + a0
+    # Each piece in state space before they are combined: a product of polynomials this lightly
+    # damped loses the loop's low frequencies to rounding.
+    if structure:
+        w, zeta, mu = SLOSH
+        ds = s * s + 2 * zeta * w * s + w * w
+        angle = control.ss(b * ds / (rigid_body * ds + mu * w * w * s * s))  # theta / delta with the slosh mass
+        for wb, zb, g, sigma in BENDING:
+            angle = control.parallel(angle, control.ss(sigma * g / (s * s + 2 * zb * wb * s + wb * wb)))
+    else:
+        angle = control.ss(b / rigid_body)
+    plant = control.c2d(control.series(control.ss(1 / (TAU_S * s + 1)), angle), T, "zoh")
+    kp, kd = config.pd_gains.kp, config.pd_gains.kd_s
+    pd = control.ss(control.tf([kp + kd / T, -kd / T], [1, 0], T))
+    loop = control.series(control.ss(control.tf([1], [1, 0], T)), plant, pd)  # a period of transport delay
+    if filtered:
+        for b0, b1, b2, a1_, a2_ in FilterConfig(pitch=SECTIONS).design(1000.0)[0]:
+            loop = control.series(control.ss(control.tf([b0, b1, b2], [1.0, a1_, a2_], T)), loop)
+    return loop
+
+
+@pytest.mark.parametrize("filtered", [False, True])
+def test_the_flexible_pitch_loop_equals_one_built_by_hand(filtered):
+    config = AutopilotConfig("pd", filters=FilterConfig(pitch=SECTIONS) if filtered else FilterConfig())
+    w = m.frequency_grid(T)
+    c = m.filtered_controllers(config, m.controller_response(config, w, T), w, 1000.0)
+    ours = m.broken_loop(m.plant_response(_scenario(), w), c, 0)
+    hand = _hand_loop(config, filtered=filtered)
+    expected = np.asarray(control.frequency_response(hand, w).complex).ravel()
+    assert np.max(np.abs(ours - expected) / np.abs(expected)) < 1e-6
+
+    row = next(r for r in m.analyse(_scenario(), config) if r["channel"] == "pitch")
+    rigid_hand = _hand_loop(config, structure=False, filtered=filtered)
+    gm, pm, _, _, _, _ = control.stability_margins(rigid_hand)
+    assert row["gm_db"] == pytest.approx(20 * math.log10(gm), abs=0.1)
+    assert row["pm_deg"] == pytest.approx(pm, abs=0.1)
+    first = next(md for md in row["modes"] if md["frequency_rad_s"] == 140.0)
+    band = (w >= 140.0 / MODE_BAND) & (w <= 140.0 * MODE_BAND)
+    assert first["peak_db"] == pytest.approx(20 * math.log10(np.max(np.abs(expected[band]))), abs=0.1)
+    def mode_grows(extra_periods: int) -> bool:
+        delayed = control.series(control.ss(control.tf([1], [1] + [0] * extra_periods, T)), hand) \
+            if extra_periods else hand
+        poles = control.feedback(delayed, 1).poles()
+        near = np.abs(np.abs(np.angle(poles)) / T - 140.0) < 140.0 * (MODE_BAND - 1)
+        return bool(np.any((np.abs(poles) >= 1.0) & near))
+
+    assert (first["status"] == "UNSTABLE") == mode_grows(0)
+    if first["status"] == "phase-stabilised":
+        # The extra delay it bears: a whole period short of it the mode holds, a period past it, it grows.
+        periods = first["dm_ms"] * 1e-3 / T
+        assert not mode_grows(math.floor(periods)) and mode_grows(math.ceil(periods))
+    if filtered:
+        assert first["status"] == "gain-stabilised" and first["attenuation_db"] >= 6.0
+        assert not mode_grows(20)  # no delay moves a gain-stabilised mode
+    # Taking the structure out leaves the rigid loop the margins above were read from.
+    assert m.plant_response(rigid(_scenario()), w)[:, 0, 0] == pytest.approx(
+        m.plant_response(_scenario(structure=False), w)[:, 0, 0])
