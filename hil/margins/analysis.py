@@ -473,6 +473,8 @@ def analyse(scenario: Scenario, config: AutopilotConfig, command_delay_s: float 
         p = plant_response(rigid_scenario, w, t, command_delay_s)
         p_flex = plant_response(scenario, w, t, command_delay_s) if modes else p
         poles = closed_loop_poles(scenario, config, t, command_delay_s=command_delay_s) if with_radius else None
+        rigid_poles = closed_loop_poles(rigid_scenario, config, t, command_delay_s=command_delay_s) \
+            if with_radius and modes else None
         radius = None if poles is None else float(np.max(np.abs(poles)))
         for i, ch in enumerate(CHANNELS):
             row: dict[str, Any] = {"point": label, "time_s": t, "channel": ch, "controller": config.controller,
@@ -482,7 +484,7 @@ def analyse(scenario: Scenario, config: AutopilotConfig, command_delay_s: float 
                 row["slopes"] = margins_of(broken_loop(p, c_slopes, i), w).as_dict()
             if modes:
                 loop = broken_loop(p_flex, c, i)
-                row["modes"] = [{**mode, **mode_margins(loop, w, mode["frequency_rad_s"], poles, period)}
+                row["modes"] = [{**mode, **mode_margins(loop, w, mode["frequency_rad_s"], poles, period, rigid_poles)}
                                 for mode in modes if mode["channel"] == ch]
             rows.append(row)
     return rows

@@ -43,9 +43,17 @@ def structure_modes(scenario: Scenario) -> list[dict[str, Any]]:
     return out
 
 
+def _unstable_near(poles: np.ndarray, frequency_rad_s: float, period_s: float) -> int:
+    frequency = np.abs(np.angle(poles)) / period_s
+    near = (frequency >= frequency_rad_s / MODE_BAND) & (frequency <= frequency_rad_s * MODE_BAND)
+    return int(np.count_nonzero(np.abs(poles[near]) >= 1.0))
+
+
 def mode_margins(loop: np.ndarray, w_rad_s: np.ndarray, frequency_rad_s: float, poles: np.ndarray | None,
-                 period_s: float) -> dict[str, Any]:
-    """One mode's verdict on the broken loop (see the module's doc)."""
+                 period_s: float, rigid_poles: np.ndarray | None = None) -> dict[str, Any]:
+    """One mode's verdict on the broken loop (see the module's doc). With the closed loop's poles,
+    the mode is UNSTABLE when more poles lie outside the unit circle in its band than the rigid
+    loop's own (`rigid_poles`: an unstable rigid loop crossing over in the band is not the mode's)."""
     band = (w_rad_s >= frequency_rad_s / MODE_BAND) & (w_rad_s <= frequency_rad_s * MODE_BAND)
     wb, lb = w_rad_s[band], loop[band]
     gain = np.abs(lb)
@@ -54,9 +62,8 @@ def mode_margins(loop: np.ndarray, w_rad_s: np.ndarray, frequency_rad_s: float, 
                            "attenuation_db": None, "pm_deg": None, "crossing_w_rad_s": None, "dm_ms": None}
     unstable = False
     if poles is not None:
-        frequency = np.abs(np.angle(poles)) / period_s
-        near = (frequency >= frequency_rad_s / MODE_BAND) & (frequency <= frequency_rad_s * MODE_BAND)
-        unstable = bool(np.any(np.abs(poles[near]) >= 1.0))
+        own = 0 if rigid_poles is None else _unstable_near(rigid_poles, frequency_rad_s, period_s)
+        unstable = _unstable_near(poles, frequency_rad_s, period_s) > own
     if gain[i] < 1.0:
         out["attenuation_db"] = -out["peak_db"]
         out["status"] = "UNSTABLE" if unstable else "gain-stabilised"
