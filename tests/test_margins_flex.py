@@ -78,8 +78,9 @@ def test_the_flexible_pitch_loop_equals_one_built_by_hand(filtered):
     assert row["gm_db"] == pytest.approx(20 * math.log10(gm), abs=0.1)
     assert row["pm_deg"] == pytest.approx(pm, abs=0.1)
     first = next(md for md in row["modes"] if md["frequency_rad_s"] == 140.0)
-    band = (w >= 140.0 / MODE_BAND) & (w <= 140.0 * MODE_BAND)
-    assert first["peak_db"] == pytest.approx(20 * math.log10(np.max(np.abs(expected[band]))), abs=0.1)
+    fine = np.linspace(140.0 / MODE_BAND, 140.0 * MODE_BAND, 40001)  # the hand loop's peak, finely sampled
+    peak = np.max(np.abs(np.asarray(control.frequency_response(hand, fine).complex).ravel()))
+    assert first["peak_db"] == pytest.approx(20 * math.log10(peak), abs=0.1)
     def mode_grows(extra_periods: int) -> bool:
         delayed = control.series(control.ss(control.tf([1], [1] + [0] * extra_periods, T)), hand) \
             if extra_periods else hand

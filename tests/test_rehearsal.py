@@ -319,3 +319,23 @@ def test_autopilot_deploys_without_the_plant_side():
             "print(bad); sys.exit(1 if bad else 0)")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=REPO)
     assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+@pytest.mark.parametrize("filtered", [False, True])
+def test_a_lockstep_rehearsal_shows_the_first_mode_growing_without_its_filter(tmp_path, free_udp_port, filtered):
+    """flexible-flight through the two-process rig, judged from the recording alone: without a
+    structural filter the bending as sensed grows and the run is flagged; with the shipped filter,
+    it does not (the offline loop gives the same verdicts: tests/test_flex.py)."""
+    out = tmp_path / "run.mcap"
+    config = str(REPO / "autopilot" / "configs" / "pd-flexible-flight.toml") if filtered else None
+    res = run_rehearsal(Rehearsal("flexible-flight", "mavlink", "lockstep", "pd", str(out), free_udp_port,
+                                  quiet=True, autopilot_config=config))
+    assert res["exit_status"] == {"plant": 0, "autopilot": 0}
+    growth = run_results(read_recording(out))["bending_growth_per_s"]
+    assert set(growth) == {"pitch", "yaw"}
+    if filtered:
+        assert all(r < 0.0 for r in growth.values()), growth
+        assert not any("bending" in f for f in res["flags"])
+    else:
+        assert all(r > 0.6 for r in growth.values()), growth
+        assert any("pitch bending as sensed grew" in f for f in res["flags"])

@@ -268,6 +268,19 @@ def frequency_grid(period_s: float, n: int = N_FREQUENCIES) -> np.ndarray:
     return np.logspace(-2, math.log10(0.999 * math.pi / period_s), n)
 
 
+MODE_POINTS = 201  # per structural mode, across +/- 20 half-power bandwidths of its resonance
+
+
+def structure_grid(scenario: Scenario, w_rad_s: np.ndarray) -> np.ndarray:
+    """The grid with each lightly damped mode's resonance sampled densely (a log grid puts
+    two or three points across a 0.5 %-damped peak and misses its height)."""
+    dense = [w_rad_s]
+    for _, _, wm, zeta, _, _ in scenario.structure.numbers:
+        half = 20.0 * max(zeta, 1e-4) * wm
+        dense.append(np.linspace(max(wm - half, w_rad_s[0]), min(wm + half, w_rad_s[-1]), MODE_POINTS))
+    return np.unique(np.concatenate(dense)) if len(dense) > 1 else w_rad_s
+
+
 def broken_loop(p: np.ndarray, c: np.ndarray, channel: int) -> np.ndarray:
     """L_i(w): channel i broken at its command, the other two closed (u_j = -C_j y_j). c is one
     controller for every channel (nw,) or one per channel (nw, 3)."""
@@ -461,7 +474,7 @@ def analyse(scenario: Scenario, config: AutopilotConfig, command_delay_s: float 
     PD's axis-slope linearisation beside its describing-function limit."""
     check_analysable(scenario)
     period = 1.0 / scenario.rate_hz
-    w = frequency_grid(period, n_frequencies)
+    w = structure_grid(scenario, frequency_grid(period, n_frequencies))
     c = filtered_controllers(config, controller_response(config, w, period, amplitude_rad=amplitude_rad), w,
                              scenario.rate_hz)
     c_slopes = filtered_controllers(config, controller_response(config, w, period, "slopes"), w, scenario.rate_hz) \
@@ -493,7 +506,7 @@ def analyse(scenario: Scenario, config: AutopilotConfig, command_delay_s: float 
 def loop_for_plot(scenario: Scenario, config: AutopilotConfig, channel: int,
                   time_s: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     period = 1.0 / scenario.rate_hz
-    w = frequency_grid(period)
+    w = structure_grid(scenario, frequency_grid(period))
     c = filtered_controllers(config, controller_response(config, w, period), w, scenario.rate_hz)
     return w, broken_loop(plant_response(scenario, w, time_s), c, channel)
 

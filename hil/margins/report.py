@@ -129,7 +129,38 @@ def write_plots(scenario: Scenario, configs: list[AutopilotConfig], rows: list[d
         path = out / f"margins-{scenario.name}-{config.controller}.png"
         save_figure(fig, path, dpi=110)
         written.append(path)
+        if scenario.structure.active:
+            written.append(_nichols(plt, scenario, config, rows, t0, out))
     return written
+
+
+def _nichols(plt: Any, scenario: Scenario, config: AutopilotConfig, rows: list[dict[str, Any]], t0: float,
+             out: Path) -> Path:
+    """A Nichols chart per channel with the structure in the loop: gain against phase (wrapped
+    to [-360, 0)), the critical point at (-180, 0 dB), each mode's peak marked with its verdict."""
+    fig, axes = plt.subplots(1, 3, figsize=(14, 5), sharey=True)
+    for i, ch in enumerate(m.CHANNELS):
+        w, loop = m.loop_for_plot(scenario, config, i, t0)
+        ax = axes[i]
+        phase, gain = np.degrees(np.angle(loop)) % 360.0 - 360.0, 20 * np.log10(np.abs(loop))
+        jumps = np.flatnonzero(np.abs(np.diff(phase)) > 180.0) + 1  # the wrap: no line across the chart
+        ax.plot(np.insert(phase, jumps, np.nan), np.insert(gain, jumps, np.nan), lw=0.9)
+        ax.plot([-180.0], [0.0], "r+", ms=12, mew=2)
+        r = next(x for x in rows if x["channel"] == ch and x["controller"] == config.controller)
+        for md in r.get("modes", []):
+            k = int(np.argmin(np.abs(w - md["peak_w_rad_s"])))
+            ax.annotate(f"{md['kind']} {md['frequency_rad_s']:g}: {md['status']}",
+                        (np.degrees(np.angle(loop[k])) % 360.0 - 360.0, 20 * np.log10(np.abs(loop[k]))), fontsize=7)
+        ax.set_xlim(-360.0, 0.0)
+        ax.set_ylim(-60.0, 60.0)
+        ax.set_title(f"{ch}: Nichols, {config.controller}")
+        ax.set_xlabel("arg L [deg]")
+        ax.grid(True, alpha=0.3)
+    axes[0].set_ylabel("|L| [dB]")
+    fig.suptitle(f"hil margins: {scenario.name}, the structure in the loop ({m.schedule_points(scenario)[0][0]})")
+    path = out / f"nichols-{scenario.name}-{config.controller}.png"
+    save_figure(fig, path, dpi=110)
+    return path
 
 
 # -- the timing budget -------------------------------------------------------------------------------
