@@ -76,7 +76,8 @@ def node_parser() -> argparse.ArgumentParser:
         "`autopilot surface --help` inspects the fuzzy rule surface.")
     add_link_arguments(p, "udpout:127.0.0.1:14560")
     p.add_argument("--controller", choices=CONTROLLER_KINDS, default="pd")
-    p.add_argument("--config", metavar="FILE", help="TOML with [pd] and [fuzzy] sections (gains, layout)")
+    p.add_argument("--config", metavar="FILE",
+                   help="TOML with [pd], [fuzzy] and [filters] sections (gains, layout, structural filters)")
     p.add_argument("--stale-after-s", type=positive_float, default=0.5, help="no state for this long: FAILSAFE")
     p.add_argument("--max-runtime-s", type=positive_float, help="exit after this long in any case")
     p.add_argument("--keep-running", action="store_true", help="do not exit when the plant reports STOPPED")

@@ -412,7 +412,8 @@ def cmd_realism(args: argparse.Namespace) -> int:
 def cmd_bench_sim(args: argparse.Namespace) -> int:
     from hil.bench.sim import run_sim_benchmarks
 
-    print(run_sim_benchmarks(args.scenario or ["paper-coupled", "realistic-flight"], args.controller, args.sim_seconds,
+    print(run_sim_benchmarks(args.scenario or ["paper-coupled", "realistic-flight", "flexible-flight"],
+                             args.controller, args.sim_seconds,
                              profile=args.profile, compile_times=not args.no_compile_times))
     return 0
 
@@ -518,7 +519,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--countdown-s", type=nonneg_float,
                    help="the terminal count before T-0, the loop closed on the vehicle held (default: the "
                         "scenario's [run] countdown_s, else 1 s in realtime and none in lockstep)")
-    p.add_argument("--config", metavar="FILE", help="the autopilot's TOML ([pd] gains, [fuzzy] layout); recorded")
+    p.add_argument("--config", metavar="FILE",
+                   help="the autopilot's TOML ([pd] gains, [fuzzy] layout, [filters]); recorded")
     p.add_argument("--latency-budget", type=positive_float, default=0.10, metavar="SHARE",
                    help="flag when the actuation delay's p99 uses more than this share of a channel's delay "
                         "margin (default 0.10; the exit status is unchanged)")
@@ -564,7 +566,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("margins", help="gain, phase, delay and disk margins of each channel's loop (frozen time)")
     p.add_argument("--scenario", default="paper-nominal", help="preset name or TOML path")
     p.add_argument("--controller", choices=[*CONTROLLER_KINDS, "both"], default="both")
-    p.add_argument("--config", metavar="FILE", help="the autopilot's TOML ([pd] gains, [fuzzy] layout)")
+    p.add_argument("--config", metavar="FILE", help="the autopilot's TOML ([pd] gains, [fuzzy] layout, [filters])")
     p.add_argument("--json", action="store_true")
     p.add_argument("--plots", metavar="DIR", help="Bode plots of every loop with the margins marked")
     p.add_argument("--time-domain", action="store_true",
@@ -657,7 +659,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_bench_suite)
     bench = p.add_subparsers(dest="bench", required=False)
     b = bench.add_parser("sim", help="simulated seconds per wall second of the offline loop")
-    b.add_argument("--scenario", action="append", help="repeatable (default: paper-coupled and realistic-flight)")
+    b.add_argument("--scenario", action="append",
+                   help="repeatable (default: paper-coupled, realistic-flight and flexible-flight)")
     b.add_argument("--controller", choices=CONTROLLER_KINDS, default="fuzzy")
     b.add_argument("--sim-seconds", type=positive_float, default=10.0)
     b.add_argument("--profile", action="store_true", help="also print where the time goes")
