@@ -11,7 +11,7 @@
     [filters]
     rate_hz = 1000.0            # the rate designed for (the plant's announced rate wins)
     [[filters.pitch]]           # sections in order, per channel (pitch, yaw, roll)
-    kind = "notch"              # notch, low_pass, lead_lag or raw (autopilot/filters.py)
+    kind = "notch"              # notch, low_pass, lead_lag, all_pass or raw (autopilot/filters.py)
     frequency_rad_s = 70.0
     depth_db = 20.0
     width = 0.5
@@ -98,7 +98,8 @@ def autopilot_config_from_text(text: str, controller: str, path: str) -> Autopil
 
 _SECTION_NUMBERS = ("frequency_rad_s", "depth_db", "width", "damping_ratio", "zero_rad_s", "pole_rad_s")
 _SECTION_KEYS = {"notch": ("frequency_rad_s", "depth_db", "width"), "low_pass": ("frequency_rad_s", "damping_ratio"),
-                 "lead_lag": ("zero_rad_s", "pole_rad_s"), "raw": ("b", "a")}
+                 "lead_lag": ("zero_rad_s", "pole_rad_s"), "all_pass": ("frequency_rad_s", "damping_ratio"),
+                 "raw": ("b", "a")}
 
 
 def _filters(path: str, table: Any) -> FilterConfig:

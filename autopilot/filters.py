@@ -10,6 +10,8 @@ the discrete section has the prototype's exact response there:
               2 width w0 wide at -3 dB of the depth
     low_pass  w^2 / (s^2 + 2 zeta w s + w^2)
     lead_lag  (s / w_zero + 1) / (s / w_pole + 1)   (phase lead when w_zero < w_pole)
+    all_pass  (s^2 - 2 zeta w s + w^2) / (s^2 + 2 zeta w s + w^2): unit gain, -180 degrees at w,
+              a phase-stabilising section (it turns a mode's phase, not its gain)
     raw       b0 + b1 z^-1 + b2 z^-2 over a0 + a1 z^-1 + a2 z^-2, as given (a stable a)
 
 Only numpy: the autopilot deploys without scipy (the tests hold each section to scipy.signal).
@@ -26,7 +28,7 @@ import numpy as np
 
 from rig_support.jit import kernel
 
-FILTER_KINDS = ("notch", "low_pass", "lead_lag", "raw")
+FILTER_KINDS = ("notch", "low_pass", "lead_lag", "all_pass", "raw")
 FILTER_CHANNELS = ("pitch", "yaw", "roll")
 DEFAULT_DESIGN_RATE_HZ = 1000.0
 IDENTITY = (1.0, 0.0, 0.0, 0.0, 0.0)  # (b0, b1, b2, a1, a2): passes its input exactly
@@ -57,6 +59,9 @@ class FilterSection:
             return (1.0, 2.0 * zz * w, w * w), (1.0, 2.0 * zp * w, w * w), w
         if self.kind == "low_pass":
             return (0.0, 0.0, w * w), (1.0, 2.0 * self.damping_ratio * w, w * w), w
+        if self.kind == "all_pass":
+            z = self.damping_ratio
+            return (1.0, -2.0 * z * w, w * w), (1.0, 2.0 * z * w, w * w), w
         if self.kind == "lead_lag":
             return (0.0, 1.0 / self.zero_rad_s, 1.0), (0.0, 1.0 / self.pole_rad_s, 1.0), math.sqrt(
                 self.zero_rad_s * self.pole_rad_s)
@@ -67,6 +72,7 @@ class FilterSection:
         if self.kind not in FILTER_KINDS:
             raise FilterError(f"{where} kind: expected one of {', '.join(FILTER_KINDS)}, got {self.kind!r}")
         positive = {"notch": ("frequency_rad_s", "width"), "low_pass": ("frequency_rad_s", "damping_ratio"),
+                    "all_pass": ("frequency_rad_s", "damping_ratio"),
                     "lead_lag": ("zero_rad_s", "pole_rad_s"), "raw": ()}[self.kind]
         for key in positive:
             value = getattr(self, key)

@@ -110,14 +110,19 @@ def cmd_margins(args: argparse.Namespace) -> int:
                 entry["time_domain"] = time_domain(scenario, config, rows)
             if args.rig:
                 from hil.margins.analysis import run_duration_s
+                from hil.margins.modes import binding_delay_margin_ms, binding_what
                 from hil.margins.rig import rig_check
 
-                excited = [r for r in rows if r["dm_ms"] is not None
+                excited = [r for r in rows if binding_delay_margin_ms(r) is not None
                            and scenario.command.as_tuple()[("pitch", "yaw", "roll").index(r["channel"])] != 0.0]
                 if excited:
-                    boundary = min(r["dm_ms"] for r in excited)
-                    entry["rig"] = {"boundary_ms": boundary, "runs": rig_check(
-                        scenario, config.controller, boundary, run_duration_s(rows), out_dir=args.rig_out)}
+                    tight = min(excited, key=binding_delay_margin_ms)
+                    boundary = binding_delay_margin_ms(tight)
+                    # A growing mode needs seconds to show against the sensors' floor.
+                    duration = max(run_duration_s(rows), 6.0) if scenario.structure.bending else run_duration_s(rows)
+                    entry["rig"] = {"boundary_ms": boundary, "binding": binding_what(tight), "runs": rig_check(
+                        scenario, config.controller, boundary, duration, out_dir=args.rig_out, config=config,
+                        config_path=args.config)}
             if args.measure:
                 from hil.margins.measure import measure
 

@@ -20,6 +20,7 @@ SECTIONS = [
     FilterSection("low_pass", frequency_rad_s=80.0, damping_ratio=0.5),
     FilterSection("lead_lag", zero_rad_s=35.0, pole_rad_s=70.0),
     FilterSection("lead_lag", zero_rad_s=200.0, pole_rad_s=20.0),  # a lag
+    FilterSection("all_pass", frequency_rad_s=130.0, damping_ratio=0.15),
 ]
 
 
@@ -32,6 +33,9 @@ def _prototype(section: FilterSection) -> tuple[list[float], list[float], float]
     if section.kind == "low_pass":
         w, z = section.frequency_rad_s, section.damping_ratio
         return [w * w], [1, 2 * z * w, w * w], w
+    if section.kind == "all_pass":
+        w, z = section.frequency_rad_s, section.damping_ratio
+        return [1, -2 * z * w, w * w], [1, 2 * z * w, w * w], w
     wz, wp = section.zero_rad_s, section.pole_rad_s
     return [1 / wz, 1], [1 / wp, 1], math.sqrt(wz * wp)
 
@@ -57,6 +61,16 @@ def test_a_notch_is_its_depth_down_at_its_centre():
     s = SECTIONS[0]
     h = response(np.array([s.coefficients(RATE_HZ)]), np.array([s.frequency_rad_s]), RATE_HZ)[0]
     assert 20 * math.log10(abs(h)) == pytest.approx(-s.depth_db, abs=1e-9)
+
+
+def test_an_all_pass_turns_the_phase_and_keeps_the_gain():
+    s = SECTIONS[-1]
+    sos = np.array([s.coefficients(RATE_HZ)])
+    w = np.array([1.0, 25.0, 130.0, 500.0])
+    h = response(sos, w, RATE_HZ)
+    np.testing.assert_allclose(np.abs(h), 1.0, atol=1e-12)
+    assert math.degrees(np.angle(h[2])) == pytest.approx(-180.0, abs=1e-6) or \
+        math.degrees(np.angle(h[2])) == pytest.approx(180.0, abs=1e-6)
 
 
 def test_a_cascade_filters_as_scipys_sosfilt_and_settles_as_sosfilt_zi():

@@ -181,6 +181,27 @@ def test_the_rig_confirms_the_delay_margin_within_a_period(tmp_path):
                           for r in runs])
 
 
+def test_the_rig_shows_a_phase_stabilised_mode_growing_just_beyond_its_delay_margin(tmp_path):
+    """flexible-flight with the phase-stabilising filter: the first bending mode's delay margin binds
+    (about 8 ms against the rigid body's 27); the two-process rig in lockstep a period and a half
+    either side of it, each run judged from its recording by the bending's growth as sensed.
+    (Realtime, with a command-path delay fault, is what `hil margins --rig` adds; timing, so not
+    asserted here.)"""
+    from pathlib import Path
+
+    from autopilot.config import load_autopilot_config
+    from hil.margins.modes import binding_delay_margin_ms
+    from hil.margins.rig import rig_check
+
+    path = str(Path(__file__).resolve().parents[1] / "autopilot" / "configs" / "pd-flexible-flight-phase.toml")
+    s, c = load_scenario("flexible-flight"), load_autopilot_config(path, "pd")
+    boundary = min(binding_delay_margin_ms(r) for r in m.analyse(s, c) if r["channel"] == "pitch")
+    assert 5.0 < boundary < 12.0
+    runs = rig_check(s, "pd", boundary, 6.0, modes=("lockstep",), out_dir=str(tmp_path), config=c, config_path=path)
+    assert [r["grows"] for r in runs] == [False, True], runs
+    assert all(r["agrees"] for r in runs), runs
+
+
 def test_the_loop_measured_in_the_rig_equals_the_analysis(tmp_path):
     """A multisine injected at the plant's pitch command in a lockstep rehearsal, the loop
     estimated from the recording alone: within 1 dB and 5 degrees near crossover, and the

@@ -99,3 +99,50 @@ def test_the_flexible_pitch_loop_equals_one_built_by_hand(filtered):
     # Taking the structure out leaves the rigid loop the margins above were read from.
     assert m.plant_response(rigid(_scenario()), w)[:, 0, 0] == pytest.approx(
         m.plant_response(_scenario(structure=False), w)[:, 0, 0])
+
+
+PHASE_CONFIG = "autopilot/configs/pd-flexible-flight-phase.toml"
+GAIN_CONFIG = "autopilot/configs/pd-flexible-flight.toml"
+
+
+def _config(path: str) -> AutopilotConfig:
+    from pathlib import Path
+
+    from autopilot.config import load_autopilot_config
+
+    return load_autopilot_config(str(Path(__file__).resolve().parents[1] / path), "pd")
+
+
+@pytest.mark.parametrize("path", [GAIN_CONFIG, PHASE_CONFIG])
+def test_the_shipped_filters_meet_the_targets_on_flexible_flight(path):
+    """Rigid GM >= 6 dB and PM >= 30 deg at every schedule point and channel; the first bending
+    mode gain-stabilised by >= 6 dB (the notch) or phase-stabilised with >= 30 deg (the all-pass),
+    whose delay margin then binds: the margin the rig's latency spends."""
+    from hil.margins.modes import binding_delay_margin_ms, binding_what
+
+    rows = m.analyse(load_scenario("flexible-flight"), _config(path))
+    for r in rows:
+        assert r["stable"] and r["gm_db"] >= 6.0 and r["pm_deg"] >= 30.0, r
+        for md in r["modes"]:
+            if md["kind"] == "bending" and md["frequency_rad_s"] == 140.0:
+                if path == GAIN_CONFIG:
+                    assert md["status"] == "gain-stabilised" and md["attenuation_db"] >= 6.0
+                else:
+                    assert md["status"] == "phase-stabilised" and md["pm_deg"] >= 30.0
+                    assert binding_delay_margin_ms(r) == md["dm_ms"] < r["dm_ms"]
+                    assert binding_what(r) == "bending 140 rad/s"
+
+
+def test_a_delay_a_little_beyond_the_modes_margin_makes_it_grow_and_a_little_below_does_not():
+    """The model flown offline as the rig flies it (hil/margins/rig.py: no noise, no disturbance),
+    a period and a half either side of the phase-stabilised mode's delay margin."""
+    from hil.margins.modes import binding_delay_margin_ms
+    from hil.margins.rig import clean, model_judgement
+
+    s = load_scenario("flexible-flight")
+    config = _config(PHASE_CONFIG)
+    dm_ms = min(binding_delay_margin_ms(r) for r in m.analyse(s, config) if r["channel"] == "pitch")
+    flown = replace(clean(s), duration_s=6.0)
+    below, sigma_below = model_judgement(flown, config, dm_ms - 1.5, [0])
+    beyond, sigma_beyond = model_judgement(flown, config, dm_ms + 1.5, [0])
+    assert not below and beyond, (dm_ms, sigma_below, sigma_beyond)

@@ -279,8 +279,10 @@ def format_rig(rig: dict[str, Any]) -> str:
              f"{'grows' if r['expected_to_grow'] else 'decays'} ({_f(r.get('reflown_sigma_per_s'), 3)}, "
              f"{r.get('expected_from', 'median delay')})", _f(r.get("model_sigma_per_s"), 3),
              "yes" if r["agrees"] else "NO", str(r["stale_after_periods"])] for r in rig["runs"]]
-    return (f"the rig around the delay margin ({rig['boundary_ms']:.2f} ms; judged from each recording by the "
-            "decay rate sigma [1/s] of its peaks):\n"
+    how = ("the growth rate [1/s] of the bending as sensed" if rig.get("binding", "rigid") != "rigid"
+           else "the decay rate sigma [1/s] of its peaks")
+    return (f"the rig around the delay margin ({rig['boundary_ms']:.2f} ms, {rig.get('binding', 'rigid')}; judged from "
+            f"each recording by {how}):\n"
             + format_table(["mode", "delay asked [ms]", "actuation delay p50 [ms]", "flown (sigma)",
                             "model at the delays flown (sigma)", "model at the p50 delay: sigma", "agrees",
                             "watchdog raised to [periods]"], rows))

@@ -24,11 +24,13 @@ from typing import Any
 
 import numpy as np
 
+from autopilot.attitude import AutopilotConfig
 from hil.margins.analysis import CHANNELS, EXCURSION_RAD
-from logs.loop_metrics import CHANNEL_ANGLE
+from logs.loop_metrics import CHANNEL_ANGLE, bending_growth
 from logs.recording import RunData, read_recording
 from plant_server.command_timing import CommandDelay
 from plant_server.scenario import Scenario, to_toml
+from plant_server.sensors import SensorConfig
 
 OFFSETS_PERIODS = (-1.5, 1.5)  # around the boundary: one run each side, clear of it by more than a period
 
@@ -100,22 +102,51 @@ def reflown_judgement(run: RunData, channels: list[int], reference: tuple[float,
     return judge_angles(angles, [reference[i] for i in channels], rate_hz)
 
 
-def model_judgement(scenario: Scenario, controller: str, delay_ms: float, channels: list[int]) -> tuple[bool, float]:
+def model_judgement(scenario: Scenario, controller: str | AutopilotConfig, delay_ms: float,
+                    channels: list[int]) -> tuple[bool, float]:
     """(it grows, sigma) of the model at a constant command delay: the scenario flown offline and
-    judged as the rig's recordings are."""
-    from autopilot.attitude import AutopilotConfig
+    judged as the rig's recordings are (by the bending's growth where the vehicle bends)."""
     from hil.offline.simulate import simulate
 
-    traj = simulate(replace(scenario, command_delay=CommandDelay(delay_ms / 1e3)), AutopilotConfig(controller))
+    config = AutopilotConfig(controller) if isinstance(controller, str) else controller
+    traj = simulate(replace(scenario, command_delay=CommandDelay(delay_ms / 1e3)), config)
+    bent = bent_channels(scenario)
+    if bent:
+        return _growth_verdict(traj.structure_growth(scenario.rate_hz, bent))
     ref = scenario.command.as_tuple()
     return judge_angles([traj.angle(CHANNELS[i]) for i in channels], [ref[i] for i in channels], scenario.rate_hz)
 
 
+def bent_channels(scenario: Scenario) -> tuple[str, ...]:
+    return tuple(dict.fromkeys(m.channel for m in scenario.structure.bending))
+
+
+def _growth_verdict(growth: dict[str, float | None]) -> tuple[bool, float]:
+    """(it grows, the fastest growth rate) of the bending as sensed (logs/structure_growth.py),
+    by the rigid runs' rule: the runs here have no sensor noise to flatten a decay, so a mode
+    grows when it does not decay (DECAYING_PER_S)."""
+    rates = [r for r in growth.values() if r is not None]
+    fastest = max(rates) if rates else -math.inf
+    return fastest >= DECAYING_PER_S, fastest
+
+
+def clean(scenario: Scenario) -> Scenario:
+    """The scenario as the rig flies it around a margin: no disturbance, sensors without noise or
+    bias but with their delay (the margins count it: dropping it moved the boundary a period)."""
+    delay = scenario.sensors.delay_periods if scenario.sensors.enabled else 0
+    sensors = SensorConfig(enabled=True, delay_periods=delay) if delay else SensorConfig()
+    return replace(scenario, sensors=sensors, disturbance=type(scenario.disturbance)())
+
+
 def rig_check(scenario: Scenario, controller: str, boundary_ms: float, duration_s: float,
               modes: tuple[str, ...] = ("lockstep", "realtime"), out_dir: str | None = None,
-              offsets_periods: tuple[float, ...] = OFFSETS_PERIODS) -> list[dict[str, Any]]:
+              offsets_periods: tuple[float, ...] = OFFSETS_PERIODS, config: AutopilotConfig | None = None,
+              config_path: str | None = None) -> list[dict[str, Any]]:
     """Runs of the rig `offsets_periods` (default one and a half periods) either side of
-    `boundary_ms`, per mode, each `duration_s` long (hil.margins.analysis.run_duration_s)."""
+    `boundary_ms`, per mode, each `duration_s` long (hil.margins.analysis.run_duration_s). With
+    bending modes a run is judged by the bending's growth as sensed (the boundary is then the
+    mode's delay margin where it binds); `config` / `config_path`: the autopilot's configuration
+    (its structural filters) for the model and the rig."""
     from hil.rig.processes import free_udp_port
     from hil.rig.rehearse import Rehearsal, run_rehearsal
 
@@ -128,8 +159,7 @@ def rig_check(scenario: Scenario, controller: str, boundary_ms: float, duration_
         for mode in modes:
             for offset in offsets_periods:
                 delay_ms = boundary_ms + offset * period_ms
-                flown = replace(scenario, duration_s=duration_s, sensors=replace(scenario.sensors, enabled=False),
-                                disturbance=type(scenario.disturbance)())
+                flown = replace(clean(scenario), duration_s=duration_s)
                 if mode == "lockstep":
                     flown = replace(flown, command_delay=CommandDelay(delay_ms / 1e3))
                 else:
@@ -139,14 +169,19 @@ def rig_check(scenario: Scenario, controller: str, boundary_ms: float, duration_
                 path.write_text(to_toml(flown.to_dict()), encoding="utf-8")
                 stale = math.ceil(delay_ms / period_ms) + 20  # the watchdog raised for the run, and said so
                 res = run_rehearsal(Rehearsal(str(path), "mavlink", mode, controller, str(folder / f"{name}.mcap"),
-                                              free_udp_port(), quiet=True,
+                                              free_udp_port(), quiet=True, autopilot_config=config_path,
                                               plant_args=("--stale-after-periods", str(stale))))
                 run = read_recording(folder / f"{name}.mcap")  # once, for the judgement and the re-flight
                 grows, sigma, flown_ms = _judge(run, excited, scenario.command.as_tuple(), scenario.rate_hz)
+                if bent_channels(scenario):
+                    grows, sigma = _growth_verdict(bending_growth(run))
+                    grows = grows or not run.complete
                 diverged = (res.get("plant") or {}).get("outcome", "").startswith("diverged")
                 at_ms = flown_ms if flown_ms is not None else delay_ms
-                model_grows, model_sigma = model_judgement(flown, controller, at_ms, excited)
-                reflown = reflown_judgement(run, excited, scenario.command.as_tuple(), scenario.rate_hz)
+                model_grows, model_sigma = model_judgement(flown, config or controller, at_ms, excited)
+                # The re-flight judges rigid angles: with bending, the model at the median delay.
+                reflown = None if bent_channels(scenario) else reflown_judgement(
+                    run, excited, scenario.command.as_tuple(), scenario.rate_hz)
                 # The model at the delays really flown: the re-flight where the recording allows
                 # it (a realtime run's delays vary, and under load by milliseconds), else the
                 # model at the median delay.
