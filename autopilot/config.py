@@ -71,6 +71,11 @@ def autopilot_config_from_text(text: str, controller: str, path: str) -> Autopil
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: cannot read: {exc}") from None
+    return autopilot_config_from_data(data, controller, path)
+
+
+def autopilot_config_from_data(data: dict[str, Any], controller: str, path: str) -> AutopilotConfig:
+    """The configuration of a file's tables ([pd], [fuzzy], [filters]; a campaign's [autopilot])."""
     for key in data:
         if key not in ("pd", "fuzzy", "filters"):
             raise ConfigError(f"{path}: {key}: unknown key (expected [pd], [fuzzy] or [filters])")
@@ -149,3 +154,25 @@ def _filters(path: str, table: Any) -> FilterConfig:
     except FilterError as exc:
         raise ConfigError(f"{path}: {exc}") from None
     return config
+
+
+def autopilot_config_toml(config: AutopilotConfig) -> str:
+    """The configuration as the file autopilot_config_from_text reads back (a campaign case's
+    autopilot for a two-process re-flight)."""
+    g, lay, f = config.pd_gains, config.fuzzy_layout, config.filters
+
+    def number_list(values: tuple[float, ...]) -> str:
+        return "[" + ", ".join(repr(float(v)) for v in values) + "]"
+
+    lines = ["[pd]", f"kp = {g.kp!r}", f"kd_s = {g.kd_s!r}", f"derivative_filter_tau_s = {g.derivative_filter_tau_s!r}",
+             f"derivative_on_measurement = {'true' if g.derivative_on_measurement else 'false'}", "", "[fuzzy]",
+             f"error_centers_rad = {number_list(lay.error_centers_rad)}",
+             f"error_rate_centers_rad_s = {number_list(lay.error_rate_centers_rad_s)}", "", "[filters]",
+             f"rate_hz = {f.rate_hz!r}"]
+    for channel in FILTER_CHANNELS:
+        for section in getattr(f, channel):
+            lines += ["", f"[[filters.{channel}]]", f'kind = "{section.kind}"']
+            for key in _SECTION_KEYS[section.kind]:
+                value = getattr(section, key)
+                lines.append(f"{key} = {number_list(value) if isinstance(value, tuple) else repr(float(value))}")
+    return "\n".join(lines) + "\n"

@@ -20,20 +20,37 @@ SKIP_S = 0.5
 GROWS_PER_S = 0.3  # e-folding within about 3 s; a stable mode's line is at or below 0
 
 
+def windows(n_samples: int, rate_hz: float) -> tuple[int, int, int]:
+    """(first difference index of the first window, window width, number of windows) for a run of
+    n_samples samples: the layout the batch lanes accumulate in (hil/offline/lanes.py)."""
+    start, width = round(SKIP_S * rate_hz), max(1, round(WINDOW_S * rate_hz))
+    return start, width, max(0, (n_samples - 1 - start) // width)
+
+
+def fitted_rate_per_s(sums_sq: np.ndarray, rate_hz: float) -> float | None:
+    """The growth rate from each window's sum of squared first differences (windows() layout)."""
+    start, width, _ = windows(0, rate_hz)
+    count = len(sums_sq)
+    if count < 3:
+        return None
+    rms = np.sqrt(np.asarray(sums_sq, dtype=float) / width)
+    if not np.all(np.isfinite(rms)):
+        return math.inf
+    if np.any(rms <= 0.0):
+        return None
+    t = (start + (np.arange(count) + 0.5) * width) / rate_hz
+    return float(np.polyfit(t, np.log(rms), 1)[0])
+
+
 def growth_rate_per_s(sensed_rad: np.ndarray, true_rad: np.ndarray, rate_hz: float) -> float | None:
     """The growth rate (1/s) of the bending as sensed; None when the run is too short to fit
     (fewer than three windows after SKIP_S)."""
     d = np.diff(np.asarray(sensed_rad, dtype=float) - np.asarray(true_rad, dtype=float))
-    start, width = round(SKIP_S * rate_hz), max(1, round(WINDOW_S * rate_hz))
-    windows = (len(d) - start) // width
-    if windows < 3:
+    start, width, count = windows(len(d) + 1, rate_hz)
+    if count < 3:
         return None
-    chunks = d[start:start + windows * width].reshape(windows, width)
-    rms = np.sqrt(np.mean(chunks * chunks, axis=1))
-    if not np.all(np.isfinite(rms)) or np.any(rms <= 0.0):
-        return math.inf if not np.all(np.isfinite(rms)) else None
-    t = (start + (np.arange(windows) + 0.5) * width) / rate_hz
-    return float(np.polyfit(t, np.log(rms), 1)[0])
+    chunks = d[start:start + count * width].reshape(count, width)
+    return fitted_rate_per_s(np.sum(chunks * chunks, axis=1), rate_hz)
 
 
 def describe(channel: str, rate_per_s: float | None) -> str:

@@ -410,3 +410,44 @@ def test_margins_are_campaign_metrics_and_requirements(tmp_path, small, capsys):
 
     assert load_manifest(out2)[0].margins
     assert "yaw.gm_db" in pq.read_table(out2 / "cases.parquet").column_names
+
+
+def test_a_campaign_over_the_structure_flies_its_filters_and_disperses_one_mode_entry(tmp_path):
+    """campaigns/flexible-dispersions.toml: a mode list's entries dispersed by index, the
+    [autopilot] filters flown in every case, lanes equal to `hil simulate` with the bending's
+    growth, and the unfiltered twin's cases equal to it but for the filter."""
+    spec = load_spec(REPO / "campaigns" / "flexible-dispersions.toml", runs=12)
+    bare = load_spec(REPO / "campaigns" / "flexible-dispersions-unfiltered.toml", runs=12)
+    assert "pitch.bending_growth_per_s" in spec.metrics and "pitch.bending_growth_per_s" in spec.requirements
+    for c in range(3):
+        values = spec.draws(c)
+        assert values == bare.draws(c)  # the same cases
+        scenario, config = spec.case(values, "pd")
+        first = next(m for m in scenario.structure.bending if m.channel == "pitch")
+        second = [m for m in scenario.structure.bending if m.channel == "pitch"][1]
+        assert first.frequency_rad_s == values["vehicle.bending.pitch.frequency_rad_s[0]"]
+        assert 126.0 <= first.frequency_rad_s <= 154.0
+        assert first.slope_at_sensor == values["vehicle.bending.pitch.slope_at_sensor[0]"]
+        assert second.frequency_rad_s == values["vehicle.bending.pitch.frequency_rad_s[1]"]
+        assert [s.kind for s in config.filters.pitch] == ["lead_lag", "notch"]
+        assert not bare.case(values, "pd")[1].filters.active
+    assert spec.base.structure.bending[0].frequency_rad_s == 140.0  # the base scenario is untouched
+    cases = list(range(12))
+    assert _lanes_against_scalar(spec, cases, "pd") <= 1e-9
+    scenarios, configs = zip(*(spec.case(spec.draws(c), "pd") for c in cases))
+    run = simulate_batch(list(scenarios), list(configs))
+    for lane, (s, cfg) in enumerate(zip(scenarios, configs)):
+        growth = simulate(s, cfg).structure_growth(s.rate_hz, ("pitch", "yaw"))
+        for ch, rate in growth.items():
+            assert abs(run.metrics[lane][f"{ch}.bending_growth_per_s"] - rate) <= 1e-9
+
+
+@pytest.mark.parametrize(("line", "message"), [
+    ('"vehicle.bending.pitch.frequency_rad_s[5]" = { uniform = [1.0, 2.0] }', "no such mode entry"),
+    ('"vehicle.bending.roll.frequency_rad_s[0]" = { uniform = [1.0, 2.0] }', "not a dispersible key"),
+])
+def test_a_bad_mode_entry_is_one_line(tmp_path, capsys, line, message):
+    (tmp_path / "s.toml").write_text(f'scenario = "flexible-flight"\nruns = 2\n[dispersions]\n{line}\n')
+    assert hil_main(["campaign", "run", str(tmp_path / "s.toml"), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err, err

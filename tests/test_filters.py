@@ -100,3 +100,19 @@ def test_the_autopilot_filters_each_channel_before_its_law_and_resets_them_with_
     assert np.all(fresh.filters[0].state == 0.0)  # at rest
     assert AttitudeAutopilot(AutopilotConfig("pd", filters=notch), 500.0).filters[0].sos[0, 1] != \
         a.filters[0].sos[0, 1]  # designed for the rate it is given
+
+
+def test_a_config_written_out_reads_back_equal():
+    """A campaign case's autopilot goes to a re-flight as the autopilot's own file."""
+    from pathlib import Path
+
+    from autopilot.config import autopilot_config_from_text, autopilot_config_toml, load_autopilot_config
+
+    configs = Path(__file__).resolve().parents[1] / "autopilot" / "configs"
+    for path in sorted(configs.glob("*.toml")):
+        for controller in ("pd", "fuzzy"):
+            config = load_autopilot_config(str(path), controller)
+            assert autopilot_config_from_text(autopilot_config_toml(config), controller, "x") == config
+    section = FilterSection("raw", b=(0.5, 0.5, 0.0), a=(1.0, 0.0, 0.0))
+    raw = AutopilotConfig("pd", filters=FilterConfig(roll=(section,)))
+    assert autopilot_config_from_text(autopilot_config_toml(raw), "pd", "x") == raw

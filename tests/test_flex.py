@@ -100,6 +100,8 @@ def test_batch_lanes_equal_the_scalar_loop_on_flexible_flight_with_filters(contr
             for name, value in metrics.items():
                 got = run.metrics[lane][f"{ch}.{name}"]
                 assert value is None or abs(got - value) <= 1e-9 * max(1.0, abs(value)), (lane, ch, name)
+        for ch, rate in scalar.structure_growth(sc.rate_hz, ("pitch", "yaw")).items():
+            assert abs(run.metrics[lane][f"{ch}.bending_growth_per_s"] - rate) <= 1e-9, (lane, ch)
 
 
 def test_without_its_filter_the_first_mode_grows_and_with_it_it_does_not():

@@ -39,5 +39,16 @@ def scenario_file(out: Path, case: int) -> Path:
     return path
 
 
+def autopilot_file(out: Path, case: int, controller: str, beside: Path) -> Path:
+    """Case `case`'s autopilot (gains, layout, structural filters, its dispersions drawn) as the
+    autopilot's own TOML, written beside the case's scenario file."""
+    from autopilot.config import autopilot_config_toml
+
+    _, _, config, _ = case_of(out, case, controller)
+    path = beside.parent / f"case-{case}-{controller}-autopilot.toml"
+    path.write_text(autopilot_config_toml(config), encoding="utf-8")
+    return path
+
+
 def cleanup(path: Path) -> None:
     shutil.rmtree(path.parent, ignore_errors=True)

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from hil.campaign.cases import cleanup, scenario_file
+from hil.campaign.cases import autopilot_file, cleanup, scenario_file
 from hil.campaign.spec import CampaignSpec
 
 # Agreement expected between offline and over the wire (fractions of the command):
@@ -34,15 +34,18 @@ def refly_worst(out: Path, spec: CampaignSpec, k: int, transport: str = "mavlink
         try:
             rec = out / "hil" / f"case-{case}-{controller}-{transport}.mcap"
             rec.parent.mkdir(parents=True, exist_ok=True)
+            autopilot = autopilot_file(out, case, controller, path)
             res = run_rehearsal(Rehearsal(str(path), transport, "lockstep", controller, str(rec), free_udp_port(),
-                                          quiet=True))
+                                          quiet=True, autopilot_config=str(autopilot)))
         finally:
             cleanup(path)
         wire = res["results"].get(controller, {})
+        growth = res.get("bending_growth_per_s", {})
         for metric in sorted(metrics | {"pitch.sse", "pitch.overshoot"}):
             ch, name = metric.split(".", 1)
             a = offline[(case, controller)].get(metric)
-            b = wire.get(ch, {}).get(name) if ch != "swing" else None
+            b = growth.get(ch) if name == "bending_growth_per_s" else (wire.get(ch, {}).get(name) if ch != "swing"
+                                                                        else None)
             agree = None if a is None or b is None else abs(a - b) <= tol
             rows.append({"case": case, "controller": controller, "metric": metric, "offline": a, "wire": b,
                          "agree": agree, "exit_status": res["exit_status"], "recording": str(rec)})

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field, replace
 from functools import cached_property
@@ -20,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from autopilot.attitude import CONTROLLER_KINDS, AutopilotConfig
+from autopilot.config import ConfigError, autopilot_config_from_data
 from autopilot.fuzzy import MembershipLayout
 from autopilot.pd import PDGains
 from logs.step_metrics import METRIC_NAMES
@@ -42,7 +44,11 @@ AUTOPILOT_KEYS = {"autopilot.pd.kp": "pos", "autopilot.pd.kd_s": "nonneg",
                   "autopilot.fuzzy.error_scale": "pos", "autopilot.fuzzy.error_rate_scale": "pos"}
 DISTRIBUTIONS = ("normal", "uniform", "truncnormal", "choice", "integers")
 TOP_KEYS = ("name", "description", "scenario", "controllers", "runs", "seed", "batch_size", "margins",
-            "dispersions", "requirements")
+            "autopilot", "dispersions", "requirements")
+# With bending modes: how fast the bending as sensed grew (logs/structure_growth.py), per lateral channel.
+STRUCTURE_METRICS = ("pitch.bending_growth_per_s", "yaw.bending_growth_per_s")
+# One entry of a mode list: vehicle.bending.pitch.frequency_rad_s[0] (plant_server/scenario.py's keys).
+_MODE_ENTRY = re.compile(r"^vehicle\.(bending|slosh)\.(pitch|yaw)\.([a-z_0-9]+)\[(\d+)\]$")
 
 
 class SpecError(ValueError):
@@ -122,10 +128,20 @@ class CampaignSpec:
     source: str = field(default="<spec>", compare=False)
     text: str = field(default="", compare=False)
     margins: bool = False  # compute each case's stability margins (MARGIN_METRICS)
+    autopilot: dict[str, Any] = field(default_factory=dict, compare=False)  # [autopilot]: pd, fuzzy, filters
 
     @property
     def metrics(self) -> tuple[str, ...]:
-        return (*METRICS, *MARGIN_METRICS) if self.margins else METRICS
+        channels = dict.fromkeys(m.channel for m in self.base.structure.bending)
+        bent = tuple(f"{ch}.bending_growth_per_s" for ch in channels)
+        return (*METRICS, *bent, *MARGIN_METRICS) if self.margins else (*METRICS, *bent)
+
+    def autopilot_config(self, controller: str) -> AutopilotConfig:
+        """The campaign's autopilot before its dispersions: [autopilot] (gains, layout, structural
+        filters, as in the autopilot's own file) or the paper's."""
+        if not self.autopilot:
+            return AutopilotConfig(controller, _DEFAULT_GAINS, _DEFAULT_LAYOUT)
+        return autopilot_config_from_data(self.autopilot, controller, f"{self.source}: [autopilot]")
 
     def with_margins(self) -> CampaignSpec:
         """The spec with `margins = true` (in its text too, so a resume computes them as well)."""
@@ -152,7 +168,8 @@ class CampaignSpec:
         """The scenario and autopilot of one case (raises ScenarioError for a drawn value the
         scenario refuses, e.g. a negative control effectiveness)."""
         data = dict(self._base_dict)  # _set copies each table it writes into
-        gains, layout = _DEFAULT_GAINS, _DEFAULT_LAYOUT
+        template = self.autopilot_config(controller)
+        gains, layout = template.pd_gains, template.fuzzy_layout
         for name, value in values.items():
             if name.startswith("autopilot.pd."):
                 gains = replace(gains, **{name.removeprefix("autopilot.pd."): float(value)})
@@ -164,7 +181,7 @@ class CampaignSpec:
             else:
                 _set(data, name, value)
         scenario = scenario_from_dict(data, f"{self.source} case")
-        return scenario, AutopilotConfig(controller, gains, layout)
+        return scenario, replace(template, pd_gains=gains, fuzzy_layout=layout)
 
 
 # Frozen, so every case may start from the same ones (building them validates the layout).
@@ -172,6 +189,11 @@ _DEFAULT_GAINS, _DEFAULT_LAYOUT = PDGains(), MembershipLayout()
 
 
 def _base_value(flat: dict[str, Any], name: str) -> Any:
+    entry = _MODE_ENTRY.match(name)
+    if entry:
+        kind, channel, key, index = entry.groups()
+        column = flat.get("vehicle", {}).get(kind, {}).get(channel, {}).get(key)
+        return column[int(index)] if isinstance(column, list) and int(index) < len(column) else None
     if name.startswith("autopilot.pd."):
         return getattr(PDGains(), name.removeprefix("autopilot.pd."))
     if name.startswith("autopilot.fuzzy."):
@@ -187,6 +209,15 @@ def _base_value(flat: dict[str, Any], name: str) -> Any:
 def _set(data: dict[str, Any], name: str, value: Any) -> None:
     """data[a][b]... = value for the dotted name, copying each table on the way (data's own
     tables may be shared with the base scenario's dict)."""
+    entry = _MODE_ENTRY.match(name)
+    if entry:  # one entry of a mode list: the tables and the list copied on the way
+        kind, channel, key, index = entry.groups()
+        vehicle = data["vehicle"] = dict(data.get("vehicle", {}))
+        modes = vehicle[kind] = dict(vehicle.get(kind, {}))
+        columns = modes[channel] = dict(modes.get(channel, {}))
+        column = columns[key] = list(columns.get(key, []))
+        column[int(index)] = value
+        return
     parts = name.split(".")
     node = data
     for part in parts[:-1]:
@@ -290,9 +321,14 @@ def parse_spec(text: str, source: str, base_dir: Path, runs: int | None = None,
         raise SpecError(f"{source}: dispersions: expected a table")
     for key, spec in table.items():
         where = f"{source}: [dispersions] {key}"
-        if key not in allowed:
+        entry = _MODE_ENTRY.match(key)
+        if entry and _base_value(flat, key) is None:
+            raise SpecError(f"{where}: the scenario has no such mode entry (vehicle.<bending|slosh>.<pitch|yaw>."
+                            "<key>[index], the index within the scenario's list)")
+        if key not in allowed and not entry:
             raise SpecError(f"{where}: not a dispersible key (a scenario key by its dotted name, e.g. "
-                            "vehicle.ix_over_ic, or autopilot.pd.kp)")
+                            "vehicle.ix_over_ic, autopilot.pd.kp, or one mode's entry, e.g. "
+                            "vehicle.bending.pitch.frequency_rad_s[0])")
         dispersions[key] = _distribution(where, spec, _base_value(flat, key))
     requirements = {}
     req_table = data.get("requirements", {})
@@ -300,7 +336,10 @@ def parse_spec(text: str, source: str, base_dir: Path, runs: int | None = None,
         raise SpecError(f"{source}: requirements: expected a table")
     for metric, bound in req_table.items():
         where = f"{source}: [requirements] {metric}"
-        if metric not in METRICS and metric not in MARGIN_METRICS:
+        if metric in STRUCTURE_METRICS and f"{metric.split('.')[0]}" not in {
+                m.channel for m in base.structure.bending}:
+            raise SpecError(f"{where}: the scenario has no bending mode in that channel")
+        if metric not in METRICS and metric not in MARGIN_METRICS and metric not in STRUCTURE_METRICS:
             raise SpecError(f"{where}: unknown metric (expected <channel>.<metric> with channel pitch, yaw or roll "
                             f"and metric one of {', '.join(CASE_METRICS)}, gm_db, pm_deg, dm_ms, or swing.peak_rad)")
         if not isinstance(bound, dict) or not bound or set(bound) - {"max", "min"}:
@@ -314,5 +353,15 @@ def parse_spec(text: str, source: str, base_dir: Path, runs: int | None = None,
     if not isinstance(margins, bool):
         raise SpecError(f"{source}: margins: expected true or false, got {margins!r}")
     margins = margins or any(k in MARGIN_METRICS for k in requirements)
-    return CampaignSpec(str(data.get("name", Path(source).stem)), scenario_name, base, tuple(controllers), n, seed,
-                        dispersions, requirements, batch_size, source, text, margins)
+    autopilot = data.get("autopilot", {})
+    if not isinstance(autopilot, dict):
+        raise SpecError(f"{source}: autopilot: expected an [autopilot] table ([autopilot.pd], [autopilot.fuzzy], "
+                        "[[autopilot.filters.<channel>]], as in the autopilot's own file)")
+    spec = CampaignSpec(str(data.get("name", Path(source).stem)), scenario_name, base, tuple(controllers), n, seed,
+                        dispersions, requirements, batch_size, source, text, margins, autopilot)
+    for controller in controllers:
+        try:
+            spec.autopilot_config(controller).filters.design(base.rate_hz)
+        except (ConfigError, ValueError) as exc:
+            raise SpecError(str(exc)) from None
+    return spec

@@ -22,6 +22,7 @@ from autopilot.filters import IDENTITY
 from autopilot.fuzzy import TABLE_I
 from hil.offline.lanes import FUZZY, PD, fly_lanes
 from logs.step_metrics import METRIC_NAMES
+from logs.structure_growth import fitted_rate_per_s, windows
 from plant_server.actuator import SERVO_KINDS, servo_numbers
 from plant_server.command_timing import ModelledTiming
 from plant_server.disturbance import NO_DISTURBANCE
@@ -97,11 +98,15 @@ def simulate_batch(scenarios: list[Scenario], configs: list[AutopilotConfig],
     stop_periods = np.zeros((b, 3), dtype=np.int64)
     failed_at = np.full(b, -1, dtype=np.int64)
     failed_psi = np.zeros(b)
+    bent = tuple(dict.fromkeys(m.channel for m in first.structure.bending))
+    bend_start, bend_width, bend_windows = windows(n, first.rate_hz) if bent else (0, 1, 0)
+    bending = np.zeros((b, 2, bend_windows))
     for lo in range(0, b, BLOCK_LANES):
         hi = min(b, lo + BLOCK_LANES)
         _fly_block(scenarios[lo:hi], configs[lo:hi], controller, n, t,
                    angles[lo:hi] if keep_trajectories else angles, keep_trajectories, metrics[lo:hi], peak[lo:hi],
-                   rate_periods[lo:hi], stop_periods[lo:hi], failed_at[lo:hi], failed_psi[lo:hi])
+                   rate_periods[lo:hi], stop_periods[lo:hi], failed_at[lo:hi], failed_psi[lo:hi], bend_start,
+                   bend_width, bending[lo:hi])
     rows = []
     for i in range(b):
         failed = failed_at[i] >= 0
@@ -117,6 +122,9 @@ def simulate_batch(scenarios: list[Scenario], configs: list[AutopilotConfig],
             row[f"{ch}.rate_limit_s"] = float(rate_periods[i, ci]) * dt
             row[f"{ch}.position_limit_s"] = float(stop_periods[i, ci]) * dt
         row["swing.peak_rad"] = None if failed else float(peak[i])
+        for ci, ch in enumerate(("pitch", "yaw")):
+            if ch in bent:
+                row[f"{ch}.bending_growth_per_s"] = None if failed else fitted_rate_per_s(bending[i, ci], first.rate_hz)
         rows.append(row)
     return BatchRun(rows, angles.transpose(1, 0, 2) if keep_trajectories else None)
 

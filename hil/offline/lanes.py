@@ -74,11 +74,15 @@ def fly_lane(i: int, n: int, period_s: float, substeps: int, servo_kind: int, in
              measured: np.ndarray, answers: np.ndarray, offsets: np.ndarray, commands: np.ndarray,
              modal_state: np.ndarray, work: np.ndarray, filter_state: np.ndarray, angles: np.ndarray,
              metrics: np.ndarray, peak: np.ndarray, rate_periods: np.ndarray, stop_periods: np.ndarray,
-             failed_at: np.ndarray, failed_psi: np.ndarray) -> None:
+             failed_at: np.ndarray, failed_psi: np.ndarray, bend_start: int, bend_width: int,
+             bending: np.ndarray) -> None:
     """Fly lane i for n samples, writing its outputs (metrics[i], peak[i], ...). `angles` is
     the lane's (n, 3) trajectory; `measured`, `answers`, `offsets`, `commands`, `modal_state`,
     `work` and `filter_state` are scratch. modes[i]: the lane's structure (plant_server/flex.py);
-    filters[i]: its structural filters, (3, sections, 5) per channel (pitch, yaw, roll)."""
+    filters[i]: its structural filters, (3, sections, 5) per channel (pitch, yaw, roll). bending[i]:
+    per window of bend_width first differences from bend_start, the sum of the squared first
+    differences of the sent less the true pitch and yaw angle (logs/structure_growth.py), when
+    it has windows."""
     c = _coefficients(coefficients, i)
     sv = _row6(servo, i)
     d = _disturbance(dist, i)
@@ -102,6 +106,8 @@ def fly_lane(i: int, n: int, period_s: float, substeps: int, servo_kind: int, in
     modal_state[:] = 0.0
     filter_state[:] = 0.0
     x = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    bend_windows = bending.shape[2]
+    bend_pitch = bend_yaw = 0.0  # the last sample's sent less true angles
     attitude = (0.0, 0.0, 0.0)
     pos = vel = acting = (0.0, 0.0, 0.0)
     # Per channel (pitch, yaw, roll): the controller's state.
@@ -121,6 +127,14 @@ def fly_lane(i: int, n: int, period_s: float, substeps: int, servo_kind: int, in
                     measured[k, q] = m[q]
                 j = max(0, k - sensor_delay)
                 m = (measured[j, 0], measured[j, 1], measured[j, 2], measured[j, 3], measured[j, 4], measured[j, 5])
+        if bend_windows:
+            dp, dy = m[2] - x[2], m[1] - x[1]
+            j = k - 1 - bend_start  # the first difference between samples k - 1 and k
+            if k >= 1 and j >= 0 and j < bend_windows * bend_width:
+                w = j // bend_width
+                bending[i, 0, w] += (dp - bend_pitch) ** 2
+                bending[i, 1, w] += (dy - bend_yaw) ** 2
+            bend_pitch, bend_yaw = dp, dy
         y0, y1, y2 = m[2], m[1], m[0]  # pitch, yaw, roll
         if filtered:
             y0 = cascade(filters[i, 0], filter_state[0], y0)
@@ -191,7 +205,8 @@ def fly_lanes(n_lanes: int, n: int, period_s: float, substeps: int, servo_kind: 
               t_s: np.ndarray, measured: np.ndarray, answers: np.ndarray, offsets: np.ndarray, commands: np.ndarray,
               modal_state: np.ndarray, work: np.ndarray, filter_state: np.ndarray, angles: np.ndarray, keep: bool,
               metrics: np.ndarray, peak: np.ndarray, rate_periods: np.ndarray, stop_periods: np.ndarray,
-              failed_at: np.ndarray, failed_psi: np.ndarray) -> None:
+              failed_at: np.ndarray, failed_psi: np.ndarray, bend_start: int, bend_width: int,
+              bending: np.ndarray) -> None:
     """Every lane of a block, one after the other (a lane's numbers stay in cache). With
     `keep`, angles is (n_lanes, n, 3) and keeps every trajectory; else (1, n, 3), reused."""
     for i in range(n_lanes):
@@ -201,4 +216,4 @@ def fly_lanes(n_lanes: int, n: int, period_s: float, substeps: int, servo_kind: 
                  sensor_numbers, bias0, sensor_draws, actuator_delay, timed, act_n, act_offset, act_seq, controller,
                  reference, pd_numbers, error_centers, rate_centers, table, modes, filters, filtered, t_s, measured,
                  answers, offsets, commands, modal_state, work, filter_state, lane_angles, metrics, peak, rate_periods,
-                 stop_periods, failed_at, failed_psi)
+                 stop_periods, failed_at, failed_psi, bend_start, bend_width, bending)
