@@ -136,8 +136,9 @@ def test_the_shipped_filters_meet_the_targets_on_flexible_flight(path):
 def test_a_delay_a_little_beyond_the_modes_margin_makes_it_grow_and_a_little_below_does_not():
     """The model flown offline as the rig flies it (hil/margins/rig.py: no noise, no disturbance),
     a period and a half either side of the phase-stabilised mode's delay margin."""
+    from hil.margins.analysis import clean
     from hil.margins.modes import binding_delay_margin_ms
-    from hil.margins.rig import clean, model_judgement
+    from hil.margins.rig import model_judgement
 
     s = load_scenario("flexible-flight")
     config = _config(PHASE_CONFIG)
@@ -146,3 +147,15 @@ def test_a_delay_a_little_beyond_the_modes_margin_makes_it_grow_and_a_little_bel
     below, sigma_below = model_judgement(flown, config, dm_ms - 1.5, [0])
     beyond, sigma_beyond = model_judgement(flown, config, dm_ms + 1.5, [0])
     assert not below and beyond, (dm_ms, sigma_below, sigma_beyond)
+
+
+def test_the_time_domain_finds_the_phase_stabilised_modes_delay_margin_within_a_period():
+    from hil.margins.modes import binding_delay_margin_ms
+
+    s, config = load_scenario("flexible-flight"), _config(PHASE_CONFIG)
+    rows = m.analyse(s, config)
+    dm_ms = min(binding_delay_margin_ms(r) for r in rows if r["channel"] in ("pitch", "yaw"))
+    td = m.time_domain(s, config, rows)
+    assert td["channels_judged"] == ["pitch", "yaw"]
+    assert td["delay_stable_ms"] < td["delay_unstable_ms"]
+    assert abs(td["delay_stable_ms"] - dm_ms) < 1.0 and abs(td["delay_unstable_ms"] - dm_ms) < 1.0, (td, dm_ms)

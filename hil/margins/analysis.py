@@ -32,7 +32,7 @@ import numpy as np
 from autopilot.attitude import AutopilotConfig
 from autopilot.filters import response as filter_response
 from autopilot.fuzzy import TABLE_I, fuzzy_surface, surface_values
-from hil.margins.modes import mode_margins, rigid, structure_modes
+from hil.margins.modes import binding_delay_margin_ms, mode_margins, rigid, structure_modes
 from plant_server.flex import BENDING, PITCH_RATE, SLOSH, YAW_RATE
 from plant_server.scenario import Scenario
 
@@ -541,6 +541,23 @@ def _grows(angles: np.ndarray, channel: int, reference_rad: float) -> np.ndarray
     return ~np.isfinite(late) | away | ((late > before) & (late > floor))
 
 
+# A mode in a run without sensor noise grows when its RMS trends up at all (1/s). Not the rigid
+# runs' -0.1 (hil/margins/rig.py): a phase-stabilised mode with little delay is stable but decays
+# slowly (flexible-flight's first mode at 0.07 1/s with no command delay).
+MODE_DECAYING_PER_S = 0.0
+
+
+def clean(scenario: Scenario) -> Scenario:
+    """The scenario as the boundary runs fly it (offline and in the rig): no disturbance, the
+    sensors without noise or bias but with their delay (the margins count it: dropping it moved
+    the boundary a period from the analysed one)."""
+    from plant_server.sensors import SensorConfig
+
+    delay = scenario.sensors.delay_periods if scenario.sensors.enabled else 0
+    sensors = SensorConfig(enabled=True, delay_periods=delay) if delay else SensorConfig()
+    return replace(scenario, sensors=sensors, disturbance=type(scenario.disturbance)())
+
+
 def run_duration_s(rows: list[dict[str, Any]]) -> float:
     """Long enough to see the envelope: 40 periods of the slowest crossover, at least 4 s."""
     w = [r["pc_w_rad_s"] for r in rows if r.get("pc_w_rad_s")]
@@ -555,14 +572,22 @@ def time_domain(scenario: Scenario, config: AutopilotConfig, rows: list[dict[str
     from plant_server.command_timing import CommandDelay
 
     excited = [i for i, v in enumerate(scenario.command.as_tuple()) if v != 0.0]
-    duration = run_duration_s(rows)
-    base = replace(scenario, duration_s=duration, sensors=replace(scenario.sensors, enabled=False),
-                   disturbance=type(scenario.disturbance)())
+    bent = [ch for ch in ("pitch", "yaw") if any(m.channel == ch for m in scenario.structure.bending)]
+    # A growing mode needs seconds to show against the sensors' floor.
+    duration = max(run_duration_s(rows), 6.0) if bent else run_duration_s(rows)
+    base = replace(clean(scenario), duration_s=duration)
 
     def unstable(scenarios: list[Scenario], configs: list[AutopilotConfig]) -> np.ndarray:
         with np.errstate(over="ignore", invalid="ignore"):  # a diverging lane overflows, and is judged so
             run = simulate_batch(scenarios, configs, keep_trajectories=True)
         out = np.array([bool(m["failed"]) for m in run.metrics])
+        if bent:
+            # The structure judged by its own growth (the runs have no sensor noise): the rigid
+            # envelope rule reads the servo dead band's limit cycle on these presets as growth.
+            for ch in bent:
+                out |= np.array([m[f"{ch}.bending_growth_per_s"] is not None
+                                 and m[f"{ch}.bending_growth_per_s"] >= MODE_DECAYING_PER_S for m in run.metrics])
+            return out
         for i in excited:
             out |= _grows(run.angles, i, scenario.command.as_tuple()[i])
         return out
@@ -580,13 +605,15 @@ def time_domain(scenario: Scenario, config: AutopilotConfig, rows: list[dict[str
             lo, hi = float(grid[first - 1]), float(grid[first])
         return lo, hi
 
-    dms = [r["dm_ms"] for r in rows if r["dm_ms"] is not None and CHANNELS.index(r["channel"]) in excited]
+    dms = [dm for r in rows if (dm := binding_delay_margin_ms(r)) is not None
+           and CHANNELS.index(r["channel"]) in excited]
     top_s = 3e-3 * max(dms) if dms else 0.05
     stable_d, unstable_d = boundary(0.0, top_s, lambda grid: unstable(
         [replace(base, command_delay=CommandDelay(float(d))) for d in grid], [config] * len(grid)))
     out: dict[str, Any] = {"run_s": duration, "delay_stable_ms": None if stable_d is None else 1e3 * stable_d,
                            "delay_unstable_ms": None if unstable_d is None else 1e3 * unstable_d,
-                           "channels_judged": [CHANNELS[i] for i in excited]}
+                           "channels_judged": bent or [CHANNELS[i] for i in excited],
+                           "judged_by": "the bending's growth as sensed" if bent else "the attitude's envelope"}
     if config.controller == "pd":
         gms = [r["gm_db"] for r in rows if r["gm_db"] is not None and CHANNELS.index(r["channel"]) in excited]
         top = 10 ** ((max(gms) + 6.0) / 20) if gms else 100.0

@@ -80,9 +80,10 @@ def format_amplitudes(rows: list[dict[str, Any]], channel: str) -> str:
 
 def format_time_domain(td: dict[str, Any], rows: list[dict[str, Any]]) -> str:
     judged = td["channels_judged"]
-    dm = [r["dm_ms"] for r in rows if r["channel"] in judged and r["dm_ms"] is not None]
+    dm = [d for r in rows if r["channel"] in judged and (d := binding_delay_margin_ms(r)) is not None]
     gm = [r["gm_db"] for r in rows if r["channel"] in judged and r["gm_db"] is not None]
-    lines = [f"time domain (batch engine, {td['run_s']:.1f} s runs, judged on {', '.join(judged)}):",
+    lines = [f"time domain (batch engine, {td['run_s']:.1f} s runs, judged on {', '.join(judged)} by "
+             f"{td.get('judged_by', 'the envelope')}):",
              f"  delay: stable at {_f(td['delay_stable_ms'], 2)} ms, envelope grows at "
              f"{_f(td['delay_unstable_ms'], 2)} ms; frequency domain: {_f(min(dm), 2) if dm else '-'} ms"]
     if "gain_stable_db" in td:

@@ -25,12 +25,11 @@ from typing import Any
 import numpy as np
 
 from autopilot.attitude import AutopilotConfig
-from hil.margins.analysis import CHANNELS, EXCURSION_RAD
+from hil.margins.analysis import CHANNELS, EXCURSION_RAD, MODE_DECAYING_PER_S, clean
 from logs.loop_metrics import CHANNEL_ANGLE, bending_growth
 from logs.recording import RunData, read_recording
 from plant_server.command_timing import CommandDelay
 from plant_server.scenario import Scenario, to_toml
-from plant_server.sensors import SensorConfig
 
 OFFSETS_PERIODS = (-1.5, 1.5)  # around the boundary: one run each side, clear of it by more than a period
 
@@ -122,20 +121,12 @@ def bent_channels(scenario: Scenario) -> tuple[str, ...]:
 
 
 def _growth_verdict(growth: dict[str, float | None]) -> tuple[bool, float]:
-    """(it grows, the fastest growth rate) of the bending as sensed (logs/structure_growth.py),
-    by the rigid runs' rule: the runs here have no sensor noise to flatten a decay, so a mode
-    grows when it does not decay (DECAYING_PER_S)."""
+    """(it grows, the fastest growth rate) of the bending as sensed (logs/structure_growth.py):
+    the runs here have no sensor noise to flatten a decay, so a mode grows when its RMS trends up
+    (MODE_DECAYING_PER_S)."""
     rates = [r for r in growth.values() if r is not None]
     fastest = max(rates) if rates else -math.inf
-    return fastest >= DECAYING_PER_S, fastest
-
-
-def clean(scenario: Scenario) -> Scenario:
-    """The scenario as the rig flies it around a margin: no disturbance, sensors without noise or
-    bias but with their delay (the margins count it: dropping it moved the boundary a period)."""
-    delay = scenario.sensors.delay_periods if scenario.sensors.enabled else 0
-    sensors = SensorConfig(enabled=True, delay_periods=delay) if delay else SensorConfig()
-    return replace(scenario, sensors=sensors, disturbance=type(scenario.disturbance)())
+    return fastest >= MODE_DECAYING_PER_S, fastest
 
 
 def rig_check(scenario: Scenario, controller: str, boundary_ms: float, duration_s: float,
