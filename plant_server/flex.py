@@ -24,7 +24,8 @@ reads the slosh mass.
 
 Numbers the kernels take, one row per mode (`MODE_COLUMNS`), the state two numbers per mode
 (displacement, its rate), integrated in the same RK4 steps as the rigid body
-(plant_server/period.py). With no modes the period takes its rigid paths unchanged.
+(plant_server/period.py). With no modes the period takes its rigid paths unchanged. A mode's
+parameters may follow the flight-time schedule (`modes_at`: its rows interpolated at each stage).
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from plant_server.schedule import CoefficientSchedule, interpolated
 from plant_server.vehicle import State
 from rig_support.jit import kernel
 
@@ -42,6 +44,10 @@ BENDING, SLOSH = 0, 1
 # rad of swing]; slosh: mu), slope (bending: sigma [rad per unit eta]; slosh: 0).
 MODE_COLUMNS = ("channel", "kind", "frequency_rad_s", "damping_ratio", "gain", "slope")
 NO_MODES = np.zeros((0, len(MODE_COLUMNS)))
+NO_MODE_SCHEDULE = np.zeros((0, 0, len(MODE_COLUMNS)))
+# A mode's scheduled parameter by its scenario key, and the column of its row it sets.
+MODE_KEY_COLUMNS = {"frequency_rad_s": 2, "damping_ratio": 3, "modal_gain_per_s2": 4, "mass_ratio": 4,
+                    "slope_at_sensor": 5}
 # The state's slots each channel's mode acts on: (angle, rate, swing) in (phi, psi, theta, w_x,
 # w_y, w_z) and (delta_theta, delta_psi, delta_phi).
 PITCH_ANGLE, PITCH_RATE, YAW_ANGLE, YAW_RATE = 2, 5, 1, 4
@@ -83,7 +89,45 @@ class Structure:
         return np.array(rows, dtype=float).reshape(len(rows), len(MODE_COLUMNS))
 
 
+    def row_of(self, kind: str, channel: str, index: int) -> int | None:
+        """The row in `numbers` of the index-th mode of that kind in that channel (None: none)."""
+        modes = self.bending if kind == "bending" else self.slosh
+        rows = [i for i, m in enumerate(modes) if m.channel == channel]
+        if index >= len(rows):
+            return None
+        return rows[index] + (len(self.bending) if kind == "slosh" else 0)
+
+    def scheduled(self, times: int, entries: dict[tuple[str, str, int, str], tuple[float, ...]]) -> np.ndarray:
+        """(times, modes, MODE_COLUMNS): the rows at each schedule time, the entries
+        {(kind, channel, index, key): one value per time} set, the rest as in `numbers`."""
+        base = self.numbers
+        out = np.repeat(base[None, :, :], times, axis=0)
+        for (kind, channel, index, key), values in entries.items():
+            row = self.row_of(kind, channel, index)
+            if row is None:
+                raise ValueError(f"no {kind} mode {index} in {channel}")
+            out[:, row, MODE_KEY_COLUMNS[key]] = values
+        return out
+
+
 NO_STRUCTURE = Structure()
+
+
+@kernel
+def modes_at(tf: float, modes: np.ndarray, times: np.ndarray, mode_schedule: np.ndarray,
+             out: np.ndarray) -> np.ndarray:
+    """The modes' rows at flight time tf: interpolated in the schedule's rows (held beyond its
+    ends, as the coefficients are), or `modes` itself when nothing is scheduled."""
+    if mode_schedule.shape[0] == 0:
+        return modes
+    n = len(times)
+    i = 0  # bisect_right: how many times are <= tf
+    while i < n and times[i] <= tf:
+        i += 1
+    for r in range(modes.shape[0]):
+        for c in range(modes.shape[1]):
+            out[r, c] = interpolated(times, mode_schedule[:, r, c], i, tf)
+    return out
 
 
 @kernel
@@ -134,3 +178,14 @@ def sensed(x: State, modes: np.ndarray, q: np.ndarray) -> State:
                 d_yaw += sigma * q[2 * i]
                 r_yaw += sigma * q[2 * i + 1]
     return (x[0], x[1] + d_yaw, x[2] + d_pitch, x[3], x[4] + r_yaw, x[5] + r_pitch)
+
+
+def rows_at(structure: Structure, schedule: CoefficientSchedule | None, t_s: float) -> np.ndarray:
+    """The modes' rows at run time t_s (the schedule's start_time_s + t_s on its table), by the
+    kernel the plant flies (for the margins' frozen-time points)."""
+    base = structure.numbers
+    if schedule is None or not schedule.mode_values:
+        return base
+    table = structure.scheduled(len(schedule.time_s), schedule.mode_values)
+    return np.array(modes_at(schedule.start_time_s + t_s, base, np.array(schedule.time_s), table,
+                             np.zeros_like(base)))

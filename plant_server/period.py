@@ -18,7 +18,7 @@ import numpy as np
 
 from plant_server.actuator import achieved, ideal_servo, servo_constrain, servo_derivative
 from plant_server.disturbance import body_accelerations
-from plant_server.flex import modal_derivative, slosh_reaction
+from plant_server.flex import modal_derivative, modes_at, slosh_reaction
 from plant_server.schedule import scheduled_coefficients
 from plant_server.vehicle import Command, State, shifted, vehicle_rhs, vehicle_rk4
 from rig_support.jit import compiled, kernel
@@ -102,32 +102,34 @@ def _rk4_flexible(t: float, x: State, pos: Command, vel: Command, cmd: Command, 
                   second_order: bool, servo: tuple[float, ...], inertia: bool, kinematic: bool,
                   c: tuple[float, ...], start_time_s: float, times: np.ndarray, values: np.ndarray,
                   scheduled: np.ndarray, disturbed: bool, d: tuple[float, ...],
-                  turbulence: tuple[float, float, float], modes: np.ndarray, q: np.ndarray,
-                  work: np.ndarray) -> tuple[State, Command, Command, int]:
+                  turbulence: tuple[float, float, float], modes: np.ndarray, mode_schedule: np.ndarray,
+                  modes_now: np.ndarray, q: np.ndarray, work: np.ndarray) -> tuple[State, Command, Command, int]:
     """One RK4 step of the vehicle, the servos (a dynamic one's states; an ideal one held at
-    `pos`) and the structure's states `q` (updated in place; `work` is (5, len(q)) scratch)."""
+    `pos`) and the structure's states `q` (updated in place; `work` is (5, len(q)) scratch), the
+    modes' parameters at each stage's instant where scheduled (`modes_now`: scratch)."""
     h2 = 0.5 * h
     c0 = coefficients_at(t, c, start_time_s, times, values, scheduled)
     cm = coefficients_at(t + h2, c, start_time_s, times, values, scheduled)
     c1 = coefficients_at(t + h, c, start_time_s, times, values, scheduled)
     k1, k2, k3, k4, qs = work[0], work[1], work[2], work[3], work[4]
     x1, p1, v1, f1 = _flex_stage(t, x, pos, vel, cmd, dynamic, second_order, servo, inertia, kinematic, c0,
-                                 disturbed, d, turbulence, modes, q, k1)
+                                 disturbed, d, turbulence,
+                                 modes_at(start_time_s + t, modes, times, mode_schedule, modes_now), q, k1)
     for j in range(len(q)):
         qs[j] = q[j] + h2 * k1[j]
     x2, p2, v2, f2 = _flex_stage(t + h2, shifted(x, x1, h2), _shift3(pos, p1, h2), _shift3(vel, v1, h2), cmd,
                                  dynamic, second_order, servo, inertia, kinematic, cm, disturbed, d, turbulence,
-                                 modes, qs, k2)
+                                 modes_at(start_time_s + t + h2, modes, times, mode_schedule, modes_now), qs, k2)
     for j in range(len(q)):
         qs[j] = q[j] + h2 * k2[j]
     x3, p3, v3, f3 = _flex_stage(t + h2, shifted(x, x2, h2), _shift3(pos, p2, h2), _shift3(vel, v2, h2), cmd,
                                  dynamic, second_order, servo, inertia, kinematic, cm, disturbed, d, turbulence,
-                                 modes, qs, k3)
+                                 modes_at(start_time_s + t + h2, modes, times, mode_schedule, modes_now), qs, k3)
     for j in range(len(q)):
         qs[j] = q[j] + h * k3[j]
     x4, p4, v4, f4 = _flex_stage(t + h, shifted(x, x3, h), _shift3(pos, p3, h), _shift3(vel, v3, h), cmd,
                                  dynamic, second_order, servo, inertia, kinematic, c1, disturbed, d, turbulence,
-                                 modes, qs, k4)
+                                 modes_at(start_time_s + t + h, modes, times, mode_schedule, modes_now), qs, k4)
     h6 = h / 6.0
     for j in range(len(q)):
         q[j] += h6 * (k1[j] + 2.0 * (k2[j] + k3[j]) + k4[j])
@@ -156,7 +158,8 @@ def _combine3(a: Command, k1: Command, k2: Command, k3: Command, k4: Command, h6
 def fly_piece(x: State, pos: Command, vel: Command, cmd: Command, t_s: float, length_s: float, substeps: int,
               servo_kind: int, servo: tuple[float, ...], inertia: bool, kinematic: bool, c: tuple[float, ...],
               start_time_s: float, times: np.ndarray, values: np.ndarray, scheduled: np.ndarray, disturbed: bool,
-              d: tuple[float, ...], turbulence: tuple[float, float, float], modes: np.ndarray, q: np.ndarray,
+              d: tuple[float, ...], turbulence: tuple[float, float, float], modes: np.ndarray,
+              mode_schedule: np.ndarray, modes_now: np.ndarray, q: np.ndarray,
               work: np.ndarray) -> tuple[State, Command, Command, int]:
     """`substeps` RK4 steps over [t, t + length) with `cmd` acting (and the structure's states
     `q`, when there are `modes`, in the same steps)."""
@@ -169,7 +172,7 @@ def fly_piece(x: State, pos: Command, vel: Command, cmd: Command, t_s: float, le
         for i in range(substeps):
             x, pos, vel, f = _rk4_flexible(t_s + i * h, x, pos, vel, cmd, h, dynamic, servo_kind == SECOND_ORDER,
                                            servo, inertia, kinematic, c, start_time_s, times, values, scheduled,
-                                           disturbed, d, turbulence, modes, q, work)
+                                           disturbed, d, turbulence, modes, mode_schedule, modes_now, q, work)
             limited |= f
         return x, pos, vel, limited
     if servo_kind == IDEAL:
@@ -200,11 +203,13 @@ def period(x: State, pos: Command, vel: Command, acting: Command, offsets: np.nd
            n_commands: int, t_s: float, period_s: float, substeps: int, servo_kind: int, servo: tuple[float, ...],
            inertia: bool, kinematic: bool, c: tuple[float, ...], start_time_s: float, times: np.ndarray,
            values: np.ndarray, scheduled: np.ndarray, disturbed: bool, d: tuple[float, ...],
-           turbulence: tuple[float, float, float], modes: np.ndarray, q: np.ndarray,
+           turbulence: tuple[float, float, float], modes: np.ndarray, mode_schedule: np.ndarray,
+           modes_now: np.ndarray, q: np.ndarray,
            work: np.ndarray) -> tuple[State, Command, Command, Command, Command, int]:
     """Fly [t, t + T) with the first `n_commands` of (offsets[j], commands[j]) taking effect
     at their offsets (ascending; clipped into the period; before the first, `acting`). The
-    structure's states `q` (plant_server/flex.py; none without `modes`) advance in place.
+    structure's states `q` (plant_server/flex.py; none without `modes`) advance in place, its
+    parameters interpolated in `mode_schedule` (the coefficient schedule's `times`) where scheduled.
 
     Returns (state, servo position, servo velocity, deflection at the end, command acting at
     the end, limited mask). An ideal servo's position is its deflection."""
@@ -216,7 +221,7 @@ def period(x: State, pos: Command, vel: Command, acting: Command, offsets: np.nd
         if end > start:
             x, pos, vel, f = fly_piece(x, pos, vel, cmd, t_s + start, end - start, substeps, servo_kind, servo,
                                        inertia, kinematic, c, start_time_s, times, values, scheduled, disturbed, d,
-                                       turbulence, modes, q, work)
+                                       turbulence, modes, mode_schedule, modes_now, q, work)
             limited |= f
             start = end
         if j < n_commands:

@@ -24,7 +24,7 @@ import numpy as np
 
 from plant_server.actuator import ActuatorConfig, Servos, SwingLimiter
 from plant_server.disturbance import NO_DISTURBANCE, Disturbance, DisturbanceConfig
-from plant_server.flex import NO_STRUCTURE, Structure, sensed
+from plant_server.flex import NO_MODE_SCHEDULE, NO_STRUCTURE, Structure, modes_at, sensed
 from plant_server.period import fly_period
 from plant_server.schedule import NO_SCHEDULE, CoefficientSchedule
 from plant_server.sensors import SensorConfig, Sensors
@@ -81,6 +81,10 @@ class Plant:
         self._start_time_s = 0.0 if self.schedule is None else self.schedule.start_time_s
         self._dist = NO_DISTURBANCE if self._disturbance is None else self._disturbance.numbers
         self._modes = self.structure.numbers
+        entries = {} if self.schedule is None else self.schedule.mode_values
+        self._mode_schedule = self.structure.scheduled(len(self.schedule.time_s), entries) if entries \
+            else NO_MODE_SCHEDULE
+        self._modes_now = np.zeros_like(self._modes)
         self.modal_state = np.zeros(2 * len(self._modes))  # per mode: displacement, its rate
         self._work = np.zeros((5, len(self.modal_state)))
         self._offsets = np.zeros(4)
@@ -97,7 +101,7 @@ class Plant:
                           n_commands, t_s, self.period_s, self.substeps, sv.kind, sv.numbers,
                           self.model.coupling.inertia, self.model.coupling.kinematic, self._coefficients,
                           self._start_time_s, *self._schedule, dist is not None, self._dist, turbulence, self._modes,
-                          modal_state, self._work)
+                          self._mode_schedule, self._modes_now, modal_state, self._work)
 
     @property
     def time_s(self) -> float:
@@ -124,7 +128,9 @@ class Plant:
 
     def measure(self) -> State:
         """What the autopilot receives for the current sample (call once per sample)."""
-        at_sensor = sensed(self.state, self._modes, self.modal_state)
+        modes = modes_at(self._start_time_s + self.time_s, self._modes, self._schedule.time_s, self._mode_schedule,
+                         self._modes_now)
+        at_sensor = sensed(self.state, modes, self.modal_state)
         return at_sensor if self._sensors is None else self._sensors.measure(at_sensor)
 
     def step(self, command: Command) -> State:

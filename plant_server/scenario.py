@@ -7,6 +7,7 @@ changes. A bad file raises ScenarioError with one line naming the file and key.
 from __future__ import annotations
 
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field, replace
 from importlib import resources
@@ -118,7 +119,9 @@ class Scenario:
             "vehicle": {**{k: getattr(self.vehicle, k) for k in _FLOAT_KEYS["vehicle"]},
                         **({"schedule": {"time_s": list(self.schedule.time_s),
                                          "start_time_s": self.schedule.start_time_s,
-                                         **{k: list(v) for k, v in self.schedule.values.items()}}}
+                                         **{k: list(v) for k, v in self.schedule.values.items()},
+                                         **{f"{kind}.{ch}.{name}[{i}]": list(v)
+                                            for (kind, ch, i, name), v in self.schedule.mode_values.items()}}}
                            if self.schedule else {}),
                         **_structure_dict(self.structure)},
             "coupling": {
@@ -296,21 +299,32 @@ def _schedule(where: str, table: Any) -> CoefficientSchedule:
     if any(b <= a for a, b in pairwise(times_f)):
         raise ScenarioError(f"{where} time_s: times must be strictly increasing, got {times}")
     values = {}
+    mode_values = {}
     for key, column in table.items():
         if key in ("time_s", "start_time_s"):
             continue
-        if key not in SCHEDULED:
-            raise ScenarioError(f"{where} {key}: not a scheduled coefficient (expected one of {', '.join(SCHEDULED)})")
+        entry = _SCHEDULED_MODE.match(key)
+        if key not in SCHEDULED and not (entry and entry.group(3) in _MODE_KEYS[entry.group(1)]):
+            raise ScenarioError(f"{where} {key}: not a scheduled coefficient (expected one of {', '.join(SCHEDULED)}, "
+                                "or a mode's entry such as \"bending.pitch.frequency_rad_s[0]\")")
         if not isinstance(column, list) or len(column) != len(times):
             raise ScenarioError(f"{where} {key}: expected a list of {len(times)} numbers, one per time_s")
+        if entry:
+            kind, channel, name, index = entry.groups()
+            check = _MODE_KEYS[kind][name][0]
+            mode_values[(kind, channel, int(index), name)] = tuple(
+                _check_value(f"{where} {key}", check, v) for v in column)
+            continue
         col = [_check_value(f"{where} {key}", "pos" if key in POSITIVE else "any", v) for v in column]
         values[key] = tuple(col)
     start = _check_value(f"{where} start_time_s", "any", table.get("start_time_s", times_f[0]))
     if not times_f[0] <= start <= times_f[-1]:
         raise ScenarioError(f"{where} start_time_s: {start} is off the table [{times_f[0]}, {times_f[-1]}]")
-    return CoefficientSchedule(tuple(times_f), values, start)
+    return CoefficientSchedule(tuple(times_f), values, start, mode_values)
 
 
+# A mode's entry in [vehicle.schedule]: "bending.pitch.frequency_rad_s[0]".
+_SCHEDULED_MODE = re.compile(r"^(bending|slosh)\.(pitch|yaw)\.([a-z_0-9]+)\[(\d+)\]$")
 # Per mode kind: its keys, the check of each, and the dataclass field each fills.
 _MODE_KEYS: dict[str, dict[str, tuple[str, str]]] = {
     "bending": {"frequency_rad_s": ("pos", "frequency_rad_s"), "damping_ratio": ("nonneg", "damping_ratio"),
@@ -380,6 +394,10 @@ def scenario_from_dict(data: dict[str, Any], source: str = "<dict>") -> Scenario
     vehicle = dict(s.get("vehicle", {}))
     schedule = vehicle.pop("schedule", None)
     structure = Structure(vehicle.pop("bending", ()), vehicle.pop("slosh", ()))  # type: ignore[arg-type]
+    for kind, channel, index, name in (schedule.mode_values if schedule else {}):
+        if structure.row_of(kind, channel, index) is None:
+            raise ScenarioError(f"{source}: [vehicle.schedule] {kind}.{channel}.{name}[{index}]: the scenario has no "
+                                f"{kind} mode {index} in {channel} ([vehicle.{kind}.{channel}] lists them)")
     actuator = {k: v for k, v in s.get("actuator", {}).items() if k != "swing_limit_rad"}
     dist = s.get("disturbance", {})
     axes = {axis: AxisDisturbance(**{k[len(axis) + 1:]: v for k, v in dist.items() if k.startswith(axis + "_")})
@@ -411,6 +429,13 @@ def scenario_from_dict(data: dict[str, Any], source: str = "<dict>") -> Scenario
         fault_seed=s.get("faults", {}).get("seed", base.fault_seed),
         source=source,
     )
+
+
+def _toml_key(key: str) -> str:
+    """A bare key, or quoted where TOML needs it (a scheduled mode's "bending.pitch.w[0]")."""
+    import json as _json
+
+    return key if re.fullmatch(r"[A-Za-z0-9_-]+", key) else _json.dumps(key)
 
 
 def _toml_value(v: Any) -> str:
@@ -445,7 +470,7 @@ def _nested_tables(prefix: str, tables: dict[str, Any]) -> list[str]:
         plain = {k: v for k, v in sub.items() if not isinstance(v, dict)}
         if plain:
             lines += ["", f"[{prefix}.{name}]"] + [
-                f"{k} = {_toml_value(v)}" for k, v in plain.items()]
+                f"{_toml_key(k)} = {_toml_value(v)}" for k, v in plain.items()]
         lines += _nested_tables(f"{prefix}.{name}", deeper)
     return lines
 

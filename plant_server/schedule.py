@@ -5,7 +5,7 @@ table. A table of one row is the frozen model of the paper's t ~ 38 s instant.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 from typing import NamedTuple
 
@@ -25,6 +25,9 @@ class CoefficientSchedule:
     time_s: tuple[float, ...]
     values: dict[str, tuple[float, ...]]  # coefficient -> one value per time
     start_time_s: float
+    # A structural mode's parameters along the flight (plant_server/flex.py), keyed
+    # (kind, channel, index, key) as "bending.pitch.frequency_rad_s[0]" names them in the file.
+    mode_values: dict[tuple[str, str, int, str], tuple[float, ...]] = field(default_factory=dict)
 
     @cached_property
     def table(self) -> ScheduleTable:
@@ -51,7 +54,7 @@ NO_SCHEDULE = ScheduleTable(np.empty(0), np.empty((0, 5)), np.zeros(5, dtype=boo
 
 
 @kernel
-def _interpolated(times: np.ndarray, column: np.ndarray, i: int, tf: float) -> float:
+def interpolated(times: np.ndarray, column: np.ndarray, i: int, tf: float) -> float:
     if i == 0:
         return float(column[0])
     if i == len(times):
@@ -72,9 +75,9 @@ def scheduled_coefficients(tf: float, c: tuple[float, ...], times: np.ndarray, v
     i = 0  # bisect_right: how many times are <= tf
     while i < n and times[i] <= tf:
         i += 1
-    a0 = _interpolated(times, values[:, 0], i, tf) if scheduled[0] else c[0]
-    a1 = _interpolated(times, values[:, 1], i, tf) if scheduled[1] else c[1]
-    b = _interpolated(times, values[:, 2], i, tf) if scheduled[2] else c[2]
-    r1 = _interpolated(times, values[:, 3], i, tf) if scheduled[3] else c[3]
-    rb = _interpolated(times, values[:, 4], i, tf) if scheduled[4] else c[4]
+    a0 = interpolated(times, values[:, 0], i, tf) if scheduled[0] else c[0]
+    a1 = interpolated(times, values[:, 1], i, tf) if scheduled[1] else c[1]
+    b = interpolated(times, values[:, 2], i, tf) if scheduled[2] else c[2]
+    r1 = interpolated(times, values[:, 3], i, tf) if scheduled[3] else c[3]
+    rb = interpolated(times, values[:, 4], i, tf) if scheduled[4] else c[4]
     return (a0, a1, b, r1, rb, c[5], c[6], c[7], c[8])

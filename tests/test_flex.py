@@ -149,3 +149,80 @@ def test_a_bad_filter_is_one_line_naming_the_key(tmp_path, capsys, text, key):
     assert hil_main(["simulate", "--scenario", "flexible-flight", "--controller", "pd", "--config", str(path)]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and key in err, err
+
+
+SCHEDULED_MODE = '"bending.pitch.frequency_rad_s[0]" = [120.0, 140.0, 160.0]'
+
+
+def _scheduled(text_edit: str = SCHEDULED_MODE):
+    import tomllib
+
+    from plant_server.scenario import scenario_from_dict
+
+    text = (ROOT / "scenarios" / "flexible-flight.toml").read_text()
+    return scenario_from_dict(tomllib.loads(text.replace("start_time_s = 38.0", "start_time_s = 38.0\n" + text_edit)),
+                              "scheduled.toml")
+
+
+def test_a_scheduled_mode_follows_its_schedule_as_an_ode_solver_does():
+    """The first mode's frequency moving linearly along the flight (30 to 60 rad/s over 1 s here),
+    flown under a held swing, against scipy's solve_ivp of the same time-varying equation."""
+    from scipy.integrate import solve_ivp
+
+    from plant_server.schedule import CoefficientSchedule
+
+    g, zeta, sigma, delta = 900.0, 0.01, 0.15, 0.01
+    schedule = CoefficientSchedule((0.0, 1.0), {}, 0.0, {("bending", "pitch", 0, "frequency_rad_s"): (30.0, 60.0)})
+    s = replace(load_scenario("paper-nominal"), physics_substeps=4, schedule=schedule,
+                structure=Structure((BendingMode("pitch", 30.0, zeta, g, sigma),)))
+    plant = s.plant()
+    n = 1500
+    eta = np.empty(n + 1)
+    for k in range(n + 1):
+        eta[k] = plant.modal_state[0]
+        if k < n:
+            plant.step((delta, 0.0, 0.0))
+
+    def rhs(t, y):
+        w = np.interp(t, [0.0, 1.0], [30.0, 60.0])  # held beyond the table's end
+        return [y[1], g * delta - 2 * zeta * w * y[1] - w * w * y[0]]
+
+    t = np.arange(n + 1) / 1000.0
+    ref = solve_ivp(rhs, (0.0, t[-1]), [0.0, 0.0], t_eval=t, rtol=1e-12, atol=1e-14, max_step=1e-3).y[0]
+    assert np.max(np.abs(eta - ref)) < 1e-9
+
+
+def test_a_schedule_that_holds_a_mode_changes_nothing_and_one_that_moves_it_is_flown_by_the_lanes():
+    base = load_scenario("flexible-flight")
+    held = _scheduled('"bending.pitch.frequency_rad_s[0]" = [140.0, 140.0, 140.0]')
+    cfg = load_autopilot_config(PD_FLEX, "pd")
+    a, b = simulate(base, cfg), simulate(held, cfg)
+    assert np.array_equal(a.state, b.state) and np.array_equal(a.measured, b.measured)
+    moving = _scheduled()
+    run = simulate_batch([moving, moving], [cfg, AutopilotConfig("pd")], keep_trajectories=True)
+    for lane, c in enumerate([cfg, AutopilotConfig("pd")]):
+        scalar = simulate(moving, c)
+        assert np.max(np.abs(run.angles[:, lane, :] - scalar.state[:, :3])) < 1e-9
+    assert not np.array_equal(simulate(moving, cfg).measured, a.measured)
+
+
+def test_the_margins_judge_each_schedule_point_at_its_own_mode_frequency():
+    from hil.margins import analysis as m
+
+    rows = m.analyse(_scheduled(), load_autopilot_config(PD_FLEX, "pd"), with_radius=False)
+    first = {r["point"]: next(md for md in r["modes"] if md["kind"] == "bending")["frequency_rad_s"]
+             for r in rows if r["channel"] == "pitch"}
+    assert first == {"flight t = 30 s": 120.0, "flight t = 38 s": 140.0, "flight t = 46 s": 160.0}
+
+
+@pytest.mark.parametrize("edit, key", [
+    ('"bending.pitch.frequency_rad_s[3]" = [1.0, 2.0, 3.0]', "bending.pitch.frequency_rad_s[3]"),
+    ('"bending.pitch.damping_ratio[0]" = [-0.1, 0.0, 0.0]', "damping_ratio[0]"),
+    ('"bending.pitch.frequency_rad_s[0]" = [1.0, 2.0]', "frequency_rad_s[0]"),
+])
+def test_a_bad_scheduled_mode_is_one_line_naming_the_key(edit, key):
+    from plant_server.scenario import ScenarioError
+
+    with pytest.raises(ScenarioError) as exc:
+        _scheduled(edit)
+    assert key in str(exc.value) and "\n" not in str(exc.value)

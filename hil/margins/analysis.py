@@ -33,7 +33,7 @@ from autopilot.attitude import AutopilotConfig
 from autopilot.filters import response as filter_response
 from autopilot.fuzzy import TABLE_I, fuzzy_surface, surface_values
 from hil.margins.modes import binding_delay_margin_ms, mode_margins, rigid, structure_modes
-from plant_server.flex import BENDING, PITCH_RATE, SLOSH, YAW_RATE
+from plant_server.flex import BENDING, PITCH_RATE, SLOSH, YAW_RATE, rows_at
 from plant_server.scenario import Scenario
 
 CHANNELS = ("pitch", "yaw", "roll")  # the command order: delta_theta, delta_psi, delta_phi
@@ -87,7 +87,7 @@ def continuous_plant(scenario: Scenario, time_s: float = 0.0) -> tuple[np.ndarra
     c[0, 2], c[1, 1], c[2, 0] = 1.0, 1.0, 1.0
     act = scenario.actuator_config
     if act.servo == "ideal":
-        return with_structure(scenario, a, bd, c, np.zeros((3, 6)), np.eye(3))
+        return with_structure(scenario, a, bd, c, np.zeros((3, 6)), np.eye(3), time_s)
     if act.servo == "first_order":
         tau = act.servo_time_constant_s
         n = 6 + 3
@@ -97,7 +97,8 @@ def continuous_plant(scenario: Scenario, time_s: float = 0.0) -> tuple[np.ndarra
         big[6:, 6:] = -np.eye(3) / tau
         bb = np.zeros((n, 3))
         bb[6:, :] = np.eye(3) / tau
-        return with_structure(scenario, big, bb, np.hstack([c, np.zeros((3, 3))]), np.eye(n)[6:9], np.zeros((3, 3)))
+        return with_structure(scenario, big, bb, np.hstack([c, np.zeros((3, 3))]), np.eye(n)[6:9], np.zeros((3, 3)),
+                              time_s)
     wn, zeta = act.servo_natural_frequency_rad_s, act.servo_damping_ratio
     n = 6 + 6  # position, velocity per channel
     big = np.zeros((n, n))
@@ -108,15 +109,16 @@ def continuous_plant(scenario: Scenario, time_s: float = 0.0) -> tuple[np.ndarra
     big[9:12, 9:12] = -2.0 * zeta * wn * np.eye(3)
     bb = np.zeros((n, 3))
     bb[9:12, :] = wn * wn * np.eye(3)
-    return with_structure(scenario, big, bb, np.hstack([c, np.zeros((3, 6))]), np.eye(n)[6:9], np.zeros((3, 3)))
+    return with_structure(scenario, big, bb, np.hstack([c, np.zeros((3, 6))]), np.eye(n)[6:9], np.zeros((3, 3)),
+                          time_s)
 
 
 def with_structure(scenario: Scenario, a: np.ndarray, b: np.ndarray, c: np.ndarray, swing_x: np.ndarray,
-                   swing_u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                   swing_u: np.ndarray, time_s: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(A, B, C) with the bending and slosh modes' states appended (plant_server/flex.py), two per
     mode: bending driven by the achieved swing (swing_x x + swing_u u), read by the sensors
     through its slope; slosh driven by the body's angular acceleration and pushing back on it."""
-    modes = scenario.structure.numbers
+    modes = rows_at(scenario.structure, scenario.schedule, time_s)
     if not len(modes):
         return a, b, c
     n0 = a.shape[0]
@@ -275,7 +277,9 @@ def structure_grid(scenario: Scenario, w_rad_s: np.ndarray) -> np.ndarray:
     """The grid with each lightly damped mode's resonance sampled densely (a log grid puts
     two or three points across a 0.5 %-damped peak and misses its height)."""
     dense = [w_rad_s]
-    for _, _, wm, zeta, _, _ in scenario.structure.numbers:
+    points = [t for _, t in schedule_points(scenario)] if scenario.schedule and scenario.schedule.mode_values else [0.0]
+    rows = np.vstack([rows_at(scenario.structure, scenario.schedule, t) for t in points])
+    for _, _, wm, zeta, _, _ in rows:
         half = 20.0 * max(zeta, 1e-4) * wm
         dense.append(np.linspace(max(wm - half, w_rad_s[0]), min(wm + half, w_rad_s[-1]), MODE_POINTS))
     return np.unique(np.concatenate(dense)) if len(dense) > 1 else w_rad_s
@@ -483,6 +487,7 @@ def analyse(scenario: Scenario, config: AutopilotConfig, command_delay_s: float 
     rigid_scenario = rigid(scenario) if modes else scenario
     rows = []
     for label, t in schedule_points(scenario):
+        modes = structure_modes(scenario, t)
         p = plant_response(rigid_scenario, w, t, command_delay_s)
         p_flex = plant_response(scenario, w, t, command_delay_s) if modes else p
         poles = closed_loop_poles(scenario, config, t, command_delay_s=command_delay_s) if with_radius else None

@@ -22,21 +22,22 @@ from typing import Any
 
 import numpy as np
 
-from plant_server.flex import BENDING, MODE_CHANNELS, NO_STRUCTURE
+from plant_server.flex import BENDING, MODE_CHANNELS, NO_STRUCTURE, rows_at
 from plant_server.scenario import Scenario
 
 MODE_BAND = 1.5  # a mode's band: [w / 1.5, 1.5 w]; modes closer than this share their crossings
 
 
 def rigid(scenario: Scenario) -> Scenario:
-    """The scenario with its bending and slosh taken out."""
-    return replace(scenario, structure=NO_STRUCTURE)
+    """The scenario with its bending and slosh taken out (and their schedule entries)."""
+    schedule = None if scenario.schedule is None else replace(scenario.schedule, mode_values={})
+    return replace(scenario, structure=NO_STRUCTURE, schedule=schedule)
 
 
-def structure_modes(scenario: Scenario) -> list[dict[str, Any]]:
-    """Each mode: its channel (index in the command order), kind and frequency."""
+def structure_modes(scenario: Scenario, time_s: float = 0.0) -> list[dict[str, Any]]:
+    """Each mode: its channel, kind and frequency at run time `time_s` (a schedule may move it)."""
     out = []
-    for row in scenario.structure.numbers:
+    for row in rows_at(scenario.structure, scenario.schedule, time_s):
         channel, kind, w = int(row[0]), int(row[1]), float(row[2])
         out.append({"channel": MODE_CHANNELS[channel], "kind": "bending" if kind == BENDING else "slosh",
                     "frequency_rad_s": w})

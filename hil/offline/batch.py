@@ -53,7 +53,8 @@ def structure_of(s: Scenario) -> tuple:
     c, a, z = s.coupling, s.actuator, s.sensors
     return (c.inertia, c.kinematic, c.earth_rotation and c.kinematic, s.rate_hz, s.steps, s.physics_substeps,
             a.servo, a.delay_periods, z.enabled, z.attitude if z.enabled else None, z.delay_periods if z.enabled else 0,
-            None if s.schedule is None else (s.schedule.time_s, tuple(sorted(s.schedule.values.items()))),
+            None if s.schedule is None else (s.schedule.time_s, tuple(sorted(s.schedule.values.items())),
+                                             tuple(sorted(s.schedule.mode_values))),
             tuple((m.channel, type(m).__name__) for m in (*s.structure.bending, *s.structure.slosh)))
 
 
@@ -179,6 +180,11 @@ def _fly_block(scenarios: list[Scenario], configs: list[AutopilotConfig], contro
     rate_centers = np.array([c.fuzzy_layout.error_rate_centers_rad_s for c in configs], dtype=float)
     table = np.array(TABLE_I, dtype=float)
     modes = np.array([s.structure.numbers for s in scenarios]).reshape(b, -1, len(MODE_COLUMNS))
+    # Lanes share their schedule's times and which mode entries it carries (structure_of).
+    entries = [{} if s.schedule is None else s.schedule.mode_values for s in scenarios]
+    mode_schedule = np.array([s.structure.scheduled(len(s.schedule.time_s), e) for s, e in zip(scenarios, entries)]) \
+        if entries[0] else np.zeros((b, 0, modes.shape[1], len(MODE_COLUMNS)))
+    modes_now = np.zeros(modes.shape[1:])
     designs = [cfg.filters.design(rate_hz) for cfg in configs]
     filtered = any(cfg.filters.active for cfg in configs)
     filters = np.tile(np.array(IDENTITY), (b, 3, max(d.shape[1] for d in designs), 1))
@@ -197,5 +203,6 @@ def _fly_block(scenarios: list[Scenario], configs: list[AutopilotConfig], contro
               c.kinematic, coefficients, servo, start_time, *schedule, disturbed, dist, decay, rms,
               turbulence_draws, sensing, z.attitude == "integrated", z.delay_periods if sensing else 0, sensors,
               bias0, sensor_draws, first.actuator.delay_periods, timed, act_n, act_offset, act_seq, controller,
-              reference, pd_numbers, error_centers, rate_centers, table, modes, filters, filtered, t_s, measured,
+              reference, pd_numbers, error_centers, rate_centers, table, modes, mode_schedule, modes_now, filters,
+              filtered, t_s, measured,
               answers, offsets, commands, modal_state, work, filter_state, angles, keep, metrics, *outputs)

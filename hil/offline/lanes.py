@@ -24,7 +24,7 @@ from autopilot.fuzzy import fuzzy_law
 from autopilot.pd import pd_law
 from logs.step_metrics import step_metric_numbers
 from plant_server.disturbance import turbulence_step
-from plant_server.flex import sensed
+from plant_server.flex import modes_at, sensed
 from plant_server.period import period
 from plant_server.sensors import sense
 from plant_server.vehicle import in_domain
@@ -70,8 +70,9 @@ def fly_lane(i: int, n: int, period_s: float, substeps: int, servo_kind: int, in
              sensor_numbers: np.ndarray, bias0: np.ndarray, sensor_draws: np.ndarray, actuator_delay: int,
              timed: bool, act_n: np.ndarray, act_offset: np.ndarray, act_seq: np.ndarray, controller: int,
              reference: np.ndarray, pd_numbers: np.ndarray, error_centers: np.ndarray, rate_centers: np.ndarray,
-             table: np.ndarray, modes: np.ndarray, filters: np.ndarray, filtered: bool, t_s: np.ndarray,
-             measured: np.ndarray, answers: np.ndarray, offsets: np.ndarray, commands: np.ndarray,
+             table: np.ndarray, modes: np.ndarray, mode_schedule: np.ndarray, modes_now: np.ndarray,
+             filters: np.ndarray, filtered: bool, t_s: np.ndarray, measured: np.ndarray, answers: np.ndarray,
+             offsets: np.ndarray, commands: np.ndarray,
              modal_state: np.ndarray, work: np.ndarray, filter_state: np.ndarray, angles: np.ndarray,
              metrics: np.ndarray, peak: np.ndarray, rate_periods: np.ndarray, stop_periods: np.ndarray,
              failed_at: np.ndarray, failed_psi: np.ndarray, bend_start: int, bend_width: int,
@@ -103,6 +104,7 @@ def fly_lane(i: int, n: int, period_s: float, substeps: int, servo_kind: int, in
     ec, rc = error_centers[i], rate_centers[i]
     limit = sv[0]
     lane_modes = modes[i]
+    lane_schedule = mode_schedule[i]  # (times, modes, columns), or none
     modal_state[:] = 0.0
     filter_state[:] = 0.0
     x = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
@@ -119,7 +121,8 @@ def fly_lane(i: int, n: int, period_s: float, substeps: int, servo_kind: int, in
     top = 0.0
     for k in range(n):
         angles[k, 0], angles[k, 1], angles[k, 2] = x[0], x[1], x[2]
-        m = sensed(x, lane_modes, modal_state)
+        m = sensed(x, modes_at(start_time_s[i] + k * period_s, lane_modes, times, lane_schedule, modes_now),
+                   modal_state)
         if sensing:
             m, bias, attitude = sense(m, bias, attitude, sensor_draws[i, k], sn, integrated, period_s)
             if sensor_delay:
@@ -169,7 +172,7 @@ def fly_lane(i: int, n: int, period_s: float, substeps: int, servo_kind: int, in
         x, pos, vel, deflection, acting, limited = period(
             x, pos, vel, acting, offsets, commands, count, k * period_s, period_s, substeps, servo_kind, sv, inertia,
             kinematic, c, start_time_s[i], times, values, scheduled, lane_disturbed, d, turbulence, lane_modes,
-            modal_state, work)
+            lane_schedule, modes_now, modal_state, work)
         if limited:
             rate0 += limited & 1
             rate1 += (limited >> 1) & 1
@@ -201,7 +204,8 @@ def fly_lanes(n_lanes: int, n: int, period_s: float, substeps: int, servo_kind: 
               sensor_delay: int, sensor_numbers: np.ndarray, bias0: np.ndarray, sensor_draws: np.ndarray,
               actuator_delay: int, timed: bool, act_n: np.ndarray, act_offset: np.ndarray, act_seq: np.ndarray,
               controller: int, reference: np.ndarray, pd_numbers: np.ndarray, error_centers: np.ndarray,
-              rate_centers: np.ndarray, table: np.ndarray, modes: np.ndarray, filters: np.ndarray, filtered: bool,
+              rate_centers: np.ndarray, table: np.ndarray, modes: np.ndarray, mode_schedule: np.ndarray,
+              modes_now: np.ndarray, filters: np.ndarray, filtered: bool,
               t_s: np.ndarray, measured: np.ndarray, answers: np.ndarray, offsets: np.ndarray, commands: np.ndarray,
               modal_state: np.ndarray, work: np.ndarray, filter_state: np.ndarray, angles: np.ndarray, keep: bool,
               metrics: np.ndarray, peak: np.ndarray, rate_periods: np.ndarray, stop_periods: np.ndarray,
@@ -214,6 +218,7 @@ def fly_lanes(n_lanes: int, n: int, period_s: float, substeps: int, servo_kind: 
         fly_lane(i, n, period_s, substeps, servo_kind, inertia, kinematic, coefficients, servo, start_time_s, times,
                  values, scheduled, disturbed, dist, decay, rms, turbulence_draws, sensing, integrated, sensor_delay,
                  sensor_numbers, bias0, sensor_draws, actuator_delay, timed, act_n, act_offset, act_seq, controller,
-                 reference, pd_numbers, error_centers, rate_centers, table, modes, filters, filtered, t_s, measured,
+                 reference, pd_numbers, error_centers, rate_centers, table, modes, mode_schedule, modes_now, filters,
+                 filtered, t_s, measured,
                  answers, offsets, commands, modal_state, work, filter_state, lane_angles, metrics, peak, rate_periods,
                  stop_periods, failed_at, failed_psi, bend_start, bend_width, bending)
