@@ -150,7 +150,8 @@ class AutopilotNode:
     def _filters_for(self, rate_hz: float) -> None:
         """Structural filters are designed for a rate: at another one, design them again (a
         section that cannot be leaves the states unanswered, said once)."""
-        if not self.controller_config.filters.active or rate_hz == self.autopilot.rate_hz:
+        if not self.controller_config.filters.active or (rate_hz == self.autopilot.rate_hz
+                                                          and self._filter_problem is None):
             return
         try:
             self.autopilot = AttitudeAutopilot(self.controller_config, rate_hz)
@@ -162,8 +163,9 @@ class AutopilotNode:
             return
         self._filter_problem = None
         self._primed = False
-        self._say(f"structural filters designed for the plant's {rate_hz:g} Hz (configured for "
-                  f"{self.controller_config.filters.rate_hz:g} Hz)")
+        if rate_hz != self.controller_config.filters.rate_hz:
+            self._say(f"structural filters designed for the plant's {rate_hz:g} Hz (configured for "
+                      f"{self.controller_config.filters.rate_hz:g} Hz)")
 
     def _new_run(self) -> None:
         """Forget the last run: the next state is answered as by a fresh process."""

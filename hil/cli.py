@@ -120,9 +120,10 @@ def cmd_margins(args: argparse.Namespace) -> int:
                     boundary = binding_delay_margin_ms(tight)
                     # A growing mode needs seconds to show against the sensors' floor.
                     duration = max(run_duration_s(rows), 6.0) if scenario.structure.bending else run_duration_s(rows)
-                    entry["rig"] = {"boundary_ms": boundary, "binding": binding_what(tight), "runs": rig_check(
-                        scenario, config.controller, boundary, duration, out_dir=args.rig_out, config=config,
-                        config_path=args.config)}
+                    runs = rig_check(scenario, config.controller, boundary, duration, out_dir=args.rig_out,
+                                     config=config, config_path=args.config)
+                    entry["rig"] = {"boundary_ms": boundary, "binding": binding_what(tight),
+                                    "judged_by": "bending" if scenario.structure.bending else "peaks", "runs": runs}
             if args.measure:
                 from hil.margins.measure import measure
 

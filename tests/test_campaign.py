@@ -451,3 +451,12 @@ def test_a_bad_mode_entry_is_one_line(tmp_path, capsys, line, message):
     assert hil_main(["campaign", "run", str(tmp_path / "s.toml"), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and message in err, err
+
+
+def test_percentage_dispersions_of_the_gains_centre_on_the_campaigns_own(tmp_path):
+    (tmp_path / "s.toml").write_text('scenario = "paper-nominal"\nruns = 400\ncontrollers = ["pd"]\n'
+                                     '[autopilot.pd]\nkp = 10.0\n'
+                                     '[dispersions]\n"autopilot.pd.kp" = { normal = { mean_pct = 0, sd_pct = 1 } }\n')
+    spec = load_spec(tmp_path / "s.toml")
+    kps = [spec.case(spec.draws(c), "pd")[1].pd_gains.kp for c in range(400)]
+    assert abs(np.mean(kps) - 10.0) < 0.05 and 0.05 < np.std(kps) < 0.15  # about 10 +/- 1 %, not 5.84's

@@ -116,3 +116,28 @@ def test_a_config_written_out_reads_back_equal():
     section = FilterSection("raw", b=(0.5, 0.5, 0.0), a=(1.0, 0.0, 0.0))
     raw = AutopilotConfig("pd", filters=FilterConfig(roll=(section,)))
     assert autopilot_config_from_text(autopilot_config_toml(raw), "pd", "x") == raw
+
+
+def test_the_node_designs_its_filters_for_the_announced_rate_and_recovers_from_one_it_cannot():
+    """A plant at a rate the filters cannot be designed for: no state answered (counted); the next
+    run at the configured rate answers again; filter states are reset with each run."""
+    from autopilot.node import AutopilotNode
+
+    config = AutopilotConfig("pd", filters=FilterConfig(pitch=(SECTIONS[0],)))  # a notch at 140 rad/s
+    node = AutopilotNode(None, config)  # type: ignore[arg-type]  # the link is not used here
+    node._filters_for(40.0)  # Nyquist 125.7 rad/s: the notch cannot be designed
+    assert node._filter_problem is not None
+    node._filters_for(RATE_HZ)
+    assert node._filter_problem is None and node.autopilot.rate_hz == RATE_HZ
+    node._filters_for(500.0)
+    assert node.autopilot.rate_hz == 500.0
+    ap = node.autopilot
+    for k in range(50):
+        ap((0.0, 0.0, 0.0), (0.01 * math.sin(0.3 * k), 0.0, 0.0), 1 / 500.0)
+    assert np.any(ap.filters[0].state != 0.0)
+    node._last_state = object()  # type: ignore[assignment]  # a run was flown
+    node._new_run()
+    assert node.autopilot is not ap and np.all(node.autopilot.filters[0].state == 0.0)
+    assert node.autopilot.rate_hz == 500.0  # the announced rate kept for the next run
+    node.autopilot.prime((0.0, 0.0, 0.0), (0.2, 0.0, 0.0))
+    assert node.autopilot.filters[0](0.2) == pytest.approx(0.2, abs=1e-12)  # bumpless: settled on the angle

@@ -85,7 +85,8 @@ def test_the_flexible_pitch_loop_equals_one_built_by_hand(filtered):
         delayed = control.series(control.ss(control.tf([1], [1] + [0] * extra_periods, T)), hand) \
             if extra_periods else hand
         poles = control.feedback(delayed, 1).poles()
-        near = np.abs(np.abs(np.angle(poles)) / T - 140.0) < 140.0 * (MODE_BAND - 1)
+        frequency = np.abs(np.angle(poles)) / T
+        near = (frequency >= 140.0 / MODE_BAND) & (frequency <= 140.0 * MODE_BAND)
         return bool(np.any((np.abs(poles) >= 1.0) & near))
 
     assert (first["status"] == "UNSTABLE") == mode_grows(0)
@@ -96,9 +97,10 @@ def test_the_flexible_pitch_loop_equals_one_built_by_hand(filtered):
     if filtered:
         assert first["status"] == "gain-stabilised" and first["attenuation_db"] >= 6.0
         assert not mode_grows(20)  # no delay moves a gain-stabilised mode
-    # Taking the structure out leaves the rigid loop the margins above were read from.
-    assert m.plant_response(rigid(_scenario()), w)[:, 0, 0] == pytest.approx(
-        m.plant_response(_scenario(structure=False), w)[:, 0, 0])
+    # Taking the structure out leaves the rigid vehicle: flexible-flight without it is realistic-flight.
+    for t in (-8.0, 0.0, 8.0):
+        np.testing.assert_array_equal(m.plant_response(rigid(load_scenario("flexible-flight")), w, t),
+                                      m.plant_response(load_scenario("realistic-flight"), w, t))
 
 
 PHASE_CONFIG = "autopilot/configs/pd-flexible-flight-phase.toml"

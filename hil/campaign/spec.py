@@ -156,7 +156,8 @@ class CampaignSpec:
     @cached_property
     def _streams(self) -> tuple[tuple[str, Distribution, int, Any], ...]:
         """Per dispersion: name, distribution, stream key and base value (worked out once)."""
-        return tuple((name, dist, _key_id(name), _base_value(self._base_dict, name))
+        gains = self.autopilot_config("pd").pd_gains
+        return tuple((name, dist, _key_id(name), _base_value(self._base_dict, name, gains))
                      for name, dist in self.dispersions.items())
 
     def draws(self, case: int) -> dict[str, Any]:
@@ -188,14 +189,14 @@ class CampaignSpec:
 _DEFAULT_GAINS, _DEFAULT_LAYOUT = PDGains(), MembershipLayout()
 
 
-def _base_value(flat: dict[str, Any], name: str) -> Any:
+def _base_value(flat: dict[str, Any], name: str, gains: PDGains | None = None) -> Any:
     entry = _MODE_ENTRY.match(name)
     if entry:
         kind, channel, key, index = entry.groups()
         column = flat.get("vehicle", {}).get(kind, {}).get(channel, {}).get(key)
         return column[int(index)] if isinstance(column, list) and int(index) < len(column) else None
-    if name.startswith("autopilot.pd."):
-        return getattr(PDGains(), name.removeprefix("autopilot.pd."))
+    if name.startswith("autopilot.pd."):  # the campaign's own gains ([autopilot.pd]), else the paper's
+        return getattr(gains or PDGains(), name.removeprefix("autopilot.pd."))
     if name.startswith("autopilot.fuzzy."):
         return 1.0  # the scales multiply the default layout
     node: Any = flat
@@ -315,6 +316,14 @@ def parse_spec(text: str, source: str, base_dir: Path, runs: int | None = None,
     batch_size = _integer(source, "batch_size", data.get("batch_size", 1024), 1)
     allowed = dispersible_keys()
     flat = base.to_dict()
+    autopilot = data.get("autopilot", {})
+    if not isinstance(autopilot, dict):
+        raise SpecError(f"{source}: autopilot: expected an [autopilot] table ([autopilot.pd], [autopilot.fuzzy], "
+                        "[[autopilot.filters.<channel>]], as in the autopilot's own file)")
+    try:
+        gains = autopilot_config_from_data(autopilot, "pd", f"{source}: [autopilot]").pd_gains if autopilot else None
+    except ConfigError as exc:
+        raise SpecError(str(exc)) from None
     dispersions = {}
     table = data.get("dispersions", {})
     if not isinstance(table, dict):
@@ -329,7 +338,7 @@ def parse_spec(text: str, source: str, base_dir: Path, runs: int | None = None,
             raise SpecError(f"{where}: not a dispersible key (a scenario key by its dotted name, e.g. "
                             "vehicle.ix_over_ic, autopilot.pd.kp, or one mode's entry, e.g. "
                             "vehicle.bending.pitch.frequency_rad_s[0])")
-        dispersions[key] = _distribution(where, spec, _base_value(flat, key))
+        dispersions[key] = _distribution(where, spec, _base_value(flat, key, gains))
     requirements = {}
     req_table = data.get("requirements", {})
     if not isinstance(req_table, dict):
@@ -353,10 +362,6 @@ def parse_spec(text: str, source: str, base_dir: Path, runs: int | None = None,
     if not isinstance(margins, bool):
         raise SpecError(f"{source}: margins: expected true or false, got {margins!r}")
     margins = margins or any(k in MARGIN_METRICS for k in requirements)
-    autopilot = data.get("autopilot", {})
-    if not isinstance(autopilot, dict):
-        raise SpecError(f"{source}: autopilot: expected an [autopilot] table ([autopilot.pd], [autopilot.fuzzy], "
-                        "[[autopilot.filters.<channel>]], as in the autopilot's own file)")
     spec = CampaignSpec(str(data.get("name", Path(source).stem)), scenario_name, base, tuple(controllers), n, seed,
                         dispersions, requirements, batch_size, source, text, margins, autopilot)
     for controller in controllers:

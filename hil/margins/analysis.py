@@ -279,9 +279,12 @@ def structure_grid(scenario: Scenario, w_rad_s: np.ndarray) -> np.ndarray:
     dense = [w_rad_s]
     points = [t for _, t in schedule_points(scenario)] if scenario.schedule and scenario.schedule.mode_values else [0.0]
     rows = np.vstack([rows_at(scenario.structure, scenario.schedule, t) for t in points])
-    for _, _, wm, zeta, _, _ in rows:
-        half = 20.0 * max(zeta, 1e-4) * wm
-        dense.append(np.linspace(max(wm - half, w_rad_s[0]), min(wm + half, w_rad_s[-1]), MODE_POINTS))
+    for _, kind, wm, zeta, gain, _ in rows:
+        # A slosh mass's resonance with the body sits near w sqrt(1 + mu): the band spans both.
+        top = wm * math.sqrt(1.0 + gain) if kind == SLOSH else wm
+        lo, hi = max(wm - 20.0 * max(zeta, 1e-4) * wm, w_rad_s[0]), min(top + 20.0 * max(zeta, 1e-4) * top, w_rad_s[-1])
+        if hi > lo:  # a mode above the grid (at or past Nyquist) has no band to sample
+            dense.append(np.linspace(lo, hi, MODE_POINTS))
     return np.unique(np.concatenate(dense)) if len(dense) > 1 else w_rad_s
 
 
@@ -743,15 +746,17 @@ CAMPAIGN_FREQUENCIES = 600
 
 def case_margins(scenario: Scenario, config: AutopilotConfig) -> dict[str, float | None]:
     """`<channel>.gm_db`, `.pm_deg`, `.dm_ms` of one dispersed case: the tightest schedule point
-    of each (None where the small-signal loop has no such margin), on a coarser grid."""
+    of each (None where the small-signal loop has no such margin), on a coarser grid. With a
+    structure, `dm_ms` is the margin that binds (a phase-stabilised mode's where it is tighter;
+    None with an unstable mode), the modes judged by the closed loop's poles."""
     try:
         check_analysable(scenario)
-        rows = analyse(scenario, config, n_frequencies=CAMPAIGN_FREQUENCIES, with_radius=False)
+        rows = analyse(scenario, config, n_frequencies=CAMPAIGN_FREQUENCIES, with_radius=scenario.structure.active)
     except (MarginsError, np.linalg.LinAlgError, ValueError):
         return {f"{ch}.{k}": None for ch in CHANNELS for k in ("gm_db", "pm_deg", "dm_ms")}
     out: dict[str, float | None] = {}
     for ch in CHANNELS:
         for key in ("gm_db", "pm_deg", "dm_ms"):
-            values = [r[key] for r in rows if r["channel"] == ch]
+            values = [binding_delay_margin_ms(r) if key == "dm_ms" else r[key] for r in rows if r["channel"] == ch]
             out[f"{ch}.{key}"] = None if any(v is None for v in values) else min(values)
     return out

@@ -86,8 +86,10 @@ def mode_margins(loop: np.ndarray, w_rad_s: np.ndarray, frequency_rad_s: float, 
     if k is not None:
         out["pm_deg"], out["crossing_w_rad_s"] = pms[k], ws[k]
         out["dm_ms"] = None if unstable else 1e3 * min(dms)
-    if poles is None:
+    if poles is None:  # a heuristic where the poles were not asked for: a crossing on the wrong side
         unstable = bool(pms) and min(pms) <= 0.0
+    if unstable:
+        out["dm_ms"] = None
     out["status"] = "UNSTABLE" if unstable else "phase-stabilised"
     return out
 

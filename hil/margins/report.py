@@ -126,7 +126,9 @@ def write_plots(scenario: Scenario, configs: list[AutopilotConfig], rows: list[d
                     ax.legend(fontsize=7)
         axes[0, 0].set_ylabel("|L| [dB]")
         axes[1, 0].set_ylabel("arg L [deg]")
-        fig.suptitle(f"hil margins: {scenario.name} at {scenario.rate_hz:g} Hz ({m.schedule_points(scenario)[0][0]})")
+        structure = "; the loop with the structure in, the rigid margins marked" if scenario.structure.active else ""
+        fig.suptitle(f"hil margins: {scenario.name} at {scenario.rate_hz:g} Hz ({m.schedule_points(scenario)[0][0]}"
+                     f"{structure})")
         path = out / f"margins-{scenario.name}-{config.controller}.png"
         save_figure(fig, path, dpi=110)
         written.append(path)
@@ -187,8 +189,8 @@ def timing_budget(scenario: Scenario, config: AutopilotConfig, delay_us: dict[st
         ch_rows = [r for r in rows if r["channel"] == ch]
         # The margin that binds: the rigid loop's or a phase-stabilised mode's (hil/margins/modes.py).
         finite = [(dm, r) for r in ch_rows if (dm := binding_delay_margin_ms(r)) is not None]
-        if len(finite) < len(ch_rows) or not finite:
-            unstable_mode = any(md["status"] == "UNSTABLE" for r in ch_rows for md in r.get("modes", []))
+        unstable_mode = any(md["status"] == "UNSTABLE" for r in ch_rows for md in r.get("modes", []))
+        if not finite or unstable_mode:
             what = "a structural mode is unstable" if unstable_mode else "the small-signal loop is unstable"
             out["channels"][ch] = {"dm_ms": None, "point": None, "note": f"no delay margin: {what}"}
             out["flags"].append(f"{ch}: no delay margin ({what})")
@@ -280,7 +282,7 @@ def format_rig(rig: dict[str, Any]) -> str:
              f"{'grows' if r['expected_to_grow'] else 'decays'} ({_f(r.get('reflown_sigma_per_s'), 3)}, "
              f"{r.get('expected_from', 'median delay')})", _f(r.get("model_sigma_per_s"), 3),
              "yes" if r["agrees"] else "NO", str(r["stale_after_periods"])] for r in rig["runs"]]
-    how = ("the growth rate [1/s] of the bending as sensed" if rig.get("binding", "rigid") != "rigid"
+    how = ("the growth rate [1/s] of the bending as sensed" if rig.get("judged_by") == "bending"
            else "the decay rate sigma [1/s] of its peaks")
     return (f"the rig around the delay margin ({rig['boundary_ms']:.2f} ms, {rig.get('binding', 'rigid')}; judged from "
             f"each recording by {how}):\n"
