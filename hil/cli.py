@@ -34,7 +34,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     runs = {c: simulate(scenario, cfg) for c, cfg in configs.items()}
     results = {c: tr.metrics() for c, tr in runs.items()}
-    bent = tuple(dict.fromkeys(m.channel for m in scenario.structure.bending))
+    bent = scenario.structure.bent_channels
     growth = {c: tr.structure_growth(scenario.rate_hz, bent) for c, tr in runs.items()} if bent else {}
     if args.plot:
         from hil.plots import plot_attitude
@@ -109,8 +109,8 @@ def cmd_margins(args: argparse.Namespace) -> int:
             if args.time_domain:
                 entry["time_domain"] = time_domain(scenario, config, rows)
             if args.rig:
-                from hil.margins.analysis import run_duration_s
-                from hil.margins.modes import binding_delay_margin_ms, binding_what
+                from hil.margins.analysis import boundary_run_s
+                from hil.margins.modes import binding, binding_delay_margin_ms
                 from hil.margins.rig import rig_check
 
                 excited = [r for r in rows if binding_delay_margin_ms(r) is not None
@@ -118,11 +118,10 @@ def cmd_margins(args: argparse.Namespace) -> int:
                 if excited:
                     tight = min(excited, key=binding_delay_margin_ms)
                     boundary = binding_delay_margin_ms(tight)
-                    # A growing mode needs seconds to show against the sensors' floor.
-                    duration = max(run_duration_s(rows), 6.0) if scenario.structure.bending else run_duration_s(rows)
-                    runs = rig_check(scenario, config.controller, boundary, duration, out_dir=args.rig_out,
+                    runs = rig_check(scenario, config.controller, boundary, boundary_run_s(scenario, rows),
+                                     out_dir=args.rig_out,
                                      config=config, config_path=args.config)
-                    entry["rig"] = {"boundary_ms": boundary, "binding": binding_what(tight),
+                    entry["rig"] = {"boundary_ms": boundary, "binding": binding(tight)[1],
                                     "judged_by": "bending" if scenario.structure.bending else "peaks", "runs": runs}
             if args.measure:
                 from hil.margins.measure import measure

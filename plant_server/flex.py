@@ -43,7 +43,6 @@ BENDING, SLOSH = 0, 1
 # A mode's row: channel index (MODE_CHANNELS), kind, w [rad/s], zeta, gain (bending: g [1/s^2 per
 # rad of swing]; slosh: mu), slope (bending: sigma [rad per unit eta]; slosh: 0).
 MODE_COLUMNS = ("channel", "kind", "frequency_rad_s", "damping_ratio", "gain", "slope")
-NO_MODES = np.zeros((0, len(MODE_COLUMNS)))
 NO_MODE_SCHEDULE = np.zeros((0, 0, len(MODE_COLUMNS)))
 # A mode's scheduled parameter by its scenario key, and the column of its row it sets.
 MODE_KEY_COLUMNS = {"frequency_rad_s": 2, "damping_ratio": 3, "modal_gain_per_s2": 4, "mass_ratio": 4,
@@ -78,6 +77,11 @@ class Structure:
     @property
     def active(self) -> bool:
         return bool(self.bending or self.slosh)
+
+    @property
+    def bent_channels(self) -> tuple[str, ...]:
+        """The lateral channels with a bending mode, in MODE_CHANNELS order."""
+        return tuple(ch for ch in MODE_CHANNELS if any(m.channel == ch for m in self.bending))
 
     @property
     def numbers(self) -> np.ndarray:

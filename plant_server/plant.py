@@ -128,9 +128,11 @@ class Plant:
 
     def measure(self) -> State:
         """What the autopilot receives for the current sample (call once per sample)."""
-        modes = modes_at(self._start_time_s + self.time_s, self._modes, self._schedule.time_s, self._mode_schedule,
-                         self._modes_now)
-        at_sensor = sensed(self.state, modes, self.modal_state)
+        at_sensor = self.state
+        if len(self._modes):  # a rigid plant's sample pays for no structure
+            modes = modes_at(self._start_time_s + self.time_s, self._modes, self._schedule.time_s,
+                             self._mode_schedule, self._modes_now)
+            at_sensor = sensed(self.state, modes, self.modal_state)
         return at_sensor if self._sensors is None else self._sensors.measure(at_sensor)
 
     def step(self, command: Command) -> State:

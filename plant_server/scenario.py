@@ -6,6 +6,7 @@ changes. A bad file raises ScenarioError with one line naming the file and key.
 
 from __future__ import annotations
 
+import json
 import math
 import re
 import tomllib
@@ -303,7 +304,7 @@ def _schedule(where: str, table: Any) -> CoefficientSchedule:
     for key, column in table.items():
         if key in ("time_s", "start_time_s"):
             continue
-        entry = _SCHEDULED_MODE.match(key)
+        entry = MODE_ENTRY.match(key)
         if key not in SCHEDULED and not (entry and entry.group(3) in _MODE_KEYS[entry.group(1)]):
             raise ScenarioError(f"{where} {key}: not a scheduled coefficient (expected one of {', '.join(SCHEDULED)}, "
                                 "or a mode's entry such as \"bending.pitch.frequency_rad_s[0]\")")
@@ -323,8 +324,8 @@ def _schedule(where: str, table: Any) -> CoefficientSchedule:
     return CoefficientSchedule(tuple(times_f), values, start, mode_values)
 
 
-# A mode's entry in [vehicle.schedule]: "bending.pitch.frequency_rad_s[0]".
-_SCHEDULED_MODE = re.compile(r"^(bending|slosh)\.(pitch|yaw)\.([a-z_0-9]+)\[(\d+)\]$")
+# One entry of a mode list, as [vehicle.schedule] and campaigns name it: "bending.pitch.frequency_rad_s[0]".
+MODE_ENTRY = re.compile(r"^(bending|slosh)\.(pitch|yaw)\.([a-z_0-9]+)\[(\d+)\]$")
 # Per mode kind: its keys, the check of each, and the dataclass field each fills.
 _MODE_KEYS: dict[str, dict[str, tuple[str, str]]] = {
     "bending": {"frequency_rad_s": ("pos", "frequency_rad_s"), "damping_ratio": ("nonneg", "damping_ratio"),
@@ -433,18 +434,14 @@ def scenario_from_dict(data: dict[str, Any], source: str = "<dict>") -> Scenario
 
 def _toml_key(key: str) -> str:
     """A bare key, or quoted where TOML needs it (a scheduled mode's "bending.pitch.w[0]")."""
-    import json as _json
-
-    return key if re.fullmatch(r"[A-Za-z0-9_-]+", key) else _json.dumps(key)
+    return key if re.fullmatch(r"[A-Za-z0-9_-]+", key) else json.dumps(key)
 
 
 def _toml_value(v: Any) -> str:
-    import json as _json
-
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, str):
-        return _json.dumps(v)
+        return json.dumps(v)
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
     return repr(v)

@@ -105,14 +105,19 @@ def _heard(link: MemoryLink) -> list[type]:
     return out
 
 
-def test_a_restarted_autopilot_gets_the_announcement_and_the_reference_again():
-    scenario = load_scenario("paper-nominal")
+def _announced() -> tuple[PlantServer, MemoryLink]:
+    """A lockstep plant that an autopilot's first (WAITING) heartbeat has reached: it answered
+    with its heartbeat, the announcement and the reference."""
     plant_link, ap_link = MemoryLink.pair()
-    server = PlantServer(scenario, plant_link, ServerConfig(mode="lockstep"))
-
+    server = PlantServer(load_scenario("paper-nominal"), plant_link, ServerConfig(mode="lockstep"))
     ap_link.send(Heartbeat(Node.AUTOPILOT, Mode.WAITING, Health.OK))
     server._handle_one(1.0)
     assert _heard(ap_link) == [Heartbeat, PlantAnnouncement, Guidance]
+    return server, ap_link
+
+
+def test_a_restarted_autopilot_gets_the_announcement_and_the_reference_again():
+    server, ap_link = _announced()
     ap_link.send(Heartbeat(Node.AUTOPILOT, Mode.RUNNING, Health.OK))
     server._handle_one(1.0)
     assert _heard(ap_link) == []  # a running autopilot is not told again
@@ -124,13 +129,7 @@ def test_a_restarted_autopilot_gets_the_announcement_and_the_reference_again():
 def test_an_autopilot_back_after_its_heartbeats_stopped_gets_the_announcement_at_once():
     """Found by a read of the wire contract: the lost flag was cleared before it was tested, so
     an autopilot whose heartbeats came back (RUNNING) waited for the periodic sends."""
-    scenario = load_scenario("paper-nominal")
-    plant_link, ap_link = MemoryLink.pair()
-    server = PlantServer(scenario, plant_link, ServerConfig(mode="lockstep"))
-
-    ap_link.send(Heartbeat(Node.AUTOPILOT, Mode.WAITING, Health.OK))
-    server._handle_one(1.0)
-    assert _heard(ap_link) == [Heartbeat, PlantAnnouncement, Guidance]
+    server, ap_link = _announced()
     server._autopilot_lost = True  # as _periodic sets it after heartbeat_lost_after_s of silence
     ap_link.send(Heartbeat(Node.AUTOPILOT, Mode.RUNNING, Health.OK))
     server._handle_one(1.0)

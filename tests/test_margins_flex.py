@@ -120,7 +120,7 @@ def test_the_shipped_filters_meet_the_targets_on_flexible_flight(path):
     """Rigid GM >= 6 dB and PM >= 30 deg at every schedule point and channel; the first bending
     mode gain-stabilised by >= 6 dB (the notch) or phase-stabilised with >= 30 deg (the all-pass),
     whose delay margin then binds: the margin the rig's latency spends."""
-    from hil.margins.modes import binding_delay_margin_ms, binding_what
+    from hil.margins.modes import binding, binding_delay_margin_ms
 
     rows = m.analyse(load_scenario("flexible-flight"), _config(path))
     for r in rows:
@@ -132,7 +132,7 @@ def test_the_shipped_filters_meet_the_targets_on_flexible_flight(path):
                 else:
                     assert md["status"] == "phase-stabilised" and md["pm_deg"] >= 30.0
                     assert binding_delay_margin_ms(r) == md["dm_ms"] < r["dm_ms"]
-                    assert binding_what(r) == "bending 140 rad/s"
+                    assert binding(r)[1] == "bending 140 rad/s"
 
 
 def test_a_delay_a_little_beyond_the_modes_margin_makes_it_grow_and_a_little_below_does_not():

@@ -27,6 +27,7 @@ from autopilot.pd import PDGains
 from logs.step_metrics import METRIC_NAMES
 from plant_server.scenario import (
     _SCHEMA,
+    MODE_ENTRY,
     Scenario,
     ScenarioError,
     load_scenario,
@@ -47,8 +48,11 @@ TOP_KEYS = ("name", "description", "scenario", "controllers", "runs", "seed", "b
             "autopilot", "dispersions", "requirements")
 # With bending modes: how fast the bending as sensed grew (logs/structure_growth.py), per lateral channel.
 STRUCTURE_METRICS = ("pitch.bending_growth_per_s", "yaw.bending_growth_per_s")
-# One entry of a mode list: vehicle.bending.pitch.frequency_rad_s[0] (plant_server/scenario.py's keys).
-_MODE_ENTRY = re.compile(r"^vehicle\.(bending|slosh)\.(pitch|yaw)\.([a-z_0-9]+)\[(\d+)\]$")
+
+
+def _mode_entry(name: str) -> re.Match[str] | None:
+    """vehicle.bending.pitch.frequency_rad_s[0]: one entry of a mode list (scenario's MODE_ENTRY)."""
+    return MODE_ENTRY.match(name.removeprefix("vehicle.")) if name.startswith("vehicle.") else None
 
 
 class SpecError(ValueError):
@@ -132,8 +136,7 @@ class CampaignSpec:
 
     @property
     def metrics(self) -> tuple[str, ...]:
-        channels = dict.fromkeys(m.channel for m in self.base.structure.bending)
-        bent = tuple(f"{ch}.bending_growth_per_s" for ch in channels)
+        bent = tuple(f"{ch}.bending_growth_per_s" for ch in self.base.structure.bent_channels)
         return (*METRICS, *bent, *MARGIN_METRICS) if self.margins else (*METRICS, *bent)
 
     def autopilot_config(self, controller: str) -> AutopilotConfig:
@@ -190,7 +193,7 @@ _DEFAULT_GAINS, _DEFAULT_LAYOUT = PDGains(), MembershipLayout()
 
 
 def _base_value(flat: dict[str, Any], name: str, gains: PDGains | None = None) -> Any:
-    entry = _MODE_ENTRY.match(name)
+    entry = _mode_entry(name)
     if entry:
         kind, channel, key, index = entry.groups()
         column = flat.get("vehicle", {}).get(kind, {}).get(channel, {}).get(key)
@@ -210,7 +213,7 @@ def _base_value(flat: dict[str, Any], name: str, gains: PDGains | None = None) -
 def _set(data: dict[str, Any], name: str, value: Any) -> None:
     """data[a][b]... = value for the dotted name, copying each table on the way (data's own
     tables may be shared with the base scenario's dict)."""
-    entry = _MODE_ENTRY.match(name)
+    entry = _mode_entry(name)
     if entry:  # one entry of a mode list: the tables and the list copied on the way
         kind, channel, key, index = entry.groups()
         vehicle = data["vehicle"] = dict(data.get("vehicle", {}))
@@ -330,7 +333,7 @@ def parse_spec(text: str, source: str, base_dir: Path, runs: int | None = None,
         raise SpecError(f"{source}: dispersions: expected a table")
     for key, spec in table.items():
         where = f"{source}: [dispersions] {key}"
-        entry = _MODE_ENTRY.match(key)
+        entry = _mode_entry(key)
         if entry and _base_value(flat, key) is None:
             raise SpecError(f"{where}: the scenario has no such mode entry (vehicle.<bending|slosh>.<pitch|yaw>."
                             "<key>[index], the index within the scenario's list)")

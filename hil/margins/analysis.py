@@ -35,6 +35,7 @@ from autopilot.fuzzy import TABLE_I, fuzzy_surface, surface_values
 from hil.margins.modes import binding_delay_margin_ms, mode_margins, rigid, structure_modes
 from plant_server.flex import BENDING, PITCH_RATE, SLOSH, YAW_RATE, rows_at
 from plant_server.scenario import Scenario
+from plant_server.sensors import SensorConfig
 
 CHANNELS = ("pitch", "yaw", "roll")  # the command order: delta_theta, delta_psi, delta_phi
 N_FREQUENCIES = 4000
@@ -559,8 +560,6 @@ def clean(scenario: Scenario) -> Scenario:
     """The scenario as the boundary runs fly it (offline and in the rig): no disturbance, the
     sensors without noise or bias but with their delay (the margins count it: dropping it moved
     the boundary a period from the analysed one)."""
-    from plant_server.sensors import SensorConfig
-
     delay = scenario.sensors.delay_periods if scenario.sensors.enabled else 0
     sensors = SensorConfig(enabled=True, delay_periods=delay) if delay else SensorConfig()
     return replace(scenario, sensors=sensors, disturbance=type(scenario.disturbance)())
@@ -572,6 +571,12 @@ def run_duration_s(rows: list[dict[str, Any]]) -> float:
     return max(4.0, 40 * 2 * math.pi / min(w)) if w else 8.0
 
 
+def boundary_run_s(scenario: Scenario, rows: list[dict[str, Any]]) -> float:
+    """How long the runs around a margin fly (--time-domain, --rig): run_duration_s, and at least
+    6 s with bending modes (a mode growing near its margin needs seconds to show)."""
+    return max(run_duration_s(rows), 6.0) if scenario.structure.bending else run_duration_s(rows)
+
+
 def time_domain(scenario: Scenario, config: AutopilotConfig, rows: list[dict[str, Any]]) -> dict[str, Any]:
     """Fly the scenario offline (batch engine, one lane per trial) with the command delay
     raised, and (PD) the gains scaled with the swing limit lifted, until the envelope grows;
@@ -580,9 +585,8 @@ def time_domain(scenario: Scenario, config: AutopilotConfig, rows: list[dict[str
     from plant_server.command_timing import CommandDelay
 
     excited = [i for i, v in enumerate(scenario.command.as_tuple()) if v != 0.0]
-    bent = [ch for ch in ("pitch", "yaw") if any(m.channel == ch for m in scenario.structure.bending)]
-    # A growing mode needs seconds to show against the sensors' floor.
-    duration = max(run_duration_s(rows), 6.0) if bent else run_duration_s(rows)
+    bent = list(scenario.structure.bent_channels)
+    duration = boundary_run_s(scenario, rows)
     base = replace(clean(scenario), duration_s=duration)
 
     def unstable(scenarios: list[Scenario], configs: list[AutopilotConfig]) -> np.ndarray:

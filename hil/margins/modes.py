@@ -94,22 +94,18 @@ def mode_margins(loop: np.ndarray, w_rad_s: np.ndarray, frequency_rad_s: float, 
     return out
 
 
-def binding_delay_margin_ms(row: dict[str, Any]) -> float | None:
-    """The smallest delay margin of a row: the rigid loop's or a phase-stabilised mode's."""
-    dms = [row["dm_ms"]] + [mode["dm_ms"] for mode in row.get("modes", []) if mode["status"] == "phase-stabilised"]
-    if row.get("modes") and any(mode["status"] == "UNSTABLE" for mode in row["modes"]):
-        return None
-    dms = [d for d in dms if d is not None]
-    return min(dms) if dms else None
-
-
-def binding_what(row: dict[str, Any]) -> str:
-    """Which margin binds in a row: "rigid", or the mode's kind and frequency."""
+def binding(row: dict[str, Any]) -> tuple[float | None, str]:
+    """(the smallest delay margin of a row, which margin it is): the rigid loop's or a
+    phase-stabilised mode's; (None, ...) with an unstable mode or no margin at all."""
     if any(mode["status"] == "UNSTABLE" for mode in row.get("modes", [])):
-        return "a mode is UNSTABLE"
+        return None, "a mode is UNSTABLE"
     best, what = row["dm_ms"], "rigid"
     for mode in row.get("modes", []):
         dm = mode["dm_ms"]
         if mode["status"] == "phase-stabilised" and dm is not None and (best is None or dm < best):
             best, what = dm, f"{mode['kind']} {mode['frequency_rad_s']:g} rad/s"
-    return what
+    return best, what
+
+
+def binding_delay_margin_ms(row: dict[str, Any]) -> float | None:
+    return binding(row)[0]

@@ -10,7 +10,7 @@ import numpy as np
 
 from autopilot.attitude import AutopilotConfig
 from hil.margins import analysis as m
-from hil.margins.modes import binding_delay_margin_ms, binding_what
+from hil.margins.modes import binding, binding_delay_margin_ms
 from logs.plotting import save_figure
 from logs.tables import format_table
 from plant_server.scenario import Scenario
@@ -49,13 +49,13 @@ def format_modes(rows: list[dict[str, Any]]) -> str | None:
                         _f(md["dm_ms"], 2) if md["status"] == "phase-stabilised" else "-"])
     if not out:
         return None
-    binding = [[r["controller"], r["point"], r["channel"], _f(binding_delay_margin_ms(r), 2), binding_what(r)]
-               for r in rows if r.get("modes") is not None]
+    binds = [[r["controller"], r["point"], r["channel"], _f(binding(r)[0], 2), binding(r)[1]]
+             for r in rows if r.get("modes") is not None]
     return ("structural modes (the loop with them in; the rigid margins above: the loop with them out, the "
             "filters in):\n" + format_table(["controller", "frozen time", "channel", "mode [rad/s]", "verdict",
                                              "loop peak [dB] @ [rad/s]", "margin", "DM [ms]"], out)
             + "\nthe delay margin that binds:\n"
-            + format_table(["controller", "frozen time", "channel", "DM [ms]", "binding"], binding))
+            + format_table(["controller", "frozen time", "channel", "DM [ms]", "binding"], binds))
 
 
 def amplitude_study(scenario: Scenario, config: AutopilotConfig, channel: int = 0,
@@ -198,7 +198,7 @@ def timing_budget(scenario: Scenario, config: AutopilotConfig, delay_us: dict[st
         dm_ms, tight = min(finite, key=lambda f: f[0])
         dm_us = dm_ms * 1e3
         shares = {k: (None if v is None else v / dm_us) for k, v in delay_us.items()}
-        out["channels"][ch] = {"dm_ms": dm_ms, "point": tight["point"], "binds": binding_what(tight), "share": shares}
+        out["channels"][ch] = {"dm_ms": dm_ms, "point": tight["point"], "binds": binding(tight)[1], "share": shares}
         if shares.get("p99_us") is not None and shares["p99_us"] > budget:
             out["flags"].append(f"{ch}: actuation delay p99 is {100 * shares['p99_us']:.1f} % of the delay margin "
                                 f"(budget {100 * budget:g} %)")

@@ -109,15 +109,11 @@ def model_judgement(scenario: Scenario, controller: str | AutopilotConfig, delay
 
     config = AutopilotConfig(controller) if isinstance(controller, str) else controller
     traj = simulate(replace(scenario, command_delay=CommandDelay(delay_ms / 1e3)), config)
-    bent = bent_channels(scenario)
+    bent = scenario.structure.bent_channels
     if bent:
         return _growth_verdict(traj.structure_growth(scenario.rate_hz, bent))
     ref = scenario.command.as_tuple()
     return judge_angles([traj.angle(CHANNELS[i]) for i in channels], [ref[i] for i in channels], scenario.rate_hz)
-
-
-def bent_channels(scenario: Scenario) -> tuple[str, ...]:
-    return tuple(dict.fromkeys(m.channel for m in scenario.structure.bending))
 
 
 def _growth_verdict(growth: dict[str, float | None]) -> tuple[bool, float]:
@@ -164,14 +160,14 @@ def rig_check(scenario: Scenario, controller: str, boundary_ms: float, duration_
                                               plant_args=("--stale-after-periods", str(stale))))
                 run = read_recording(folder / f"{name}.mcap")  # once, for the judgement and the re-flight
                 grows, sigma, flown_ms = _judge(run, excited, scenario.command.as_tuple(), scenario.rate_hz)
-                if bent_channels(scenario):
+                if scenario.structure.bent_channels:
                     grows, sigma = _growth_verdict(bending_growth(run))
                     grows = grows or not run.complete
                 diverged = (res.get("plant") or {}).get("outcome", "").startswith("diverged")
                 at_ms = flown_ms if flown_ms is not None else delay_ms
                 model_grows, model_sigma = model_judgement(flown, config or controller, at_ms, excited)
                 # The re-flight judges rigid angles: with bending, the model at the median delay.
-                reflown = None if bent_channels(scenario) else reflown_judgement(
+                reflown = None if scenario.structure.bent_channels else reflown_judgement(
                     run, excited, scenario.command.as_tuple(), scenario.rate_hz)
                 # The model at the delays really flown: the re-flight where the recording allows
                 # it (a realtime run's delays vary, and under load by milliseconds), else the

@@ -99,7 +99,7 @@ def simulate_batch(scenarios: list[Scenario], configs: list[AutopilotConfig],
     stop_periods = np.zeros((b, 3), dtype=np.int64)
     failed_at = np.full(b, -1, dtype=np.int64)
     failed_psi = np.zeros(b)
-    bent = tuple(dict.fromkeys(m.channel for m in first.structure.bending))
+    bent = first.structure.bent_channels
     bend_start, bend_width, bend_windows = windows(n, first.rate_hz) if bent else (0, 1, 0)
     bending = np.zeros((b, 2, bend_windows))
     for lo in range(0, b, BLOCK_LANES):
