@@ -8,7 +8,7 @@ STAMP  := $(VENV)/.installed
 LOCK   := requirements.lock
 EXTRAS := kernels plots live cluster analysis test
 
-.PHONY: rehearse test test-vcan lint simulate reproduce bench campaign clean lock
+.PHONY: rehearse test test-vcan lint simulate reproduce bench campaign clean lock c-autopilot
 
 $(STAMP): pyproject.toml $(LOCK)
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "need Python 3.11 or newer, found " + sys.version.split()[0])'
@@ -31,9 +31,15 @@ rehearse: $(STAMP)
 # then the rest one at a time; `pytest` alone runs them all one at a time.
 test: $(STAMP)
 	$(BIN)/ruff check .
+	@$(MAKE) --no-print-directory c-autopilot
 	$(BIN)/pytest -m parallel -n auto --dist loadfile
 	$(BIN)/pytest -m "not parallel"
 	@$(MAKE) --no-print-directory test-vcan
+
+# The C reference autopilot (examples/c-autopilot): the MAVLink C library and its tables generated
+# from the pinned pymavlink and the Python autopilot, built with the system C compiler.
+c-autopilot: $(STAMP)
+	@$(MAKE) --no-print-directory -C examples/c-autopilot PYTHON=$(abspath $(BIN)/python)
 
 # The vcan and two-host tests: natively where the kernel has vcan0 (and veth, bridge, vxcan,
 # sch_netem), else in a VM (tools/vcan-vm), else a loud skip.
@@ -75,4 +81,4 @@ bench: $(STAMP)
 	$(BIN)/hil bench loop
 
 clean:
-	rm -rf $(VENV) out .pytest_cache
+	rm -rf $(VENV) out .pytest_cache examples/c-autopilot/build

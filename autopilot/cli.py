@@ -67,13 +67,36 @@ def surface_main(argv: list[str]) -> int:
     return 0
 
 
+def params_main(argv: list[str]) -> int:
+    from autopilot.config import ConfigError, load_autopilot_config
+    from autopilot.parameters import ParameterError, params_text
+
+    p = argparse.ArgumentParser(
+        prog="autopilot params",
+        description="The autopilot's parameters as NAME VALUE lines: what a ground station sees (--gcs) and the C "
+                    "build's --params file (examples/c-autopilot).")
+    p.add_argument("--config", metavar="FILE", help="TOML with [pd], [fuzzy] and [filters] (default: the paper's)")
+    p.add_argument("--out", metavar="FILE", help="write here instead of printing")
+    args = p.parse_args(argv)
+    try:
+        text = params_text(load_autopilot_config(args.config, "pd"))
+    except (ConfigError, ParameterError) as exc:
+        print(f"autopilot params: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    if args.out:
+        Path(args.out).write_text(text, encoding="utf-8")
+    else:
+        sys.stdout.write(text)
+    return 0
+
+
 def node_parser() -> argparse.ArgumentParser:
     from protocols.config import add_link_arguments
     from rig_support.cli_types import nonneg_int, positive_float, rt_priority
 
     p = argparse.ArgumentParser(
         prog="autopilot", description="Attitude autopilot node: answers each plant state with swing commands. "
-        "`autopilot surface --help` inspects the fuzzy rule surface.")
+        "`autopilot surface --help` inspects the fuzzy rule surface; `autopilot params --help` lists the parameters.")
     add_link_arguments(p, "udpout:127.0.0.1:14560")
     p.add_argument("--controller", choices=CONTROLLER_KINDS, default="pd")
     p.add_argument("--config", metavar="FILE",
@@ -140,6 +163,8 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["surface"]:
         return surface_main(argv[1:])
+    if argv[:1] == ["params"]:
+        return params_main(argv[1:])
     return node_main(argv)
 
 

@@ -245,6 +245,7 @@ def cmd_rehearse(args: argparse.Namespace) -> int:
                   quiet=args.json,
                   signing=not args.no_signing, live=args.live, gcs=args.gcs, rt=rt,
                   autopilot_config=args.config, command_timing=args.command_timing,
+                  autopilot_command=args.autopilot_command,
                   latency_budget=args.latency_budget,
                   plant_args=tuple(f"--fault={spec}" for spec in args.fault),
                   autopilot_args=tuple(f"--fault={spec}" for spec in args.autopilot_fault))
@@ -526,6 +527,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "scenario's [run] countdown_s, else 1 s in realtime and none in lockstep)")
     p.add_argument("--config", metavar="FILE",
                    help="the autopilot's TOML ([pd] gains, [fuzzy] layout, [filters]); recorded")
+    p.add_argument("--autopilot-command", metavar='"CMD ..."',
+                   help="fly another autopilot build instead of the Python one (MAVLink; {url} or {port} in it "
+                        "are replaced, else '--transport mavlink --mavlink udpout:127.0.0.1:PORT' is appended; "
+                        "signed through $HIL_MAVLINK_KEY unless --no-signing)")
     p.add_argument("--latency-budget", type=positive_float, default=0.10, metavar="SHARE",
                    help="flag when the actuation delay's p99 uses more than this share of a channel's delay "
                         "margin (default 0.10; the exit status is unchanged)")

@@ -2,6 +2,8 @@ from __future__ import annotations
 
 import os
 import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -34,7 +36,7 @@ PARALLEL_MODULES = frozenset({
     "test_countdown", "test_kernels", "test_lock", "test_long_lived_autopilot", "test_mavlink", "test_pipe_records",
     "test_quaternion", "test_realism", "test_recording_reader", "test_scenarios_cli", "test_step_metrics",
     "test_streaming_stats", "test_vehicle", "test_wire_replay", "test_attitude_wrap",
-    "test_flex", "test_filters", "test_margins_flex",
+    "test_flex", "test_filters", "test_margins_flex", "test_c_autopilot",
 })
 
 
@@ -43,6 +45,22 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     for item in items:
         if item.path.stem in PARALLEL_MODULES:
             item.add_marker(pytest.mark.parallel)
+
+
+@pytest.fixture(scope="session")
+def c_autopilot() -> Path:
+    """The C reference autopilot, built once (make test builds it first; a lock keeps parallel
+    workers from building it twice at once)."""
+    import fcntl
+
+    repo = Path(__file__).resolve().parents[1]
+    build = repo / "examples" / "c-autopilot"
+    with open(build / ".build.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        p = subprocess.run(["make", "--no-print-directory", "-C", str(build), f"PYTHON={sys.executable}"],
+                           capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stdout + p.stderr
+    return build / "build" / "c-autopilot"
 
 
 @pytest.fixture

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from hil.rig.explain import explain
+from hil.rig.foreign import autopilot_argv
 from hil.rig.processes import python_module, session_signing_env, start, stop, wait_until_ready
 from logs.loop_metrics import run_results
 from logs.recording import read_recording
@@ -69,6 +70,9 @@ class Rehearsal:
     gcs: str | None = None  # read-only ground-station stream (pymavlink connection string)
     rt: RtPlan | None = None  # SCHED_FIFO, CPU placement and frozen GC for every process
     autopilot_config: str | None = None  # the autopilot's TOML ([pd], [fuzzy]); recorded for replays
+    # Another build instead of the Python autopilot (hil/rig/foreign.py: {url} or {port} replaced, else
+    # the Python autopilot's link flags appended); MAVLink only.
+    autopilot_command: str | None = None
     command_timing: str = "arrival"  # realtime: when a command acts (plant-server --command-timing)
     # Share of the delay margin the actuation delay may use: the timing budget (hil margins),
     # computed when given (hil rehearse and hil bench give it; None: not computed).
@@ -121,6 +125,13 @@ def run_rehearsal(r: Rehearsal) -> dict[str, Any]:
 
         refuse_missing_socketcan(r.can_interface)
     config_label: list[str] = []
+    if r.autopilot_command is not None:
+        if r.transport != "mavlink":
+            raise ValueError("--autopilot-command: a foreign build is flown over MAVLink only (CAN: the VM path)")
+        if r.autopilot_config:
+            raise ValueError("--config configures the Python autopilot: give the build its own (the C build: "
+                             "--params FILE, from `autopilot params --config FILE`)")
+        config_label = ["--label", f"autopilot_command={r.autopilot_command}"]
     if r.autopilot_config:
         from autopilot.config import load_autopilot_config
 
@@ -143,7 +154,8 @@ def run_rehearsal(r: Rehearsal) -> dict[str, Any]:
             *(["--rate-hz", str(r.rate_hz)] if r.rate_hz else []),
             *(["--quiet"] if r.quiet else []), *(r.rt.plant_args() if r.rt else []),
             "--wait-s", str(AUTOPILOT_WAIT_S), *r.plant_args])]
-        ap_argv = [*r.autopilot_wrapper, *python_module("autopilot.cli", [
+        ap_argv = [*r.autopilot_wrapper, *autopilot_argv(r.autopilot_command, _link_args(r, "autopilot")[3])] \
+            if r.autopilot_command is not None else [*r.autopilot_wrapper, *python_module("autopilot.cli", [
             *_link_args(r, "autopilot"), "--controller", r.controller, "--summary-json", str(ap_summary),
             "--max-runtime-s", str(duration * 20 + STARTUP_MARGIN_S),
             *(["--config", r.autopilot_config] if r.autopilot_config else []),
