@@ -5,6 +5,8 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 # Every third-party package, the extras' too, pinned with hashes (uv pip compile); `make lock` refreshes it.
+# Installed with --no-deps: the lock is the whole set, so pip has nothing to resolve (and must not
+# pull in what lock-overrides.txt leaves out).
 LOCK   := requirements.lock
 EXTRAS := kernels plots live cluster analysis test
 
@@ -14,7 +16,7 @@ $(STAMP): pyproject.toml $(LOCK)
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "need Python 3.11 or newer, found " + sys.version.split()[0])'
 	@$(PYTHON) -m venv $(VENV) || { echo "python3 -m venv failed: on Debian, apt-get install python3-venv"; exit 1; }
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet --require-hashes -r $(LOCK)
+	$(BIN)/python -m pip install --quiet --no-deps --require-hashes -r $(LOCK)
 	$(BIN)/python -m pip install --quiet --no-deps -e .
 	@touch $(STAMP)
 
@@ -22,7 +24,7 @@ $(STAMP): pyproject.toml $(LOCK)
 lock: $(STAMP)
 	$(BIN)/python -m pip install --quiet uv
 	$(BIN)/uv pip compile pyproject.toml $(foreach e,$(EXTRAS),--extra $(e)) --generate-hashes \
-		--python-version 3.11 --universal --upgrade -o $(LOCK)
+		--python-version 3.11 --universal --override lock-overrides.txt --upgrade -o $(LOCK)
 
 rehearse: $(STAMP)
 	$(BIN)/hil rehearse --scenario paper-nominal --transport mavlink --mode realtime --rt auto --out out/rehearsal.mcap

@@ -50,6 +50,18 @@ class AttitudeAutopilot:
         sos = config.filters.design(self.rate_hz)
         self.filters = (ChannelFilter(sos[0]), ChannelFilter(sos[1]), ChannelFilter(sos[2]))
 
+    def retune(self, config: AutopilotConfig) -> None:
+        """The numbers of `config` (same controller, same filter sections) from the next sample on,
+        every state kept: a ground station's PARAM_SET acting at a period boundary."""
+        self.config = config
+        for controller in (self.pitch, self.yaw, self.roll):
+            if isinstance(controller, PDController):
+                controller.retune(config.pd_gains)
+            else:
+                controller.retune(config.fuzzy_layout)  # type: ignore[attr-defined]
+        for f, sos in zip(self.filters, config.filters.design(self.rate_hz), strict=True):
+            f.retune(sos)
+
     def prime(self, reference_rad: tuple[float, float, float], angles_rad: tuple[float, float, float]) -> None:
         """Bumpless (re)start: take the current errors as the previous ones, the filters
         settled on the current angles."""

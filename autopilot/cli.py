@@ -101,6 +101,9 @@ def node_parser() -> argparse.ArgumentParser:
     p.add_argument("--controller", choices=CONTROLLER_KINDS, default="pd")
     p.add_argument("--config", metavar="FILE",
                    help="TOML with [pd], [fuzzy] and [filters] sections (gains, layout, structural filters)")
+    p.add_argument("--gcs", metavar="URL",
+                   help="answer the MAVLink parameter protocol on this link of its own, e.g. udpin:127.0.0.1:14590 "
+                        "(gains, fuzzy layout and filters as parameters; `autopilot params` lists them)")
     p.add_argument("--stale-after-s", type=positive_float, default=0.5, help="no state for this long: FAILSAFE")
     p.add_argument("--max-runtime-s", type=positive_float, help="exit after this long in any case")
     p.add_argument("--keep-running", action="store_true", help="do not exit when the plant reports STOPPED")
@@ -116,18 +119,25 @@ def node_main(argv: list[str]) -> int:
     import signal
 
     from autopilot.config import ConfigError, load_autopilot_config
+    from autopilot.gcs import ParameterServer
     from autopilot.node import AutopilotNode, NodeConfig
+    from autopilot.parameters import ParameterError, ParameterSet
     from protocols.config import link_config, open_link
     from protocols.mavlink_signing import SigningKeyError
     from protocols.messages import Node
 
     args = node_parser().parse_args(argv)
+    gcs = None
     try:
         controller = load_autopilot_config(args.config, args.controller)
+        if args.gcs:
+            gcs = ParameterServer(args.gcs, ParameterSet(controller), None if args.quiet else sys.stderr)
         link = open_link(Node.AUTOPILOT, link_config(args))
         if args.fault:
             link.inject_faults(args.fault, args.fault_seed or 0)
-    except (ConfigError, SigningKeyError, ValueError) as exc:
+    except (ConfigError, SigningKeyError, ParameterError, ValueError) as exc:
+        if gcs is not None:
+            gcs.close()
         print(f"autopilot: {exc}", file=sys.stderr)
         return EXIT_USAGE
     from rig_support.process_tuning import tune_process
@@ -138,7 +148,7 @@ def node_main(argv: list[str]) -> int:
     node = AutopilotNode(link, controller, NodeConfig(stale_after_s=args.stale_after_s,
                                                       exit_on_plant_stop=not args.keep_running,
                                                       max_runtime_s=args.max_runtime_s),
-                         None if args.quiet else sys.stderr)
+                         None if args.quiet else sys.stderr, gcs)
 
     def on_signal(signum: int, _frame: object) -> None:
         node.request_stop(signal.Signals(signum).name)
@@ -149,6 +159,8 @@ def node_main(argv: list[str]) -> int:
         summary = node.run()
     finally:
         link.close()
+        if gcs is not None:
+            gcs.close()
     if args.summary_json:
         Path(args.summary_json).write_text(json.dumps(summary, indent=2), encoding="utf-8")
     if not args.quiet:

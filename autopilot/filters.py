@@ -194,6 +194,11 @@ class ChannelFilter:
     def reset(self) -> None:
         self.state[:] = 0.0
 
+    def retune(self, sos: np.ndarray) -> None:
+        """New coefficients from the next sample on, the states kept (as many sections as before)."""
+        self.sos = np.ascontiguousarray(sos, dtype=float)
+        self.passes = bool(np.all(self.sos == np.array(IDENTITY)))
+
     def prime(self, angle_rad: float) -> None:
         settle(self.sos, self.state, angle_rad)
 

@@ -152,6 +152,10 @@ class FuzzyPDController:
         self.table = table
         self.previous_error_rad = previous_error_rad
 
+    def retune(self, layout: MembershipLayout) -> None:
+        """This layout from the next sample on; the state carries on (a ground station's PARAM_SET)."""
+        self.layout = layout
+
     def prime(self, reference_rad: float, angle_rad: float) -> None:
         """Start from this operating point without a derivative kick (bumpless start)."""
         self.previous_error_rad = angle_rad - reference_rad

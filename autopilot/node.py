@@ -22,6 +22,7 @@ from typing import Any, TextIO
 
 from autopilot.attitude import AttitudeAutopilot, AutopilotConfig
 from autopilot.filters import FilterError
+from autopilot.gcs import ParameterChange, ParameterServer
 from autopilot.guidance import GuidanceSchedule
 from protocols.link import Link
 from protocols.messages import (
@@ -32,6 +33,7 @@ from protocols.messages import (
     Heartbeat,
     Mode,
     Node,
+    ParameterValue,
     PlantAnnouncement,
     SwingCommand,
     VehicleState,
@@ -62,7 +64,7 @@ class NodeStats:
 
 class AutopilotNode:
     def __init__(self, link: Link, controller: AutopilotConfig, config: NodeConfig = NodeConfig(),
-                 log: TextIO | None = None) -> None:
+                 log: TextIO | None = None, gcs: ParameterServer | None = None) -> None:
         self.link = link
         self.controller_config = controller
         self.config = config
@@ -80,6 +82,14 @@ class AutopilotNode:
         self._filter_problem: str | None = None
         self._next_heartbeat = 0.0
         self._cpu_start_s = time.process_time()
+        # A ground station's parameter changes (autopilot/gcs.py): accepted between states, in force
+        # from the next state answered, and reported to the plant for its recording.
+        self.gcs = gcs
+        self._pending: list[ParameterChange] = []
+        self._reports_parameters = gcs is not None and link.transport != "can"
+        self._parameters_reported = False
+        if gcs is not None and not self._reports_parameters:
+            self._say("CAN has no frame for parameter reports: the plant's recording will not hold the changes")
 
     def _say(self, text: str) -> None:
         if self.log is not None:
@@ -115,6 +125,8 @@ class AutopilotNode:
         assert reference is not None and self.full_scale_rad is not None
         angles = state.angles_rad
         prev = self._last_state
+        if self._pending:
+            self._apply_parameter_changes(state)
         if not self._primed:
             # A run starts at rest on a zero reference, so sample 0 keeps the paper's
             # derivative kick; joining later (or after a failsafe) starts bumplessly.
@@ -147,6 +159,34 @@ class AutopilotNode:
         self.stats.answered += 1
         self.stats.compute_ns.add(compute_ns)
 
+    def _apply_parameter_changes(self, state: VehicleState) -> None:
+        """The changes accepted since the last state, in force from this one (a period boundary)."""
+        config = self._pending[-1].config  # each carries the ones before it
+        self.autopilot.retune(config)
+        self.controller_config = config
+        count = len(self.gcs.parameters.names) if self.gcs else 0
+        for change in self._pending:
+            self._say(f"{change.name} {change.old!r} -> {change.new!r} from state {state.seq}")
+            if self._reports_parameters:
+                self.link.send(ParameterValue(change.name, change.new, change.index, count))
+        self._pending = []
+
+    def _report_parameters(self) -> None:
+        """The whole list to this run's plant, once (its recording then holds the values in force)."""
+        if self._parameters_reported or not self._reports_parameters or self.gcs is None:
+            return
+        p = self.gcs.parameters
+        for i, name in enumerate(p.names):
+            self.link.send(ParameterValue(name, p.values[name], i, len(p.names)))
+        self._parameters_reported = True
+
+    def _poll_gcs(self) -> None:
+        assert self.gcs is not None
+        self.gcs.heartbeat(self.mode)
+        changes = self.gcs.poll()
+        if changes:
+            self._pending += changes
+
     def _filters_for(self, rate_hz: float) -> None:
         """Structural filters are designed for a rate: at another one, design them again (a
         section that cannot be leaves the states unanswered, said once)."""
@@ -175,6 +215,7 @@ class AutopilotNode:
         self._last_state = None
         self.guidance.clear()  # the next run's plant sends its own
         self._primed = False
+        self._parameters_reported = False
         self._say("the plant's run ended: controllers reset for the next run")
 
     def _watchdog(self, now: float) -> None:
@@ -202,6 +243,8 @@ class AutopilotNode:
                 self._heartbeat(now)  # while running, after each answer (below)
             self._watchdog(now)
             got = self.link.recv(0.05)
+            if self.gcs is not None:
+                self._poll_gcs()
             if got is None:
                 continue
             msg = got.message
@@ -222,6 +265,9 @@ class AutopilotNode:
             elif isinstance(msg, PlantAnnouncement):
                 self.full_scale_rad, self.rate_hz = msg.swing_full_scale_rad, msg.rate_hz
                 self._filters_for(msg.rate_hz)
+                if self.gcs is not None:
+                    self.gcs.rate_hz = msg.rate_hz
+                    self._report_parameters()
             elif isinstance(msg, Heartbeat) and msg.node is Node.PLANT and msg.mode in _RUN_OVER:
                 if msg.mode is Mode.STOPPED and self.config.exit_on_plant_stop and self.stats.answered:
                     outcome = "plant stopped"
@@ -241,6 +287,8 @@ class AutopilotNode:
             "non_finite": self.stats.non_finite,
             "unfiltered": self.stats.unfiltered,
             "failsafe_engaged": self.stats.failsafe_engaged,
+            "parameter_sets": self.gcs.accepted if self.gcs else 0,
+            "parameter_sets_refused": self.gcs.refused if self.gcs else 0,
             "compute_p50_us": p50, "compute_p99_us": p99, "compute_max_us": pmax,
             # This process's CPU (user + system) per answer, start-up included: what answering costs.
             "cpu_us_per_answer": (time.process_time() - self._cpu_start_s) / self.stats.answered * 1e6

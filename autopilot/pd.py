@@ -60,6 +60,11 @@ class PDController:
         self.previous_angle_rad = previous_angle_rad
         self.filtered_rate_rad_s = 0.0
 
+    def retune(self, gains: PDGains) -> None:
+        """These gains from the next sample on; the state carries on (a ground station's PARAM_SET)."""
+        self.gains = gains
+        self._numbers = gains.numbers
+
     def prime(self, reference_rad: float, angle_rad: float) -> None:
         """Start from this operating point without a derivative kick (bumpless start)."""
         self.previous_error_rad = reference_rad - angle_rad

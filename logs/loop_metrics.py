@@ -15,7 +15,7 @@ CHANNEL_ANGLE = {"pitch": "theta_rad", "yaw": "psi_rad", "roll": "phi_rad"}
 CHANNEL_DEFLECTION = {"pitch": "delta_theta_rad", "yaw": "delta_psi_rad", "roll": "delta_phi_rad"}
 TIMELINE_KINDS = ("autopilot_connected", "watchdog_stale", "late_command", "command_timeout", "failsafe_engaged",
                   "failsafe_cleared", "heartbeat_lost", "heartbeat_recovered", "model_domain_error",
-                  "attitude_wrapped", "lift_off")
+                  "attitude_wrapped", "lift_off", "autopilot_parameters", "parameter_set")
 
 
 def _unique(a: np.ndarray) -> np.ndarray:

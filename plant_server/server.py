@@ -68,6 +68,7 @@ from protocols.messages import (
     Heartbeat,
     Mode,
     Node,
+    ParameterValue,
     PlantAnnouncement,
     StateFlags,
     SwingCommand,
@@ -203,6 +204,9 @@ class PlantServer:
         self._state_tx_ns: dict[int, int] = {}
         self._last_latency_ns = 0
         self._autopilot_seen_ns: int | None = None
+        self._parameters: dict[str, float] = {}  # as the autopilot reported them (ParameterValue)
+        self._parameters_recorded = False
+        self._parameter_changes: list[tuple[str, float, float]] = []  # to record with the next command
         self._autopilot_lost = False
         self._next_heartbeat = 0.0
         self._next_guidance = 0.0
@@ -304,6 +308,8 @@ class PlantServer:
         if isinstance(msg, SwingCommand):
             if self.countdown_periods:
                 msg = replace(msg, state_seq=msg.state_seq - self.countdown_periods)  # from T-0
+            if self._parameter_changes:
+                self._record_parameter_changes(msg.state_seq)
             latched = self._latched
             if latched is not None and msg.state_seq <= latched.command.state_seq:
                 self.stats.late_commands += 1
@@ -321,6 +327,9 @@ class PlantServer:
             if self._pacer.deadline_ns and msg.state_seq >= 0:  # realtime, past the first period; not the countdown's
                 self._arrivals.add(got.rx_time_ns, msg.state_seq, msg)  # type: ignore[arg-type]
             return msg
+        if isinstance(msg, ParameterValue):
+            self._on_parameter(msg)
+            return None
         if isinstance(msg, Heartbeat) and msg.node is Node.AUTOPILOT:
             was_lost = self._autopilot_lost
             if was_lost:
@@ -333,6 +342,25 @@ class PlantServer:
                 self._send_announcements()
             self._autopilot_seen_ns = got.rx_time_ns
         return None
+
+    def _on_parameter(self, p: ParameterValue) -> None:
+        """The autopilot's parameters (autopilot/parameters.py): its list, once complete, as one
+        event; a changed value as a change acting from the next command's state (the autopilot
+        reports it just before that answer)."""
+        old = self._parameters.get(p.name)
+        self._parameters[p.name] = p.value
+        if old is None:
+            if len(self._parameters) == p.count and not self._parameters_recorded:
+                self._parameters_recorded = True
+                self._event("autopilot_parameters", detail=f"{p.count} parameters reported", values=self._parameters)
+        elif p.value != old:
+            self._parameter_changes.append((p.name, old, p.value))
+
+    def _record_parameter_changes(self, state_seq: int) -> None:
+        for name, old, new in self._parameter_changes:
+            self._event("parameter_set", seq=state_seq, name=name, old=old, new=new,
+                        detail=f"{name} {old:.9g} -> {new:.9g} from state {state_seq}")
+        self._parameter_changes = []
 
     def wait_for_autopilot(self) -> None:
         self.mode = Mode.WAITING

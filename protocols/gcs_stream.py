@@ -4,7 +4,9 @@ The vehicle as a MAVLink system: HEARTBEAT (MAV_TYPE_ROCKET) and SYS_STATUS once
 ATTITUDE at a display rate (by sim time, so 25 Hz means every 40 ms of the run), and
 STATUSTEXT for the run's events (autopilot connected, failsafe engaged and cleared,
 stopped). Fed by the recorder process from what it records; anything received on this
-link is counted and ignored, never applied.
+link is counted and never applied. A PARAM_REQUEST_LIST gets the empty set (one PARAM_VALUE with
+param_count 0), so a ground station that fetches parameters on connecting settles instead of
+retrying: the plant has none (the autopilot's are on its own --gcs link).
 """
 
 from __future__ import annotations
@@ -98,7 +100,15 @@ class GcsStream:
             if not data:
                 break
             self.received_bytes += len(data)
-            self.received_messages += sum(1 for m in (self._parser.parse_buffer(bytes(data)) or []) if m is not None)
+            for m in self._parser.parse_buffer(bytes(data)) or []:
+                if m is None:
+                    continue
+                self.received_messages += 1
+                if m.get_type() == "PARAM_REQUEST_LIST" and m.target_system in (0, GCS_SYSTEM_ID) \
+                        and m.target_component in (0, GCS_COMPONENT_ID):
+                    # No parameters: index 65535 is the protocol's "none".
+                    self._send(mavlink2.MAVLink_param_value_message(b"", 0.0, mavlink2.MAV_PARAM_TYPE_REAL32, 0,
+                                                                    65535))
 
     def counters(self) -> dict[str, int]:
         return {"sent": self.sent, "received_messages": self.received_messages,

@@ -45,6 +45,7 @@ from protocols.messages import (
     Message,
     Mode,
     Node,
+    ParameterValue,
     PlantAnnouncement,
     SwingCommand,
     VehicleState,
@@ -216,6 +217,9 @@ class MavlinkCodec:
         if isinstance(message, PlantAnnouncement):
             return [self._pack(m.MAVLink_debug_vect_message(
                 ANNOUNCE_NAME, 0, message.swing_full_scale_rad, message.rate_hz, 0.0))]
+        if isinstance(message, ParameterValue):
+            return [self._pack(m.MAVLink_param_value_message(
+                message.name.encode(), message.value, m.MAV_PARAM_TYPE_REAL32, message.count, message.index))]
         if isinstance(message, Counters):
             return [self._pack(m.MAVLink_sys_status_message(
                 0, 0, 0, 0, 0, -1, -1, 0, message.rejected_count & 0xFFFF,
@@ -392,4 +396,6 @@ class MavlinkCodec:
             return PlantAnnouncement(float(pkt.x), float(pkt.y))
         if kind == "SYS_STATUS":
             return Counters(self.role.peer, pkt.errors_count2, pkt.errors_count1, pkt.errors_comm)
+        if kind == "PARAM_VALUE" and self.role is Node.PLANT:
+            return ParameterValue(pkt.param_id, float(pkt.param_value), pkt.param_index, pkt.param_count)
         return Ignored(kind)

@@ -128,5 +128,18 @@ class Counters:
     rejected_count: int
 
 
-Message = VehicleState | Guidance | SwingCommand | Heartbeat | PlantAnnouncement | Counters
-MESSAGE_TYPES: tuple[type, ...] = (VehicleState, Guidance, SwingCommand, Heartbeat, PlantAnnouncement, Counters)
+@dataclass(frozen=True, slots=True)
+class ParameterValue:
+    """One of the autopilot's parameters as it reports them to the plant (autopilot/parameters.py):
+    the whole list when a run is announced, then each change a ground station made, just before
+    the first answer it acts on. Only an autopilot with a ground-station link (--gcs) sends them."""
+
+    name: str
+    value: float
+    index: int
+    count: int
+
+
+Message = VehicleState | Guidance | SwingCommand | Heartbeat | PlantAnnouncement | Counters | ParameterValue
+MESSAGE_TYPES: tuple[type, ...] = (VehicleState, Guidance, SwingCommand, Heartbeat, PlantAnnouncement, Counters,
+                                   ParameterValue)

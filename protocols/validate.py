@@ -10,7 +10,16 @@ import math
 from collections.abc import Callable
 from typing import Any
 
-from protocols.messages import Counters, Guidance, Heartbeat, Message, PlantAnnouncement, SwingCommand, VehicleState
+from protocols.messages import (
+    Counters,
+    Guidance,
+    Heartbeat,
+    Message,
+    ParameterValue,
+    PlantAnnouncement,
+    SwingCommand,
+    VehicleState,
+)
 
 # Beyond these the message is not a state of this vehicle but a fault.
 MAX_ABS_ANGLE_RAD = 2.0 * math.pi
@@ -68,9 +77,17 @@ def _heartbeat(_m: Heartbeat, _limit: float | None) -> str | None:
     return None  # enum fields: the decoders already refused values outside them
 
 
+def _parameter(m: ParameterValue, _limit: float | None) -> str | None:
+    if not _isfinite(m.value):
+        return "non_finite"
+    if not (m.name and len(m.name) <= 16 and 0 <= m.index < m.count):
+        return "out_of_range"
+    return None
+
+
 _CHECKS: dict[type, Callable[[Any, float | None], str | None]] = {
     VehicleState: _state, SwingCommand: _command, Guidance: _guidance, PlantAnnouncement: _announcement,
-    Counters: _counters, Heartbeat: _heartbeat,
+    Counters: _counters, Heartbeat: _heartbeat, ParameterValue: _parameter,
 }
 
 

@@ -18,6 +18,7 @@ import numpy as np
 
 from autopilot.attitude import AttitudeAutopilot, AutopilotConfig
 from autopilot.config import autopilot_config_from_text
+from autopilot.parameters import ParameterError, ParameterSet
 from logs.loop_metrics import CHANNEL_ANGLE
 from logs.recording import RunData
 from logs.step_metrics import StepMetrics, step_metrics
@@ -78,6 +79,35 @@ def recorded_setup(run: RunData) -> tuple[Scenario, AutopilotConfig, str, str]:
     return scenario, config, controller, "defaults" if text is None else "recorded"
 
 
+def parameter_changes(run: RunData) -> dict[int, list[tuple[str, float]]]:
+    """A ground station's changes the recording holds: (name, value) by the state (from T-0) they
+    acted from (the plant's `parameter_set` events)."""
+    out: dict[int, list[tuple[str, float]]] = {}
+    for e in run.events:
+        if e.get("kind") == "parameter_set" and e.get("seq") is not None:
+            out.setdefault(int(e["seq"]), []).append((str(e["name"]), float(e["new"])))
+    return out
+
+
+class _Retuner:
+    """The recorded parameter changes applied to the re-flown autopilot at their states."""
+
+    def __init__(self, run: RunData, config: AutopilotConfig, rate_hz: float) -> None:
+        self.changes = parameter_changes(run)
+        self.rate_hz = rate_hz
+        self.parameters = ParameterSet(config) if self.changes else None
+
+    def at(self, seq: int, autopilot: AttitudeAutopilot) -> None:
+        if self.parameters is None or seq not in self.changes:
+            return
+        try:
+            for name, value in self.changes[seq]:
+                config = self.parameters.set(name, value, self.rate_hz)
+        except ParameterError as exc:
+            raise ReplayError(f"the recorded parameter change at state {seq} cannot be re-applied: {exc}") from None
+        autopilot.retune(config)
+
+
 def replay(run: RunData) -> Replay:
     st, acts = run.steps, run.actuations
     scenario, config, controller, config_source = recorded_setup(run)
@@ -85,6 +115,7 @@ def replay(run: RunData) -> Replay:
         raise ReplayError("the recording has no actuation records (made before command timing was recorded)")
     plant = scenario.plant()
     autopilot = AttitudeAutopilot(config, scenario.rate_hz)
+    retune = _Retuner(run, config, scenario.rate_hz)
     ref = scenario.command.as_tuple()
     limit = scenario.swing_limit_rad
     hold = run.run.get("failsafe", "hold") == "hold"
@@ -109,6 +140,7 @@ def replay(run: RunData) -> Replay:
         for k in range(-cd.periods, 0):
             m = plant.measure()
             if k in cd_answered:
+                retune.at(k, autopilot)
                 angles = (m[2], m[1], m[0])
                 if previous_time_s is None and k != -cd.periods:
                     autopilot.prime((s0[2], s0[1], s0[0]), angles)
@@ -122,6 +154,7 @@ def replay(run: RunData) -> Replay:
         # What the autopilot received: past a half turn the wire's Euler angles wrap.
         m = (*angles_as_carried(transport, m[0], m[1], m[2]), *m[3:])
         if k in answered_set:
+            retune.at(k, autopilot)
             # As the autopilot node: sample 0 keeps the derivative kick, joining later primes.
             if previous_time_s is None and k != 0:
                 autopilot.prime(ref, (m[2], m[1], m[0]))

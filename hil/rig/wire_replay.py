@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.offline.replay import ReplayError, recorded_setup
+from hil.offline.replay import ReplayError, parameter_changes, recorded_setup
 from hil.rig.foreign import ForeignAutopilot, ForeignStartError, start_autopilot
 from logs.recording import NotARecording, read_recording
 from plant_server.actuator import CHANNELS
@@ -54,23 +54,27 @@ class WireReplay:
     max_difference_rad: dict[str, float] = field(default_factory=lambda: dict.fromkeys(CHANNELS, 0.0))
     first_divergence: Divergence | None = None
     tolerance_rad: float = 0.0
+    parameter_changes: int = 0  # the recording's, sent to the build's --gcs at the states they acted from
+    parameter_problems: list[str] = field(default_factory=list)
 
     @property
     def passed(self) -> bool:
-        return self.first_divergence is None and not self.unanswered and self.answered > 0
+        return self.first_divergence is None and not self.unanswered and self.answered > 0 \
+            and not self.parameter_problems
 
     def as_dict(self) -> dict[str, Any]:
         d = self.first_divergence
         return {"passed": self.passed, "states": self.states, "answered": self.answered,
                 "unanswered": len(self.unanswered), "first_unanswered": self.unanswered[0] if self.unanswered else None,
                 "tolerance_rad": self.tolerance_rad, "max_difference_rad": self.max_difference_rad,
-                "first_divergence": None if d is None else vars(d)}
+                "first_divergence": None if d is None else vars(d), "parameter_changes": self.parameter_changes,
+                "parameter_problems": self.parameter_problems}
 
 
 def _recorded_exchanges(path: Path) -> tuple[Any, int, list[tuple[int, tuple[float, ...]]],
-                                            dict[int, tuple[float, ...]]]:
+                                            dict[int, tuple[float, ...]], dict[int, list[tuple[str, float]]]]:
     """(scenario, countdown periods, states in order as (seq from T-0, the six values sent),
-    commands by seq)."""
+    commands by seq, parameter changes by the seq they acted from)."""
     try:
         run = read_recording(path)
     except NotARecording as exc:
@@ -90,7 +94,13 @@ def _recorded_exchanges(path: Path) -> tuple[Any, int, list[tuple[int, tuple[flo
             commands.setdefault(seq, tuple(float(c[f][i]) for f in COMMAND_FIELDS))
     if not commands:
         raise ReplayInputError(f"{path}: the recording holds no commands: nothing to compare a build with")
-    return scenario, run.countdown.periods if run.countdown else 0, sorted(states.items()), commands
+    return (scenario, run.countdown.periods if run.countdown else 0, sorted(states.items()), commands,
+            parameter_changes(run))
+
+
+def _with_gcs(command: str, url: str) -> str:
+    """The build's command with its ground-station link: {gcs} replaced, else --gcs URL appended."""
+    return command.replace("{gcs}", url) if "{gcs}" in command else f"{command} --gcs {url}"
 
 
 def replay_over_wire(path: str | Path, autopilot: str, port: int, tolerance_rad: float | None = None,
@@ -101,15 +111,25 @@ def replay_over_wire(path: str | Path, autopilot: str, port: int, tolerance_rad:
     path = Path(path)
     if not path.exists():
         raise ReplayInputError(f"{path}: no such file")
-    scenario, n_cd, states, recorded = _recorded_exchanges(path)
+    scenario, n_cd, states, recorded, changes = _recorded_exchanges(path)
     rate = scenario.rate_hz
     fs = scenario.swing_limit_rad
     result = WireReplay(tolerance_rad=fs * 2.0**-23 if tolerance_rad is None else tolerance_rad)
     link = MavlinkLink(Node.PLANT, f"udpin:127.0.0.1:{port}")
+    client = None
+    if changes:  # sent over the build's own ground-station link, as a ground station did
+        from hil.rig.parameter_client import ParameterClient
+        from hil.rig.processes import free_udp_port
+
+        gcs_port = free_udp_port()
+        autopilot = _with_gcs(autopilot, f"udpin:127.0.0.1:{gcs_port}")
+        client = ParameterClient("127.0.0.1", gcs_port)
     try:
         build = start_autopilot(autopilot, port)
     except ForeignStartError as exc:
         link.close()
+        if client is not None:
+            client.close()
         raise ReplayInputError(str(exc)) from None
     try:
         await_heartbeat(link, build)
@@ -124,6 +144,8 @@ def replay_over_wire(path: str | Path, autopilot: str, port: int, tolerance_rad:
         link.send(flight)
         for seq, values in states:
             wire_seq = seq + n_cd
+            if client is not None and seq in changes:
+                _set_parameters(client, changes[seq], seq, result)
             result.states += 1
             link.send(VehicleState(wire_seq, round(wire_seq * 1e6 / rate), *values, 0))
             answer = _await_answer(link, wire_seq)
@@ -144,7 +166,21 @@ def replay_over_wire(path: str | Path, autopilot: str, port: int, tolerance_rad:
     finally:
         build.stop()
         link.close()
+        if client is not None:
+            client.close()
     return result
+
+
+def _set_parameters(client: Any, changes: list[tuple[str, float]], seq: int, result: WireReplay) -> None:
+    """The changes that acted from state `seq`, set before it is sent (each acts from the next state)."""
+    from hil.rig.parameter_client import float32
+
+    for name, value in changes:
+        echoed = client.set(name, value)
+        result.parameter_changes += 1
+        if echoed is None or echoed != float32(value):
+            why = "no answer" if echoed is None else f"refused (echoed {echoed:.9g})"
+            result.parameter_problems.append(f"{name} = {value:.9g} at state {seq}: {why}")
 
 
 def await_heartbeat(link: Any, build: ForeignAutopilot, timeout_s: float = HEARTBEAT_WAIT_S) -> None:
@@ -176,10 +212,15 @@ def format_wire_replay(r: WireReplay) -> str:
              "largest difference per channel [rad]: "
              + ", ".join(f"{ch} {v:.3g}" for ch, v in r.max_difference_rad.items())
              + f" (tolerance {r.tolerance_rad:.3g})"]
+    if r.parameter_changes:
+        lines.append(f"parameter changes sent at their recorded states: {r.parameter_changes}")
+    lines += [f"FAIL: parameter change {p}" for p in r.parameter_problems]
     d = r.first_divergence
     if d is None:
-        lines.append("PASS: every answer within the tolerance of the recorded command" if r.passed else
-                     "FAIL: not every state was answered")
+        if r.passed:
+            lines.append("PASS: every answer within the tolerance of the recorded command")
+        elif r.unanswered or not r.answered:
+            lines.append("FAIL: not every state was answered")
     else:
         state = ", ".join(f"{k} {v:.6g}" for k, v in d.state.items())
         recorded = ", ".join(f"{v:.9g}" for v in d.recorded)

@@ -476,12 +476,13 @@ static int parse_udpout(const char *url, struct sockaddr_in *out) {
     return inet_pton(AF_INET, strcmp(host, "localhost") == 0 ? "127.0.0.1" : host, &out->sin_addr) == 1 ? 0 : -1;
 }
 
+static const char USAGE[] =
+    "usage: c-autopilot [--transport mavlink] [--mavlink udpout:HOST:PORT] [--controller pd|fuzzy] "
+    "[--params FILE] [--set NAME=VALUE] [--gcs udpin:HOST:PORT] [--signing-key-file FILE | --no-signing] "
+    "[--stale-after-s S] [--max-runtime-s S] [--keep-running] [--summary-json FILE] [--quiet]\n";
+
 static int usage(const char *why) {
-    fprintf(stderr, "c-autopilot: %s\n", why);
-    fprintf(stderr, "usage: c-autopilot [--transport mavlink] [--mavlink udpout:HOST:PORT] [--controller pd|fuzzy] "
-                    "[--params FILE] [--set NAME=VALUE] [--gcs udpin:HOST:PORT] [--signing-key-file FILE | --no-signing] "
-                    "[--stale-after-s S] "
-                    "[--max-runtime-s S] [--keep-running] [--summary-json FILE] [--quiet]\n");
+    fprintf(stderr, "c-autopilot: %s (--help for usage)\n", why);
     return 2;
 }
 
@@ -501,10 +502,16 @@ int main(int argc, char **argv) {
     n.stale_after_s = RIG_STALE_AFTER_S;
     for (int i = 1; i < argc; i++) {
         const char *a = argv[i], *v = i + 1 < argc ? argv[i + 1] : NULL;
-        if (strcmp(a, "--quiet") == 0) n.quiet = 1;
+        if (strcmp(a, "--help") == 0) {
+            fputs(USAGE, stdout);
+            return 0;
+        } else if (strcmp(a, "--quiet") == 0) n.quiet = 1;
         else if (strcmp(a, "--keep-running") == 0) n.keep_running = 1;
         else if (strcmp(a, "--no-signing") == 0) no_signing = 1;
-        else if (v == NULL) return usage("an option lacks its value");
+        else if (v == NULL) {
+            snprintf(why, sizeof why, "%s: unknown option or without its value", a);
+            return usage(why);
+        }
         else if (strcmp(a, "--transport") == 0) {
             if (strcmp(v, "mavlink") != 0) return usage("this build speaks MAVLink only (--transport mavlink)");
             i++;
