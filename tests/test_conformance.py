@@ -25,7 +25,7 @@ def conformance(command: str, port: int) -> tuple[int, dict]:
 
 def test_the_python_autopilot_passes_every_clause(free_udp_port):
     status, doc = conformance(AUTOPILOT, free_udp_port)
-    assert len(doc["clauses"]) == 9
+    assert len(doc["clauses"]) == 10
     # The answers' timing is a figure load can move (a busy machine can hold a median answer past
     # a period): that alone may fail; every other clause must pass.
     failed = [c for c in doc["clauses"] if not c["passed"]]
@@ -42,9 +42,13 @@ def test_the_python_autopilot_passes_every_clause(free_udp_port):
     ("accepts-duplicates", "survives lost, duplicated and reordered states"),
     ("never-follows-a-restart", "follows a plant restart"),
     ("keep-running", "stops on the plant's STOPPED"),
+    ("no-heartbeat", "heartbeats as an autopilot"),
+    ("answers-junk", "malformed and foreign packets move no command"),
+    ("never-signs", "with a key, signs what it sends"),
+    ("allow-unsigned", "with a key, signs what it sends and refuses unsigned input"),
 ])
 def test_a_broken_autopilot_fails_the_clause_it_breaks(free_udp_port, kind, clause):
-    command = f"{AUTOPILOT} --keep-running" if kind == "keep-running" else f"{BROKEN} {kind} --quiet"
+    command = f"{AUTOPILOT} --{kind}" if kind in ("keep-running", "allow-unsigned") else f"{BROKEN} {kind} --quiet"
     status, doc = conformance(command, free_udp_port)
     assert status == 1
     failed = [c["clause"] for c in doc["clauses"] if not c["passed"]]

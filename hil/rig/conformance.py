@@ -58,8 +58,9 @@ class Conformance:
 class _Plant:
     """The rig's side: a plant link, the states it sent, the answers it got."""
 
-    def __init__(self, port: int) -> None:
+    def __init__(self, port: int, signing_key: bytes | None = None) -> None:
         self.port = port
+        self.signing_key = signing_key
         self.link = self._open()
         self.seq = 0  # the next state to send
         self.last_latency_ns = 0
@@ -67,7 +68,7 @@ class _Plant:
     def _open(self) -> Any:
         from protocols.mavlink_link import MavlinkLink
 
-        return MavlinkLink(Node.PLANT, f"udpin:127.0.0.1:{self.port}")
+        return MavlinkLink(Node.PLANT, f"udpin:127.0.0.1:{self.port}", signing_key=self.signing_key)
 
     def restart(self) -> None:
         """As a plant process that died and was started again: a new socket on the same port,
@@ -318,6 +319,64 @@ def _stops(build: ForeignAutopilot, plant: _Plant) -> Clause:
                   "neither exited nor said STOPPED within 5 s")
 
 
+SIGNING_CLAUSE = "with a key, signs what it sends and refuses unsigned input"
+
+
+def _signing(command: str, port: int) -> Clause:
+    """A second process of the build, given a fresh key in HIL_MAVLINK_KEY (the contract's): its
+    heartbeats and answers must be signed (the plant refuses anything else), and a state sent
+    unsigned, in the signed stream's packet sequence, must go unanswered."""
+    import os
+    import secrets
+
+    from protocols.mavlink_signing import KEY_ENV, key_from_text
+
+    key_text = secrets.token_hex(32)
+    plant = _Plant(port, key_from_text(key_text))
+    try:
+        build = start_autopilot(command, port, {**os.environ, KEY_ENV: key_text})
+    except Exception:
+        plant.link.close()
+        raise
+    try:
+        deadline = time.monotonic() + 10.0
+        while plant.link.binding.peer is None:
+            refused = {r: n for r, n in plant.link.counters.rejected.items() if n}
+            if time.monotonic() > deadline or refused.get("unsigned", 0) + refused.get("bad_signature", 0) >= 2:
+                return Clause(SIGNING_CLAUSE, False, "no signed heartbeat; refused at the plant: "
+                              + (", ".join(f"{r} {n}" for r, n in refused.items()) or "nothing"))
+            if build.process.poll() is not None:
+                return Clause(SIGNING_CLAUSE, False, f"exited with status {build.process.returncode} given a key")
+            plant.link.recv(0.1)
+        _announce(plant)
+        signed = [plant.exchange(k) is not None for k in range(3)]
+        # The unsigned state continues the signed stream's packet sequence, so a build that refuses
+        # it can only have refused it for want of a signature.
+        codec = MavlinkCodec(Node.PLANT, attitude_every=0)
+        encoder = plant.link.codec._encoder
+        codec._encoder.seq, encoder.seq = encoder.seq, (encoder.seq + 1) % 256
+        state = plant.state(3)
+        plant.link.sent_states.add(state)
+        plant.link._write(codec.encode(state)[0])
+        unsigned_answered = bool(plant.answers(QUIET_S))
+        after = plant.exchange(4) is not None
+        problems = []
+        if not all(signed):
+            problems.append("signed states went unanswered")
+        if unsigned_answered:
+            problems.append("answered an unsigned state")
+        if not after:
+            problems.append("the next signed state went unanswered")
+        return Clause(SIGNING_CLAUSE, not problems, "; ".join(problems) or
+                      "signed heartbeats and answers; the unsigned state went unanswered, the next signed one "
+                      "answered")
+    finally:
+        for _ in range(3):
+            plant.link.send(Heartbeat(Node.PLANT, Mode.STOPPED, Health.OK))
+        build.stop()
+        plant.link.close()
+
+
 CLAUSES: tuple[Callable[[ForeignAutopilot, _Plant], Clause], ...] = (
     _heartbeat, _rogue, _every_state, _full_scale, _guidance_change, _lost_duplicated_reordered, _malformed, _restart,
     _stops)
@@ -337,6 +396,8 @@ def run_conformance(command: str, port: int) -> Conformance:
     finally:
         build.stop()
         plant.link.close()
+    if result.clauses[-1:] and result.clauses[0].passed:
+        result.clauses.append(_signing(command, port))
     return result
 
 

@@ -48,6 +48,31 @@ elif kind == "never-follows-a-restart":
     import protocols.e2e
 
     protocols.e2e.RESYNC_AFTER_REJECTIONS = 10**9  # a sender whose sequence starts again is refused
+elif kind == "no-heartbeat":
+    node._heartbeat = lambda self, now: None
+elif kind == "answers-junk":
+    # A unit it refuses makes it send its last command again: refused input moving a command.
+    import protocols.link
+    from protocols.messages import SwingCommand
+
+    accept, send, last = protocols.link.Link._accept, protocols.link.Link.send, {}
+
+    def sending(self, message):
+        if isinstance(message, SwingCommand):
+            last["command"] = message
+        return send(self, message)
+
+    def accepting(self, raw, rx_ns):
+        before = self.counters.rejected_total
+        accept(self, raw, rx_ns)
+        if self.counters.rejected_total > before and "command" in last:
+            send(self, last["command"])
+    protocols.link.Link.send = sending
+    protocols.link.Link._accept = accepting
+elif kind == "never-signs":
+    import protocols.config
+
+    protocols.config.load_key = lambda path=None, env=None: None  # the key ignored: unsigned both ways
 else:
     raise SystemExit(f"unknown break {kind!r}")
 
