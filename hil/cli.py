@@ -623,7 +623,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the build to run; {url} or {port} in it are replaced, else "
                         "'--transport mavlink --mavlink udpout:127.0.0.1:PORT' is appended")
     p.add_argument("--transport", choices=["mavlink"], default="mavlink",
-                   help="MAVLink only so far (over CAN the C build is flown in the VM tests instead)")
+                   help="MAVLink only (conformance over CAN is not built)")
     p.add_argument("--port", type=port_number, default=14580, help="UDP port on 127.0.0.1 (default 14580)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_conformance)
