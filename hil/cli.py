@@ -287,8 +287,14 @@ def _check_a_build(command: str, args: argparse.Namespace, check: Any, text: Any
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from hil.rig.wire_replay import format_wire_replay, replay_over_wire
+    from hil.rig.wire_replay import fly_again, format_fly_again, format_wire_replay, replay_over_wire
 
+    if args.fly:
+        return _check_a_build("replay", args, lambda: fly_again(args.recording, args.autopilot, args.port, args.out,
+                                                                args.tolerance_rad), format_fly_again)
+    if args.out:
+        print("hil replay: --out is for --fly (the open-loop replay records nothing)", file=sys.stderr)
+        return EXIT_USAGE
     return _check_a_build("replay", args, lambda: replay_over_wire(args.recording, args.autopilot, args.port,
                                                                    args.tolerance_rad), format_wire_replay)
 
@@ -613,7 +619,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=port_number, default=14570, help="UDP port on 127.0.0.1 (default 14570)")
     p.add_argument("--tolerance-rad", type=positive_float,
                    help="largest difference allowed per command (default: full scale x 2^-23, two float32 steps "
-                        "of the largest control)")
+                        "of the largest control); with --fly, per step metric (default: the wire's, 1e-5 on MAVLink)")
+    p.add_argument("--fly", action="store_true",
+                   help="closed loop: fly the recorded scenario again in lockstep with the build and put its step "
+                        "metrics beside the recorded ones")
+    p.add_argument("--out", metavar="FILE.mcap",
+                   help="--fly: the new flight's recording (default RUN-flown-again.mcap)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_replay)
 

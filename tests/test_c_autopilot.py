@@ -109,3 +109,27 @@ def test_bad_options_are_one_line_and_exit_2(c_autopilot, tmp_path):
                  ["--params", str(tmp_path / "missing")], ["--mavlink", "tcp:1.2.3.4:5"], ["--bogus"]):
         p = subprocess.run([str(c_autopilot), *args], capture_output=True, text=True, timeout=10)
         assert p.returncode == 2 and p.stderr.splitlines()[0].startswith("c-autopilot: "), (args, p.stderr)
+
+
+def test_fly_again_puts_the_metrics_side_by_side_and_judges_a_lockstep_recording(c_autopilot, tmp_path,
+                                                                                 free_udp_port):
+    recording = tmp_path / "python.mcap"
+    run_rehearsal(Rehearsal("paper-coupled", "mavlink", "lockstep", "pd", str(recording), free_udp_port,
+                            duration_s=1.0, countdown_s=0.1, quiet=True))
+
+    def fly(command: str) -> tuple[int, dict]:
+        p = subprocess.run([sys.executable, "-m", "hil.cli", "replay", str(recording), "--fly", "--autopilot",
+                            command, "--port", str(free_udp_port), "--out", str(tmp_path / "again.mcap"), "--json"],
+                           cwd=REPO, capture_output=True, text=True, timeout=120)
+        assert p.returncode in (0, 1), p.stderr
+        return p.returncode, json.loads(p.stdout)
+
+    status, doc = fly(f"{c_autopilot} --quiet")
+    assert status == 0 and not doc["differing"], doc
+    assert doc["metrics"]["pitch"]["overshoot"]["recorded"] == doc["metrics"]["pitch"]["overshoot"]["flown"]
+    status, doc = fly(f"{c_autopilot} --set PD_KP=5.9 --quiet")
+    assert status == 1 and "pitch overshoot" in doc["differing"], doc
+    p = subprocess.run([sys.executable, "-m", "hil.cli", "replay", str(recording), "--fly", "--autopilot",
+                        str(tmp_path / "no-such-build"), "--port", str(free_udp_port)], cwd=REPO, capture_output=True,
+                       text=True, timeout=60)
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and "does not start" in p.stderr

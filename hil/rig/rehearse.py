@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -132,6 +133,9 @@ def run_rehearsal(r: Rehearsal) -> dict[str, Any]:
             raise ValueError("--config configures the Python autopilot: give the build its own (the C build: "
                              "--params FILE, from `autopilot params --config FILE`)")
         config_label = ["--label", f"autopilot_command={r.autopilot_command}"]
+        program = autopilot_argv(r.autopilot_command, "udpout:127.0.0.1:0")[0]
+        if shutil.which(program) is None:  # before the plant starts: one line, not one from each process
+            raise ValueError(f"the autopilot command does not start: {program}: not an executable file")
     if r.autopilot_config:
         from autopilot.config import load_autopilot_config
 
@@ -164,7 +168,11 @@ def run_rehearsal(r: Rehearsal) -> dict[str, Any]:
         plant = start(plant_argv, env)
         # Start the autopilot once the plant listens, or its first messages go nowhere.
         _await_plant(plant, ready, quiet=r.quiet)
-        autopilot = start(ap_argv, env)
+        try:
+            autopilot = start(ap_argv, env)
+        except OSError as exc:  # a foreign build's command that does not start
+            stop(plant)
+            raise ValueError(f"the autopilot command does not start: {ap_argv[0]}: {exc.strerror}") from None
         try:
             plant_status = plant.wait(timeout=duration * 20 + STARTUP_MARGIN_S)
         except subprocess.TimeoutExpired:

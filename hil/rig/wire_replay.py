@@ -227,3 +227,100 @@ def format_wire_replay(r: WireReplay) -> str:
         replayed = ", ".join(f"{v:.9g}" for v in d.replayed)
         lines.append(f"FAIL: first diverging state {d.seq} ({state}): recorded {recorded}, replayed {replayed}")
     return "\n".join(lines)
+
+
+@dataclass
+class FlyAgain:
+    """`hil replay --fly`: the recorded scenario flown again in lockstep with another build."""
+
+    recording_mode: str
+    flown: str  # the new flight's recording
+    metrics: dict[str, dict[str, tuple[float | None, float | None]]]  # channel -> metric -> (recorded, flown)
+    tolerance: float
+    exit_status: dict[str, Any]
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def differing(self) -> list[str]:
+        return [f"{ch} {m}" for ch, ms in self.metrics.items() for m, (a, b) in ms.items()
+                if (a is None) != (b is None) or (a is not None and b is not None and abs(a - b) > self.tolerance)]
+
+    @property
+    def passed(self) -> bool:
+        # A realtime recording's timing is not flown again (lockstep): its metrics are shown, not judged.
+        judged = self.recording_mode == "lockstep"
+        return self.exit_status.get("plant") == 0 and bool(self.metrics) and not (judged and self.differing)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"passed": self.passed, "recording_mode": self.recording_mode, "flown": self.flown,
+                "tolerance": self.tolerance, "exit_status": self.exit_status, "differing": self.differing,
+                "metrics": {ch: {m: {"recorded": a, "flown": b} for m, (a, b) in ms.items()}
+                            for ch, ms in self.metrics.items()}, "warnings": self.warnings}
+
+
+FLY_METRICS = ("overshoot", "rise_time_s", "settling_time_s", "sse")
+
+
+def fly_again(path: str | Path, autopilot: str, port: int, out: str | Path | None = None,
+              tolerance: float | None = None) -> FlyAgain:
+    """The recording's scenario, duration and countdown flown again over MAVLink in lockstep with the
+    build; each step metric beside the recorded one."""
+    import tempfile
+
+    from hil.offline.replay import replay_tolerance_rad
+    from hil.rig.rehearse import Rehearsal, run_rehearsal
+    from logs.loop_metrics import run_results
+    from plant_server.scenario import to_toml
+
+    path = Path(path)
+    if not path.exists():
+        raise ReplayInputError(f"{path}: no such file")
+    try:
+        run = read_recording(path)
+        _, _, controller, _ = recorded_setup(run)
+    except (NotARecording, ReplayError) as exc:
+        raise ReplayInputError(str(exc)) from None
+    recorded = run_results(run)["results"].get(controller)
+    if not recorded:
+        raise ReplayInputError(f"{path}: the recording has no step metrics to compare a flight with")
+    rate = float(run.run.get("rate_hz", 0) or 0)
+    countdown_s = run.countdown.periods / rate if run.countdown is not None and rate else 0.0
+    out_path = Path(out) if out else path.with_name(f"{path.stem}-flown-again.mcap")
+    warnings = []
+    if parameter_changes(run):
+        warnings.append("the recording holds parameter changes a ground station made: they are not made again "
+                        "in this flight (hil replay without --fly sends them)")
+    with tempfile.TemporaryDirectory(prefix="hil-fly-") as tmp:
+        scenario_path = Path(tmp) / "recorded-scenario.toml"
+        scenario_path.write_text(to_toml(run.scenario), encoding="utf-8")
+        res = run_rehearsal(Rehearsal(str(scenario_path), "mavlink", "lockstep", controller, str(out_path), port,
+                                      duration_s=float(run.run["duration_s"]), countdown_s=countdown_s, quiet=True,
+                                      autopilot_command=autopilot))
+    flown = res.get("results", {}).get(controller, {})
+    metrics = {ch: {m: (recorded.get(ch, {}).get(m), flown.get(ch, {}).get(m)) for m in FLY_METRICS}
+               for ch in recorded}
+    mode = run.run.get("mode", "?")
+    if mode != "lockstep":
+        warnings.append(f"the recording was flown {mode}: its timing is not flown again, so its metrics are shown "
+                        "beside this flight's, not judged (hil review --replay-delays re-flies its timing)")
+    tol = replay_tolerance_rad(run.run.get("transport", "mavlink")) if tolerance is None else tolerance
+    return FlyAgain(mode, str(out_path), metrics, tol, res.get("exit_status", {}), warnings)
+
+
+def format_fly_again(r: FlyAgain) -> str:
+    from logs.tables import format_table
+
+    rows = []
+    for ch, ms in r.metrics.items():
+        for m, (a, b) in ms.items():
+            delta = "-" if a is None or b is None else f"{b - a:+.3g}"
+            rows.append([ch, m, "-" if a is None else f"{a:.6g}", "-" if b is None else f"{b:.6g}", delta])
+    lines = [f"flown again in lockstep with the build: {r.flown}",
+             format_table(["channel", "metric", "recorded", "flown", "delta"], rows)]
+    lines += [f"warning: {w}" for w in r.warnings]
+    if r.exit_status.get("plant") != 0:
+        lines.append(f"FAIL: the plant exited with status {r.exit_status.get('plant')}")
+    elif r.recording_mode == "lockstep":
+        lines.append(f"FAIL: metrics beyond {r.tolerance:g}: {', '.join(r.differing)}" if r.differing else
+                     f"PASS: every metric within {r.tolerance:g} of the recorded one")
+    return "\n".join(lines)
