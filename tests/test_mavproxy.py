@@ -2,8 +2,8 @@
 parameter list arrives complete even when PARAM_VALUEs are lost (MAVProxy asks for the missing
 indices and gets them), and a `param set` of the PD's gain is recorded and acts from the recorded
 state on: every command of the run equals the paper's PD law computed by hand with the old gain
-before that state and the new one from it, and `hil replay` of the recording against the C build
-(the change sent at that state) differs by nothing."""
+before that state and the new one from it, and `hil replay` of the recording against the other
+build (the change sent at that state) differs by nothing. Both builds, the Python and the C."""
 
 from __future__ import annotations
 
@@ -119,16 +119,22 @@ def hand_pd_commands(run, change_seq: int, kp_new: float) -> tuple[np.ndarray, n
 
 
 @pytest.mark.skipif(not MAVPROXY.exists(), reason="MAVProxy is a test dependency (make test installs it)")
-def test_mavproxy_lists_and_sets_a_gain_that_acts_from_the_recorded_state(tmp_path, c_autopilot):
+@pytest.mark.parametrize("build", ["python", "c"])
+def test_mavproxy_lists_and_sets_a_gain_that_acts_from_the_recorded_state(tmp_path, c_autopilot, build):
     gcs_port, plant_port = free_udp_port(), free_udp_port()
     relay = Relay(gcs_port)
     out = tmp_path / "run.mcap"
     results: dict = {}
 
+    gcs = f"udpin:127.0.0.1:{gcs_port}"
+    # Each build flies, and the other replays its recording.
+    flies, replays = (None, f"{c_autopilot} --quiet") if build == "python" else \
+        (f"{c_autopilot} --gcs {gcs} --quiet", f"{sys.executable} -m autopilot.cli --quiet")
+
     def rehearse() -> None:
         results.update(run_rehearsal(Rehearsal(
             "paper-nominal", "mavlink", "realtime", "pd", str(out), plant_port, duration_s=15.0, countdown_s=1.0,
-            quiet=True, autopilot_args=("--gcs", f"udpin:127.0.0.1:{gcs_port}"))))
+            quiet=True, autopilot_args=("--gcs", gcs) if flies is None else (), autopilot_command=flies)))
 
     flight = threading.Thread(target=rehearse)
     flight.start()
@@ -170,7 +176,8 @@ def test_mavproxy_lists_and_sets_a_gain_that_acts_from_the_recorded_state(tmp_pa
     changes = [e for e in run.events if e["kind"] == "parameter_set"]
     assert [(e["name"], e["old"], e["new"]) for e in changes] == [("PD_KP", float32(PAPER_KP), 6.5)]
     change_seq = changes[0]["seq"]
-    assert results["autopilot"]["parameter_sets"] == 1
+    if build == "python":
+        assert results["autopilot"]["parameter_sets"] == 1
     seqs, recorded, hand = hand_pd_commands(run, change_seq, 6.5)
     fs = 400.0
     assert (seqs >= change_seq).sum() > 100  # enough of the run after the change to tell
@@ -179,7 +186,7 @@ def test_mavproxy_lists_and_sets_a_gain_that_acts_from_the_recorded_state(tmp_pa
     _, _, unchanged = hand_pd_commands(run, 10**9, 6.5)
     assert np.max(np.abs(recorded[seqs >= change_seq] - unchanged[seqs >= change_seq])) > 1e-3
     p = subprocess.run([sys.executable, "-m", "hil.cli", "replay", str(out), "--autopilot",
-                        f"{c_autopilot} --quiet", "--port", str(free_udp_port()), "--json"],
+                        replays, "--port", str(free_udp_port()), "--json"],
                        cwd=REPO, capture_output=True, text=True, timeout=120)
     doc = json.loads(p.stdout)
     assert p.returncode == 0 and doc["parameter_changes"] == 1, doc
