@@ -534,8 +534,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", metavar="FILE",
                    help="the autopilot's TOML ([pd] gains, [fuzzy] layout, [filters]); recorded")
     p.add_argument("--autopilot-command", metavar='"CMD ..."',
-                   help="fly another autopilot build instead of the Python one (MAVLink; {url} or {port} in it "
-                        "are replaced, else '--transport mavlink --mavlink udpout:127.0.0.1:PORT' is appended; "
+                   help="fly another autopilot build instead of the Python one ({url} or {port} in it are "
+                        "replaced, else the link's flags appended: '--transport mavlink --mavlink "
+                        "udpout:127.0.0.1:PORT', or '--transport can' with the CAN interface and channel; MAVLink "
                         "signed through $HIL_MAVLINK_KEY unless --no-signing)")
     p.add_argument("--latency-budget", type=positive_float, default=0.10, metavar="SHARE",
                    help="flag when the actuation delay's p99 uses more than this share of a channel's delay "

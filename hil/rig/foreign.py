@@ -22,10 +22,13 @@ class ForeignStartError(ValueError):
     """The build's command does not start (one line)."""
 
 
-def autopilot_argv(command: str, url: str) -> list[str]:
+def autopilot_argv(command: str, url: str, link_args: list[str] | None = None) -> list[str]:
+    """The build's argv: {url} / {port} replaced, else `link_args` appended (default: the MAVLink
+    flags for `url`; a CAN rehearsal gives its --transport can flags)."""
     if "{url}" in command or "{port}" in command:
         return shlex.split(command.replace("{url}", url).replace("{port}", url.rsplit(":", 1)[1]))
-    return [*shlex.split(command), "--transport", "mavlink", "--mavlink", url]
+    return [*shlex.split(command), *(link_args if link_args is not None else ["--transport", "mavlink", "--mavlink",
+                                                                              url])]
 
 
 @dataclass

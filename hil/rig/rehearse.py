@@ -108,6 +108,15 @@ def _link_args(r: Rehearsal, role: str) -> list[str]:
     return args
 
 
+def _foreign_argv(r: Rehearsal) -> list[str]:
+    """Another build's argv, given this rehearsal's link (MAVLink: its udpout URL; CAN: its flags)."""
+    assert r.autopilot_command is not None
+    link = _link_args(r, "autopilot")
+    if r.transport == "mavlink":
+        return autopilot_argv(r.autopilot_command, link[3])
+    return autopilot_argv(r.autopilot_command, "", link)
+
+
 def run_rehearsal(r: Rehearsal) -> dict[str, Any]:
     """Run both processes to the end of the scenario; returns results, summaries and exit codes."""
     scenario = load_scenario(r.scenario)  # fail here, with the scenario's own message, not in a child
@@ -127,13 +136,11 @@ def run_rehearsal(r: Rehearsal) -> dict[str, Any]:
         refuse_missing_socketcan(r.can_interface)
     config_label: list[str] = []
     if r.autopilot_command is not None:
-        if r.transport != "mavlink":
-            raise ValueError("--autopilot-command: a foreign build is flown over MAVLink only (CAN: the VM path)")
         if r.autopilot_config:
             raise ValueError("--config configures the Python autopilot: give the build its own (the C build: "
                              "--params FILE, from `autopilot params --config FILE`)")
         config_label = ["--label", f"autopilot_command={r.autopilot_command}"]
-        program = autopilot_argv(r.autopilot_command, "udpout:127.0.0.1:0")[0]
+        program = _foreign_argv(r)[0]
         if shutil.which(program) is None:  # before the plant starts: one line, not one from each process
             raise ValueError(f"the autopilot command does not start: {program}: not an executable file")
     if r.autopilot_config:
@@ -158,12 +165,14 @@ def run_rehearsal(r: Rehearsal) -> dict[str, Any]:
             *(["--rate-hz", str(r.rate_hz)] if r.rate_hz else []),
             *(["--quiet"] if r.quiet else []), *(r.rt.plant_args() if r.rt else []),
             "--wait-s", str(AUTOPILOT_WAIT_S), *r.plant_args])]
-        ap_argv = [*r.autopilot_wrapper, *autopilot_argv(r.autopilot_command, _link_args(r, "autopilot")[3])] \
-            if r.autopilot_command is not None else [*r.autopilot_wrapper, *python_module("autopilot.cli", [
-            *_link_args(r, "autopilot"), "--controller", r.controller, "--summary-json", str(ap_summary),
-            "--max-runtime-s", str(duration * 20 + STARTUP_MARGIN_S),
-            *(["--config", r.autopilot_config] if r.autopilot_config else []),
-            *(["--quiet"] if r.quiet else []), *(r.rt.autopilot_args() if r.rt else []), *r.autopilot_args])]
+        if r.autopilot_command is not None:  # another build: its own flags, then the rehearsal's extra ones
+            ap_argv = [*r.autopilot_wrapper, *_foreign_argv(r), *r.autopilot_args]
+        else:
+            ap_argv = [*r.autopilot_wrapper, *python_module("autopilot.cli", [
+                *_link_args(r, "autopilot"), "--controller", r.controller, "--summary-json", str(ap_summary),
+                "--max-runtime-s", str(duration * 20 + STARTUP_MARGIN_S),
+                *(["--config", r.autopilot_config] if r.autopilot_config else []),
+                *(["--quiet"] if r.quiet else []), *(r.rt.autopilot_args() if r.rt else []), *r.autopilot_args])]
         env = session_signing_env(r.signing and r.transport == "mavlink" and not r.signing_key_file)
         plant = start(plant_argv, env)
         # Start the autopilot once the plant listens, or its first messages go nowhere.

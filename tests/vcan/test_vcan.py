@@ -218,3 +218,20 @@ def test_realtime_run_over_vcan_completes(tmp_path):
     warnings = res["plant"].get("warnings", [])
     timing_only = all("flown in failsafe" in w or "recorder fell behind" in w for w in warnings)
     assert res["exit_status"]["plant"] == (4 if warnings else 0) and timing_only, warnings
+
+
+def test_the_c_build_commands_over_can_what_the_python_autopilot_commands(tmp_path, c_autopilot, controller="pd"):
+    """The C reference build over SocketCAN (its frames packed by cantools' generated C, its CRC
+    and alive counters its own) in lockstep on vcan0: every command equals the Python autopilot's.
+    The PD only: the laws are the wire's business nowhere, and both are bit-equal over MAVLink
+    (tests/test_c_autopilot.py); each rehearsal costs a minute of the emulated VM."""
+    runs = {}
+    for name, command in (("python", None), ("c", f"{c_autopilot} --controller {controller} --quiet")):
+        res = _can(tmp_path, f"{name}-{controller}", scenario="paper-coupled", mode="lockstep", controller=controller,
+                   duration_s=0.5, autopilot_command=command)
+        assert res["exit_status"]["plant"] == 0, res
+        runs[name] = read_recording(tmp_path / f"{name}-{controller}.mcap").commands
+    assert len(runs["c"]["state_seq"]) == 501 and np.array_equal(runs["python"]["state_seq"], runs["c"]["state_seq"])
+    for field in ("delta_theta_rad", "delta_psi_rad", "delta_phi_rad"):
+        assert np.array_equal(runs["python"][field], runs["c"][field]), \
+            (field, np.max(np.abs(runs["python"][field] - runs["c"][field])))

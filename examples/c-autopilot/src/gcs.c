@@ -63,7 +63,9 @@ static void param_value(gcs_link *g, int index, double value) {
     send_to_gcs(g, &msg);
 }
 
-void gcs_heartbeat(gcs_link *g, double now_s, int mode, uint8_t system_status) {
+void gcs_heartbeat(gcs_link *g, double now_s, int mode, int health) {
+    static const uint8_t status_of_mode[] = {MAV_STATE_BOOT, MAV_STATE_STANDBY, MAV_STATE_ACTIVE, MAV_STATE_CRITICAL,
+                                             MAV_STATE_POWEROFF};
     if (g->fd <= 0 || now_s < g->next_heartbeat_s)
         return;
     g->next_heartbeat_s = now_s + RIG_HEARTBEAT_PERIOD_S;
@@ -71,7 +73,7 @@ void gcs_heartbeat(gcs_link *g, double now_s, int mode, uint8_t system_status) {
     mavlink_msg_heartbeat_pack_chan(RIG_AUTOPILOT_SYSTEM_ID, RIG_COMPONENT_ID, GCS_TX_CHANNEL, &msg,
                                     MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_GENERIC,
                                     MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | MAV_MODE_FLAG_HIL_ENABLED, (uint32_t)mode,
-                                    system_status);
+                                    health == RIG_HEALTH_DEGRADED ? MAV_STATE_CRITICAL : status_of_mode[mode]);
     send_to_gcs(g, &msg);
 }
 

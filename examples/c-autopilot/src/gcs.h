@@ -25,7 +25,7 @@ typedef struct {
 int gcs_open(gcs_link *g, const char *url, param_set *params, char *why, size_t why_len);
 /* Everything waiting on the link; 1 if a PARAM_SET was accepted (it acts from the next state). */
 int gcs_receive(gcs_link *g, double rate_hz);
-void gcs_heartbeat(gcs_link *g, double now_s, int mode, uint8_t system_status);
+void gcs_heartbeat(gcs_link *g, double now_s, int mode, int health);
 void gcs_close(gcs_link *g);
 
 #endif
