@@ -300,9 +300,18 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 def cmd_conformance(args: argparse.Namespace) -> int:
-    from hil.rig.conformance import format_conformance, run_conformance
+    from hil.rig.conformance import Wire, format_conformance, run_conformance
 
-    return _check_a_build("conformance", args, lambda: run_conformance(args.autopilot, args.port),
+    wire = Wire(args.transport, args.port, args.can_interface, args.can_channel)
+    if wire.transport == "can":
+        from protocols.can_link import refuse_missing_socketcan
+
+        try:
+            refuse_missing_socketcan(args.can_interface)
+        except ValueError as exc:
+            print(f"hil conformance: {exc}", file=sys.stderr)
+            return EXIT_USAGE
+    return _check_a_build("conformance", args, lambda: run_conformance(args.autopilot, args.port, wire),
                           format_conformance)
 
 
@@ -630,12 +639,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_replay)
 
     p = sub.add_parser("conformance", help="another autopilot build flown through the wire contract, clause by "
-                                           "clause (MAVLink)")
+                                           "clause (MAVLink or CAN)")
     p.add_argument("--autopilot", required=True, metavar='"CMD ..."',
                    help="the build to run; {url} or {port} in it are replaced, else "
                         "'--transport mavlink --mavlink udpout:127.0.0.1:PORT' is appended")
-    p.add_argument("--transport", choices=["mavlink"], default="mavlink",
-                   help="MAVLink only (conformance over CAN is not built)")
+    p.add_argument("--transport", choices=["mavlink", "can"], default="mavlink",
+                   help="MAVLink on 127.0.0.1 (default), or CAN: eight clauses, without the binding by address "
+                        "and signing that CAN does not have")
+    p.add_argument("--can-interface", help="CAN: python-can interface (default socketcan)")
+    p.add_argument("--can-channel", help="CAN: channel (default vcan0)")
     p.add_argument("--port", type=port_number, default=14580, help="UDP port on 127.0.0.1 (default 14580)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_conformance)

@@ -55,20 +55,50 @@ class Conformance:
         return {"passed": self.passed, "clauses": [c.as_dict() for c in self.clauses]}
 
 
+@dataclass(frozen=True)
+class Wire:
+    """Where the rig's plant speaks: MAVLink on 127.0.0.1:port, or CAN on a SocketCAN channel."""
+
+    transport: str = "mavlink"
+    port: int = 14580
+    can_interface: str | None = None
+    can_channel: str | None = None
+
+    def autopilot_link_args(self) -> list[str] | None:
+        if self.transport == "mavlink":
+            return None  # hil/rig/foreign.py's MAVLink flags for the port
+        return ["--transport", "can", *(["--can-interface", self.can_interface] if self.can_interface else []),
+                *(["--can-channel", self.can_channel] if self.can_channel else [])]
+
+
 class _Plant:
     """The rig's side: a plant link, the states it sent, the answers it got."""
 
-    def __init__(self, port: int, signing_key: bytes | None = None) -> None:
-        self.port = port
+    def __init__(self, wire: Wire, signing_key: bytes | None = None) -> None:
+        self.wire = wire
+        self.port = wire.port
         self.signing_key = signing_key
         self.link = self._open()
         self.seq = 0  # the next state to send
         self.last_latency_ns = 0
 
+    @property
+    def on_can(self) -> bool:
+        return self.wire.transport == "can"
+
     def _open(self) -> Any:
+        if self.on_can:
+            from protocols.can_link import CanLink
+
+            return CanLink(Node.PLANT, interface=self.wire.can_interface, channel=self.wire.can_channel)
         from protocols.mavlink_link import MavlinkLink
 
         return MavlinkLink(Node.PLANT, f"udpin:127.0.0.1:{self.port}", signing_key=self.signing_key)
+
+    def step_rad(self, full_scale_rad: float) -> float:
+        """The resolution a command at `full_scale_rad` arrives with: a float32 control of 1 on
+        MAVLink, the DBC's 2^-10 rad on CAN."""
+        return self.link.codec.deflection_step_rad if self.on_can else full_scale_rad * 2.0**-23
 
     def restart(self) -> None:
         """As a plant process that died and was started again: a new socket on the same port,
@@ -114,6 +144,8 @@ def _heartbeat(build: ForeignAutopilot, plant: _Plant) -> Clause:
         await_heartbeat(plant.link, build)
     except ReplayInputError as exc:
         return Clause("heartbeats as an autopilot", False, str(exc))
+    if plant.on_can:
+        return Clause("heartbeats as an autopilot", True, "AP_STATUS heard")
     peer = plant.link.binding.peer
     return Clause("heartbeats as an autopilot", True, f"bound system {peer.system_id} component {peer.component_id} "
                   f"at {peer.address[0]}:{peer.address[1]}" if peer and peer.address else "bound")
@@ -205,7 +237,7 @@ def _full_scale(_build: ForeignAutopilot, plant: _Plant) -> Clause:
         return Clause(name, False, "no answer with a full scale of 0.1 rad")
     pitch = [c.delta_theta_rad for c in answers]
     # At the full scale to the wire's resolution (a float32 control of 1): clipped, not scaled down.
-    ok = all(abs(abs(p) - small) <= small * 2.0**-23 for p in pitch)
+    ok = all(abs(abs(p) - small) <= plant.step_rad(small) for p in pitch)
     return Clause(name, ok, f"pitch {', '.join(f'{p:.6g}' for p in pitch)} rad at a full scale of {small} rad"
                   + ("" if ok else ": not clipped to the full scale"))
 
@@ -214,10 +246,18 @@ def _guidance_change(_build: ForeignAutopilot, plant: _Plant) -> Clause:
     name = "follows a guidance change from the state it names"
     k0 = plant.seq
     switch = k0 + 5
-    plant.link.send(Guidance(0.5, 0.0, 0.0, round(switch * 1e6 / RATE_HZ)))  # ahead: applies from `switch`
-    got = {k: plant.exchange(k) for k in range(k0, k0 + 8)}
+    got = {}
+    if plant.on_can:  # PLANT_GUIDANCE carries no time: it applies from the next state read
+        for k in range(k0, k0 + 8):
+            if k == switch:
+                plant.link.send(Guidance(0.5, 0.0, 0.0))
+            got[k] = plant.exchange(k)
+        plant.link.send(Guidance(0.0, 0.0, 0.0))
+    else:
+        plant.link.send(Guidance(0.5, 0.0, 0.0, round(switch * 1e6 / RATE_HZ)))  # ahead: applies from `switch`
+        got = {k: plant.exchange(k) for k in range(k0, k0 + 8)}
+        plant.link.send(Guidance(0.0, 0.0, 0.0, round((k0 + 8) * 1e6 / RATE_HZ)))
     plant.seq = k0 + 8
-    plant.link.send(Guidance(0.0, 0.0, 0.0, round(plant.seq * 1e6 / RATE_HZ)))
     if any(c is None for c in got.values()):
         return Clause(name, False, f"unanswered states {[k for k, c in got.items() if c is None]}")
     before, at = got[switch - 1].delta_theta_rad, got[switch].delta_theta_rad
@@ -279,17 +319,43 @@ def _malformed(_build: ForeignAutopilot, plant: _Plant) -> Clause:
                      f"answers to {moved}" if moved else "the next valid state went unanswered"))
 
 
+def _malformed_can(_build: ForeignAutopilot, plant: _Plant) -> Clause:
+    name = "malformed and foreign frames move no command"
+    from protocols.can_codec import CanCodec, pack_frame
+
+    link = plant.link
+    k = plant.seq
+    state = plant.raw(plant.state(k))  # its first frame's CRC broken below: the sample never completes
+    bad_crc = bytearray(state[0])
+    bad_crc[8] ^= 0xFF  # byte 0 of the data (after the 8-byte can_frame header)
+    own_id = CanCodec(Node.AUTOPILOT)  # a frame of an id the autopilot sends itself, valid CRC
+    own_id.swing_full_scale_rad = FULL_SCALE_RAD
+    foreign = own_id.encode(SwingCommand(k, 0, 1.0, 0.0, 0.0))[0]
+    for unit in (pack_frame(0x7FF, bytes(8)), pack_frame(0x100, bytes(7)), foreign, bytes(bad_crc), *state[1:]):
+        link._write(unit)
+    got = plant.answers(QUIET_S)
+    ok_after = plant.exchange(k + 1) is not None
+    plant.seq = k + 2
+    moved = [c.state_seq for c, _ in got]
+    ok = not moved and ok_after
+    return Clause(name, ok, "an unknown id, a short frame, a frame of the autopilot's own id and a state whose "
+                  "first frame fails its CRC: " + ("no answer, and the next valid state answered" if ok else
+                                                   f"answers to {moved}" if moved else
+                                                   "the next valid state went unanswered"))
+
+
 def _restart(build: ForeignAutopilot, plant: _Plant) -> Clause:
     """The plant dies mid-run (no STOPPED) and a new one starts on the same port: heartbeats in
     WAITING, the announcement, the guidance, then states from 0; they must be answered."""
     name = "follows a plant restart"
     plant.restart()
+    plant.link.announce(FULL_SCALE_RAD, RATE_HZ)  # CAN's status frame carries it with every heartbeat
     deadline = time.monotonic() + 5.0
-    while time.monotonic() < deadline and plant.link.binding.peer is None:
-        got = plant.link.recv(0.2)  # the build heartbeats at 1 Hz: the new plant binds to it
-        if got is None or not isinstance(got.message, Heartbeat):
-            continue
-    if plant.link.binding.peer is None:
+    heard = False
+    while time.monotonic() < deadline and not heard:
+        got = plant.link.recv(0.2)  # the build heartbeats at 1 Hz: a MAVLink plant binds to it
+        heard = got is not None and isinstance(got.message, Heartbeat)
+    if not heard:
         return Clause(name, False, "no heartbeat from the build within 5 s of the restart")
     for _ in range(4):  # a restarted sender's packets count from 0: a receiver follows after a few
         plant.link.send(Heartbeat(Node.PLANT, Mode.WAITING, Health.OK))
@@ -332,7 +398,7 @@ def _signing(command: str, port: int) -> Clause:
     from protocols.mavlink_signing import KEY_ENV, key_from_text
 
     key_text = secrets.token_hex(32)
-    plant = _Plant(port, key_from_text(key_text))
+    plant = _Plant(Wire("mavlink", port), key_from_text(key_text))
     try:
         build = start_autopilot(command, port, {**os.environ, KEY_ENV: key_text})
     except Exception:
@@ -382,13 +448,21 @@ CLAUSES: tuple[Callable[[ForeignAutopilot, _Plant], Clause], ...] = (
     _stops)
 
 
-def run_conformance(command: str, port: int) -> Conformance:
+# On CAN the DBC names each frame's sender and nothing is signed: no binding by address, no
+# signing clause; the malformed input is CAN's own.
+CAN_CLAUSES: tuple[Callable[[ForeignAutopilot, _Plant], Clause], ...] = (
+    _heartbeat, _every_state, _full_scale, _guidance_change, _lost_duplicated_reordered, _malformed_can, _restart,
+    _stops)
+
+
+def run_conformance(command: str, port: int, wire: Wire | None = None) -> Conformance:
     """Every clause on one process of the build (ForeignStartError if it does not start)."""
+    wire = wire or Wire("mavlink", port)
     result = Conformance()
-    plant = _Plant(port)
-    build = start_autopilot(command, port)
+    plant = _Plant(wire)
+    build = start_autopilot(command, port, link_args=wire.autopilot_link_args())
     try:
-        for clause in CLAUSES:
+        for clause in CAN_CLAUSES if plant.on_can else CLAUSES:
             row = clause(build, plant)
             result.clauses.append(row)
             if clause is _heartbeat and not row.passed:
@@ -396,7 +470,7 @@ def run_conformance(command: str, port: int) -> Conformance:
     finally:
         build.stop()
         plant.link.close()
-    if result.clauses[-1:] and result.clauses[0].passed:
+    if not plant.on_can and result.clauses[-1:] and result.clauses[0].passed:
         result.clauses.append(_signing(command, port))
     return result
 

@@ -52,8 +52,10 @@ class ForeignAutopilot:
             self.output.close()
 
 
-def start_autopilot(command: str, port: int, env: dict[str, str] | None = None) -> ForeignAutopilot:
-    argv = autopilot_argv(command, f"udpout:127.0.0.1:{port}")
+def start_autopilot(command: str, port: int, env: dict[str, str] | None = None,
+                    link_args: list[str] | None = None) -> ForeignAutopilot:
+    """The build, sent to the rig's plant on 127.0.0.1:`port` (MAVLink) or given `link_args` (CAN)."""
+    argv = autopilot_argv(command, f"udpout:127.0.0.1:{port}", link_args)
     if env is None:
         env = {k: v for k, v in os.environ.items() if k != "HIL_MAVLINK_KEY"}
     output = tempfile.TemporaryFile(mode="w+")  # noqa: SIM115 - closed by stop()

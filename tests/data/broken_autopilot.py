@@ -48,6 +48,11 @@ elif kind == "never-follows-a-restart":
     import protocols.e2e
 
     protocols.e2e.RESYNC_AFTER_REJECTIONS = 10**9  # a sender whose sequence starts again is refused
+elif kind == "quits-on-restart":
+    def quitting(self):
+        if self._last_state is not None:
+            self.request_stop("a plant restart")  # gives up instead of taking up the new run
+    node._new_run = quitting
 elif kind == "no-heartbeat":
     node._heartbeat = lambda self, now: None
 elif kind == "answers-junk":

@@ -235,3 +235,24 @@ def test_the_c_build_commands_over_can_what_the_python_autopilot_commands(tmp_pa
     for field in ("delta_theta_rad", "delta_psi_rad", "delta_phi_rad"):
         assert np.array_equal(runs["python"][field], runs["c"][field]), \
             (field, np.max(np.abs(runs["python"][field] - runs["c"][field])))
+
+
+@pytest.mark.parametrize("kind", ["python", "c", "quits-on-restart"])
+def test_conformance_over_can(c_autopilot, kind):
+    """`hil conformance --transport can`: the Python autopilot and the C build pass every clause
+    (but for the timing figure, which the emulated VM can move), and an autopilot that gives up
+    when the plant restarts fails the restart clause."""
+    broken = Path(__file__).parents[1] / "data" / "broken_autopilot.py"
+    command = {"python": f"{sys.executable} -m autopilot.cli --quiet", "c": f"{c_autopilot} --quiet",
+               "quits-on-restart": f"{sys.executable} {broken} quits-on-restart --quiet"}[kind]
+    p = subprocess.run([sys.executable, "-m", "hil.cli", "conformance", "--autopilot", command, "--transport", "can",
+                        "--can-interface", "socketcan", "--can-channel", "vcan0", "--json"],
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode in (0, 1), p.stderr
+    doc = json.loads(p.stdout)
+    assert len(doc["clauses"]) == 8
+    failed = [c["clause"] for c in doc["clauses"] if not c["passed"]]
+    if kind == "quits-on-restart":
+        assert "follows a plant restart" in failed, doc
+    else:
+        assert all(name.startswith("answers every state once") for name in failed), doc
