@@ -133,7 +133,7 @@ def test_mavproxy_lists_and_sets_a_gain_that_acts_from_the_recorded_state(tmp_pa
 
     def rehearse() -> None:
         results.update(run_rehearsal(Rehearsal(
-            "paper-nominal", "mavlink", "realtime", "pd", str(out), plant_port, duration_s=15.0, countdown_s=1.0,
+            "paper-nominal", "mavlink", "realtime", "pd", str(out), plant_port, duration_s=10.0, countdown_s=1.0,
             quiet=True, autopilot_args=("--gcs", gcs) if flies is None else (), autopilot_command=flies)))
 
     flight = threading.Thread(target=rehearse)
