@@ -166,7 +166,8 @@ class AutopilotNode:
         self.controller_config = config
         count = len(self.gcs.parameters.names) if self.gcs else 0
         for change in self._pending:
-            self._say(f"{change.name} {change.old!r} -> {change.new!r} from state {state.seq}")
+            # The wire's seq counts from the countdown's first state; the plant's records from T-0.
+            self._say(f"{change.name} {change.old!r} -> {change.new!r} from wire state {state.seq}")
             if self._reports_parameters:
                 self.link.send(ParameterValue(change.name, change.new, change.index, count))
         self._pending = []

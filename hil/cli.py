@@ -625,7 +625,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("recording", metavar="RUN.mcap")
     p.add_argument("--autopilot", required=True, metavar='"CMD ..."',
                    help="the build to run; {url} or {port} in it are replaced, else "
-                        "'--transport mavlink --mavlink udpout:127.0.0.1:PORT' is appended")
+                        "'--transport mavlink --mavlink udpout:127.0.0.1:PORT' is appended; when the recording holds "
+                        "parameter changes, '--gcs udpin:127.0.0.1:PORT' is appended too, or put where it says {gcs}")
     p.add_argument("--port", type=port_number, default=14570, help="UDP port on 127.0.0.1 (default 14570)")
     p.add_argument("--tolerance-rad", type=positive_float,
                    help="largest difference allowed per command (default: full scale x 2^-23, two float32 steps "

@@ -133,3 +133,9 @@ def test_fly_again_puts_the_metrics_side_by_side_and_judges_a_lockstep_recording
                         str(tmp_path / "no-such-build"), "--port", str(free_udp_port)], cwd=REPO, capture_output=True,
                        text=True, timeout=60)
     assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and "does not start" in p.stderr
+
+
+def test_a_build_flown_with_another_controller_than_the_rehearsal_is_refused(c_autopilot, tmp_path, free_udp_port):
+    with pytest.raises(ValueError, match="give hil rehearse the same --controller"):
+        run_rehearsal(Rehearsal("paper-nominal", "mavlink", "lockstep", "pd", str(tmp_path / "x.mcap"), free_udp_port,
+                                quiet=True, autopilot_command=f"{c_autopilot} --controller fuzzy"))

@@ -98,8 +98,7 @@ def test_both_builds_answer_the_parameter_protocol(kind, c_autopilot, free_udp_p
         proc.terminate()
         proc.wait(10)
     doc = json.loads(summary.read_text())
-    sets, refused = (doc["param_sets"], doc["param_refused"]) if kind == "c" else \
-        (doc["parameter_sets"], doc["parameter_sets_refused"])
+    sets, refused = doc["parameter_sets"], doc["parameter_sets_refused"]
     assert (sets, refused) == (1, 3)  # PD_KD out of range, FP1_KIND and NO_SUCH unknown
 
 

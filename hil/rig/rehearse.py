@@ -140,7 +140,13 @@ def run_rehearsal(r: Rehearsal) -> dict[str, Any]:
             raise ValueError("--config configures the Python autopilot: give the build its own (the C build: "
                              "--params FILE, from `autopilot params --config FILE`)")
         config_label = ["--label", f"autopilot_command={r.autopilot_command}"]
-        program = _foreign_argv(r)[0]
+        argv = _foreign_argv(r)
+        program = argv[0]
+        told = [argv[i + 1] for i, a in enumerate(argv[:-1]) if a == "--controller"]
+        if told and told[-1] != r.controller:
+            # The recording's controller label is what review's re-flight and the explanation fly.
+            raise ValueError(f"--autopilot-command runs --controller {told[-1]} but the rehearsal is --controller "
+                             f"{r.controller}: give hil rehearse the same --controller")
         if shutil.which(program) is None:  # before the plant starts: one line, not one from each process
             raise ValueError(f"the autopilot command does not start: {program}: not an executable file")
     if r.autopilot_config:

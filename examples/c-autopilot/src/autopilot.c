@@ -51,7 +51,7 @@ static void write_summary(const node *n, const char *path, const char *outcome) 
         return;
     fprintf(fh, "{\"outcome\": \"%s\", \"controller\": \"%s\", \"transport\": \"%s\", \"answered\": %lu, "
                 "\"clipped\": %lu, \"non_finite\": %lu, \"unfiltered\": %lu, \"failsafe_engaged\": %lu, "
-                "\"rejected\": %lu, \"param_sets\": %lu, \"param_refused\": %lu}\n",
+                "\"rejected\": %lu, \"parameter_sets\": %lu, \"parameter_sets_refused\": %lu}\n",
             outcome, n->ctl.kind_fuzzy ? "fuzzy" : "pd", n->wire.name, n->answered, n->clipped, n->non_finite,
             n->unfiltered, n->failsafe_engaged, n->rejected, n->gcs.accepted, n->gcs.refused);
     fclose(fh);
@@ -90,9 +90,13 @@ int main(int argc, char **argv) {
         } else if (strcmp(a, "--params") == 0) {
             if (params_load(&n.params, argv[++i], why, sizeof why) != 0) return usage(why);
         } else if (strcmp(a, "--set") == 0) {
-            char name[64];
-            double value;
-            if (sscanf(v, "%63[^=]=%lf", name, &value) != 2) return usage("--set: expected NAME=VALUE");
+            char name[64], rest[64], *end;
+            if (sscanf(v, "%63[^=]=%63s", name, rest) != 2) return usage("--set: expected NAME=VALUE");
+            double value = strtod(rest, &end);
+            if (*end != '\0') {
+                snprintf(why, sizeof why, "--set: %s: %s is not a number", name, rest);
+                return usage(why);
+            }
             if (params_set(&n.params, name, value, 1000.0, why, sizeof why) != 0) return usage(why);
             i++;
         } else if (strcmp(a, "--gcs") == 0) gcs_url = argv[++i];
@@ -118,8 +122,8 @@ int main(int argc, char **argv) {
     double start = monotonic_s();
     const char *outcome = "stopped";
     char text[160];
-    snprintf(text, sizeof text, "%s controller on %s, waiting for the plant", n.ctl.kind_fuzzy ? "fuzzy" : "pd",
-             n.wire.name);
+    snprintf(text, sizeof text, "%s controller on %s%s, waiting for the plant", n.ctl.kind_fuzzy ? "fuzzy" : "pd",
+             n.wire.name, n.wire.signed_link ? " (signed)" : "");
     node_say(&n, text);
     for (;;) {
         double now = monotonic_s();

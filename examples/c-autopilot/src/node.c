@@ -77,7 +77,7 @@ static void controller_retune(node *n) {
 static void report_changes(node *n, uint64_t seq) {
     char text[120];
     for (int i = 0; i < n->gcs.n_pending; i++) {
-        snprintf(text, sizeof text, "%s %.9g -> %.9g from state %llu", n->params.names[n->gcs.pending_index[i]],
+        snprintf(text, sizeof text, "%s %.9g -> %.9g from wire state %llu", n->params.names[n->gcs.pending_index[i]],
                  n->gcs.pending_old[i], n->gcs.pending_new[i], (unsigned long long)seq);
         node_say(n, text);
         if (n->wire.send_parameter != NULL)

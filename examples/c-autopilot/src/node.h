@@ -24,6 +24,7 @@ typedef struct {
     void (*send_parameter)(node *n, int index, double value); /* NULL: the wire has no frame for it */
     int (*receive)(node *n); /* what is waiting on fd, into node_on_*; 1: the run is over, exit */
     int fd;
+    int signed_link; /* MAVLink 2 signing on */
     void *state; /* the wire's own */
 } wire;
 

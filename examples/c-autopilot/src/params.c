@@ -193,9 +193,17 @@ int params_load(param_set *p, const char *path, char *why, size_t why_len) {
         char *hash = strchr(line, '#');
         if (hash != NULL)
             *hash = '\0';
-        int got = sscanf(line, "%63s %lf %7s", name, &value, extra);
+        char text[64];
+        int got = sscanf(line, "%63s %63s %7s", name, text, extra);
         if (got <= 0)
             continue;
+        char *end = text;
+        value = got >= 2 ? strtod(text, &end) : 0.0;
+        if (got == 2 && *end != '\0') {
+            snprintf(why, why_len, "%s line %d: %s: %s is not a number", path, lineno, name, text);
+            fclose(fh);
+            return -1;
+        }
         if (got != 2 || strlen(name) > RIG_PARAM_NAME_MAX) {
             snprintf(why, why_len, "%s line %d: expected NAME VALUE (a name of at most %d characters)", path, lineno,
                      RIG_PARAM_NAME_MAX);

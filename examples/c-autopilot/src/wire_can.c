@@ -6,6 +6,7 @@
 
 #include "wire_can.h"
 
+#include <errno.h>
 #include <linux/can.h>
 #include <linux/can/raw.h>
 #include <math.h>
@@ -323,6 +324,11 @@ int wire_can_open(node *n, const char *interface, const char *channel, char *why
         return -1;
     }
     int fd = socket(PF_CAN, SOCK_RAW, CAN_RAW);
+    if (fd < 0 && errno == EAFNOSUPPORT) {
+        snprintf(why, why_len, "this kernel has no SocketCAN (AF_CAN): run in the project's VM (tools/vcan-vm) or on "
+                 "a machine whose kernel has CAN");
+        return -1;
+    }
     struct ifreq ifr;
     memset(&ifr, 0, sizeof ifr);
     snprintf(ifr.ifr_name, sizeof ifr.ifr_name, "%s", channel);

@@ -287,6 +287,7 @@ int wire_mavlink_open(node *n, const char *url, int no_signing, const char *key_
     if (keyed) { /* the plant link only: a ground station's link stays unsigned, as MAVProxy's default */
         mavlink_status_t *rx[1] = {mavlink_get_channel_status(PLANT_CHANNEL)};
         signing_start(key, mavlink_get_channel_status(TX_CHANNEL), rx, 1);
+        n->wire.signed_link = 1;
     }
     n->wire.fd = socket(AF_INET, SOCK_DGRAM, 0);
     if (n->wire.fd < 0) {
