@@ -85,7 +85,7 @@ class FilterSection:
                 raise FilterError(f"{where} b, a: expected three finite numbers each (b0 b1 b2, a0 a1 a2)")
             if self.a[0] == 0.0:
                 raise FilterError(f"{where} a: a0 must not be 0")
-            if np.max(np.abs(np.roots(self.a)), initial=0.0) >= 1.0:
+            if largest_pole(self.a) >= 1.0:
                 raise FilterError(f"{where} a: the section's poles {np.roots(self.a)} are not inside the unit circle")
 
     def coefficients(self, rate_hz: float, where: str = "[filters]") -> tuple[float, float, float, float, float]:
@@ -111,6 +111,16 @@ class FilterSection:
             n = _bilinear2(num, k)
             d = _bilinear2(den, k)
         return (n[0] / d[0], n[1] / d[0], n[2] / d[0], d[1] / d[0], d[2] / d[0])
+
+
+def largest_pole(a: tuple[float, ...]) -> float:
+    """|z| of the larger root of a0 z^2 + a1 z + a2, in closed form: a pair on the unit circle is
+    exactly 1 (np.roots' eigenvalues gave 0.9999999999999999 for [1, 0.5, 1]). The C build's too."""
+    p, q = a[1] / a[0], a[2] / a[0]
+    disc = p * p - 4.0 * q
+    if disc < 0.0:
+        return math.sqrt(q)
+    return max(abs((-p + math.sqrt(disc)) / 2.0), abs((-p - math.sqrt(disc)) / 2.0))
 
 
 def _bilinear2(p: tuple[float, float, float], k: float) -> tuple[float, float, float]:

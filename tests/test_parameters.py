@@ -17,7 +17,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from autopilot.attitude import AutopilotConfig
 from autopilot.config import load_autopilot_config
-from autopilot.parameters import NAME_MAX_CHARS, ParameterError, ParameterSet
+from autopilot.parameters import NAME_MAX_CHARS, ParameterError, ParameterSet, params_text
 from hil.rig.parameter_client import ParameterClient, float32
 
 REPO = Path(__file__).resolve().parents[1]
@@ -55,10 +55,16 @@ def test_a_change_gives_the_configuration_with_it_and_a_refusal_changes_nothing(
 
 
 def gcs_autopilot(kind: str, c_autopilot: Path | None, gcs_port: int, plant_port: int,
-                  tmp_path: Path) -> tuple[subprocess.Popen, Path]:
+                  tmp_path: Path, config: Path | None = None) -> tuple[subprocess.Popen, Path]:
     summary = tmp_path / f"{kind}.json"
     common = ["--gcs", f"udpin:127.0.0.1:{gcs_port}", "--mavlink", f"udpout:127.0.0.1:{plant_port}",
               "--max-runtime-s", "30", "--summary-json", str(summary), "--quiet"]
+    if config is not None and kind == "c":
+        params = tmp_path / "config.params"
+        params.write_text(params_text(load_autopilot_config(str(config), "pd")), encoding="utf-8")
+        common += ["--params", str(params)]
+    elif config is not None:
+        common += ["--config", str(config)]
     argv = [str(c_autopilot), *common] if kind == "c" else \
         [sys.executable, "-m", "autopilot.cli", "--transport", "mavlink", *common]
     return subprocess.Popen(argv, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True), summary
@@ -100,6 +106,26 @@ def test_both_builds_answer_the_parameter_protocol(kind, c_autopilot, free_udp_p
     doc = json.loads(summary.read_text())
     sets, refused = doc["parameter_sets"], doc["parameter_sets_refused"]
     assert (sets, refused) == (1, 3)  # PD_KD out of range, FP1_KIND and NO_SUCH unknown
+
+
+@pytest.mark.parametrize("kind", ["python", "c"])
+def test_both_builds_refuse_the_filter_settings_the_python_table_refuses(kind, c_autopilot, free_udp_port, tmp_path):
+    from hil.rig.processes import free_udp_port as another_port
+
+    config = REPO / "autopilot" / "configs" / "pd-flexible-flight.toml"
+    proc, _ = gcs_autopilot(kind, c_autopilot, free_udp_port, another_port(), tmp_path, config)
+    client = ParameterClient("127.0.0.1", free_udp_port)
+    try:
+        wait_for_list(client)
+        for name, value in (("FP2_FREQ", 0.0), ("FP2_WIDTH", 0.0), ("FP1_ZERO", 0.0), ("FP2_DEPTH", -1.0),
+                            ("FP2_FREQ", 4000.0)):  # not positive, not >= 0, beyond Nyquist at 1 kHz
+            old = {"FP2_FREQ": 140.0, "FP2_WIDTH": float32(0.2), "FP1_ZERO": 35.0, "FP2_DEPTH": 30.0}[name]
+            assert client.set(name, value) == old, (name, value)
+        assert client.set("FP2_FREQ", 150.0) == 150.0
+    finally:
+        client.close()
+        proc.terminate()
+        proc.wait(10)
 
 
 def test_a_gcs_url_that_cannot_be_listened_on_is_one_line_and_exit_2(c_autopilot, free_udp_port):

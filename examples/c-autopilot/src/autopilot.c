@@ -154,7 +154,7 @@ int main(int argc, char **argv) {
         if (got <= 0)
             continue;
         if (n.gcs.fd > 0 && FD_ISSET(n.gcs.fd, &ready))
-            n.params_changed |= gcs_receive(&n.gcs, n.designed_rate_hz);
+            n.params_changed |= gcs_receive(&n.gcs, n.announced ? n.rate_hz : n.designed_rate_hz);
         if (FD_ISSET(n.wire.fd, &ready) && n.wire.receive(&n)) {
             outcome = "plant stopped";
             break;

@@ -78,7 +78,39 @@ static double largest_root(const double a[3]) {
     return r1 > r2 ? r1 : r2;
 }
 
+/* As FilterSection.check: the numbers each kind needs, positive (a notch's depth >= 0). */
+static int section_check(const filter_section *s, char *why, size_t why_len) {
+    const char *names[2] = {"frequency_rad_s", "width"};
+    double values[2] = {s->frequency_rad_s, s->width};
+    switch (s->kind) {
+    case RIG_FILTER_NOTCH:
+        if (!(isfinite(s->depth_db) && s->depth_db >= 0.0)) {
+            snprintf(why, why_len, "depth_db: must be a number >= 0, got %g", s->depth_db);
+            return -1;
+        }
+        break;
+    case RIG_FILTER_LOW_PASS:
+    case RIG_FILTER_ALL_PASS:
+        names[1] = "damping_ratio", values[1] = s->damping_ratio;
+        break;
+    case RIG_FILTER_LEAD_LAG:
+        names[0] = "zero_rad_s", values[0] = s->zero_rad_s, names[1] = "pole_rad_s", values[1] = s->pole_rad_s;
+        break;
+    default:
+        return 0;
+    }
+    for (int i = 0; i < 2; i++) {
+        if (!(isfinite(values[i]) && values[i] > 0.0)) {
+            snprintf(why, why_len, "%s: must be a positive number, got %g", names[i], values[i]);
+            return -1;
+        }
+    }
+    return 0;
+}
+
 int filter_coefficients(const filter_section *s, double rate_hz, double out[5], char *why, size_t why_len) {
+    if (section_check(s, why, why_len) != 0)
+        return -1;
     if (s->kind == RIG_FILTER_RAW) {
         if (s->a[0] == 0.0 || largest_root(s->a) >= 1.0) {
             snprintf(why, why_len, "a raw section's poles are not inside the unit circle");
@@ -136,7 +168,17 @@ int filter_coefficients(const filter_section *s, double rate_hz, double out[5], 
     return 0;
 }
 
+void filter_passes(channel_filter *f) {
+    static const double identity[5] = {1.0, 0.0, 0.0, 0.0, 0.0};
+    f->passes = 1;
+    for (int i = 0; i < f->n; i++)
+        for (int j = 0; j < 5; j++)
+            f->passes &= f->sos[i][j] == identity[j];
+}
+
 double filter_step(channel_filter *f, double x) {
+    if (f->passes)
+        return x; /* as the Python autopilot: an identity cascade leaves its states alone */
     for (int i = 0; i < f->n; i++) {
         const double *c = f->sos[i];
         double y = c[0] * x + f->state[i][0];

@@ -43,6 +43,7 @@ typedef struct {
 
 typedef struct {
     int n;
+    int passes; /* every section the identity: the input passes untouched, the states too */
     double sos[RIG_MAX_SECTIONS][5]; /* b0 b1 b2 a1 a2 (a0 = 1) */
     double state[RIG_MAX_SECTIONS][2];
 } channel_filter;
@@ -51,6 +52,7 @@ typedef struct {
  * Nyquist, an unstable raw section). */
 int filter_coefficients(const filter_section *s, double rate_hz, double out[5], char *why, size_t why_len);
 double filter_step(channel_filter *f, double x);   /* transposed direct form II, states in place */
+void filter_passes(channel_filter *f);             /* set f->passes from its coefficients */
 void filter_settle(channel_filter *f, double x);   /* the states of the steady state of input x */
 
 typedef struct {

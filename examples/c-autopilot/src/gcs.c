@@ -122,19 +122,20 @@ static int on_message(gcs_link *g, const mavlink_message_t *msg, double rate_hz)
         }
         double old = p->values[i];
         char why[240];
-        if (params_set(p, name, (double)s.param_value, rate_hz, why, sizeof why) != 0 ||
-            g->n_pending == GCS_MAX_PENDING) {
-            g->refused++;
-            fprintf(stderr, "c-autopilot: PARAM_SET refused: %s\n", why);
-            param_value(g, i, old);
-            return 0;
+        if (g->n_pending == GCS_MAX_PENDING) { /* checked before the value is taken: a refusal changes nothing */
+            snprintf(why, sizeof why, "%s: %d changes already wait for the next state", name, GCS_MAX_PENDING);
+        } else if (params_set(p, name, (double)s.param_value, rate_hz, why, sizeof why) == 0) {
+            g->accepted++;
+            g->pending_index[g->n_pending] = i;
+            g->pending_old[g->n_pending] = old;
+            g->pending_new[g->n_pending++] = p->values[i];
+            param_value(g, i, p->values[i]);
+            return 1;
         }
-        g->accepted++;
-        g->pending_index[g->n_pending] = i;
-        g->pending_old[g->n_pending] = old;
-        g->pending_new[g->n_pending++] = p->values[i];
-        param_value(g, i, p->values[i]);
-        return 1;
+        g->refused++;
+        fprintf(stderr, "c-autopilot: PARAM_SET refused: %s\n", why);
+        param_value(g, i, old);
+        return 0;
     }
     default:
         return 0;
@@ -142,7 +143,7 @@ static int on_message(gcs_link *g, const mavlink_message_t *msg, double rate_hz)
 }
 
 int gcs_receive(gcs_link *g, double rate_hz) {
-    uint8_t buf[2048];
+    static uint8_t buf[65536];
     struct sockaddr_in from;
     socklen_t from_len = sizeof from;
     ssize_t len = recvfrom(g->fd, buf, sizeof buf, 0, (struct sockaddr *)&from, &from_len);

@@ -7,7 +7,7 @@
 
 #include "params.h"
 
-#define GCS_MAX_PENDING 64
+#define GCS_MAX_PENDING 1024 /* changes accepted between two states (each reported to the plant) */
 
 typedef struct {
     int fd; /* 0: no ground station link */

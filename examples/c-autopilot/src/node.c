@@ -69,8 +69,10 @@ static void controller_retune(node *n) {
         config_design(&config, n->designed_rate_hz, designed, why, sizeof why) != 0)
         return; /* params_set checked it: cannot happen */
     c->config = config;
-    for (int ch = 0; ch < 3; ch++)
+    for (int ch = 0; ch < 3; ch++) {
         memcpy(c->filters[ch].sos, designed[ch].sos, sizeof designed[ch].sos);
+        c->filters[ch].passes = designed[ch].passes;
+    }
 }
 
 /* With a ground station: each change reported to the plant just before the first answer it acts on. */

@@ -129,6 +129,7 @@ int config_design(const controller_config *c, double rate_hz, channel_filter out
                 return -1;
             }
         }
+        filter_passes(&out[ch]);
     }
     return 0;
 }

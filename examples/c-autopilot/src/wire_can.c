@@ -99,7 +99,6 @@ static void send_frame(node *n, uint32_t id, uint8_t data[8]) {
     f.can_id = id;
     f.can_dlc = 8;
     memcpy(f.data, data, 8);
-    n->tx++;
     (void)write(n->wire.fd, &f, sizeof f);
 }
 
@@ -109,6 +108,7 @@ static void send_heartbeat(node *n, int mode, int health) {
     s.health = (uint8_t)health;
     uint8_t data[8];
     hil_ap_status_pack(data, &s, sizeof data);
+    n->tx++; /* messages, as the Python link counts them (a command is two frames) */
     send_frame(n, HIL_AP_STATUS_FRAME_ID, data);
 }
 
@@ -119,6 +119,7 @@ static void send_counters(node *n) {
     c.rejected_count = (uint16_t)n->rejected;
     uint8_t data[8];
     hil_ap_counters_pack(data, &c, sizeof data);
+    n->tx++;
     send_frame(n, HIL_AP_COUNTERS_FRAME_ID, data);
 }
 
@@ -167,6 +168,7 @@ static void send_command(node *n, uint64_t seq, uint64_t time_us, const double d
     b.compute_time = hil_ap_swing_b_compute_time_encode(compute);
     uint8_t data[8];
     hil_ap_swing_a_pack(data, &a, sizeof data);
+    n->tx++;
     send_frame(n, HIL_AP_SWING_A_FRAME_ID, data);
     hil_ap_swing_b_pack(data, &b, sizeof data);
     send_frame(n, HIL_AP_SWING_B_FRAME_ID, data);
@@ -232,11 +234,10 @@ static int on_status(node *n, const uint8_t data[8]) {
     hil_plant_status_unpack(&s, data, 8);
     double full_scale = hil_plant_status_swing_full_scale_decode(s.swing_full_scale);
     if (s.mode > RIG_MODE_STOPPED || s.health > RIG_HEALTH_FAULT || s.rate_hz < 1 || !isfinite(full_scale) ||
-        !(full_scale > 0.0) || full_scale > 1e6) {
+        full_scale < 0.0 || full_scale > 1e6) { /* beyond the DBC's ranges */
         n->rejected++;
         return 0;
     }
-    n->rx++;
     if (s.mode == RIG_MODE_INIT || s.mode == RIG_MODE_WAITING || s.mode == RIG_MODE_STOPPED) {
         /* No run going on: the next run's samples count from 0 again, and a plant that said it
          * stops restarts its alive counters (its status frame's own check is kept otherwise). */
@@ -246,6 +247,11 @@ static int on_status(node *n, const uint8_t data[8]) {
         if (s.mode != RIG_MODE_STOPPED)
             w->rx[HIL_PLANT_STATUS_FRAME_ID] = status;
     }
+    if (!(full_scale > 0.0)) { /* refused after the run boundary is taken, as the Python codec does */
+        n->rejected++;
+        return 0;
+    }
+    n->rx += 2; /* a heartbeat and an announcement, as the Python link counts them */
     if (node_on_plant_mode(n, s.mode))
         return 1;
     node_on_announcement(n, full_scale, hil_plant_status_rate_hz_decode(s.rate_hz));

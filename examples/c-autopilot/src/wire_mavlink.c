@@ -16,7 +16,7 @@
 #include "common/mavlink.h"
 #include "signing.h"
 
-#define MAX_STREAMS 32
+#define MAX_STREAMS 256 /* as protocols/mavlink_codec.py: a flood of forged senders stays bounded */
 #define PLANT_CHANNEL MAVLINK_COMM_0
 #define TX_CHANNEL MAVLINK_COMM_1
 
@@ -175,9 +175,31 @@ static void on_state(node *n, const mavlink_message_t *msg) {
         n->rejected++;
         return;
     }
+    double seq = nearbyint((double)s.time_usec * n->rate_hz / 1e6);
+    if (!(seq < 9.2e18)) { /* an absurd announced rate: no sample index this build can hold */
+        n->rejected++;
+        return;
+    }
     n->rx++;
     double angles[3] = {theta, psi, phi}; /* the channels' order: pitch, yaw, roll */
-    node_on_state(n, (uint64_t)nearbyint((double)s.time_usec * n->rate_hz / 1e6), s.time_usec, angles);
+    node_on_state(n, (uint64_t)seq, s.time_usec, angles);
+}
+
+static int used(const mavlink_message_t *msg) {
+    switch (msg->msgid) {
+    case MAVLINK_MSG_ID_HIL_STATE_QUATERNION:
+    case MAVLINK_MSG_ID_SET_ATTITUDE_TARGET:
+    case MAVLINK_MSG_ID_HEARTBEAT:
+    case MAVLINK_MSG_ID_SYS_STATUS:
+        return 1;
+    case MAVLINK_MSG_ID_DEBUG_VECT: {
+        char name[10];
+        mavlink_msg_debug_vect_get_name(msg, name);
+        return strncmp(name, RIG_ANNOUNCE_NAME, sizeof name) == 0;
+    }
+    default:
+        return 0;
+    }
 }
 
 /* 1: the plant said the run is over and this process should exit. */
@@ -188,6 +210,8 @@ static int on_message(node *n, const mavlink_message_t *msg, const struct sockad
     }
     if (msg->msgid == MAVLINK_MSG_ID_HEARTBEAT && mavlink_msg_heartbeat_get_type(msg) != MAV_TYPE_ROCKET)
         return 0; /* not a plant's: ignored */
+    if (!used(msg))
+        return 0; /* valid traffic this autopilot does not use, from anyone: ignored, not refused */
     if (!admitted(msg, from)) {
         n->rejected++; /* unexpected_sender */
         return 0;
@@ -241,12 +265,14 @@ static int on_message(node *n, const mavlink_message_t *msg, const struct sockad
 }
 
 static int receive(node *n) {
-    uint8_t buf[2048];
+    static uint8_t buf[65536];
     struct sockaddr_in from;
     socklen_t from_len = sizeof from;
     ssize_t len = recvfrom(n->wire.fd, buf, sizeof buf, 0, (struct sockaddr *)&from, &from_len);
     if (len <= 0)
         return 0;
+    if (buf[0] != MAVLINK_STX && buf[0] != MAVLINK_STX_MAVLINK1)
+        n->rejected++; /* garbage before (or instead of) a packet */
     mavlink_message_t msg;
     mavlink_status_t status;
     int stop = 0;
