@@ -7,9 +7,10 @@ CC     ?= cc
 BUILD  := build
 # -ffp-contract=off: no fused multiply-add, so every operation rounds as Python's does.
 CFLAGS ?= -std=c99 -O2 -Wall -Wextra -Wpedantic -Werror -ffp-contract=off
-SRC    := src/autopilot.c src/node.c src/wire_mavlink.c src/wire_can.c src/control.c src/params.c src/gcs.c \
-          src/signing.c
-HEADERS := src/node.h src/wire_mavlink.h src/wire_can.h src/control.h src/params.h src/gcs.h src/signing.h
+SRC    := src/autopilot.c src/node.c src/wire_mavlink.c src/wire_can.c src/counter.c src/control.c src/params.c \
+          src/gcs.c src/signing.c
+HEADERS := src/node.h src/wire_mavlink.h src/wire_can.h src/counter.h src/control.h src/params.h src/gcs.h \
+           src/signing.h
 
 .PHONY: all clean
 

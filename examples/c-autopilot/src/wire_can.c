@@ -17,17 +17,13 @@
 #include <sys/socket.h>
 #include <unistd.h>
 
+#include "counter.h"
 #include "hil.h"
 
 #define COUNTER_MODULUS 16
 #define MAX_COUNTER_JUMP 7
 #define N_IDS 0x200 /* every id of the DBC is below */
 #define SEQ_MODULUS 256
-
-typedef struct { /* the alive counter of one frame id (protocols/e2e.py CounterCheck) */
-    int has_last, has_run, run_length;
-    uint8_t last, run_last;
-} counter_check;
 
 enum { ATTITUDE = 1, ROLL = 2, RATES = 4, ALL_STATE_FRAMES = 7 };
 
@@ -62,30 +58,6 @@ static uint8_t frame_crc(uint32_t id, const uint8_t data[8]) {
     uint8_t buf[9] = {(uint8_t)(id & 0xFF), (uint8_t)((id >> 8) & 0xFF)};
     memcpy(buf + 2, data + 1, 7);
     return crc8_autosar(buf, 9);
-}
-
-/* (1: accepted) the alive counter's check: a jump of 1-7 accepted, 0 and 8-15 refused; a sender
- * is followed after three refused frames in a row whose counters advance by one. */
-static int counter_ok(counter_check *c, uint8_t counter) {
-    if (!c->has_last) {
-        c->has_last = 1, c->last = counter;
-        return 1;
-    }
-    int delta = (counter - c->last + COUNTER_MODULUS) % COUNTER_MODULUS;
-    if (delta >= 1 && delta <= MAX_COUNTER_JUMP) {
-        c->last = counter, c->run_length = 0;
-        return 1;
-    }
-    if (c->has_run && c->run_length && (counter - c->run_last + COUNTER_MODULUS) % COUNTER_MODULUS == 1)
-        c->run_length++;
-    else
-        c->run_length = 1;
-    c->has_run = 1, c->run_last = counter;
-    if (c->run_length >= RIG_SEQUENCE_RESYNC_AFTER) {
-        c->last = counter, c->run_length = 0;
-        return 1;
-    }
-    return 0;
 }
 
 static void send_frame(node *n, uint32_t id, uint8_t data[8]) {
@@ -278,7 +250,9 @@ static int receive(node *n) {
     int known = id == HIL_PLANT_ATTITUDE_FRAME_ID || id == HIL_PLANT_ROLL_FRAME_ID || id == HIL_PLANT_RATES_FRAME_ID ||
                 id == HIL_PLANT_GUIDANCE_FRAME_ID || id == HIL_PLANT_STATUS_FRAME_ID ||
                 id == HIL_PLANT_COUNTERS_FRAME_ID;
-    if (!known || f.can_dlc != 8 || f.data[0] != frame_crc(id, f.data) || !counter_ok(&w->rx[id], f.data[1] & 0x0F)) {
+    counter_check *alive = &w->rx[id];
+    alive->modulus = COUNTER_MODULUS, alive->max_jump = MAX_COUNTER_JUMP;
+    if (!known || f.can_dlc != 8 || f.data[0] != frame_crc(id, f.data) || !counter_ok(alive, f.data[1] & 0x0F)) {
         n->rejected++; /* unknown_id, unexpected_sender (an id this node sends), wrong_length, bad_crc, counter */
         return 0;
     }

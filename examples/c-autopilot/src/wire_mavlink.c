@@ -14,6 +14,7 @@
 #include <unistd.h>
 
 #include "common/mavlink.h"
+#include "counter.h"
 #include "signing.h"
 
 #define MAX_STREAMS 256 /* as protocols/mavlink_codec.py: a flood of forged senders stays bounded */
@@ -23,8 +24,7 @@
 typedef struct { /* one sender's packet sequence, per (system, component, address) */
     uint8_t system_id, component_id;
     struct sockaddr_in from;
-    int has_last, run_length, has_run;
-    uint8_t last, run_last;
+    counter_check check;
 } stream;
 
 typedef struct {
@@ -128,27 +128,9 @@ static int sequence_ok(const mavlink_message_t *msg, const struct sockaddr_in *f
         st = &w->streams[w->n_streams++];
         memset(st, 0, sizeof *st);
         st->system_id = msg->sysid, st->component_id = msg->compid, st->from = *from;
+        st->check.modulus = 256, st->check.max_jump = 128;
     }
-    uint8_t seq = msg->seq;
-    if (!st->has_last) {
-        st->has_last = 1, st->last = seq;
-        return 1;
-    }
-    uint8_t delta = (uint8_t)(seq - st->last);
-    if (delta >= 1 && delta <= 128) {
-        st->last = seq, st->run_length = 0;
-        return 1;
-    }
-    if (st->has_run && st->run_length && (uint8_t)(seq - st->run_last) == 1)
-        st->run_length++;
-    else
-        st->run_length = 1;
-    st->has_run = 1, st->run_last = seq;
-    if (st->run_length >= RIG_SEQUENCE_RESYNC_AFTER) {
-        st->last = seq, st->run_length = 0;
-        return 1;
-    }
-    return 0;
+    return counter_ok(&st->check, msg->seq);
 }
 
 /* Who may be obeyed: the first plant heartbeat from the address this end sends to binds. */
