@@ -47,7 +47,7 @@ class ActuatorConfig:
 
     @property
     def is_paper(self) -> bool:
-        """Nothing but the position limit: the paper's actuator, on the exact old path."""
+        """Nothing but the position limit: the paper's actuator (the plant takes its short path)."""
         return self.servo == "ideal" and self.rate_limit_rad_s is None and self.dead_band_rad == 0.0 \
             and self.delay_periods == 0
 

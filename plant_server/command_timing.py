@@ -21,7 +21,7 @@ import numpy as np
 
 from plant_server.vehicle import Command
 
-COMMAND_TIMINGS = ("arrival", "deadline")  # realtime: act at arrival (default), or today's deadline rule
+COMMAND_TIMINGS = ("arrival", "deadline")  # realtime: act at arrival (default), or over the period after the deadline
 
 
 @dataclass(frozen=True)

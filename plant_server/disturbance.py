@@ -51,9 +51,6 @@ class AxisDisturbance:
     def numbers(self) -> tuple[float, ...]:
         return tuple(float(getattr(self, name)) for name in AXIS_FIELDS)
 
-    def deterministic(self, t_s: float) -> float:
-        return axis_deterministic(t_s, self.numbers, 0)
-
 
 @kernel
 def axis_deterministic(t_s: float, d: tuple[float, ...], o: int) -> float:

@@ -23,7 +23,7 @@ from plant_server.schedule import scheduled_coefficients
 from plant_server.vehicle import Command, State, shifted, vehicle_rhs, vehicle_rk4
 from rig_support.jit import compiled, kernel
 
-IDEAL, FIRST_ORDER, SECOND_ORDER = 0, 1, 2  # SERVO_KINDS' indices
+IDEAL, FIRST_ORDER, SECOND_ORDER = 0, 1, 2  # SERVO_KINDS' indices (tests/test_kernels.py holds them to it)
 NONE = (0.0, 0.0, 0.0)
 
 

@@ -279,7 +279,8 @@ def test_random_units_never_raise(data):
 def test_random_frames_never_raise(can_id, data, dlc):
     raw = CAN_FRAME.pack(can_id, dlc, data.ljust(8, b"\0"))
     for codec in (plant(), autopilot()):
-        codec.decode(raw)
+        items = codec.decode(raw)  # never raises; a first frame of a sample may make nothing yet
+        assert all(isinstance(i, (Rejection, Ignored)) or hasattr(i, "__dataclass_fields__") for i in items)
 
 
 def test_bus_config_follows_python_can(monkeypatch):

@@ -272,3 +272,30 @@ def test_the_autopilot_runs_without_numba_or_the_plant_with_the_same_commands(tm
         ap = AttitudeAutopilot(AutopilotConfig(kind))
         here = [list(ap((1.0, 0.2, -0.1), (0.01 * k, 0.002 * k, -0.001 * k), 1e-3)) for k in range(50)]
         assert doc["out"][kind] == here  # bit for bit (JSON keeps a float's repr)
+
+
+def test_every_file_with_a_kernel_is_in_the_cache_key():
+    """KERNEL_FILES keys the compiled cache: a kernel file left out of it would be served stale after
+    an edit (the bug the hash-keyed cache fixed), so every file that defines one must be listed."""
+    import re
+
+    from rig_support.jit import KERNEL_FILES, ROOT
+
+    decorated = re.compile(r"^@(kernel|compiled)\b", re.M)
+    found = set()
+    for path in ROOT.rglob("*.py"):
+        rel = path.relative_to(ROOT).as_posix()
+        if rel.startswith((".venv/", "tests/", "tools/", "out/", "examples/")):
+            continue
+        if decorated.search(path.read_text(encoding="utf-8")):
+            found.add(rel)
+    assert found, "no kernel found: the pattern is wrong"
+    assert found <= set(KERNEL_FILES), f"kernels in files KERNEL_FILES leaves out: {sorted(found - set(KERNEL_FILES))}"
+
+
+def test_the_kernels_servo_numbers_are_the_actuators_servo_kinds():
+    from plant_server.actuator import SERVO_KINDS
+    from plant_server.period import FIRST_ORDER, IDEAL, SECOND_ORDER
+
+    kinds = ("ideal", "first_order", "second_order")
+    assert [SERVO_KINDS.index(k) for k in kinds] == [IDEAL, FIRST_ORDER, SECOND_ORDER]
