@@ -18,6 +18,7 @@ import contextlib
 import socket
 import time
 from dataclasses import dataclass
+from typing import TextIO
 
 from pymavlink.dialects.v20 import common as mavlink2
 
@@ -50,7 +51,7 @@ def _address(url: str) -> tuple[str, int]:
 
 
 class ParameterServer:
-    def __init__(self, url: str, parameters: ParameterSet, log: object | None = None) -> None:
+    def __init__(self, url: str, parameters: ParameterSet, log: TextIO | None = None) -> None:
         self.url = url
         self.parameters = parameters
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -117,7 +118,7 @@ class ParameterServer:
 
     def _say(self, text: str) -> None:
         if self.log is not None:
-            print(f"autopilot: {text}", file=self.log, flush=True)  # type: ignore[call-overload]
+            print(f"autopilot: {text}", file=self.log, flush=True)
 
     def _on(self, m: mavlink2.MAVLink_message) -> ParameterChange | None:
         kind = m.get_type()

@@ -352,7 +352,9 @@ class PlantServer:
         if old is None:
             if len(self._parameters) == p.count and not self._parameters_recorded:
                 self._parameters_recorded = True
-                self._event("autopilot_parameters", detail=f"{p.count} parameters reported", values=self._parameters)
+                # A copy: the recorder may hold the event in its backlog while later changes arrive.
+                self._event("autopilot_parameters", detail=f"{p.count} parameters reported",
+                            values=dict(self._parameters))
         elif p.value != old:
             self._parameter_changes.append((p.name, old, p.value))
 
