@@ -311,7 +311,8 @@ def cmd_conformance(args: argparse.Namespace) -> int:
         except ValueError as exc:
             print(f"hil conformance: {exc}", file=sys.stderr)
             return EXIT_USAGE
-    return _check_a_build("conformance", args, lambda: run_conformance(args.autopilot, args.port, wire),
+    return _check_a_build("conformance", args,
+                          lambda: run_conformance(args.autopilot, args.port, wire, args.lockstep_states),
                           format_conformance)
 
 
@@ -649,6 +650,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "and signing that CAN does not have")
     p.add_argument("--can-interface", help="CAN: python-can interface (default socketcan)")
     p.add_argument("--can-channel", help="CAN: channel (default vcan0)")
+    p.add_argument("--lockstep-states", type=positive_int, default=1000, metavar="N",
+                   help="states of the every-state clause (default 1000; fewer on a slow, emulated machine)")
     p.add_argument("--port", type=port_number, default=14580, help="UDP port on 127.0.0.1 (default 14580)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_conformance)

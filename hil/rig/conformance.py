@@ -74,8 +74,9 @@ class Wire:
 class _Plant:
     """The rig's side: a plant link, the states it sent, the answers it got."""
 
-    def __init__(self, wire: Wire, signing_key: bytes | None = None) -> None:
+    def __init__(self, wire: Wire, signing_key: bytes | None = None, lockstep_states: int = LOCKSTEP_STATES) -> None:
         self.wire = wire
+        self.lockstep_states = lockstep_states
         self.port = wire.port
         self.signing_key = signing_key
         self.link = self._open()
@@ -189,11 +190,12 @@ def _announce(plant: _Plant, full_scale_rad: float = FULL_SCALE_RAD) -> None:
 
 
 def _every_state(_build: ForeignAutopilot, plant: _Plant) -> Clause:
-    name = f"answers every state once, echoing its time ({LOCKSTEP_STATES} at {RATE_HZ:g} Hz lockstep)"
+    n = plant.lockstep_states
+    name = f"answers every state once, echoing its time ({n} at {RATE_HZ:g} Hz lockstep)"
     _announce(plant)
     latencies, missing, wrong = [], [], 0
     first = plant.seq
-    for k in range(first, first + LOCKSTEP_STATES):
+    for k in range(first, first + n):
         cmd = plant.exchange(k)
         if cmd is None:
             missing.append(k)
@@ -202,7 +204,7 @@ def _every_state(_build: ForeignAutopilot, plant: _Plant) -> Clause:
             continue
         latencies.append(plant.last_latency_ns)
         wrong += cmd.state_time_us != round(k * 1e6 / RATE_HZ)
-    plant.seq = first + LOCKSTEP_STATES
+    plant.seq = first + n
     extra = plant.answers(QUIET_S)  # anything answered twice arrives now at the latest
     lat = np.array(latencies) / 1e3 if latencies else np.array([math.inf])
     p50, p99, pmax = np.percentile(lat, 50), np.percentile(lat, 99), lat.max()
@@ -455,11 +457,12 @@ CAN_CLAUSES: tuple[Callable[[ForeignAutopilot, _Plant], Clause], ...] = (
     _stops)
 
 
-def run_conformance(command: str, port: int, wire: Wire | None = None) -> Conformance:
+def run_conformance(command: str, port: int, wire: Wire | None = None,
+                    lockstep_states: int = LOCKSTEP_STATES) -> Conformance:
     """Every clause on one process of the build (ForeignStartError if it does not start)."""
     wire = wire or Wire("mavlink", port)
     result = Conformance()
-    plant = _Plant(wire)
+    plant = _Plant(wire, lockstep_states=lockstep_states)
     build = start_autopilot(command, port, link_args=wire.autopilot_link_args())
     try:
         for clause in CAN_CLAUSES if plant.on_can else CLAUSES:

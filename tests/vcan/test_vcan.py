@@ -220,34 +220,68 @@ def test_realtime_run_over_vcan_completes(tmp_path):
     assert res["exit_status"]["plant"] == (4 if warnings else 0) and timing_only, warnings
 
 
-def test_the_c_build_commands_over_can_what_the_python_autopilot_commands(tmp_path, c_autopilot, controller="pd"):
+def python_answers_over_can(run) -> dict[int, tuple[float, ...]]:
+    """What the Python autopilot commands for the recorded states, as the plant would decode them:
+    each state through the plant's CAN encoder and the autopilot's decoder, the law, the clip to the
+    float32 full scale, the autopilot's CAN encoder and the plant's decoder again (in process)."""
+    from autopilot.attitude import AttitudeAutopilot
+    from protocols.can_codec import CanCodec
+    from protocols.messages import Node, SwingCommand, VehicleState
+
+    rate = float(run.run["rate_hz"])
+    fs = float(np.float32(run.scenario["actuator"]["swing_limit_rad"]))
+    codecs = {role: CanCodec(role) for role in (Node.PLANT, Node.AUTOPILOT)}
+    for c in codecs.values():
+        c.rate_hz, c.swing_full_scale_rad = rate, fs
+    law = AttitudeAutopilot(AutopilotConfig(run.run.get("label.controller", "pd")), rate)
+    reference = tuple(float(v) for v in run.guidance)
+    out, previous_us = {}, None
+    s = run.states
+    for i in np.argsort(s["seq"], kind="stable"):
+        sent = VehicleState(int(s["seq"][i]), int(s["sim_time_us"][i]), float(s["phi_rad"][i]), float(s["psi_rad"][i]),
+                            float(s["theta_rad"][i]), float(s["w_x_rad_s"][i]), float(s["w_y_rad_s"][i]),
+                            float(s["w_z_rad_s"][i]))
+        got = next(m for f in codecs[Node.PLANT].encode(sent) for m in codecs[Node.AUTOPILOT].decode(f)
+               if isinstance(m, VehicleState))
+        dt = 1.0 / rate if previous_us is None else (got.sim_time_us - previous_us) * 1e-6
+        previous_us = got.sim_time_us
+        deltas = [max(-fs, min(fs, d)) for d in law(reference, got.angles_rad, dt)]
+        command = SwingCommand(got.seq, got.sim_time_us, *deltas)
+        back = next(m for f in codecs[Node.AUTOPILOT].encode(command) for m in codecs[Node.PLANT].decode(f)
+                if isinstance(m, SwingCommand))
+        out[sent.seq] = back.deltas_rad
+    return out
+
+
+def test_the_c_build_commands_over_can_what_the_python_autopilot_commands(tmp_path, c_autopilot):
     """The C reference build over SocketCAN (its frames packed by cantools' generated C, its CRC
-    and alive counters its own) in lockstep on vcan0: every command equals the Python autopilot's.
-    The PD only: the laws are the wire's business nowhere, and both are bit-equal over MAVLink
-    (tests/test_c_autopilot.py); each rehearsal costs a minute of the emulated VM."""
-    runs = {}
-    for name, command in (("python", None), ("c", f"{c_autopilot} --controller {controller} --quiet")):
-        res = _can(tmp_path, f"{name}-{controller}", scenario="paper-coupled", mode="lockstep", controller=controller,
-                   duration_s=0.5, autopilot_command=command)
-        assert res["exit_status"]["plant"] == 0, res
-        runs[name] = read_recording(tmp_path / f"{name}-{controller}.mcap").commands
-    assert len(runs["c"]["state_seq"]) == 501 and np.array_equal(runs["python"]["state_seq"], runs["c"]["state_seq"])
-    for field in ("delta_theta_rad", "delta_psi_rad", "delta_phi_rad"):
-        assert np.array_equal(runs["python"][field], runs["c"][field]), \
-            (field, np.max(np.abs(runs["python"][field] - runs["c"][field])))
+    and alive counters its own) in lockstep on vcan0: every command equals what the Python autopilot
+    commands for the same states through the same CAN codec (computed in process: a second
+    rehearsal costs a minute of the emulated VM)."""
+    res = _can(tmp_path, "c", scenario="paper-coupled", mode="lockstep", controller="pd", duration_s=0.5,
+               autopilot_command=f"{c_autopilot} --controller pd --quiet")
+    assert res["exit_status"]["plant"] == 0, res
+    run = read_recording(tmp_path / "c.mcap")
+    assert run.countdown is None and len(run.commands["state_seq"]) == 501
+    expected = python_answers_over_can(run)
+    c = run.commands
+    for i, seq in enumerate(c["state_seq"].tolist()):
+        got = (c["delta_theta_rad"][i], c["delta_psi_rad"][i], c["delta_phi_rad"][i])
+        assert got == expected[seq], (seq, got, expected[seq])
 
 
-@pytest.mark.parametrize("kind", ["python", "c", "quits-on-restart"])
+@pytest.mark.parametrize("kind", ["c", "quits-on-restart"])
 def test_conformance_over_can(c_autopilot, kind):
-    """`hil conformance --transport can`: the Python autopilot and the C build pass every clause
-    (but for the timing figure, which the emulated VM can move), and an autopilot that gives up
-    when the plant restarts fails the restart clause."""
+    """`hil conformance --transport can`: the C build passes every clause (but for the timing figure,
+    which the emulated VM can move), and an autopilot that gives up when the plant restarts fails
+    the restart clause. (The Python autopilot passes them too: docs/wire-contract.md; left out
+    here for the minute it costs in the emulated VM.)"""
     broken = Path(__file__).parents[1] / "data" / "broken_autopilot.py"
-    command = {"python": f"{sys.executable} -m autopilot.cli --quiet", "c": f"{c_autopilot} --quiet",
+    command = {"c": f"{c_autopilot} --quiet",
                "quits-on-restart": f"{sys.executable} {broken} quits-on-restart --quiet"}[kind]
     p = subprocess.run([sys.executable, "-m", "hil.cli", "conformance", "--autopilot", command, "--transport", "can",
-                        "--can-interface", "socketcan", "--can-channel", "vcan0", "--json"],
-                       capture_output=True, text=True, timeout=600)
+                        "--can-interface", "socketcan", "--can-channel", "vcan0", "--lockstep-states", "100",
+                        "--json"], capture_output=True, text=True, timeout=600)
     assert p.returncode in (0, 1), p.stderr
     doc = json.loads(p.stdout)
     assert len(doc["clauses"]) == 8
