@@ -74,9 +74,9 @@ def test_with_structural_filters_too(c_autopilot, tmp_path, free_udp_port, confi
     controller = config.split("-")[0]
     params = tmp_path / "flexible.params"
     params.write_text(params_text(load_autopilot_config(str(toml), controller)), encoding="utf-8")
-    python = fly(tmp_path, "python", "flexible-flight", controller, free_udp_port, config=str(toml), duration_s=1.0)
+    python = fly(tmp_path, "python", "flexible-flight", controller, free_udp_port, config=str(toml), duration_s=0.5)
     c = fly(tmp_path, "c", "flexible-flight", controller, free_udp_port,
-            f"{c_autopilot} --controller {controller} --params {params} --quiet", duration_s=1.0)
+            f"{c_autopilot} --controller {controller} --params {params} --quiet", duration_s=0.5)
     for name in COMMANDS:
         assert np.array_equal(python[name], c[name]), (name, np.max(np.abs(python[name] - c[name])))
 

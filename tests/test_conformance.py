@@ -48,9 +48,14 @@ def test_the_python_autopilot_passes_every_clause(free_udp_port):
     ("allow-unsigned", "with a key, signs what it sends and refuses unsigned input"),
 ])
 def test_a_broken_autopilot_fails_the_clause_it_breaks(free_udp_port, kind, clause):
+    from hil.rig.conformance import run_conformance
+
     command = f"{AUTOPILOT} --{kind}" if kind in ("keep-running", "allow-unsigned") else f"{BROKEN} {kind} --quiet"
-    status, doc = conformance(command, free_udp_port)
-    assert status == 1
+    # In process, with 100 states in the every-state clause and the signing clause's second process
+    # only where signing is what is broken: the same clauses, a third of the time.
+    doc = run_conformance(command, free_udp_port, lockstep_states=100,
+                          signing_clause=clause.startswith("with a key")).as_dict()
+    assert not doc["passed"]
     failed = [c["clause"] for c in doc["clauses"] if not c["passed"]]
     assert any(name.startswith(clause) for name in failed), doc
 

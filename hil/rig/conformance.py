@@ -102,11 +102,18 @@ class _Plant:
         return self.link.codec.deflection_step_rad if self.on_can else full_scale_rad * 2.0**-23
 
     def restart(self) -> None:
-        """As a plant process that died and was started again: a new socket on the same port,
-        its packet sequence from 0, its states from 0, no peer bound yet."""
-        self.link.close()
+        """As a plant process that died and was started again: a new socket on the same port, its
+        states from 0, no peer bound yet, and its packet sequence (CAN: alive counters) started
+        behind the old one's, so that following it takes the receiver's resync whatever the count
+        had reached (a process restarts its sequence anywhere: pymavlink's at 0)."""
+        old = self.link
+        old.close()
         self.link = self._open()
         self.seq = 0
+        if self.on_can:
+            self.link.codec._tx_counter = {i: (c - 8) % 16 for i, c in old.codec._tx_counter.items()}
+        else:
+            self.link.codec._encoder.seq = (old.codec._encoder.seq - 100) % 256
 
     def state(self, seq: int, theta_rad: float = 0.0) -> VehicleState:
         return VehicleState(seq, round(seq * 1e6 / RATE_HZ), 0.0, 0.0, theta_rad, 0.0, 0.0, 0.0)
@@ -458,8 +465,9 @@ CAN_CLAUSES: tuple[Callable[[ForeignAutopilot, _Plant], Clause], ...] = (
 
 
 def run_conformance(command: str, port: int, wire: Wire | None = None,
-                    lockstep_states: int = LOCKSTEP_STATES) -> Conformance:
-    """Every clause on one process of the build (ForeignStartError if it does not start)."""
+                    lockstep_states: int = LOCKSTEP_STATES, signing_clause: bool = True) -> Conformance:
+    """Every clause on one process of the build (ForeignStartError if it does not start); the
+    signing clause on a second one (MAVLink; `signing_clause` False leaves it out)."""
     wire = wire or Wire("mavlink", port)
     result = Conformance()
     plant = _Plant(wire, lockstep_states=lockstep_states)
@@ -473,7 +481,7 @@ def run_conformance(command: str, port: int, wire: Wire | None = None,
     finally:
         build.stop()
         plant.link.close()
-    if not plant.on_can and result.clauses[-1:] and result.clauses[0].passed:
+    if signing_clause and not plant.on_can and result.clauses[-1:] and result.clauses[0].passed:
         result.clauses.append(_signing(command, port))
     return result
 
