@@ -72,7 +72,7 @@ class Rehearsal:
     rt: RtPlan | None = None  # SCHED_FIFO, CPU placement and frozen GC for every process
     autopilot_config: str | None = None  # the autopilot's TOML ([pd], [fuzzy]); recorded for replays
     # Another build instead of the Python autopilot (hil/rig/foreign.py: {url} or {port} replaced, else
-    # the Python autopilot's link flags appended); MAVLink only.
+    # the rehearsal's link flags appended: MAVLink's URL, or CAN's --transport can flags).
     autopilot_command: str | None = None
     command_timing: str = "arrival"  # realtime: when a command acts (plant-server --command-timing)
     # Share of the delay margin the actuation delay may use: the timing budget (hil margins),
@@ -135,14 +135,14 @@ def run_rehearsal(r: Rehearsal) -> dict[str, Any]:
 
         refuse_missing_socketcan(r.can_interface)
     config_label: list[str] = []
+    foreign_argv = _foreign_argv(r) if r.autopilot_command is not None else []
     if r.autopilot_command is not None:
         if r.autopilot_config:
             raise ValueError("--config configures the Python autopilot: give the build its own (the C build: "
                              "--params FILE, from `autopilot params --config FILE`)")
         config_label = ["--label", f"autopilot_command={r.autopilot_command}"]
-        argv = _foreign_argv(r)
-        program = argv[0]
-        told = [argv[i + 1] for i, a in enumerate(argv[:-1]) if a == "--controller"]
+        program = foreign_argv[0]
+        told = [foreign_argv[i + 1] for i, a in enumerate(foreign_argv[:-1]) if a == "--controller"]
         if told and told[-1] != r.controller:
             # The recording's controller label is what review's re-flight and the explanation fly.
             raise ValueError(f"--autopilot-command runs --controller {told[-1]} but the rehearsal is --controller "
@@ -172,7 +172,7 @@ def run_rehearsal(r: Rehearsal) -> dict[str, Any]:
             *(["--quiet"] if r.quiet else []), *(r.rt.plant_args() if r.rt else []),
             "--wait-s", str(AUTOPILOT_WAIT_S), *r.plant_args])]
         if r.autopilot_command is not None:  # another build: its own flags, then the rehearsal's extra ones
-            ap_argv = [*r.autopilot_wrapper, *_foreign_argv(r), *r.autopilot_args]
+            ap_argv = [*r.autopilot_wrapper, *foreign_argv, *r.autopilot_args]
         else:
             ap_argv = [*r.autopilot_wrapper, *python_module("autopilot.cli", [
                 *_link_args(r, "autopilot"), "--controller", r.controller, "--summary-json", str(ap_summary),
