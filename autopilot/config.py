@@ -28,9 +28,10 @@ from pathlib import Path
 from typing import Any
 
 from autopilot.attitude import AutopilotConfig
-from autopilot.filters import FILTER_CHANNELS, FilterConfig, FilterError, FilterSection
+from autopilot.filters import FilterConfig, FilterError, FilterSection
 from autopilot.fuzzy import MembershipLayout
 from autopilot.pd import PDGains
+from rig_support.axes import CHANNELS
 
 
 class ConfigError(ValueError):
@@ -113,14 +114,14 @@ def _filters(path: str, table: Any) -> FilterConfig:
     if not isinstance(table, dict):
         raise ConfigError(f"{path}: filters: expected a [filters] table")
     for key in table:
-        if key not in ("rate_hz", *FILTER_CHANNELS):
+        if key not in ("rate_hz", *CHANNELS):
             raise ConfigError(f"{path}: [filters] {key}: unknown key (expected rate_hz, "
-                              f"{', '.join(f'[[filters.{c}]]' for c in FILTER_CHANNELS)})")
+                              f"{', '.join(f'[[filters.{c}]]' for c in CHANNELS)})")
     rate_hz = _number(f"{path}: [filters] rate_hz", table.get("rate_hz", FilterConfig.rate_hz))
     if rate_hz <= 0.0:
         raise ConfigError(f"{path}: [filters] rate_hz: must be positive, got {rate_hz:g}")
     channels: dict[str, tuple[FilterSection, ...]] = {}
-    for channel in FILTER_CHANNELS:
+    for channel in CHANNELS:
         entries = table.get(channel, [])
         if not isinstance(entries, list) or not all(isinstance(e, dict) for e in entries):
             raise ConfigError(f"{path}: [filters] {channel}: expected [[filters.{channel}]] sections")
@@ -169,7 +170,7 @@ def autopilot_config_toml(config: AutopilotConfig) -> str:
              f"error_centers_rad = {number_list(lay.error_centers_rad)}",
              f"error_rate_centers_rad_s = {number_list(lay.error_rate_centers_rad_s)}", "", "[filters]",
              f"rate_hz = {f.rate_hz!r}"]
-    for channel in FILTER_CHANNELS:
+    for channel in CHANNELS:
         for section in getattr(f, channel):
             lines += ["", f"[[filters.{channel}]]", f'kind = "{section.kind}"']
             for key in _SECTION_KEYS[section.kind]:

@@ -26,10 +26,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from rig_support.axes import CHANNELS
 from rig_support.jit import kernel
 
 FILTER_KINDS = ("notch", "low_pass", "lead_lag", "all_pass", "raw")
-FILTER_CHANNELS = ("pitch", "yaw", "roll")
 DEFAULT_DESIGN_RATE_HZ = 1000.0
 IDENTITY = (1.0, 0.0, 0.0, 0.0, 0.0)  # (b0, b1, b2, a1, a2): passes its input exactly
 
@@ -152,7 +152,7 @@ class FilterConfig:
         rate = self.rate_hz if rate_hz is None else rate_hz
         width = max(1, len(self.pitch), len(self.yaw), len(self.roll))
         out = np.tile(np.array(IDENTITY), (3, width, 1))
-        for ci, name in enumerate(FILTER_CHANNELS):
+        for ci, name in enumerate(CHANNELS):
             for j, section in enumerate(self.sections(ci)):
                 out[ci, j] = section.coefficients(rate, f"[[filters.{name}]] section {j + 1}:")
         return out

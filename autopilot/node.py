@@ -39,6 +39,7 @@ from protocols.messages import (
     VehicleState,
 )
 from rig_support.streaming_stats import StreamingQuantiles
+from rig_support.swing import clip
 
 _CLIPPED_FLAG = int(CommandFlags.CLIPPED)
 _RUN_OVER = (Mode.STOPPED, Mode.INIT, Mode.WAITING)  # a plant heartbeat in these: no run is going on
@@ -149,7 +150,7 @@ class AutopilotNode:
                 self._say(f"controller output {deltas} is not finite: state {state.seq} left unanswered")
             return
         fs = self.full_scale_rad
-        clipped = [max(-fs, min(fs, d)) for d in deltas]
+        clipped = [clip(d, fs) for d in deltas]
         flags = 0
         if clipped != list(deltas):
             flags = _CLIPPED_FLAG

@@ -23,13 +23,14 @@ import math
 from dataclasses import dataclass, replace
 
 from autopilot.attitude import AutopilotConfig
-from autopilot.filters import FILTER_CHANNELS, FILTER_KINDS, FilterError, FilterSection
+from autopilot.filters import FILTER_KINDS, FilterError, FilterSection
 from autopilot.fuzzy import MembershipLayout
 from autopilot.pd import PDGains
+from rig_support.axes import CHANNELS
 
 NAME_MAX_CHARS = 16  # PARAM_VALUE.param_id
 MAX_SECTIONS = 9
-CHANNEL_LETTERS = ("P", "Y", "R")  # FILTER_CHANNELS' order
+CHANNEL_LETTERS = ("P", "Y", "R")  # CHANNELS' order
 FILTER_KIND_NUMBERS = {kind: i + 1 for i, kind in enumerate(FILTER_KINDS)}
 # Section numbers per kind: (suffix, FilterSection field, index in a raw tuple or None).
 SECTION_NUMBERS = {
@@ -81,8 +82,8 @@ class ParameterSet:
     each change gives. The fuzzy scales multiply the centres they were set with."""
 
     def __init__(self, config: AutopilotConfig) -> None:
-        for name in FILTER_CHANNELS:
-            if len(config.filters.sections(FILTER_CHANNELS.index(name))) > MAX_SECTIONS:
+        for name in CHANNELS:
+            if len(config.filters.sections(CHANNELS.index(name))) > MAX_SECTIONS:
                 raise ParameterError(f"[[filters.{name}]]: at most {MAX_SECTIONS} sections have parameters")
         self.config = config
         g, lay = config.pd_gains, config.fuzzy_layout
@@ -113,7 +114,7 @@ class ParameterSet:
         except ValueError as exc:
             raise ParameterError(str(exc)) from None
         channels = {}
-        for ci, (letter, channel) in enumerate(zip(CHANNEL_LETTERS, FILTER_CHANNELS, strict=True)):
+        for ci, (letter, channel) in enumerate(zip(CHANNEL_LETTERS, CHANNELS, strict=True)):
             sections = []
             for j, section in enumerate(self.config.filters.sections(ci)):
                 prefix = f"F{letter}{j + 1}_"

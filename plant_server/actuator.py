@@ -22,9 +22,10 @@ from collections import deque
 from dataclasses import dataclass, field
 
 from plant_server.vehicle import Command
+from rig_support.axes import CHANNELS
 from rig_support.jit import kernel
+from rig_support.swing import CLIPPED, HELD, guarded
 
-CHANNELS = ("pitch", "yaw", "roll")
 SERVO_KINDS = ("ideal", "first_order", "second_order")
 
 
@@ -74,14 +75,10 @@ class SwingLimiter:
         lim = self.limit_rad
         out = []
         for name, value, previous in zip(CHANNELS, command, self.last):
-            if not math.isfinite(value):
-                value = previous
+            value, outcome = guarded(value, previous, lim)
+            if outcome == HELD:
                 self.non_finite_counts[name] += 1
-            elif value > lim:
-                value = lim
-                self.saturation_counts[name] += 1
-            elif value < -lim:
-                value = -lim
+            elif outcome == CLIPPED:
                 self.saturation_counts[name] += 1
             out.append(value)
         self.last = (out[0], out[1], out[2])

@@ -18,10 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from rig_support.axes import PITCH, ROLL, YAW
 from rig_support.jit import kernel
-
-AXES = ("pitch", "yaw", "roll")
-
 
 # An axis's numbers in the order the kernels take them; a disturbance is the three axes'
 # (pitch, yaw, roll) one after the other: a 27-tuple.
@@ -72,8 +70,9 @@ def body_accelerations(t_s: float, d: tuple[float, ...], turbulence: tuple[float
         float, float, float]:
     """(about x: roll, about y: yaw, about z: pitch) at time t; turbulence is (pitch, yaw, roll)."""
     n = len(AXIS_FIELDS)
-    return (axis_deterministic(t_s, d, 2 * n) + turbulence[2], axis_deterministic(t_s, d, n) + turbulence[1],
-            axis_deterministic(t_s, d, 0) + turbulence[0])
+    return (axis_deterministic(t_s, d, ROLL * n) + turbulence[ROLL],
+            axis_deterministic(t_s, d, YAW * n) + turbulence[YAW],
+            axis_deterministic(t_s, d, PITCH * n) + turbulence[PITCH])
 
 
 @kernel

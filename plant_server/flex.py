@@ -36,6 +36,7 @@ import numpy as np
 
 from plant_server.schedule import CoefficientSchedule, interpolated
 from plant_server.vehicle import State
+from rig_support.axes import W_Y, W_Z
 from rig_support.jit import kernel
 
 MODE_CHANNELS = ("pitch", "yaw")  # lateral channels; roll torsion is not modelled
@@ -47,9 +48,6 @@ NO_MODE_SCHEDULE = np.zeros((0, 0, len(MODE_COLUMNS)))
 # A mode's scheduled parameter by its scenario key, and the column of its row it sets.
 MODE_KEY_COLUMNS = {"frequency_rad_s": 2, "damping_ratio": 3, "modal_gain_per_s2": 4, "mass_ratio": 4,
                     "slope_at_sensor": 5}
-# The state's slots each channel's mode acts on: (angle, rate, swing) in (phi, psi, theta, w_x,
-# w_y, w_z) and (delta_theta, delta_psi, delta_phi).
-PITCH_ANGLE, PITCH_RATE, YAW_ANGLE, YAW_RATE = 2, 5, 1, 4
 
 
 @dataclass(frozen=True)
@@ -160,7 +158,7 @@ def modal_derivative(modes: np.ndarray, q: np.ndarray, dx: State, deflection: tu
         if modes[i, 1] == BENDING:
             force = modes[i, 4] * (deflection[0] if pitch else deflection[1])
         else:
-            force = -(dx[PITCH_RATE] if pitch else dx[YAW_RATE])
+            force = -(dx[W_Z] if pitch else dx[W_Y])
         out[2 * i] = rate
         out[2 * i + 1] = force - 2.0 * zeta * w * rate - w * w * eta
 

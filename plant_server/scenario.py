@@ -18,11 +18,12 @@ from typing import TYPE_CHECKING, Any
 
 from plant_server.actuator import SERVO_KINDS, ActuatorConfig
 from plant_server.command_timing import CommandDelay
-from plant_server.disturbance import AXES, AxisDisturbance, DisturbanceConfig
+from plant_server.disturbance import AxisDisturbance, DisturbanceConfig
 from plant_server.flex import MODE_CHANNELS, NO_STRUCTURE, BendingMode, SloshMode, Structure
 from plant_server.schedule import POSITIVE, SCHEDULED, CoefficientSchedule
 from plant_server.sensors import ATTITUDE_SOURCES, SensorConfig
 from plant_server.vehicle import CouplingConfig, VehicleModel, VehicleParams
+from rig_support.axes import CHANNELS
 
 if TYPE_CHECKING:
     from plant_server.plant import Plant
@@ -138,7 +139,7 @@ class Scenario:
             **({"sensors": {k: v for k, v in vars(self.sensors).items() if k != "enabled"}}
                if self.sensors.enabled else {}),
             "disturbance": {"seed": self.disturbance.seed, **{
-                f"{axis}_{k}": v for axis in AXES for k, v in vars(getattr(self.disturbance, axis)).items()
+                f"{axis}_{k}": v for axis in CHANNELS for k, v in vars(getattr(self.disturbance, axis)).items()
                 if v != getattr(AxisDisturbance(), k)}},
             "run": {"duration_s": self.duration_s, "rate_hz": self.rate_hz,
                     "physics_substeps": self.physics_substeps,
@@ -178,7 +179,7 @@ _SCHEMA: dict[str, dict[str, str]] = {
     "sensors": {"seed": "int", "gyro_noise_density_rad_s_per_rthz": "nonneg", "gyro_bias_rad_s": "any",
                 "gyro_bias_walk_rad_s_per_rts": "nonneg", "rate_quantization_rad_s": "nonneg",
                 "attitude": "attitude_kind", "attitude_noise_rad": "nonneg", "delay_periods": "int_nonneg"},
-    "disturbance": {"seed": "int", **{f"{axis}_{key}": kind for axis in AXES for key, kind in (
+    "disturbance": {"seed": "int", **{f"{axis}_{key}": kind for axis in CHANNELS for key, kind in (
         ("step_rad_s2", "any"), ("step_time_s", "nonneg"), ("ramp_rad_s3", "any"), ("ramp_start_s", "nonneg"),
         ("gust_amplitude_rad_s2", "any"), ("gust_start_s", "nonneg"), ("gust_duration_s", "nonneg"),
         ("turbulence_rms_rad_s2", "nonneg"), ("turbulence_time_constant_s", "pos"))}},
@@ -402,7 +403,7 @@ def scenario_from_dict(data: dict[str, Any], source: str = "<dict>") -> Scenario
     actuator = {k: v for k, v in s.get("actuator", {}).items() if k != "swing_limit_rad"}
     dist = s.get("disturbance", {})
     axes = {axis: AxisDisturbance(**{k[len(axis) + 1:]: v for k, v in dist.items() if k.startswith(axis + "_")})
-            for axis in AXES}
+            for axis in CHANNELS}
     duration_s = run.get("duration_s", base.duration_s)
     delay = CommandDelay(run.get("command_delay_s", 0.0), run.get("command_delay_jitter_s", 0.0),
                          run.get("command_delay_seed", 0))

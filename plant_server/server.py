@@ -54,7 +54,6 @@ from logs.flags import (
 from logs.percentiles import percentiles_us
 from logs.recorder import Recorder
 from logs.schemas import StepRecord, actuation, true_state_document
-from plant_server.actuator import CHANNELS
 from plant_server.command_timing import COMMAND_TIMINGS, Actuation, ActuationQueue, ModelledTiming, timed
 from plant_server.pacing import PacerStats, RealtimePacer
 from plant_server.scenario import Scenario
@@ -75,6 +74,7 @@ from protocols.messages import (
     VehicleState,
 )
 from protocols.validate import attitude_leaves_the_wire
+from rig_support.axes import CHANNELS
 from rig_support.streaming_stats import StreamingQuantiles
 
 MODES = ("realtime", "lockstep")

@@ -38,6 +38,8 @@ ROOT = Path(__file__).resolve().parents[1]
 # Every file with a @kernel or a @compiled function, relative to the checkout.
 KERNEL_FILES = (
     "rig_support/jit.py",
+    "rig_support/axes.py",
+    "rig_support/swing.py",
     "plant_server/vehicle.py",
     "plant_server/actuator.py",
     "plant_server/schedule.py",

@@ -34,8 +34,8 @@ from plant_server.scenario import (
     read_config_text,
     scenario_from_dict,
 )
+from rig_support.axes import CHANNELS
 
-CHANNELS = ("pitch", "yaw", "roll")
 CASE_METRICS = (*METRIC_NAMES, "rate_limit_s", "position_limit_s")
 METRICS = (*(f"{ch}.{m}" for ch in CHANNELS for m in CASE_METRICS), "swing.peak_rad")
 # Stability margins per case (hil/margins/analysis.py), computed when `margins = true` or a requirement asks.

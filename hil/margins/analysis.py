@@ -33,11 +33,11 @@ from autopilot.attitude import AutopilotConfig
 from autopilot.filters import response as filter_response
 from autopilot.fuzzy import TABLE_I, fuzzy_surface, surface_values
 from hil.margins.modes import binding_delay_margin_ms, mode_margins, rigid, structure_modes
-from plant_server.flex import BENDING, PITCH_RATE, SLOSH, YAW_RATE, rows_at
+from plant_server.flex import BENDING, SLOSH, rows_at
 from plant_server.scenario import Scenario
 from plant_server.sensors import SensorConfig
+from rig_support.axes import ANGLE_OF, CHANNELS, PHI, PITCH, PSI, RATE_OF, ROLL, THETA, W_X, W_Y, W_Z, YAW
 
-CHANNELS = ("pitch", "yaw", "roll")  # the command order: delta_theta, delta_psi, delta_phi
 N_FREQUENCIES = 4000
 LEFT_OUT = ("servo rate limit, dead band and position stop (no small-signal gain)",
             "an integrated attitude (taken as measured)", "disturbances and sensor noise",
@@ -79,13 +79,13 @@ def continuous_plant(scenario: Scenario, time_s: float = 0.0) -> tuple[np.ndarra
     kin = np.array([[1.0, tp * sf, tp * cf], [0.0, cf, -sf], [0.0, sf / cp, cf / cp]])  # angle rates from w
     a = np.zeros((6, 6))
     a[:3, 3:] = kin
-    a[3, 3] = -r1
-    a[4, 1], a[4, 4] = -a0, -a1
-    a[5, 2], a[5, 5] = -a0, -a1
-    bd = np.zeros((6, 3))  # deflections (theta, psi, phi) act about z, y, x
-    bd[5, 0], bd[4, 1], bd[3, 2] = b, b, rb
+    a[W_X, W_X] = -r1
+    a[W_Y, PSI], a[W_Y, W_Y] = -a0, -a1
+    a[W_Z, THETA], a[W_Z, W_Z] = -a0, -a1
+    bd = np.zeros((6, 3))  # each channel's deflection turns its own body rate
+    bd[W_Z, PITCH], bd[W_Y, YAW], bd[W_X, ROLL] = b, b, rb
     c = np.zeros((3, 6))
-    c[0, 2], c[1, 1], c[2, 0] = 1.0, 1.0, 1.0
+    c[PITCH, THETA], c[YAW, PSI], c[ROLL, PHI] = 1.0, 1.0, 1.0
     act = scenario.actuator_config
     if act.servo == "ideal":
         return with_structure(scenario, a, bd, c, np.zeros((3, 6)), np.eye(3), time_s)
@@ -130,7 +130,7 @@ def with_structure(scenario: Scenario, a: np.ndarray, b: np.ndarray, c: np.ndarr
     bb[:n0] = b
     cc = np.zeros((3, n))
     cc[:, :n0] = c
-    rate_row = (PITCH_RATE, YAW_RATE)  # the body rate each channel's mode feels
+    rate_row = RATE_OF  # the body rate each channel's mode feels
     for j, (channel, kind, w, _, gain, _) in enumerate(modes):
         e = n0 + 2 * j
         if kind == SLOSH:
@@ -539,8 +539,7 @@ def _grows(angles: np.ndarray, channel: int, reference_rad: float) -> np.ndarray
     last quarter of the run against the quarter before), the angle went more than
     EXCURSION_RAD from its reference (where a wrapped wire angle would bound it), or the lane
     left the model."""
-    idx = {0: 2, 1: 1, 2: 0}[channel]  # command order to (phi, psi, theta)
-    angle = angles[:, :, idx]
+    angle = angles[:, :, ANGLE_OF[channel]]
     with np.errstate(invalid="ignore"):
         away = np.nanmax(np.abs(angle - reference_rad), axis=0) > EXCURSION_RAD
     rate = np.abs(np.diff(angle, axis=0))

@@ -31,8 +31,8 @@ from plant_server.scenario import Scenario
 from plant_server.schedule import NO_SCHEDULE
 from plant_server.sensors import draw_widths, sensor_numbers
 from plant_server.vehicle import coefficients_of
+from rig_support.axes import CHANNELS
 
-CHANNELS = ("pitch", "yaw", "roll")  # the lane loop's metrics, in this order
 BLOCK_LANES = 256  # lanes per call of the compiled loop (their random numbers are drawn together)
 
 

@@ -15,8 +15,6 @@ This is the one module that imports both the plant's and the controllers' kernel
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from autopilot.filters import cascade
@@ -28,7 +26,9 @@ from plant_server.flex import modes_at, sensed
 from plant_server.period import period
 from plant_server.sensors import sense
 from plant_server.vehicle import in_domain
+from rig_support.axes import ANGLE_OF, channel_angles
 from rig_support.jit import compiled, kernel
+from rig_support.swing import guarded
 
 PD, FUZZY = 0, 1
 
@@ -53,13 +53,6 @@ def _disturbance(a: np.ndarray, i: int) -> tuple[float, ...]:
     r = a[i]
     return (r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], r[9], r[10], r[11], r[12], r[13], r[14], r[15],
             r[16], r[17], r[18], r[19], r[20], r[21], r[22], r[23], r[24], r[25], r[26])
-
-
-@kernel
-def _clip(u: float, last: float, limit: float) -> float:
-    if not math.isfinite(u):
-        return last
-    return min(limit, max(-limit, u))
 
 
 @kernel
@@ -138,7 +131,7 @@ def fly_lane(i: int, n: int, period_s: float, substeps: int, servo_kind: int, in
                 bending[i, 0, w] += (dp - bend_pitch) ** 2
                 bending[i, 1, w] += (dy - bend_yaw) ** 2
             bend_pitch, bend_yaw = dp, dy
-        y0, y1, y2 = m[2], m[1], m[0]  # pitch, yaw, roll
+        y0, y1, y2 = channel_angles(m)
         if filtered:
             y0 = cascade(filters[i, 0], filter_state[0], y0)
             y1 = cascade(filters[i, 1], filter_state[1], y1)
@@ -151,7 +144,7 @@ def fly_lane(i: int, n: int, period_s: float, substeps: int, servo_kind: int, in
             u0, e0 = fuzzy_law(ec, rc, table, e0, ref[0], y0, period_s)
             u1, e1 = fuzzy_law(ec, rc, table, e1, ref[1], y1, period_s)
             u2, e2 = fuzzy_law(ec, rc, table, e2, ref[2], y2, period_s)
-        last = (_clip(u0, last[0], limit), _clip(u1, last[1], limit), _clip(u2, last[2], limit))
+        last = (guarded(u0, last[0], limit)[0], guarded(u1, last[1], limit)[0], guarded(u2, last[2], limit)[0])
         answers[k, 0], answers[k, 1], answers[k, 2] = last[0], last[1], last[2]
         if k + 1 == n:
             break
@@ -190,8 +183,8 @@ def fly_lane(i: int, n: int, period_s: float, substeps: int, servo_kind: int, in
     peak[i] = top
     rate_periods[i, 0], rate_periods[i, 1], rate_periods[i, 2] = rate0, rate1, rate2
     stop_periods[i, 0], stop_periods[i, 1], stop_periods[i, 2] = stop0, stop1, stop2
-    for ci in range(3):  # pitch, yaw, roll: theta, psi, phi
-        numbers = step_metric_numbers(t_s, angles[:, 2 - ci], ref[ci])
+    for ci in range(3):
+        numbers = step_metric_numbers(t_s, angles[:, ANGLE_OF[ci]], ref[ci])
         for q in range(len(numbers)):
             metrics[i, ci, q] = numbers[q]
 

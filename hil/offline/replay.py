@@ -11,6 +11,7 @@ MAVLink and CAN).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -24,8 +25,10 @@ from logs.recording import RunData
 from logs.step_metrics import StepMetrics, step_metrics
 from plant_server.scenario import Scenario, scenario_from_dict
 from protocols.validate import angles_as_carried
+from rig_support.axes import PHI, PSI, THETA, channel_angles
+from rig_support.swing import clip3
 
-ANGLE_INDEX = {"phi_rad": 0, "psi_rad": 1, "theta_rad": 2}
+ANGLE_INDEX = {"phi_rad": PHI, "psi_rad": PSI, "theta_rad": THETA}  # a record's field: its state slot
 
 
 # The replay re-flies float64 numbers where the wire carried less. MAVLink's float32: 1e-5 rad
@@ -141,11 +144,11 @@ def replay(run: RunData) -> Replay:
             m = plant.measure()
             if k in cd_answered:
                 retune.at(k, autopilot)
-                angles = (m[2], m[1], m[0])
+                angles = channel_angles(m)
                 if previous_time_s is None and k != -cd.periods:
-                    autopilot.prime((s0[2], s0[1], s0[0]), angles)
+                    autopilot.prime(channel_angles(s0), angles)
                 dt = k * period - previous_time_s if previous_time_s is not None else period
-                autopilot((s0[2], s0[1], s0[0]), angles, dt)
+                autopilot(channel_angles(s0), angles, dt)
                 previous_time_s = k * period
     transport = run.run.get("transport", "memory")
     for k in range(n_steps + 1):
@@ -157,11 +160,15 @@ def replay(run: RunData) -> Replay:
             retune.at(k, autopilot)
             # As the autopilot node: sample 0 keeps the derivative kick, joining later primes.
             if previous_time_s is None and k != 0:
-                autopilot.prime(ref, (m[2], m[1], m[0]))
+                autopilot.prime(ref, channel_angles(m))
             t_s = k * period
             dt = t_s - previous_time_s if previous_time_s is not None else period
-            u = autopilot(ref, (m[2], m[1], m[0]), dt)
-            computed[k] = tuple(max(-limit, min(limit, d)) for d in u)  # type: ignore[assignment]
+            u = autopilot(ref, channel_angles(m), dt)
+            if not all(math.isfinite(d) for d in u):
+                # The node answers nothing to a non-finite output, so it cannot have sent this one.
+                raise ReplayError(f"the autopilot's answer to state {k} is not finite ({u}), where the recording "
+                                  "holds an answer")
+            computed[k] = clip3(u, limit)
             previous_time_s = t_s
         if k == n_steps:
             break

@@ -20,8 +20,8 @@ from autopilot.attitude import AttitudeAutopilot, AutopilotConfig
 from logs.step_metrics import StepMetrics, step_metrics
 from plant_server.command_timing import ModelledTiming, timed
 from plant_server.scenario import Scenario
-
-CHANNEL_NAMES = ("pitch", "yaw", "roll")
+from rig_support.axes import ANGLE_SLOT, CHANNELS, channel_angles
+from rig_support.swing import clip3
 
 
 @dataclass
@@ -42,13 +42,13 @@ class Trajectory:
     actuations: list[tuple[tuple[float, int], ...]] | None = None
 
     def angle(self, channel: str) -> np.ndarray:
-        return self.state[:, {"pitch": 2, "yaw": 1, "roll": 0}[channel]]
+        return self.state[:, ANGLE_SLOT[channel]]
 
     def metrics(self) -> dict[str, StepMetrics]:
         """Step metrics on the true attitude (what the vehicle did, not what was measured)."""
         return {
             ch: step_metrics(self.t_s, self.angle(ch), ref)
-            for ch, ref in zip(CHANNEL_NAMES, self.reference)
+            for ch, ref in zip(CHANNELS, self.reference)
         }
 
     def structure_growth(self, rate_hz: float, channels: tuple[str, ...]) -> dict[str, float | None]:
@@ -57,15 +57,14 @@ class Trajectory:
 
         if self.measured is None:
             return {}
-        index = {"pitch": 2, "yaw": 1}
-        return {ch: growth_rate_per_s(self.measured[:, index[ch]], self.state[:, index[ch]], rate_hz)
+        return {ch: growth_rate_per_s(self.measured[:, ANGLE_SLOT[ch]], self.state[:, ANGLE_SLOT[ch]], rate_hz)
                 for ch in channels}
 
     def limit_time_s(self) -> dict[str, dict[str, float]]:
         """Time each channel spent in its rate limit and its position limit."""
         dt = float(self.t_s[1] - self.t_s[0]) if len(self.t_s) > 1 else 0.0
         out = {}
-        for i, ch in enumerate(CHANNEL_NAMES):
+        for i, ch in enumerate(CHANNELS):
             out[ch] = {"rate_limit_s": float(self.rate_limited[:, i].sum()) * dt,
                        "position_limit_s": float(self.position_limited[:, i].sum()) * dt}
         return out
@@ -97,18 +96,18 @@ def simulate(scenario: Scenario, config: AutopilotConfig, delay_steps: int = 0) 
         # The terminal count ([run] countdown_s): the vehicle held, the autopilot answering on
         # the initial attitude; its answers never act.
         m = plant.measure()
-        autopilot((s0[2], s0[1], s0[0]), (m[2], m[1], m[0]), dt)
+        autopilot(channel_angles(s0), channel_angles(m), dt)
     for k in range(n):
         states.append(plant.state)
         m = plant.measure()
         measured.append(m)
-        pending.append(autopilot(ref, (m[2], m[1], m[0]), dt))
+        pending.append(autopilot(ref, channel_angles(m), dt))
         u = pending.popleft()
         commanded.append(u)
         if not plant.paper:
             # As the autopilot node does, to the full scale the plant announces: a servo
             # driven by the unclamped command (the PD's 357 rad kick) would not be the rig's.
-            u = (min(limit, max(-limit, u[0])), min(limit, max(-limit, u[1])), min(limit, max(-limit, u[2])))
+            u = clip3(u, limit)
         if k + 1 < n:
             if timing is None:
                 plant.step(u)

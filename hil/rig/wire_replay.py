@@ -25,8 +25,8 @@ import numpy as np
 from hil.offline.replay import ReplayError, parameter_changes, recorded_setup
 from hil.rig.foreign import ForeignAutopilot, ForeignStartError, start_autopilot
 from logs.recording import NotARecording, read_recording
-from plant_server.actuator import CHANNELS
 from protocols.messages import Guidance, Health, Heartbeat, Mode, Node, PlantAnnouncement, SwingCommand, VehicleState
+from rig_support.axes import CHANNELS
 
 COMMAND_FIELDS = ("delta_theta_rad", "delta_psi_rad", "delta_phi_rad")
 STATE_FIELDS = ("phi_rad", "psi_rad", "theta_rad", "w_x_rad_s", "w_y_rad_s", "w_z_rad_s")
