@@ -89,6 +89,19 @@ class SwingLimiter:
 RATE_BIT, STOP_BIT = 1, 8
 
 
+@kernel
+def limits_of(mask: int) -> tuple[tuple[int, int, int], tuple[int, int, int]]:
+    """(rate limited, at the stop) per channel, each 1 or 0, from a servo kernel's mask: what a
+    period adds to the counts of limited periods."""
+    return ((_bit(mask, RATE_BIT), _bit(mask, RATE_BIT << 1), _bit(mask, RATE_BIT << 2)),
+            (_bit(mask, STOP_BIT), _bit(mask, STOP_BIT << 1), _bit(mask, STOP_BIT << 2)))
+
+
+@kernel
+def _bit(mask: int, bit: int) -> int:
+    return 1 if mask & bit else 0
+
+
 def servo_numbers(c: ActuatorConfig) -> tuple[float, float, float, float, float, float]:
     """(limit, tau, wn, zeta, rate_limit (inf: none), dead_band): the servo as the kernels see it."""
     return (c.swing_limit_rad, c.servo_time_constant_s, c.servo_natural_frequency_rad_s, c.servo_damping_ratio,
@@ -221,14 +234,15 @@ class Servos:
 
     @property
     def rate_limited(self) -> list[bool]:
-        return [bool(self.limited & (RATE_BIT << i)) for i in range(3)]
+        return [bool(f) for f in limits_of(self.limited)[0]]
 
     @property
     def position_limited(self) -> list[bool]:
-        return [bool(self.limited & (STOP_BIT << i)) for i in range(3)]
+        return [bool(f) for f in limits_of(self.limited)[1]]
 
     def end_period(self, limited: int) -> None:
         self.limited = limited
+        rate, stop = limits_of(limited)
         for i, name in enumerate(CHANNELS):
-            self.rate_limited_periods[name] += bool(limited & (RATE_BIT << i))
-            self.position_limited_periods[name] += bool(limited & (STOP_BIT << i))
+            self.rate_limited_periods[name] += rate[i]
+            self.position_limited_periods[name] += stop[i]

@@ -84,6 +84,12 @@ def turbulence_step(x: tuple[float, float, float], decay: tuple[float, float, fl
             decay[2] * x[2] + math.sqrt(1.0 - decay[2] * decay[2]) * rms[2] * e[2])
 
 
+@kernel
+def stationary_turbulence(rms: tuple[float, float, float], e: tuple[float, float, float]) -> tuple[float, float, float]:
+    """The turbulence's first sample, drawn from its stationary distribution (e standard normal)."""
+    return (rms[0] * e[0], rms[1] * e[1], rms[2] * e[2])
+
+
 @dataclass(frozen=True)
 class DisturbanceConfig:
     seed: int = 0
@@ -136,9 +142,8 @@ class Disturbance:
         self._decay = self.config.decay(self.rate_hz)
         self._rms = self.config.rms
         self._turbulent = self.config.turbulent
-        if self._turbulent:  # start in the stationary distribution
-            e = standard_normals(self.rng)
-            self.turbulence = (self._rms[0] * e[0], self._rms[1] * e[1], self._rms[2] * e[2])
+        if self._turbulent:
+            self.turbulence = stationary_turbulence(self._rms, standard_normals(self.rng))
 
     def advance(self) -> None:
         """Move the turbulence on by one period (call once per period, after using it)."""

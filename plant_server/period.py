@@ -20,7 +20,7 @@ from plant_server.actuator import achieved, ideal_servo, servo_constrain, servo_
 from plant_server.disturbance import body_accelerations
 from plant_server.flex import modal_derivative, modes_at, slosh_reaction
 from plant_server.schedule import scheduled_coefficients
-from plant_server.vehicle import Command, State, shifted, vehicle_rhs, vehicle_rk4
+from plant_server.vehicle import Command, State, rk4_combined, rk4_weighted, shifted, vehicle_rhs, vehicle_rk4
 from rig_support.jit import compiled, kernel
 
 IDEAL, FIRST_ORDER, SECOND_ORDER = 0, 1, 2  # SERVO_KINDS' indices (tests/test_kernels.py holds them to it)
@@ -68,9 +68,7 @@ def _rk4_with_servos(t: float, x: State, pos: Command, vel: Command, cmd: Comman
     x4 = vehicle_rhs(xd, achieved(pd, limit), c1, acc1, inertia, kinematic)
     p4, v4, f4 = servo_derivative(pd, vd, cmd, second_order, servo)
     h6 = h / 6.0
-    new_x = (x[0] + h6 * (x1[0] + 2.0 * (x2[0] + x3[0]) + x4[0]), x[1] + h6 * (x1[1] + 2.0 * (x2[1] + x3[1]) + x4[1]),
-             x[2] + h6 * (x1[2] + 2.0 * (x2[2] + x3[2]) + x4[2]), x[3] + h6 * (x1[3] + 2.0 * (x2[3] + x3[3]) + x4[3]),
-             x[4] + h6 * (x1[4] + 2.0 * (x2[4] + x3[4]) + x4[4]), x[5] + h6 * (x1[5] + 2.0 * (x2[5] + x3[5]) + x4[5]))
+    new_x = rk4_combined(x, x1, x2, x3, x4, h6)
     new_pos = _combine3(pos, p1, p2, p3, p4, h6)
     new_vel = _combine3(vel, v1, v2, v3, v4, h6)
     new_pos, new_vel, fc = servo_constrain(new_pos, new_vel, servo)
@@ -132,10 +130,8 @@ def _rk4_flexible(t: float, x: State, pos: Command, vel: Command, cmd: Command, 
                                  modes_at(start_time_s + t + h, modes, times, mode_schedule, modes_now), qs, k4)
     h6 = h / 6.0
     for j in range(len(q)):
-        q[j] += h6 * (k1[j] + 2.0 * (k2[j] + k3[j]) + k4[j])
-    new_x = (x[0] + h6 * (x1[0] + 2.0 * (x2[0] + x3[0]) + x4[0]), x[1] + h6 * (x1[1] + 2.0 * (x2[1] + x3[1]) + x4[1]),
-             x[2] + h6 * (x1[2] + 2.0 * (x2[2] + x3[2]) + x4[2]), x[3] + h6 * (x1[3] + 2.0 * (x2[3] + x3[3]) + x4[3]),
-             x[4] + h6 * (x1[4] + 2.0 * (x2[4] + x3[4]) + x4[4]), x[5] + h6 * (x1[5] + 2.0 * (x2[5] + x3[5]) + x4[5]))
+        q[j] = rk4_weighted(q[j], k1[j], k2[j], k3[j], k4[j], h6)
+    new_x = rk4_combined(x, x1, x2, x3, x4, h6)
     if not dynamic:
         return new_x, pos, vel, 0
     new_pos, new_vel, fc = servo_constrain(_combine3(pos, p1, p2, p3, p4, h6), _combine3(vel, v1, v2, v3, v4, h6),
@@ -150,8 +146,8 @@ def _shift3(a: Command, k: Command, h: float) -> Command:
 
 @kernel
 def _combine3(a: Command, k1: Command, k2: Command, k3: Command, k4: Command, h6: float) -> Command:
-    return (a[0] + h6 * (k1[0] + 2.0 * (k2[0] + k3[0]) + k4[0]), a[1] + h6 * (k1[1] + 2.0 * (k2[1] + k3[1]) + k4[1]),
-            a[2] + h6 * (k1[2] + 2.0 * (k2[2] + k3[2]) + k4[2]))
+    return (rk4_weighted(a[0], k1[0], k2[0], k3[0], k4[0], h6), rk4_weighted(a[1], k1[1], k2[1], k3[1], k4[1], h6),
+            rk4_weighted(a[2], k1[2], k2[2], k3[2], k4[2], h6))
 
 
 @kernel

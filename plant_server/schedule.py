@@ -11,7 +11,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from plant_server.vehicle import VehicleParams
+from plant_server.vehicle import VehicleParams, moment_coefficients
 from rig_support.jit import kernel
 
 # The coefficients a schedule may carry, in the order the model's rhs takes them.
@@ -38,9 +38,8 @@ class CoefficientSchedule:
 
     def coefficients(self, base: VehicleParams, t_s: float) -> tuple[float, float, float, float, float]:
         """(a0, a1, b, r1, rb) at run time t: scheduled ones interpolated, others from base."""
-        c = scheduled_coefficients(self.start_time_s + t_s, (
-            base.pitch_stiffness_per_s2, base.pitch_damping_per_s, base.pitch_control_per_s2, base.roll_damping_per_s,
-            base.roll_control_per_s2, 0.0, 0.0, 0.0, 0.0), *self.table)
+        c = scheduled_coefficients(self.start_time_s + t_s, (*moment_coefficients(base), 0.0, 0.0, 0.0, 0.0),
+                                   *self.table)
         return (c[0], c[1], c[2], c[3], c[4])
 
 

@@ -23,7 +23,6 @@ the kernel (`sense`), so the batch engine draws each lane's the same way.
 from __future__ import annotations
 
 import math
-from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -103,6 +102,17 @@ def sense(true: State, bias: tuple[float, float, float], attitude: tuple[float, 
     return (angles[0], angles[1], angles[2], g0, g1, g2), bias, attitude
 
 
+@kernel
+def delayed(history: np.ndarray, k: int, delay: int, value: State) -> State:
+    """Sample k's measurement `delay` samples late (sample 0's until there is one that old):
+    `history` keeps the last delay + 1 samples (rows beyond are unused)."""
+    rows = delay + 1
+    for q in range(6):
+        history[k % rows, q] = value[q]
+    j = max(0, k - delay) % rows
+    return (history[j, 0], history[j, 1], history[j, 2], history[j, 3], history[j, 4], history[j, 5])
+
+
 class Sensors:
     """One run's sensors: bias, strapdown attitude, delay queue and random numbers (the shell
     around `sense`)."""
@@ -117,7 +127,8 @@ class Sensors:
         b = config.gyro_bias_rad_s
         self.bias = (b, b, b)
         self.attitude = (initial[0], initial[1], initial[2])  # the integrated solution (phi, psi, theta)
-        self._queue: deque[State] = deque()
+        self._history = np.zeros((config.delay_periods + 1, 6))
+        self._samples = 0
         self._none = np.zeros(0)
 
     def measure(self, true: State) -> State:
@@ -129,7 +140,6 @@ class Sensors:
         d = self.config.delay_periods
         if not d:
             return measured
-        if not self._queue:
-            self._queue.extend([measured] * d)
-        self._queue.append(measured)
-        return self._queue.popleft()
+        out = delayed(self._history, self._samples, d, measured)
+        self._samples += 1
+        return tuple(map(float, out))  # type: ignore[return-value]

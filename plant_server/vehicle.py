@@ -120,11 +120,15 @@ Rhs = Callable[..., State]
 COEFFICIENTS = ("a0", "a1", "b", "r1", "rb", "k", "earth_x", "earth_y", "earth_z")
 
 
+def moment_coefficients(p: VehicleParams) -> tuple[float, float, float, float, float]:
+    """(a0, a1, b, r1, rb): the moment coefficients, the part of COEFFICIENTS a schedule moves."""
+    return (p.pitch_stiffness_per_s2, p.pitch_damping_per_s, p.pitch_control_per_s2, p.roll_damping_per_s,
+            p.roll_control_per_s2)
+
+
 def coefficients_of(model: VehicleModel) -> tuple[float, ...]:
     """(a0, a1, b, r1, rb, 1 - I_x/I_c, w_E launch x, y, z): the model as the kernels see it."""
-    p = model.params
-    return (p.pitch_stiffness_per_s2, p.pitch_damping_per_s, p.pitch_control_per_s2, p.roll_damping_per_s,
-            p.roll_control_per_s2, 1.0 - p.ix_over_ic, *model.earth_rate_launch)
+    return (*moment_coefficients(model.params), 1.0 - model.params.ix_over_ic, *model.earth_rate_launch)
 
 
 @kernel
@@ -187,6 +191,20 @@ def shifted(x: tuple[float, ...], k: tuple[float, ...], h: float) -> State:
 
 
 @kernel
+def rk4_weighted(x: float, k1: float, k2: float, k3: float, k4: float, h6: float) -> float:
+    """x + h/6 (k1 + 2 (k2 + k3) + k4), h6 = h / 6: the classical RK4 update of one number."""
+    return x + h6 * (k1 + 2.0 * (k2 + k3) + k4)
+
+
+@kernel
+def rk4_combined(x: State, k1: State, k2: State, k3: State, k4: State, h6: float) -> State:
+    """The RK4 update of a state from its four stages' derivatives."""
+    return (rk4_weighted(x[0], k1[0], k2[0], k3[0], k4[0], h6), rk4_weighted(x[1], k1[1], k2[1], k3[1], k4[1], h6),
+            rk4_weighted(x[2], k1[2], k2[2], k3[2], k4[2], h6), rk4_weighted(x[3], k1[3], k2[3], k3[3], k4[3], h6),
+            rk4_weighted(x[4], k1[4], k2[4], k3[4], k4[4], h6), rk4_weighted(x[5], k1[5], k2[5], k3[5], k4[5], h6))
+
+
+@kernel
 def vehicle_rk4(x: State, u: Command, h: float, c0: tuple[float, ...], cm: tuple[float, ...],
                 c1: tuple[float, ...], acc0: tuple[float, float, float], accm: tuple[float, float, float],
                 acc1: tuple[float, float, float], inertia: bool, kinematic: bool) -> State:
@@ -197,15 +215,7 @@ def vehicle_rk4(x: State, u: Command, h: float, c0: tuple[float, ...], cm: tuple
     b = vehicle_rhs(shifted(x, a, h2), u, cm, accm, inertia, kinematic)
     c = vehicle_rhs(shifted(x, b, h2), u, cm, accm, inertia, kinematic)
     d = vehicle_rhs(shifted(x, c, h), u, c1, acc1, inertia, kinematic)
-    h6 = h / 6.0
-    return (
-        x[0] + h6 * (a[0] + 2.0 * (b[0] + c[0]) + d[0]),
-        x[1] + h6 * (a[1] + 2.0 * (b[1] + c[1]) + d[1]),
-        x[2] + h6 * (a[2] + 2.0 * (b[2] + c[2]) + d[2]),
-        x[3] + h6 * (a[3] + 2.0 * (b[3] + c[3]) + d[3]),
-        x[4] + h6 * (a[4] + 2.0 * (b[4] + c[4]) + d[4]),
-        x[5] + h6 * (a[5] + 2.0 * (b[5] + c[5]) + d[5]),
-    )
+    return rk4_combined(x, a, b, c, d, h / 6.0)
 
 
 @kernel

@@ -36,6 +36,7 @@ from hil.margins.modes import binding_delay_margin_ms, mode_margins, rigid, stru
 from plant_server.flex import BENDING, SLOSH, rows_at
 from plant_server.scenario import Scenario
 from plant_server.sensors import SensorConfig
+from plant_server.vehicle import moment_coefficients
 from rig_support.axes import ANGLE_OF, CHANNELS, PHI, PITCH, PSI, RATE_OF, ROLL, THETA, W_X, W_Y, W_Z, YAW
 
 N_FREQUENCIES = 4000
@@ -61,11 +62,9 @@ def _control() -> Any:
 # -- the plant ---------------------------------------------------------------------------------
 def coefficients(scenario: Scenario, time_s: float) -> tuple[float, float, float, float, float]:
     """(a0, a1, b, r1, rb) at run time `time_s`."""
-    p = scenario.vehicle
     if scenario.schedule is None:
-        return (p.pitch_stiffness_per_s2, p.pitch_damping_per_s, p.pitch_control_per_s2, p.roll_damping_per_s,
-                p.roll_control_per_s2)
-    return scenario.schedule.coefficients(p, time_s)
+        return moment_coefficients(scenario.vehicle)
+    return scenario.schedule.coefficients(scenario.vehicle, time_s)
 
 
 def continuous_plant(scenario: Scenario, time_s: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

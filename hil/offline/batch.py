@@ -191,7 +191,7 @@ def _fly_block(scenarios: list[Scenario], configs: list[AutopilotConfig], contro
     for i, d in enumerate(designs):
         filters[i, :, :d.shape[1]] = d
     # The loop's scratch space (a compiled driver allocates nothing).
-    measured = np.zeros((n if sensing and z.delay_periods else 0, 6))
+    measured = np.zeros((z.delay_periods + 1 if sensing and z.delay_periods else 0, 6))  # the delay's history
     answers = np.zeros((n, 3))
     offsets = np.zeros(act_offset.shape[2] if timed else 1)
     commands = np.zeros((offsets.size, 3))

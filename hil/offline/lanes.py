@@ -21,10 +21,11 @@ from autopilot.filters import cascade
 from autopilot.fuzzy import fuzzy_law
 from autopilot.pd import pd_law
 from logs.step_metrics import step_metric_numbers
-from plant_server.disturbance import turbulence_step
+from plant_server.actuator import limits_of
+from plant_server.disturbance import stationary_turbulence, turbulence_step
 from plant_server.flex import modes_at, sensed
 from plant_server.period import period
-from plant_server.sensors import sense
+from plant_server.sensors import delayed, sense
 from plant_server.vehicle import in_domain
 from rig_support.axes import ANGLE_OF, channel_angles
 from rig_support.jit import compiled, kernel
@@ -83,9 +84,8 @@ def fly_lane(i: int, n: int, period_s: float, substeps: int, servo_kind: int, in
     lane_disturbed = disturbed[i]
     dec, rm = _row3(decay, i), _row3(rms, i)
     turbulence = (0.0, 0.0, 0.0)
-    if lane_disturbed and (rm[0] != 0.0 or rm[1] != 0.0 or rm[2] != 0.0):  # the stationary start
-        turbulence = (rm[0] * turbulence_draws[i, 0, 0], rm[1] * turbulence_draws[i, 0, 1],
-                      rm[2] * turbulence_draws[i, 0, 2])
+    if lane_disturbed and (rm[0] != 0.0 or rm[1] != 0.0 or rm[2] != 0.0):
+        turbulence = stationary_turbulence(rm, _row3(turbulence_draws[i], 0))
         turbulent = True
     else:
         turbulent = False
@@ -119,10 +119,7 @@ def fly_lane(i: int, n: int, period_s: float, substeps: int, servo_kind: int, in
         if sensing:
             m, bias, attitude = sense(m, bias, attitude, sensor_draws[i, k], sn, integrated, period_s)
             if sensor_delay:
-                for q in range(6):
-                    measured[k, q] = m[q]
-                j = max(0, k - sensor_delay)
-                m = (measured[j, 0], measured[j, 1], measured[j, 2], measured[j, 3], measured[j, 4], measured[j, 5])
+                m = delayed(measured, k, sensor_delay, m)
         if bend_windows:
             dp, dy = m[2] - x[2], m[1] - x[1]
             j = k - 1 - bend_start  # the first difference between samples k - 1 and k
@@ -167,12 +164,9 @@ def fly_lane(i: int, n: int, period_s: float, substeps: int, servo_kind: int, in
             kinematic, c, start_time_s[i], times, values, scheduled, lane_disturbed, d, turbulence, lane_modes,
             lane_schedule, modes_now, modal_state, work)
         if limited:
-            rate0 += limited & 1
-            rate1 += (limited >> 1) & 1
-            rate2 += (limited >> 2) & 1
-            stop0 += (limited >> 3) & 1
-            stop1 += (limited >> 4) & 1
-            stop2 += (limited >> 5) & 1
+            rate, stop = limits_of(limited)
+            rate0, rate1, rate2 = rate0 + rate[0], rate1 + rate[1], rate2 + rate[2]
+            stop0, stop1, stop2 = stop0 + stop[0], stop1 + stop[1], stop2 + stop[2]
         top = max(top, abs(deflection[0]), abs(deflection[1]), abs(deflection[2]))
         if turbulent:
             turbulence = turbulence_step(turbulence, dec, rm, _row3(turbulence_draws[i], k + 1))
