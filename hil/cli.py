@@ -10,6 +10,7 @@ from typing import Any
 
 from autopilot.attitude import CONTROLLER_KINDS
 from autopilot.config import ConfigError
+from hil.margins.budget import DEFAULT_BUDGET
 from logs.tables import format_metrics
 from plant_server.command_timing import COMMAND_TIMINGS
 from plant_server.scenario import ScenarioError, load_scenario
@@ -82,15 +83,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 def cmd_margins(args: argparse.Namespace) -> int:
     from autopilot.config import load_autopilot_config
     from hil.margins import report
-    from hil.margins.analysis import (
-        LEFT_OUT,
-        MarginsError,
-        analyse,
-        fuzzy_axis_slopes,
-        limit_cycle,
-        simulated_oscillation,
-        time_domain,
-    )
+    from hil.margins.analysis import LEFT_OUT, MarginsError
+    from hil.margins.study import study
 
     scenario = load_scenario(args.scenario)
     try:
@@ -98,36 +92,9 @@ def cmd_margins(args: argparse.Namespace) -> int:
         doc: dict = {"scenario": scenario.name, "rate_hz": scenario.rate_hz,
                      "command_delay_s": scenario.command_delay.delay_s, "left_out": list(LEFT_OUT), "controllers": {}}
         for config in configs:
-            rows = analyse(scenario, config)
-            entry: dict = {"rows": rows}
-            if config.controller == "fuzzy":
-                entry["axis_slopes"] = dict(zip(("de_rad_per_rad", "dde_rad_per_rad_s"), fuzzy_axis_slopes(config)))
-                entry["amplitudes"] = report.amplitude_study(scenario, config)
-                if not all(r["stable"] for r in rows):  # where the small signal grows, what does it grow to?
-                    entry["limit_cycle"] = {"predicted": limit_cycle(scenario, config),
-                                            "simulated": simulated_oscillation(scenario, config)}
-            if args.time_domain:
-                entry["time_domain"] = time_domain(scenario, config, rows)
-            if args.rig:
-                from hil.margins.analysis import boundary_run_s
-                from hil.margins.modes import binding, binding_delay_margin_ms
-                from hil.margins.rig import rig_check
-
-                excited = [r for r in rows if binding_delay_margin_ms(r) is not None
-                           and scenario.command.as_tuple()[("pitch", "yaw", "roll").index(r["channel"])] != 0.0]
-                if excited:
-                    tight = min(excited, key=binding_delay_margin_ms)
-                    boundary = binding_delay_margin_ms(tight)
-                    runs = rig_check(scenario, config.controller, boundary, boundary_run_s(scenario, rows),
-                                     out_dir=args.rig_out,
-                                     config=config, config_path=args.config)
-                    entry["rig"] = {"boundary_ms": boundary, "binding": binding(tight)[1],
-                                    "judged_by": "bending" if scenario.structure.bending else "peaks", "runs": runs}
-            if args.measure:
-                from hil.margins.measure import measure
-
-                entry["measured"] = measure(scenario, config.controller, args.rig_out)
-            doc["controllers"][config.controller] = entry
+            doc["controllers"][config.controller] = study(
+                scenario, config, with_time_domain=args.time_domain, rig=args.rig, measure=args.measure,
+                out_dir=args.rig_out, config_path=args.config)
     except (MarginsError, ConfigError) as exc:
         print(f"hil margins: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -332,17 +299,14 @@ def cmd_review(args: argparse.Namespace) -> int:
         return exc.status
     replay_ok = True
     if args.replay_delays:
-        from hil.offline.replay import ReplayError, replay, replay_tolerance_rad
+        from hil.offline.replay import ReplayError, replay
 
         try:
             doc["replay"] = replay(run).as_dict()
         except (ReplayError, ScenarioError, ValueError) as exc:
             print(f"hil review: --replay-delays: {exc}", file=sys.stderr)
             return EXIT_USAGE
-        tolerance = replay_tolerance_rad(run.run.get("transport", "mavlink"))
-        doc["replay"]["tolerance_rad"] = tolerance
-        replay_ok = doc["replay"]["max_angle_error_rad"] <= tolerance
-        doc["replay"]["agrees"] = replay_ok
+        replay_ok = doc["replay"]["agrees"]
     if args.plots:
         from logs.plotting import PlottingUnavailable
         from logs.review_plots import write_plots
@@ -372,12 +336,11 @@ def cmd_review(args: argparse.Namespace) -> int:
 
 def cmd_faults(args: argparse.Namespace) -> int:
     from hil.progress import ProgressBar
-    from hil.robustness.faults import format_campaign, run_campaign
+    from hil.robustness.faults import format_campaign, not_clean, run_campaign
 
     rows = run_campaign(args.quick, args.out, None if args.json else ProgressBar(), signing=not args.no_signing)
     print(json.dumps(rows, indent=2, default=str) if args.json else format_campaign(rows))
-    bad = [r["fault"] for r in rows if r["lost_in_recording"] not in (0, None)
-           or (r["failsafe_steps"] and r["recovered"] is False and r["process"] != "kill-plant")]
+    bad = not_clean(rows)
     if bad:
         print(f"hil faults: not clean: {', '.join(bad)}", file=sys.stderr)
         return 1
@@ -548,9 +511,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "replaced, else the link's flags appended: '--transport mavlink --mavlink "
                         "udpout:127.0.0.1:PORT', or '--transport can' with the CAN interface and channel; MAVLink "
                         "signed through $HIL_MAVLINK_KEY unless --no-signing)")
-    p.add_argument("--latency-budget", type=positive_float, default=0.10, metavar="SHARE",
+    p.add_argument("--latency-budget", type=positive_float, default=DEFAULT_BUDGET, metavar="SHARE",
                    help="flag when the actuation delay's p99 uses more than this share of a channel's delay "
-                        "margin (default 0.10; the exit status is unchanged)")
+                        "margin (default %(default)g; the exit status is unchanged)")
     p.add_argument("--command-timing", choices=COMMAND_TIMINGS, default="arrival",
                    help="realtime: a command acts at its arrival (default) or over the period after the deadline "
                         "(the old rule, for comparison)")
@@ -613,9 +576,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="one JSON object: results, loop, events, warnings")
     p.add_argument("--plots", metavar="DIR", help="write PNG figures into DIR")
     p.add_argument("--compare", metavar="OTHER.mcap", help="put another run beside this one, with deltas")
-    p.add_argument("--latency-budget", type=positive_float, default=0.10, metavar="SHARE",
+    p.add_argument("--latency-budget", type=positive_float, default=DEFAULT_BUDGET, metavar="SHARE",
                    help="flag when the actuation delay's p99 uses more than this share of a channel's delay "
-                        "margin (default 0.10); printed and in --json, the exit status is unchanged")
+                        "margin (default %(default)g); printed and in --json, the exit status is unchanged")
     p.add_argument("--replay-delays", action="store_true",
                    help="re-fly the run offline with each command acting at its recorded offset, and compare "
                         "(exit 1 if the recorded trajectory differs from it by more than float32 explains)")

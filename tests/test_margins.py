@@ -220,7 +220,7 @@ def test_the_loop_measured_in_the_rig_equals_the_analysis(tmp_path):
 
 
 def test_the_timing_budget_reads_the_actuation_delay_against_each_channels_delay_margin(tmp_path):
-    from hil.margins.report import budget_for_run, format_budget
+    from hil.margins.budget import budget_for_run, format_budget
     from hil.offline.simulate import record_offline, simulate
     from logs.loop_metrics import run_results
     from logs.recording import read_recording

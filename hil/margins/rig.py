@@ -25,11 +25,13 @@ from typing import Any
 import numpy as np
 
 from autopilot.attitude import AutopilotConfig
-from hil.margins.analysis import CHANNELS, EXCURSION_RAD, MODE_DECAYING_PER_S, clean
+from hil.margins.analysis import EXCURSION_RAD, MODE_DECAYING_PER_S, boundary_run_s, clean
+from hil.margins.modes import binding, binding_delay_margin_ms
 from logs.loop_metrics import CHANNEL_ANGLE, bending_growth
 from logs.recording import RunData, read_recording
 from plant_server.command_timing import CommandDelay
 from plant_server.scenario import Scenario, to_toml
+from rig_support.axes import CHANNELS
 
 OFFSETS_PERIODS = (-1.5, 1.5)  # around the boundary: one run each side, clear of it by more than a period
 
@@ -181,3 +183,21 @@ def rig_check(scenario: Scenario, controller: str, boundary_ms: float, duration_
                              "agrees": (grows or diverged) == expected, "stale_after_periods": stale,
                              "channels_judged": [CHANNELS[i] for i in excited]})
     return rows
+
+
+def rig_study(scenario: Scenario, config: AutopilotConfig, rows: list[dict[str, Any]], out_dir: str | None = None,
+              config_path: str | None = None) -> dict[str, Any] | None:
+    """`hil margins --rig`: the rig flown around the delay margin that binds, in the channels the
+    scenario steps (an unstepped channel sits at rest and shows no growth). None where no stepped
+    channel has a finite margin."""
+    command = scenario.command.as_tuple()
+    excited = [r for r in rows if binding_delay_margin_ms(r) is not None
+               and command[CHANNELS.index(r["channel"])] != 0.0]
+    if not excited:
+        return None
+    tight = min(excited, key=binding_delay_margin_ms)
+    boundary = binding_delay_margin_ms(tight)
+    runs = rig_check(scenario, config.controller, boundary, boundary_run_s(scenario, rows), out_dir=out_dir,
+                     config=config, config_path=config_path)
+    return {"boundary_ms": boundary, "binding": binding(tight)[1],
+            "judged_by": "bending" if scenario.structure.bending else "peaks", "runs": runs}

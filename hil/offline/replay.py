@@ -57,15 +57,21 @@ class Replay:
     recorded_metrics: dict[str, StepMetrics]
     controller: str
     config_source: str
+    tolerance_rad: float  # the recording's wire's (replay_tolerance_rad)
 
     @property
     def max_angle_error_rad(self) -> float:
         return float(np.max(np.abs(self.state[:, :3] - self.recorded))) if len(self.t_s) else 0.0
 
+    @property
+    def agrees(self) -> bool:
+        """The plant did what its records say: re-flown and recorded within the wire's rounding."""
+        return self.max_angle_error_rad <= self.tolerance_rad
+
     def as_dict(self) -> dict[str, Any]:
         return {"controller": self.controller, "config": self.config_source, "samples": len(self.t_s),
-                "max_angle_error_rad": self.max_angle_error_rad, "metrics": self.metrics,
-                "recorded_metrics": self.recorded_metrics}
+                "max_angle_error_rad": self.max_angle_error_rad, "tolerance_rad": self.tolerance_rad,
+                "agrees": self.agrees, "metrics": self.metrics, "recorded_metrics": self.recorded_metrics}
 
 
 def recorded_setup(run: RunData) -> tuple[Scenario, AutopilotConfig, str, str]:
@@ -195,4 +201,4 @@ def replay(run: RunData) -> Replay:
         rec[seqs[keep], i] = recorded_states[name][order][keep]
     metrics = {ch: step_metrics(t, state[:, ANGLE_INDEX[f]], r) for (ch, f), r in zip(CHANNEL_ANGLE.items(), ref)}
     rec_metrics = {ch: step_metrics(t, rec[:, ANGLE_INDEX[f]], r) for (ch, f), r in zip(CHANNEL_ANGLE.items(), ref)}
-    return Replay(t, state, rec, metrics, rec_metrics, controller, config_source)
+    return Replay(t, state, rec, metrics, rec_metrics, controller, config_source, replay_tolerance_rad(transport))

@@ -33,7 +33,7 @@ def explain(run: RunData) -> dict[str, Any] | None:
     if steps > EXPLAIN_MAX_STEPS:
         return {"skipped": f"{steps} periods: not re-flown by default (hil review --replay-delays re-flies it)",
                 "lines": [], "flags": []}
-    from hil.offline.replay import ReplayError, recorded_setup, replay, replay_tolerance_rad
+    from hil.offline.replay import ReplayError, recorded_setup, replay
     from hil.offline.simulate import simulate
     from plant_server.command_timing import CommandDelay
     from plant_server.scenario import ScenarioError
@@ -45,7 +45,6 @@ def explain(run: RunData) -> dict[str, Any] | None:
     except (ReplayError, ScenarioError, ValueError) as exc:
         return {"error": str(exc), "lines": [f"not explained: {exc}"], "flags": []}
     out: dict[str, Any] = {"controller": controller, "offline_no_delay": offline}
-    tolerance = replay_tolerance_rad(run.run.get("transport", "mavlink"))
     try:
         re = replay(run)
     except (ReplayError, ValueError) as exc:
@@ -56,14 +55,15 @@ def explain(run: RunData) -> dict[str, Any] | None:
         re = None
     if re is not None:
         out.update(flown=re.recorded_metrics, reflown=re.metrics, max_angle_error_rad=re.max_angle_error_rad,
-                   tolerance_rad=tolerance, agrees=re.max_angle_error_rad <= tolerance)
+                   tolerance_rad=re.tolerance_rad, agrees=re.agrees)
     out["seconds"] = time.perf_counter() - t0
     ref = dict(zip(CHANNEL_ANGLE, scenario.command.as_tuple()))
     out["wrapped"] = any(e.get("kind") == "attitude_wrapped" for e in run.events)
     out["lines"] = [_line(ch, out) for ch in CHANNEL_ANGLE if ref[ch] != 0.0 and offline[ch]["overshoot"] is not None]
     out["flags"] = [] if re is None or out["agrees"] else [
         f"flown and re-flown at the recorded delays disagree by {re.max_angle_error_rad:.3g} rad (the wire's "
-        f"tolerance {tolerance:g}): the rig misbehaved, not the vehicle (hil review --replay-delays shows where)"]
+        f"tolerance {re.tolerance_rad:g}): the rig misbehaved, not the vehicle "
+        "(hil review --replay-delays shows where)"]
     return out
 
 

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from hil.margins.budget import budget_for_run
 from hil.rig.explain import explain
 from hil.rig.foreign import autopilot_argv
 from hil.rig.processes import python_module, session_signing_env, start, stop, wait_until_ready
@@ -210,8 +211,6 @@ def run_rehearsal(r: Rehearsal) -> dict[str, Any]:
             results["explanation"] = explanation
             results["flags"] += explanation["flags"]
         if r.latency_budget is not None:
-            from hil.margins.report import budget_for_run
-
             budget = budget_for_run(run, results["loop"], r.latency_budget)
             if budget is not None:
                 results["timing_budget"] = budget

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from hil.margins.budget import budget_for_run, format_budget
 from hil.rig.explain import explain, format_explanation
 from logs.loop_metrics import run_results
 from logs.recording import NotARecording, RunData, read_recording
@@ -35,8 +36,6 @@ def load(path: str | Path, latency_budget: float | None = None) -> tuple[RunData
         doc["explanation"] = explanation
         doc["flags"] += explanation["flags"]
     if latency_budget is not None:
-        from hil.margins.report import budget_for_run
-
         budget = budget_for_run(run, doc["loop"], latency_budget)
         if budget is not None:
             doc["timing_budget"] = budget
@@ -155,8 +154,6 @@ def format_review(doc: dict[str, Any]) -> str:
 def format_timing_budget(budget: dict[str, Any]) -> str:
     if "unavailable" in budget:
         return f"timing budget: unavailable: {budget['unavailable']}"
-    from hil.margins.report import format_budget
-
     return format_budget(budget)
 
 

@@ -161,6 +161,14 @@ def judge(case: FaultCase, rec: Path, plant_summary: dict | None, plant_status: 
     }
 
 
+def not_clean(rows: list[dict[str, Any]]) -> list[str]:
+    """The faults the rig did not survive cleanly: records lost, or a failsafe never left. A
+    killed plant cannot leave its failsafe (nothing runs to leave it), so that row is judged by
+    its recording alone."""
+    return [r["fault"] for r in rows if r["lost_in_recording"] not in (0, None)
+            or (r["failsafe_steps"] and r["recovered"] is False and r["process"] != "kill-plant")]
+
+
 def run_campaign(quick: bool = False, out_dir: str | None = None, progress: Any = None,
                  signing: bool = True) -> list[dict[str, Any]]:
     # The restarted autopilot needs ~1 s to come up; shorter runs could end before it does.
