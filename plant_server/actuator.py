@@ -31,6 +31,8 @@ SERVO_KINDS = ("ideal", "first_order", "second_order")
 
 @dataclass(frozen=True)
 class ActuatorConfig:
+    # The paper's linear model has no actuator limit; this one is large enough not to clip
+    # the discrete PD's derivative kick at 1 kHz (~357 rad).
     swing_limit_rad: float = 400.0
     servo: str = "ideal"
     servo_time_constant_s: float = 0.01

@@ -65,6 +65,9 @@ class Plant:
             raise ValueError(f"substeps must be >= 1, got {self.substeps!r}")
         if self.actuator is None:
             self.actuator = ActuatorConfig(swing_limit_rad=self.swing_limit_rad)
+        elif self.actuator.swing_limit_rad != self.swing_limit_rad:  # one limit, said once
+            raise ValueError(f"swing_limit_rad {self.swing_limit_rad!r} is not the actuator's "
+                             f"{self.actuator.swing_limit_rad!r}")
         self.limiter = SwingLimiter(self.actuator.swing_limit_rad)
         self.period_s = 1.0 / self.rate_hz
         self.applied: Command = (0.0, 0.0, 0.0)  # achieved deflection at the end of the last period

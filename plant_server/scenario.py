@@ -52,9 +52,6 @@ class Scenario:
     vehicle: VehicleParams = VehicleParams()
     coupling: CouplingConfig = CouplingConfig()
     command: GuidanceCommand = GuidanceCommand()
-    # The paper's linear model has no actuator limit; this one is large enough
-    # not to clip the discrete PD's derivative kick at 1 kHz (~357 rad).
-    swing_limit_rad: float = 400.0
     duration_s: float = 3.0
     rate_hz: float = 1000.0
     physics_substeps: int = 1
@@ -65,8 +62,9 @@ class Scenario:
     # Link-layer faults of the plant's link (protocols/faults.py): ("rx:drop=0.1", ...).
     faults: tuple[str, ...] = ()
     fault_seed: int = 0
-    # Realism (docs/realism.md), each off by default: servo dynamics and limits (the
-    # swing limit above is their position limit), sensors, disturbances, a schedule.
+    # Realism (docs/realism.md), each off by default: servo dynamics and limits, sensors,
+    # disturbances, a schedule. The actuator's position limit is the swing limit of every run,
+    # the paper's ideal actuator's too (`swing_limit_rad`).
     actuator: ActuatorConfig = ActuatorConfig()
     sensors: SensorConfig = SensorConfig()
     disturbance: DisturbanceConfig = DisturbanceConfig()
@@ -80,8 +78,11 @@ class Scenario:
         return VehicleModel(self.vehicle, self.coupling)
 
     @property
-    def actuator_config(self) -> ActuatorConfig:
-        return replace(self.actuator, swing_limit_rad=self.swing_limit_rad)
+    def swing_limit_rad(self) -> float:
+        return self.actuator.swing_limit_rad
+
+    def with_swing_limit(self, limit_rad: float) -> Scenario:
+        return replace(self, actuator=replace(self.actuator, swing_limit_rad=limit_rad))
 
     def check_transport(self, transport: str) -> None:
         """Refuse command angles the transport cannot carry as themselves (ScenarioError)."""
@@ -96,7 +97,7 @@ class Scenario:
         from plant_server.plant import Plant
 
         return Plant(self.model, self.rate_hz, self.swing_limit_rad, self.physics_substeps,
-                     actuator=self.actuator_config, sensors=self.sensors, disturbance=self.disturbance,
+                     actuator=self.actuator, sensors=self.sensors, disturbance=self.disturbance,
                      schedule=self.schedule, structure=self.structure)
 
     @property
@@ -135,7 +136,7 @@ class Scenario:
             },
             "command": {"pitch_rad": self.command.pitch_rad, "yaw_rad": self.command.yaw_rad,
                         "roll_rad": self.command.roll_rad},
-            "actuator": {k: v for k, v in vars(self.actuator_config).items() if v is not None},
+            "actuator": {k: v for k, v in vars(self.actuator).items() if v is not None},
             **({"sensors": {k: v for k, v in vars(self.sensors).items() if k != "enabled"}}
                if self.sensors.enabled else {}),
             "disturbance": {"seed": self.disturbance.seed, **{
@@ -400,7 +401,7 @@ def scenario_from_dict(data: dict[str, Any], source: str = "<dict>") -> Scenario
         if structure.row_of(kind, channel, index) is None:
             raise ScenarioError(f"{source}: [vehicle.schedule] {kind}.{channel}.{name}[{index}]: the scenario has no "
                                 f"{kind} mode {index} in {channel} ([vehicle.{kind}.{channel}] lists them)")
-    actuator = {k: v for k, v in s.get("actuator", {}).items() if k != "swing_limit_rad"}
+    actuator = s.get("actuator", {})
     dist = s.get("disturbance", {})
     axes = {axis: AxisDisturbance(**{k[len(axis) + 1:]: v for k, v in dist.items() if k.startswith(axis + "_")})
             for axis in CHANNELS}
@@ -421,7 +422,6 @@ def scenario_from_dict(data: dict[str, Any], source: str = "<dict>") -> Scenario
         structure=structure,
         coupling=coupling,
         command=replace(base.command, **s.get("command", {})),
-        swing_limit_rad=s.get("actuator", {}).get("swing_limit_rad", base.swing_limit_rad),
         duration_s=duration_s,
         command_delay=delay,
         countdown_s=run.get("countdown_s", base.countdown_s),

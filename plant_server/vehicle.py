@@ -16,9 +16,7 @@ Command tuple (swing angles, radians):
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
-from functools import cached_property
 
 from rig_support.jit import kernel
 
@@ -97,7 +95,7 @@ def launch_to_body_matrix(phi_rad: float, psi_rad: float, theta_rad: float) -> t
 
 @dataclass(frozen=True)
 class VehicleModel:
-    """Parameters and couplings; `rhs` is the state derivative built from them."""
+    """Parameters and couplings (the kernels take them as `coefficients_of` and two switches)."""
 
     params: VehicleParams = VehicleParams()
     coupling: CouplingConfig = CouplingConfig()
@@ -108,13 +106,6 @@ class VehicleModel:
             return (0.0, 0.0, 0.0)
         return earth_rate_launch_frame(self.coupling.launch_azimuth_rad, self.coupling.launch_latitude_rad)
 
-    @cached_property
-    def rhs(self) -> Rhs:
-        return build_rhs(self)
-
-
-# rhs(state, command[, a0, a1, b, r1, rb, acc_x, acc_y, acc_z]) -> d state / dt
-Rhs = Callable[..., State]
 
 # The vehicle's numbers in the order the kernels take them ("coefficients", a 9-tuple).
 COEFFICIENTS = ("a0", "a1", "b", "r1", "rb", "k", "earth_x", "earth_y", "earth_z")
@@ -227,24 +218,6 @@ def in_domain(x: State) -> bool:
     return abs(x[1]) <= MAX_ABS_PSI_RAD
 
 
-NO_ACCELERATION = (0.0, 0.0, 0.0)
-
-
-def build_rhs(model: VehicleModel) -> Rhs:
-    """The time derivative of the state under a held swing-angle command (vehicle_rhs with
-    the model's coefficients bound; a schedule may pass those of the moment, a disturbance
-    its accelerations)."""
-    c = coefficients_of(model)
-    inertia, kinematic = model.coupling.inertia, model.coupling.kinematic
-
-    def rhs(state: State, command: Command, a0: float = c[0], a1: float = c[1], b: float = c[2], r1: float = c[3],
-            rb: float = c[4], acc_x: float = 0.0, acc_y: float = 0.0, acc_z: float = 0.0) -> State:
-        return vehicle_rhs(state, command, (a0, a1, b, r1, rb, c[5], c[6], c[7], c[8]), (acc_x, acc_y, acc_z),
-                           inertia, kinematic)
-
-    return rhs
-
-
 def check_domain(state: State) -> None:
     """Raise ModelDomainError if the state is outside the model's domain."""
     if in_domain(state):
@@ -256,16 +229,3 @@ def check_domain(state: State) -> None:
         f"|psi| = {abs(state[1]):.3f} rad exceeds {MAX_ABS_PSI_RAD:.3f} rad:"
         " Euler kinematics singular (cos psi -> 0)"
     )
-
-
-def advance(model: VehicleModel, state: State, command: Command, period_s: float, substeps: int = 1) -> State:
-    """Advance one period with `substeps` RK4 steps under the held command (the frozen
-    model, no disturbance). Raises ModelDomainError if the result is outside the domain."""
-    c = coefficients_of(model)
-    inertia, kinematic = model.coupling.inertia, model.coupling.kinematic
-    h = period_s / substeps
-    for _ in range(substeps):
-        state = vehicle_rk4(state, command, h, c, c, c, NO_ACCELERATION, NO_ACCELERATION, NO_ACCELERATION, inertia,
-                            kinematic)
-    check_domain(state)
-    return state

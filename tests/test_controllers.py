@@ -43,7 +43,7 @@ def test_pd_pitch_matches_python_control_discrete_loop():
 def test_pd_pitch_approaches_python_control_continuous_loop_at_high_rate():
     loop = ct.feedback(ct.tf([PAPER_KD_S, PAPER_KP], [1]) * ct.tf([B], [1, A1, A0]), 1)
     # The kick kd/dt (7000 rad at 20 kHz) must not clip: this compares linear loops.
-    scenario = replace(load_scenario("paper-nominal"), rate_hz=20000.0, duration_s=1.0, swing_limit_rad=1e6)
+    scenario = replace(load_scenario("paper-nominal"), rate_hz=20000.0, duration_s=1.0).with_swing_limit(1e6)
     tr = simulate(scenario, AutopilotConfig("pd"))
     _, y_ref = ct.step_response(loop, tr.t_s)
     # The sampled loop converges to the continuous one as O(dt): 50 us -> ~1e-3 rad.

@@ -31,7 +31,7 @@ STEP = 1e-6  # central differences of a function that is linear near the trim up
 def _kernel_rhs(s: Scenario, time_s: float, earth: bool):
     """(f(z, u), g(z)): the plant's derivative and its sensed angles (theta, psi, phi) over the
     stacked state z = (rigid 6, servo positions [and velocities], modal 2 per mode), from the kernels."""
-    act = replace(s.actuator_config, rate_limit_rad_s=None, dead_band_rad=0.0)
+    act = replace(s.actuator, rate_limit_rad_s=None, dead_band_rad=0.0)
     servo = servo_numbers(act)
     kind = SERVO_KINDS.index(act.servo)
     n_servo = (0, 3, 6)[kind]

@@ -20,12 +20,32 @@ from plant_server.vehicle import (
     ModelDomainError,
     VehicleModel,
     VehicleParams,
-    advance,
+    check_domain,
+    coefficients_of,
     earth_rate_launch_frame,
     launch_to_body_matrix,
+    vehicle_rhs,
+    vehicle_rk4,
 )
 
 COUPLED = VehicleModel(VehicleParams(), CouplingConfig(inertia=True, kinematic=True, earth_rotation=True))
+NONE = (0.0, 0.0, 0.0)
+
+
+def rhs(model: VehicleModel, state, command):
+    """The model's state derivative under a held command, undisturbed."""
+    return vehicle_rhs(state, command, coefficients_of(model), NONE, model.coupling.inertia, model.coupling.kinematic)
+
+
+def advance(model: VehicleModel, state, command, period_s: float, substeps: int = 1):
+    """One period of `substeps` RK4 steps of the frozen model under a held command (ModelDomainError
+    outside the model's domain)."""
+    c, h = coefficients_of(model), period_s / substeps
+    for _ in range(substeps):
+        state = vehicle_rk4(state, command, h, c, c, c, NONE, NONE, NONE, model.coupling.inertia,
+                            model.coupling.kinematic)
+    check_domain(state)
+    return state
 
 
 def _with_command(scenario, yaw, roll):
@@ -93,11 +113,11 @@ def test_inertia_coupling_is_eulers_equation():
     for _ in range(50):
         state = tuple(rng.uniform(-2, 2, 6))
         command = tuple(rng.uniform(-1, 1, 3))
-        uncoupled = VehicleModel(VehicleParams(ix_over_ic=ratio)).rhs(state, command)
+        uncoupled = rhs(VehicleModel(VehicleParams(ix_over_ic=ratio)), state, command)
         w = np.array(state[3:])
         moment = inertia @ np.array(uncoupled[3:])  # M = I w' without gyroscopic terms
         expected = np.linalg.solve(inertia, moment - np.cross(w, inertia @ w))
-        np.testing.assert_allclose(model.rhs(state, command)[3:], expected, atol=1e-12)
+        np.testing.assert_allclose(rhs(model, state, command)[3:], expected, atol=1e-12)
 
 
 def test_kinematic_coupling_inverts_paper_eq_29():
@@ -106,7 +126,7 @@ def test_kinematic_coupling_inverts_paper_eq_29():
     for _ in range(50):
         phi, psi, theta = rng.uniform(-1.2, 1.2, 3)
         w = rng.uniform(-3, 3, 3)
-        dphi, dpsi, dtheta = model.rhs((phi, psi, theta, *w), (0.0, 0.0, 0.0))[:3]
+        dphi, dpsi, dtheta = rhs(model, (phi, psi, theta, *w), (0.0, 0.0, 0.0))[:3]
         rebuilt = (
             dphi - dtheta * math.sin(psi),
             dpsi * math.cos(phi) + dtheta * math.sin(phi) * math.cos(psi),
@@ -170,5 +190,5 @@ def test_inlined_earth_rate_correction_is_launch_to_body_matrix():
         phi, psi, theta = rng.uniform(-1.2, 1.2, 3)
         w = rng.uniform(-3, 3, 3)
         w_rel = w - np.array(launch_to_body_matrix(phi, psi, theta)) @ e
-        expected = bare.rhs((phi, psi, theta, *w_rel), (0.0, 0.0, 0.0))[:3]
-        np.testing.assert_allclose(model.rhs((phi, psi, theta, *w), (0.0, 0.0, 0.0))[:3], expected, atol=1e-15)
+        expected = rhs(bare, (phi, psi, theta, *w_rel), (0.0, 0.0, 0.0))[:3]
+        np.testing.assert_allclose(rhs(model, (phi, psi, theta, *w), (0.0, 0.0, 0.0))[:3], expected, atol=1e-15)

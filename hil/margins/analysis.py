@@ -85,7 +85,7 @@ def continuous_plant(scenario: Scenario, time_s: float = 0.0) -> tuple[np.ndarra
     bd[W_Z, PITCH], bd[W_Y, YAW], bd[W_X, ROLL] = b, b, rb
     c = np.zeros((3, 6))
     c[PITCH, THETA], c[YAW, PSI], c[ROLL, PHI] = 1.0, 1.0, 1.0
-    act = scenario.actuator_config
+    act = scenario.actuator
     if act.servo == "ideal":
         return with_structure(scenario, a, bd, c, np.zeros((3, 6)), np.eye(3), time_s)
     if act.servo == "first_order":
@@ -627,7 +627,7 @@ def time_domain(scenario: Scenario, config: AutopilotConfig, rows: list[dict[str
     if config.controller == "pd":
         gms = [r["gm_db"] for r in rows if r["gm_db"] is not None and CHANNELS.index(r["channel"]) in excited]
         top = 10 ** ((max(gms) + 6.0) / 20) if gms else 100.0
-        lifted = replace(base, swing_limit_rad=math.inf)  # the 1 kHz kick reaches the 400 rad stop at 1.12x gain
+        lifted = base.with_swing_limit(math.inf)  # the 1 kHz kick reaches the 400 rad stop at 1.12x gain
         stable_g, unstable_g = boundary(1.0, top, lambda grid: unstable(
             [lifted] * len(grid), [with_gain(config, float(g)) for g in grid]), log=True)
         out |= {"gain_stable_db": None if stable_g is None else 20 * math.log10(stable_g),

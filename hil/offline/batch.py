@@ -137,7 +137,7 @@ def _fly_block(scenarios: list[Scenario], configs: list[AutopilotConfig], contro
     rate_hz = first.rate_hz
     period_s = 1.0 / rate_hz
     coefficients = np.array([coefficients_of(s.model) for s in scenarios])
-    servo = np.array([servo_numbers(s.actuator_config) for s in scenarios])
+    servo = np.array([servo_numbers(s.actuator) for s in scenarios])
     schedule = NO_SCHEDULE if first.schedule is None else first.schedule.table
     start_time = np.array([s.schedule.start_time_s if s.schedule else 0.0 for s in scenarios])
     disturbed = np.array([s.disturbance.active for s in scenarios])

@@ -64,7 +64,7 @@ def run_studies() -> dict[str, Any]:
     rates = {}
     for rate in SAMPLING_RATES_HZ:
         # Unlimited swing: the preset's 400 rad would clip the kick kd/dt above 1 kHz.
-        sc = replace(nominal, rate_hz=float(rate), swing_limit_rad=UNLIMITED_SWING_RAD)
+        sc = replace(nominal, rate_hz=float(rate)).with_swing_limit(UNLIMITED_SWING_RAD)
         rates[str(rate)] = {"pd": _pitch(simulate(sc, pd)), "fuzzy": _pitch(simulate(sc, fuzzy))}
     rates_coupled = {}
     for rate in SAMPLING_RATES_HZ[:4]:  # as the rig runs it: the preset's 400 rad swing limit
