@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 from plant_server.vehicle import Command
 from rig_support.axes import CHANNELS
@@ -27,6 +28,8 @@ from rig_support.jit import kernel
 from rig_support.swing import CLIPPED, HELD, guarded
 
 SERVO_KINDS = ("ideal", "first_order", "second_order")
+# The kernels' servo kind is its index in SERVO_KINDS (numba folds these into constants).
+IDEAL, SECOND_ORDER = SERVO_KINDS.index("ideal"), SERVO_KINDS.index("second_order")
 
 
 @dataclass(frozen=True)
@@ -104,10 +107,21 @@ def _bit(mask: int, bit: int) -> int:
     return 1 if mask & bit else 0
 
 
-def servo_numbers(c: ActuatorConfig) -> tuple[float, float, float, float, float, float]:
-    """(limit, tau, wn, zeta, rate_limit (inf: none), dead_band): the servo as the kernels see it."""
-    return (c.swing_limit_rad, c.servo_time_constant_s, c.servo_natural_frequency_rad_s, c.servo_damping_ratio,
-            math.inf if c.rate_limit_rad_s is None else c.rate_limit_rad_s, c.dead_band_rad)
+class ServoNumbers(NamedTuple):
+    """The servo as the kernels see it (a tuple numba compiles, read by name)."""
+
+    limit_rad: float
+    time_constant_s: float
+    natural_frequency_rad_s: float
+    damping_ratio: float
+    rate_limit_rad_s: float  # inf: none
+    dead_band_rad: float
+
+
+def servo_numbers(c: ActuatorConfig) -> ServoNumbers:
+    return ServoNumbers(c.swing_limit_rad, c.servo_time_constant_s, c.servo_natural_frequency_rad_s,
+                        c.servo_damping_ratio, math.inf if c.rate_limit_rad_s is None else c.rate_limit_rad_s,
+                        c.dead_band_rad)
 
 
 @kernel
@@ -136,11 +150,10 @@ def _ideal_channel(now: float, command: float, most: float, band: float, limit: 
 
 
 @kernel
-def ideal_servo(position: Command, command: Command, length_s: float,
-                servo: tuple[float, ...]) -> tuple[Command, int]:
+def ideal_servo(position: Command, command: Command, length_s: float, servo: ServoNumbers) -> tuple[Command, int]:
     """Ideal servo with dead band, rate and position limits: where it stands after a piece
     of `length_s` under `command`, and the limited mask."""
-    limit, rate_limit, band = servo[0], servo[4], servo[5]
+    limit, rate_limit, band = servo.limit_rad, servo.rate_limit_rad_s, servo.dead_band_rad
     most = rate_limit * length_s if rate_limit < math.inf else math.inf
     p0, f0 = _ideal_channel(position[0], command[0], most, band, limit)
     p1, f1 = _ideal_channel(position[1], command[1], most, band, limit)
@@ -150,7 +163,7 @@ def ideal_servo(position: Command, command: Command, length_s: float,
 
 @kernel
 def _servo_channel(pos: float, vel: float, command: float, second_order: bool,
-                   servo: tuple[float, ...]) -> tuple[float, float, int]:
+                   servo: ServoNumbers) -> tuple[float, float, int]:
     limit, tau, wn, zeta, rate_limit, band = servo
     error = dead_band(command - pos, band)
     d_vel = 0.0
@@ -171,7 +184,7 @@ def _servo_channel(pos: float, vel: float, command: float, second_order: bool,
 
 @kernel
 def servo_derivative(position: Command, velocity: Command, command: Command, second_order: bool,
-                     servo: tuple[float, ...]) -> tuple[Command, Command, int]:
+                     servo: ServoNumbers) -> tuple[Command, Command, int]:
     """(d position / dt, d velocity / dt, limited mask) of the dynamic servos."""
     r0, v0, f0 = _servo_channel(position[0], velocity[0], command[0], second_order, servo)
     r1, v1, f1 = _servo_channel(position[1], velocity[1], command[1], second_order, servo)
@@ -193,9 +206,9 @@ def _constrain_channel(pos: float, vel: float, limit: float, rate_limit: float) 
 
 
 @kernel
-def servo_constrain(position: Command, velocity: Command, servo: tuple[float, ...]) -> tuple[Command, Command, int]:
+def servo_constrain(position: Command, velocity: Command, servo: ServoNumbers) -> tuple[Command, Command, int]:
     """After a step: the stop holds the nozzle, the rate limit holds the velocity state."""
-    limit, rate_limit = servo[0], servo[4]
+    limit, rate_limit = servo.limit_rad, servo.rate_limit_rad_s
     p0, v0, f0 = _constrain_channel(position[0], velocity[0], limit, rate_limit)
     p1, v1, f1 = _constrain_channel(position[1], velocity[1], limit, rate_limit)
     p2, v2, f2 = _constrain_channel(position[2], velocity[2], limit, rate_limit)

@@ -15,17 +15,32 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
 from rig_support.axes import PITCH, ROLL, YAW
 from rig_support.jit import kernel
 
-# An axis's numbers in the order the kernels take them; a disturbance is the three axes'
-# (pitch, yaw, roll) one after the other: a 27-tuple.
-AXIS_FIELDS = ("step_rad_s2", "step_time_s", "ramp_rad_s3", "ramp_start_s", "gust_amplitude_rad_s2", "gust_start_s",
-               "gust_duration_s", "turbulence_rms_rad_s2", "turbulence_time_constant_s")
-NO_DISTURBANCE = (0.0,) * (3 * len(AXIS_FIELDS))  # what the kernels take for an undisturbed run
+
+class AxisNumbers(NamedTuple):
+    """An axis's disturbance as the kernels take it (a tuple numba compiles, read by name); a
+    run's is the three axes' (pitch, yaw, roll), `Disturbances`."""
+
+    step_rad_s2: float
+    step_time_s: float
+    ramp_rad_s3: float
+    ramp_start_s: float
+    gust_amplitude_rad_s2: float
+    gust_start_s: float
+    gust_duration_s: float
+    turbulence_rms_rad_s2: float
+    turbulence_time_constant_s: float
+
+
+AXIS_FIELDS = AxisNumbers._fields
+Disturbances = tuple[AxisNumbers, AxisNumbers, AxisNumbers]
+NO_DISTURBANCE: Disturbances = (AxisNumbers(*(0.0,) * len(AXIS_FIELDS)),) * 3  # an undisturbed run's
 
 
 @dataclass(frozen=True)
@@ -46,15 +61,15 @@ class AxisDisturbance:
                     or self.turbulence_rms_rad_s2)
 
     @property
-    def numbers(self) -> tuple[float, ...]:
-        return tuple(float(getattr(self, name)) for name in AXIS_FIELDS)
+    def numbers(self) -> AxisNumbers:
+        return AxisNumbers(*(float(getattr(self, name)) for name in AXIS_FIELDS))
 
 
 @kernel
-def axis_deterministic(t_s: float, d: tuple[float, ...], o: int) -> float:
-    """Step + ramp + 1-cosine gust of the axis whose numbers start at d[o]."""
-    step, step_time, ramp, ramp_start = d[o], d[o + 1], d[o + 2], d[o + 3]
-    gust, gust_start, gust_duration = d[o + 4], d[o + 5], d[o + 6]
+def axis_deterministic(t_s: float, a: AxisNumbers) -> float:
+    """Step + ramp + 1-cosine gust of one axis."""
+    step, step_time, ramp, ramp_start = a.step_rad_s2, a.step_time_s, a.ramp_rad_s3, a.ramp_start_s
+    gust, gust_start, gust_duration = a.gust_amplitude_rad_s2, a.gust_start_s, a.gust_duration_s
     out = 0.0
     if step != 0.0 and t_s >= step_time:
         out += step
@@ -66,13 +81,11 @@ def axis_deterministic(t_s: float, d: tuple[float, ...], o: int) -> float:
 
 
 @kernel
-def body_accelerations(t_s: float, d: tuple[float, ...], turbulence: tuple[float, float, float]) -> tuple[
+def body_accelerations(t_s: float, d: Disturbances, turbulence: tuple[float, float, float]) -> tuple[
         float, float, float]:
-    """(about x: roll, about y: yaw, about z: pitch) at time t; turbulence is (pitch, yaw, roll)."""
-    n = len(AXIS_FIELDS)
-    return (axis_deterministic(t_s, d, ROLL * n) + turbulence[ROLL],
-            axis_deterministic(t_s, d, YAW * n) + turbulence[YAW],
-            axis_deterministic(t_s, d, PITCH * n) + turbulence[PITCH])
+    """(about x: roll, about y: yaw, about z: pitch) at time t; d and turbulence are (pitch, yaw, roll)."""
+    return (axis_deterministic(t_s, d[ROLL]) + turbulence[ROLL], axis_deterministic(t_s, d[YAW]) + turbulence[YAW],
+            axis_deterministic(t_s, d[PITCH]) + turbulence[PITCH])
 
 
 @kernel
@@ -106,8 +119,8 @@ class DisturbanceConfig:
         return (self.pitch, self.yaw, self.roll)
 
     @property
-    def numbers(self) -> tuple[float, ...]:
-        return self.pitch.numbers + self.yaw.numbers + self.roll.numbers
+    def numbers(self) -> Disturbances:
+        return (self.pitch.numbers, self.yaw.numbers, self.roll.numbers)
 
     @property
     def turbulent(self) -> bool:

@@ -16,14 +16,21 @@ from __future__ import annotations
 
 import numpy as np
 
-from plant_server.actuator import achieved, ideal_servo, servo_constrain, servo_derivative
-from plant_server.disturbance import body_accelerations
+from plant_server.actuator import (
+    IDEAL,
+    SECOND_ORDER,
+    ServoNumbers,
+    achieved,
+    ideal_servo,
+    servo_constrain,
+    servo_derivative,
+)
+from plant_server.disturbance import Disturbances, body_accelerations
 from plant_server.flex import modal_derivative, modes_at, slosh_reaction
 from plant_server.schedule import scheduled_coefficients
 from plant_server.vehicle import Command, State, rk4_combined, rk4_weighted, shifted, vehicle_rhs, vehicle_rk4
 from rig_support.jit import compiled, kernel
 
-IDEAL, FIRST_ORDER, SECOND_ORDER = 0, 1, 2  # SERVO_KINDS' indices (tests/test_kernels.py holds them to it)
 NONE = (0.0, 0.0, 0.0)
 
 
@@ -34,7 +41,7 @@ def coefficients_at(t_s: float, c: tuple[float, ...], start_time_s: float, times
 
 
 @kernel
-def accelerations_at(t_s: float, disturbed: bool, d: tuple[float, ...],
+def accelerations_at(t_s: float, disturbed: bool, d: Disturbances,
                      turbulence: tuple[float, float, float]) -> tuple[float, float, float]:
     if not disturbed:
         return (0.0, 0.0, 0.0)
@@ -43,12 +50,12 @@ def accelerations_at(t_s: float, disturbed: bool, d: tuple[float, ...],
 
 @kernel
 def _rk4_with_servos(t: float, x: State, pos: Command, vel: Command, cmd: Command, h: float, second_order: bool,
-                     servo: tuple[float, ...], inertia: bool, kinematic: bool, c: tuple[float, ...],
+                     servo: ServoNumbers, inertia: bool, kinematic: bool, c: tuple[float, ...],
                      start_time_s: float, times: np.ndarray, values: np.ndarray, scheduled: np.ndarray,
-                     disturbed: bool, d: tuple[float, ...],
+                     disturbed: bool, d: Disturbances,
                      turbulence: tuple[float, float, float]) -> tuple[State, Command, Command, int]:
     """One RK4 step of the vehicle and the servos together (12 states)."""
-    limit = servo[0]
+    limit = servo.limit_rad
     h2 = 0.5 * h
     c0 = coefficients_at(t, c, start_time_s, times, values, scheduled)
     cm = coefficients_at(t + h2, c, start_time_s, times, values, scheduled)
@@ -77,15 +84,15 @@ def _rk4_with_servos(t: float, x: State, pos: Command, vel: Command, cmd: Comman
 
 @kernel
 def _flex_stage(t: float, x: State, pos: Command, vel: Command, cmd: Command, dynamic: bool, second_order: bool,
-                servo: tuple[float, ...], inertia: bool, kinematic: bool, c: tuple[float, ...],
-                disturbed: bool, d: tuple[float, ...], turbulence: tuple[float, float, float],
+                servo: ServoNumbers, inertia: bool, kinematic: bool, c: tuple[float, ...],
+                disturbed: bool, d: Disturbances, turbulence: tuple[float, float, float],
                 modes: np.ndarray, q: np.ndarray, out: np.ndarray) -> tuple[State, Command, Command, int]:
     """One RK4 stage of the vehicle, the servos (when dynamic) and the structure: the rigid and
     servo derivatives returned, the modal ones into `out`."""
     acc = accelerations_at(t, disturbed, d, turbulence)
     yaw, pitch = slosh_reaction(modes, q)
     acc = (acc[0], acc[1] + yaw, acc[2] + pitch)
-    deflection = achieved(pos, servo[0]) if dynamic else pos
+    deflection = achieved(pos, servo.limit_rad) if dynamic else pos
     dx = vehicle_rhs(x, deflection, c, acc, inertia, kinematic)
     dp = dv = NONE
     f = 0
@@ -97,9 +104,9 @@ def _flex_stage(t: float, x: State, pos: Command, vel: Command, cmd: Command, dy
 
 @kernel
 def _rk4_flexible(t: float, x: State, pos: Command, vel: Command, cmd: Command, h: float, dynamic: bool,
-                  second_order: bool, servo: tuple[float, ...], inertia: bool, kinematic: bool,
+                  second_order: bool, servo: ServoNumbers, inertia: bool, kinematic: bool,
                   c: tuple[float, ...], start_time_s: float, times: np.ndarray, values: np.ndarray,
-                  scheduled: np.ndarray, disturbed: bool, d: tuple[float, ...],
+                  scheduled: np.ndarray, disturbed: bool, d: Disturbances,
                   turbulence: tuple[float, float, float], modes: np.ndarray, mode_schedule: np.ndarray,
                   modes_now: np.ndarray, q: np.ndarray, work: np.ndarray) -> tuple[State, Command, Command, int]:
     """One RK4 step of the vehicle, the servos (a dynamic one's states; an ideal one held at
@@ -152,9 +159,9 @@ def _combine3(a: Command, k1: Command, k2: Command, k3: Command, k4: Command, h6
 
 @kernel
 def fly_piece(x: State, pos: Command, vel: Command, cmd: Command, t_s: float, length_s: float, substeps: int,
-              servo_kind: int, servo: tuple[float, ...], inertia: bool, kinematic: bool, c: tuple[float, ...],
+              servo_kind: int, servo: ServoNumbers, inertia: bool, kinematic: bool, c: tuple[float, ...],
               start_time_s: float, times: np.ndarray, values: np.ndarray, scheduled: np.ndarray, disturbed: bool,
-              d: tuple[float, ...], turbulence: tuple[float, float, float], modes: np.ndarray,
+              d: Disturbances, turbulence: tuple[float, float, float], modes: np.ndarray,
               mode_schedule: np.ndarray, modes_now: np.ndarray, q: np.ndarray,
               work: np.ndarray) -> tuple[State, Command, Command, int]:
     """`substeps` RK4 steps over [t, t + length) with `cmd` acting (and the structure's states
@@ -196,9 +203,9 @@ def fly_piece(x: State, pos: Command, vel: Command, cmd: Command, t_s: float, le
 
 @kernel
 def period(x: State, pos: Command, vel: Command, acting: Command, offsets: np.ndarray, commands: np.ndarray,
-           n_commands: int, t_s: float, period_s: float, substeps: int, servo_kind: int, servo: tuple[float, ...],
+           n_commands: int, t_s: float, period_s: float, substeps: int, servo_kind: int, servo: ServoNumbers,
            inertia: bool, kinematic: bool, c: tuple[float, ...], start_time_s: float, times: np.ndarray,
-           values: np.ndarray, scheduled: np.ndarray, disturbed: bool, d: tuple[float, ...],
+           values: np.ndarray, scheduled: np.ndarray, disturbed: bool, d: Disturbances,
            turbulence: tuple[float, float, float], modes: np.ndarray, mode_schedule: np.ndarray,
            modes_now: np.ndarray, q: np.ndarray,
            work: np.ndarray) -> tuple[State, Command, Command, Command, Command, int]:
@@ -222,7 +229,7 @@ def period(x: State, pos: Command, vel: Command, acting: Command, offsets: np.nd
             start = end
         if j < n_commands:
             cmd = (float(commands[j, 0]), float(commands[j, 1]), float(commands[j, 2]))
-    deflection = pos if servo_kind == IDEAL else achieved(pos, servo[0])
+    deflection = pos if servo_kind == IDEAL else achieved(pos, servo.limit_rad)
     return x, pos, vel, deflection, cmd, limited
 
 

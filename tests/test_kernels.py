@@ -295,7 +295,6 @@ def test_every_file_with_a_kernel_is_in_the_cache_key():
 
 def test_the_kernels_servo_numbers_are_the_actuators_servo_kinds():
     from plant_server.actuator import SERVO_KINDS
-    from plant_server.period import FIRST_ORDER, IDEAL, SECOND_ORDER
+    from plant_server.period import IDEAL, SECOND_ORDER
 
-    kinds = ("ideal", "first_order", "second_order")
-    assert [SERVO_KINDS.index(k) for k in kinds] == [IDEAL, FIRST_ORDER, SECOND_ORDER]
+    assert [SERVO_KINDS.index(k) for k in ("ideal", "second_order")] == [IDEAL, SECOND_ORDER]

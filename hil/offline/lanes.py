@@ -21,8 +21,8 @@ from autopilot.filters import cascade
 from autopilot.fuzzy import fuzzy_law
 from autopilot.pd import pd_law
 from logs.step_metrics import step_metric_numbers
-from plant_server.actuator import limits_of
-from plant_server.disturbance import stationary_turbulence, turbulence_step
+from plant_server.actuator import ServoNumbers, limits_of
+from plant_server.disturbance import AxisNumbers, Disturbances, stationary_turbulence, turbulence_step
 from plant_server.flex import modes_at, sensed
 from plant_server.period import period
 from plant_server.sensors import delayed, sense
@@ -40,8 +40,8 @@ def _row3(a: np.ndarray, i: int) -> tuple[float, float, float]:
 
 
 @kernel
-def _row6(a: np.ndarray, i: int) -> tuple[float, ...]:
-    return (a[i, 0], a[i, 1], a[i, 2], a[i, 3], a[i, 4], a[i, 5])
+def _servo(a: np.ndarray, i: int) -> ServoNumbers:
+    return ServoNumbers(a[i, 0], a[i, 1], a[i, 2], a[i, 3], a[i, 4], a[i, 5])
 
 
 @kernel
@@ -50,10 +50,14 @@ def _coefficients(a: np.ndarray, i: int) -> tuple[float, ...]:
 
 
 @kernel
-def _disturbance(a: np.ndarray, i: int) -> tuple[float, ...]:
-    r = a[i]
-    return (r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], r[9], r[10], r[11], r[12], r[13], r[14], r[15],
-            r[16], r[17], r[18], r[19], r[20], r[21], r[22], r[23], r[24], r[25], r[26])
+def _axis(r: np.ndarray, j: int) -> AxisNumbers:
+    return AxisNumbers(r[j, 0], r[j, 1], r[j, 2], r[j, 3], r[j, 4], r[j, 5], r[j, 6], r[j, 7], r[j, 8])
+
+
+@kernel
+def _disturbance(a: np.ndarray, i: int) -> Disturbances:
+    """Lane i's disturbance: dist is (lanes, axis, AXIS_FIELDS)."""
+    return (_axis(a[i], 0), _axis(a[i], 1), _axis(a[i], 2))
 
 
 @kernel
@@ -79,7 +83,7 @@ def fly_lane(i: int, n: int, period_s: float, substeps: int, servo_kind: int, in
     differences of the sent less the true pitch and yaw angle (logs/structure_growth.py), when
     it has windows."""
     c = _coefficients(coefficients, i)
-    sv = _row6(servo, i)
+    sv = _servo(servo, i)
     d = _disturbance(dist, i)
     lane_disturbed = disturbed[i]
     dec, rm = _row3(decay, i), _row3(rms, i)
@@ -95,7 +99,7 @@ def fly_lane(i: int, n: int, period_s: float, substeps: int, servo_kind: int, in
     ref = _row3(reference, i)  # pitch, yaw, roll
     kp, kd, tau, on_measurement = pd_numbers[i, 0], pd_numbers[i, 1], pd_numbers[i, 2], pd_numbers[i, 3] != 0.0
     ec, rc = error_centers[i], rate_centers[i]
-    limit = sv[0]
+    limit = sv.limit_rad
     lane_modes = modes[i]
     lane_schedule = mode_schedule[i]  # (times, modes, columns), or none
     modal_state[:] = 0.0
