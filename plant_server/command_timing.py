@@ -16,6 +16,7 @@ discards a command answering an older state than one already applied.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Generic, TypeVar
 
 import numpy as np
 
@@ -60,43 +61,43 @@ class DelayDraws:
         return self.delay_s + float(self._rng.uniform(-self.jitter_s, self.jitter_s))
 
 
+P = TypeVar("P")  # what a queue carries: a command, or the message it came in
+T = TypeVar("T", int, float)  # its instants: seconds (float) or monotonic nanoseconds (int)
+
+
 @dataclass(frozen=True)
-class Actuation:
+class Actuation(Generic[P]):
     """A command taking effect `offset_s` into a period; `state_seq` None: a failsafe command."""
 
     offset_s: float
-    command: Command
+    command: P
     state_seq: int | None
 
 
-class ActuationQueue:
-    """Commands waiting to act, each at its own instant: seconds of simulated time (the
-    modelled delay), or the realtime plant's receive times in monotonic ns, whose `take`
-    then gives offsets in ns too."""
+class _InstantQueue(Generic[T, P]):
+    """Items waiting for their instants, ascending; a newer item makes every one queued at or
+    after its instant late (it would act after a newer command)."""
 
     def __init__(self) -> None:
-        self._pending: list[tuple[float, int | None, Command]] = []  # ascending in time and in seq
+        self._pending: list[tuple[T, int | None, P]] = []  # ascending in time and in seq
 
-    def add(self, act_time_s: float, state_seq: int | None, command: Command) -> int:
-        """Queue a command; returns how many older pending ones it makes late (discarded)."""
+    def add(self, at: T, state_seq: int | None, item: P) -> int:
+        """Queue an item; returns how many older pending ones it makes late (discarded)."""
         pending = self._pending
         keep = 0
-        while keep < len(pending) and pending[keep][0] < act_time_s:
+        while keep < len(pending) and pending[keep][0] < at:
             keep += 1
         discarded = len(pending) - keep
         del pending[keep:]
-        pending.append((act_time_s, state_seq, command))
+        pending.append((at, state_seq, item))
         return discarded
 
-    def take(self, start_s: float, end_s: float) -> list[Actuation]:
-        """The commands that act before `end_s`, with their offsets from `start_s`."""
+    def _take(self, end: T) -> list[tuple[T, int | None, P]]:
         pending = self._pending
         n = 0
-        while n < len(pending) and pending[n][0] < end_s:
+        while n < len(pending) and pending[n][0] < end:
             n += 1
-        if not n:
-            return []
-        due = [Actuation(max(0.0, t - start_s), c, seq) for t, seq, c in pending[:n]]
+        due = pending[:n]
         del pending[:n]
         return due
 
@@ -106,20 +107,49 @@ class ActuationQueue:
         return n
 
 
-class ModelledTiming:
+class ActuationQueue(_InstantQueue[float, P]):
+    """Commands waiting to act at instants of simulated time [s] (the modelled delay)."""
+
+    def take(self, start_s: float, end_s: float) -> list[Actuation[P]]:
+        """The commands that act before `end_s`, with their offsets from `start_s`."""
+        return [Actuation(max(0.0, t - start_s), c, seq) for t, seq, c in self._take(end_s)]
+
+
+@dataclass(frozen=True)
+class Arrival(Generic[P]):
+    """A received command `offset_ns` after the start of the realtime period it acts in."""
+
+    offset_ns: int
+    command: P
+    state_seq: int | None
+
+
+class ArrivalQueue(_InstantQueue[int, P]):
+    """Realtime, the arrival rule: received commands waiting for the period they act in, at their
+    receive times in monotonic ns (integers, so an offset is exact)."""
+
+    def take(self, start_ns: int, end_ns: int) -> list[Arrival[P]]:
+        """The commands received before `end_ns`, with their offsets from `start_ns`."""
+        return [Arrival(max(0, t - start_ns), c, seq) for t, seq, c in self._take(end_ns)]
+
+
+class ModelledTiming(Generic[P]):
     """The modelled delay of one loop: the command answering state k acts at k T + its delay."""
 
     def __init__(self, delay: CommandDelay, period_s: float) -> None:
         self.period_s = period_s
         self._draws = DelayDraws(delay)
-        self._queue = ActuationQueue()
-        self.late = 0  # discarded: would have acted after a newer command
+        self._queue: ActuationQueue[P] = ActuationQueue()
+        self.late = 0  # discarded: would have acted after a newer command (or dropped, drop_pending)
 
-    def answer(self, k: int, command: Command) -> None:
-        """The command answering state k has been computed (or received)."""
-        self.late += self._queue.add(k * self.period_s + self._draws.next_s(), k, command)
+    def answer(self, k: int, command: P) -> int:
+        """The command answering state k has been computed (or received); returns how many
+        queued commands it overtakes (late: they would have acted after it)."""
+        overtaken = self._queue.add(k * self.period_s + self._draws.next_s(), k, command)
+        self.late += overtaken
+        return overtaken
 
-    def due(self, k: int) -> list[Actuation]:
+    def due(self, k: int) -> list[Actuation[P]]:
         """What acts in period k ([k T, (k + 1) T)), with offsets into it."""
         return self._queue.take(k * self.period_s, (k + 1) * self.period_s)
 
@@ -130,7 +160,7 @@ class ModelledTiming:
         return n
 
 
-def timed(actuations: list[Actuation]) -> list[tuple[float, Command]]:
+def timed(actuations: list[Actuation[Command]]) -> list[tuple[float, Command]]:
     """The (offset_s, command) pairs `Plant.step_timed` takes."""
     return [(a.offset_s, a.command) for a in actuations]
 

@@ -25,7 +25,10 @@ the run's start counts as one) or did not come in time
 (lockstep: `command_timeout`). The failsafe then applies, `hold` (the last valid
 command) or `neutral` (zero swing), from the next step on; it clears as soon as a
 fresh command arrives. Both edges are events. A command that arrives answering an
-older state than one already applied is discarded (`late_command`), never applied.
+older state than one already applied is discarded (`late_command`), never applied. The
+summary counts the commands that never acted by why (`late_commands_by_reason`,
+plant_server/failsafe.py): that one; one a newer command overtook under a modelled delay;
+one still queued when the failsafe engaged.
 
 A stop (signal) ends the run at once: in lockstep no step is taken for the state
 whose answer was awaited, and no timeout or failsafe is recorded for it.
@@ -38,7 +41,6 @@ in priority, either would otherwise delay the answer past the deadline.
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field, replace
 from typing import Any, TextIO
@@ -54,10 +56,12 @@ from logs.flags import (
 from logs.percentiles import percentiles_us
 from logs.recorder import Recorder
 from logs.schemas import StepRecord, actuation, true_state_document
-from plant_server.command_timing import COMMAND_TIMINGS, Actuation, ActuationQueue, ModelledTiming, timed
+from plant_server.command_timing import COMMAND_TIMINGS, Actuation, ArrivalQueue, ModelledTiming, timed
+from plant_server.failsafe import FAILSAFE_POLICIES, Failsafe, LateCommands
+from plant_server.injection import Multisine, Sines
 from plant_server.pacing import PacerStats, RealtimePacer
 from plant_server.scenario import Scenario
-from plant_server.vehicle import ModelDomainError
+from plant_server.vehicle import Command, ModelDomainError
 from protocols.link import Link
 from protocols.messages import (
     CommandFlags,
@@ -79,7 +83,6 @@ from rig_support.streaming_stats import StreamingQuantiles
 
 MODES = ("realtime", "lockstep")
 STOP_POLL_S = 0.1
-FAILSAFE_POLICIES = ("hold", "neutral")
 
 
 @dataclass(frozen=True)
@@ -96,7 +99,7 @@ class ServerConfig:
     drain_s: float = 1.0  # after the run: wait this long for the autopilot's last words
     command_timing: str = "arrival"  # realtime: "arrival" or "deadline"
     # A loop-break multisine on the pitch command (hil margins --measure): (w rad/s, amplitude rad, phase rad).
-    multisine: tuple[tuple[float, float, float], ...] = ()
+    multisine: Sines = ()
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -150,10 +153,8 @@ class CountdownStats:
 class RunStats:
     steps: int = 0
     latency_ns: StreamingQuantiles = field(default_factory=StreamingQuantiles)
-    failsafe_engaged: int = 0
-    failsafe_steps: int = 0
     command_timeouts: int = 0
-    late_commands: int = 0  # arrived answering an older state than one already applied: discarded
+    late: LateCommands = field(default_factory=LateCommands)  # commands that never acted, by why
     watchdog_stale: int = 0  # realtime: the newest command was too old; failsafe engaged
     clipped_commands: int = 0  # applied commands the autopilot flagged as clipped to full scale (CAN)
     attitude_wrapped: int = 0  # times the sent attitude left the range the wire carries as itself
@@ -193,14 +194,14 @@ class PlantServer:
         self.mode = Mode.INIT
         self._latched: _Latched | None = None
         # Realtime, arrival rule: commands received and not yet flown, with their receive times.
-        self._arrivals = ActuationQueue()  # in monotonic ns
+        self._arrivals: ArrivalQueue[SwingCommand] = ArrivalQueue()
         self._period_start_ns = 0  # realtime: the wall instant of the current period's start
         self._acting_seq: int | None = None  # the state the command in effect answers
-        self._uninjected: tuple[float, float, float] = (0.0, 0.0, 0.0)  # the command in effect, before a multisine
+        self._injection = Multisine(config.multisine, self.period_s) if config.multisine else None
         delay = scenario.command_delay
-        self._timing = ModelledTiming(delay, self.period_s) if delay.active and config.mode == "lockstep" else None
-        self._last_valid: tuple[float, float, float] = (0.0, 0.0, 0.0)
-        self._failsafe = False
+        self._timing: ModelledTiming[SwingCommand] | None = \
+            ModelledTiming(delay, self.period_s) if delay.active and config.mode == "lockstep" else None
+        self.failsafe = Failsafe(config.failsafe)
         self._state_tx_ns: dict[int, int] = {}
         self._last_latency_ns = 0
         self._autopilot_seen_ns: int | None = None
@@ -235,7 +236,7 @@ class PlantServer:
 
     def _send_announcements(self) -> None:
         # Heartbeat first: the autopilot binds to the plant on it, then takes what follows.
-        self.link.send(Heartbeat(Node.PLANT, self.mode, Health.DEGRADED if self._failsafe else Health.OK))
+        self.link.send(Heartbeat(Node.PLANT, self.mode, Health.DEGRADED if self.failsafe.engaged else Health.OK))
         self.link.send(PlantAnnouncement(self.scenario.swing_limit_rad, self.scenario.rate_hz))
         self.link.send(self.guidance)
         if self._k < 0 and self.link.guidance_carries_time:
@@ -245,7 +246,7 @@ class PlantServer:
         now = time.monotonic()
         if now >= self._next_heartbeat:
             self._next_heartbeat = now + self.config.heartbeat_period_s
-            health = Health.DEGRADED if self._failsafe else Health.OK
+            health = Health.DEGRADED if self.failsafe.engaged else Health.OK
             self.link.send(Heartbeat(Node.PLANT, self.mode, health))
             self.link.send(PlantAnnouncement(self.scenario.swing_limit_rad, self.scenario.rate_hz))
             c = self.link.counters
@@ -294,8 +295,8 @@ class PlantServer:
         rec = f" rec backlog {backlog >> 10} KiB" if backlog >= RECORDER_BEHIND_BYTES else ""
         print(f"plant-server: t={k * self.period_s:7.3f} s step {k:7d} "
               f"rate {rate:8.1f} Hz misses {misses} (+{window_misses}){behind_note} latency p50/p99 {lat} "
-              f"rejected {self.link.counters.rejected_total} late {self.stats.late_commands} "
-              f"stale {self.stats.watchdog_stale} failsafe {'ON' if self._failsafe else 'off'}{rec}",
+              f"rejected {self.link.counters.rejected_total} late {self.stats.late.total} "
+              f"stale {self.stats.watchdog_stale} failsafe {'ON' if self.failsafe.engaged else 'off'}{rec}",
               file=self.log, flush=True)
 
     # -- receiving ---------------------------------------------------------------------
@@ -312,7 +313,7 @@ class PlantServer:
                 self._record_parameter_changes(msg.state_seq)
             latched = self._latched
             if latched is not None and msg.state_seq <= latched.command.state_seq:
-                self.stats.late_commands += 1
+                self.stats.late.answers_an_older_state += 1
                 self._event("late_command", seq=self.plant.step_index,
                             detail=f"answers state {msg.state_seq}, already applied {latched.command.state_seq}")
                 return None
@@ -325,7 +326,7 @@ class PlantServer:
                     self._status_latency.append(lat)
             self._latched = _Latched(msg, got.rx_time_ns)
             if self._pacer.deadline_ns and msg.state_seq >= 0:  # realtime, past the first period; not the countdown's
-                self._arrivals.add(got.rx_time_ns, msg.state_seq, msg)  # type: ignore[arg-type]
+                self._arrivals.add(got.rx_time_ns, msg.state_seq, msg)
             return msg
         if isinstance(msg, ParameterValue):
             self._on_parameter(msg)
@@ -386,7 +387,7 @@ class PlantServer:
         s = self.plant.measure()  # what the autopilot's sensors give it (the true state without a model)
         # Plain ints: IntFlag arithmetic costs microseconds a period.
         flags = _LOCKSTEP_FLAG if self.config.mode == "lockstep" else 0
-        if self._failsafe:
+        if self.failsafe.engaged:
             flags |= _FAILSAFE_FLAG
         if any(self.plant.limits_active[1]):
             flags |= _SATURATED_FLAG
@@ -406,34 +407,29 @@ class PlantServer:
         if len(self._state_tx_ns) > 4096:
             self._state_tx_ns.pop(next(iter(self._state_tx_ns)))
 
-    def _fresh(self, k: int, commands: list[tuple[float, SwingCommand]]) -> list[Actuation]:
+    def _fresh(self, k: int, commands: list[tuple[float, SwingCommand]]) -> list[Actuation[Command]]:
         """Valid commands taking effect in period k at their offsets (none: the one in effect holds)."""
         if not commands:
-            if self._failsafe:
-                self.stats.failsafe_steps += 1
+            self.failsafe.idle()
             return []
-        if self._failsafe:
-            self._failsafe = False
+        if self.failsafe.clear():
             self._event("failsafe_cleared", seq=k)
         out = []
         for offset_s, cmd in commands:
             if cmd.flags & _CLIPPED_FLAG:
                 self.stats.clipped_commands += 1
             out.append(Actuation(offset_s, cmd.deltas_rad, cmd.state_seq))
-        self._last_valid = out[-1].command
+        self.failsafe.last_valid = out[-1].command
         return out
 
-    def _failsafe_actuation(self, k: int) -> list[Actuation]:
-        if not self._failsafe:
-            self._failsafe = True
-            self.stats.failsafe_engaged += 1
-            self._event("failsafe_engaged", seq=k, detail=f"policy {self.config.failsafe}")
-        self.stats.failsafe_steps += 1
+    def _failsafe_actuation(self, k: int) -> list[Actuation[Command]]:
+        if self.failsafe.engage():
+            self._event("failsafe_engaged", seq=k, detail=f"policy {self.failsafe.policy}")
         if self._timing is not None:
-            self.stats.late_commands += self._timing.drop_pending()
-        return [Actuation(0.0, self._last_valid if self.config.failsafe == "hold" else (0.0, 0.0, 0.0), None)]
+            self.stats.late.dropped_by_failsafe += self._timing.drop_pending()
+        return [Actuation(0.0, self.failsafe.command, None)]
 
-    def _realtime_actuations(self, k: int, fresh: bool) -> list[Actuation]:
+    def _realtime_actuations(self, k: int, fresh: bool) -> list[Actuation[Command]]:
         """Period k's commands under the realtime rule; moves the period start on."""
         start_ns = self._period_start_ns
         end_ns = start_ns + self._pacer.period_ns
@@ -445,27 +441,13 @@ class PlantServer:
             return self._fresh(k, [])  # nothing commanded yet (a countdown answer never acts): at rest
         if self.config.command_timing == "deadline":
             return self._fresh(k, [(0.0, self._latched.command)])
-        return self._fresh(k, [(a.offset_s / 1e9, a.command) for a in due])  # type: ignore[misc]
+        return self._fresh(k, [(a.offset_ns / 1e9, a.command) for a in due])
 
-    def _lockstep_actuations(self, k: int, cmd: SwingCommand) -> list[Actuation]:
+    def _lockstep_actuations(self, k: int, cmd: SwingCommand) -> list[Actuation[Command]]:
         if self._timing is None:
             return self._fresh(k, [(0.0, cmd)])
-        late_before = self._timing.late
-        self._timing.answer(k, cmd)  # type: ignore[arg-type]
-        self.stats.late_commands += self._timing.late - late_before
-        return self._fresh(k, [(a.offset_s, a.command) for a in self._timing.due(k)])  # type: ignore[misc]
-
-    def _inject(self, k: int, actuations: list[Actuation]) -> list[Actuation]:
-        """Add the multisine to every command acting in period k (lockstep: the one answering k)."""
-        t = k * self.period_s
-        d = sum(a * math.sin(w * t + p) for w, a, p in self.config.multisine)
-        if self.recorder is not None:
-            self.recorder.injection(time.monotonic_ns(), k, (d, 0.0, 0.0))
-        if not actuations:  # the command in effect goes on, with this period's injection
-            actuations = [Actuation(0.0, self._uninjected, self._acting_seq)]
-        self._uninjected = actuations[-1].command
-        return [Actuation(a.offset_s, (a.command[0] + d, a.command[1], a.command[2]), a.state_seq)
-                for a in actuations]
+        self.stats.late.overtaken += self._timing.answer(k, cmd)
+        return self._fresh(k, [(a.offset_s, a.command) for a in self._timing.due(k)])
 
     def _hold(self, k: int, answered: bool) -> None:
         """A countdown period: the vehicle stays as it is (no integration, no disturbance, no
@@ -503,9 +485,11 @@ class PlantServer:
         self._event("lift_off", seq=0, detail=f"after a countdown of {self.countdown_periods} periods, "
                                                f"{self.countdown.answered} answered")
 
-    def _step(self, k: int, actuations: list[Actuation], late_ns: int | None) -> None:
-        if self.config.multisine:
-            actuations = self._inject(k, actuations)
+    def _step(self, k: int, actuations: list[Actuation[Command]], late_ns: int | None) -> None:
+        if self._injection is not None:
+            actuations, d = self._injection(k, actuations, self._acting_seq)
+            if self.recorder is not None:
+                self.recorder.injection(time.monotonic_ns(), k, (d, 0.0, 0.0))
         clipped_before = self.stats.clipped_commands
         self.plant.step_timed(timed(actuations))
         if actuations:
@@ -523,7 +507,7 @@ class PlantServer:
         if self.recorder is not None:
             self.recorder.step(time.monotonic_ns(), StepRecord(
                 k, round(k * 1e6 / self.scenario.rate_hz), tuple(self.plant.applied), self.plant.commanded,
-                self._acting_seq, self._failsafe, saturated, rate_limited, position_limited, late_ns,
+                self._acting_seq, self.failsafe.engaged, saturated, rate_limited, position_limited, late_ns,
                 tuple(actuation(k, self._period_ns, round(a.offset_s * 1e9), a.state_seq) for a in actuations),
                 channels))
 
@@ -538,7 +522,7 @@ class PlantServer:
         return min(self.config.command_timeout_s, max(self.period_s, 2e-9 * self._last_latency_ns))
 
     def _lockstep_period(self, k: int) -> None:
-        silent = self._failsafe or (k < 0 and self._countdown_silent)
+        silent = self.failsafe.engaged or (k < 0 and self._countdown_silent)
         timeout = self._failsafe_wait_s() if silent else self.config.command_timeout_s
         deadline = time.monotonic() + timeout
         while True:
@@ -560,7 +544,7 @@ class PlantServer:
             self.countdown.timeouts += 1
             self._hold(k, False)
             return
-        if not self._failsafe:
+        if not self.failsafe.engaged:
             self.stats.command_timeouts += 1
             self._event("command_timeout", seq=k, detail=f"no command for state {k} within {timeout:g} s")
         self._step(k, self._failsafe_actuation(k), None)
@@ -591,9 +575,9 @@ class PlantServer:
             cmd = self._handle_one(remaining_ns / 1e9)
             answered = cmd is not None and cmd.state_seq == k
         pacer.spin_until_deadline()
-        late = pacer.mark_step()
-        if late > pacer.tolerance_ns:
-            self._event("deadline_miss", seq=k, detail=f"{late / 1e3:.0f} us late")
+        lateness_ns = pacer.mark_step()  # the plant's own: how far past its deadline this step went
+        if lateness_ns > pacer.tolerance_ns:
+            self._event("deadline_miss", seq=k, detail=f"{lateness_ns / 1e3:.0f} us late")
         if k < 0:
             self._hold(k, answered)
             if not housekept:
@@ -604,11 +588,11 @@ class PlantServer:
         # answer that needs a period or two is the autopilot starting, not a stale link.
         age = k + 1 if latched is None else k - latched.command.state_seq
         fresh = age <= self.config.stale_after_periods
-        if not fresh and not self._failsafe:
+        if not fresh and not self.failsafe.engaged:
             self.stats.watchdog_stale += 1
             self._event("watchdog_stale", seq=k, detail=f"newest command answers state {k - age}"
                         if latched is not None else f"no command in the first {k + 1} periods")
-        self._step(k, self._realtime_actuations(k, fresh), late)
+        self._step(k, self._realtime_actuations(k, fresh), lateness_ns)
         if not housekept:
             self._periodic()  # no answer this period: heartbeats must go on all the same
 
@@ -699,8 +683,9 @@ class PlantServer:
             "lateness_p99_us": jitter,
             "latency_p50_us": p50, "latency_p99_us": p99, "latency_max_us": pmax,
             "latency_samples": len(self.stats.latency_ns),
-            "failsafe_engaged": self.stats.failsafe_engaged, "failsafe_steps": self.stats.failsafe_steps,
-            "command_timeouts": self.stats.command_timeouts, "late_commands": self.stats.late_commands,
+            "failsafe_engaged": self.failsafe.engagements, "failsafe_steps": self.failsafe.steps,
+            "command_timeouts": self.stats.command_timeouts, "late_commands": self.stats.late.total,
+            "late_commands_by_reason": self.stats.late.as_dict(),
             "watchdog_stale": self.stats.watchdog_stale,
             # Realtime: the share of status windows (one a status period) with more than
             # MISS_FLAG_SHARE of their periods late, i.e. how much of the run was flown behind.
@@ -725,7 +710,7 @@ class PlantServer:
 
     def flags(self, latency_p99_us: float | None) -> list[str]:
         """What a reader of this run's figures must know; the exit status does not change."""
-        out = failsafe_flags(self.stats.failsafe_steps, self.stats.steps)
+        out = failsafe_flags(self.failsafe.steps, self.stats.steps)
         if self.config.mode == "realtime":
             out += timing_flags(self._pacer.stats.misses, self.stats.steps, latency_p99_us, self.period_s * 1e6)
             if self.stats.behind_windows:
@@ -748,9 +733,9 @@ class PlantServer:
             c = self.link.counters
             out.append(f"the loop never closed: no command answered any of {steps} states "
                        f"(received {c.received_total}, rejected {dict(c.rejected) or 0})")
-        if steps and self.stats.failsafe_steps > FAILSAFE_WARN_SHARE * steps:
-            out.append(f"{self.stats.failsafe_steps} of {steps} steps "
-                       f"({100 * self.stats.failsafe_steps / steps:.0f} %) flown in failsafe")
+        if steps and self.failsafe.steps > FAILSAFE_WARN_SHARE * steps:
+            out.append(f"{self.failsafe.steps} of {steps} steps "
+                       f"({100 * self.failsafe.steps / steps:.0f} %) flown in failsafe")
         if self.recorder is not None and self.recorder.failed:
             out.append(f"recording failed: {self.recorder.failed}")
         if self.recorder is not None and self.recorder.dropped:
