@@ -19,6 +19,7 @@ from hil.margins.modes import binding, binding_delay_margin_ms
 from logs.tables import format_table
 from plant_server.command_timing import CommandDelay
 from plant_server.scenario import Scenario, scenario_from_dict
+from rig_support.axes import CHANNELS
 
 DEFAULT_BUDGET = 0.10
 
@@ -38,7 +39,7 @@ def timing_budget(scenario: Scenario, config: AutopilotConfig, delay_us: dict[st
         inside = [t for _, t in points if t <= flown_s + 1e-9] or [points[0][1]]
         rows = [r for r in rows if r["time_s"] in inside]
     out: dict[str, Any] = {"budget": budget, "channels": {}, "flags": []}
-    for ch in m.CHANNELS:
+    for ch in CHANNELS:
         ch_rows = [r for r in rows if r["channel"] == ch]
         # The margin that binds: the rigid loop's or a phase-stabilised mode's (hil/margins/modes.py).
         finite = [(dm, r) for r in ch_rows if (dm := binding_delay_margin_ms(r)) is not None]

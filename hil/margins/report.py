@@ -14,6 +14,7 @@ from hil.margins.modes import binding, binding_delay_margin_ms
 from logs.plotting import save_figure
 from logs.tables import format_table
 from plant_server.scenario import Scenario
+from rig_support.axes import CHANNELS
 
 AMPLITUDES_RAD = (1e-3, 0.01, 0.05, 0.1, 0.2, 0.5, 1.0)
 
@@ -103,7 +104,7 @@ def write_plots(scenario: Scenario, configs: list[AutopilotConfig], rows: list[d
     t0 = m.schedule_points(scenario)[0][1]
     for config in configs:
         fig, axes = plt.subplots(2, 3, figsize=(13, 6), sharex=True)
-        for i, ch in enumerate(m.CHANNELS):
+        for i, ch in enumerate(CHANNELS):
             w, loop = m.loop_for_plot(scenario, config, i, t0)
             mag, ph = 20 * np.log10(np.abs(loop)), np.degrees(np.unwrap(np.angle(loop)))
             axes[0, i].semilogx(w, mag)
@@ -142,7 +143,7 @@ def _nichols(plt: Any, scenario: Scenario, config: AutopilotConfig, rows: list[d
     """A Nichols chart per channel with the structure in the loop: gain against phase (wrapped
     to [-360, 0)), the critical point at (-180, 0 dB), each mode's peak marked with its verdict."""
     fig, axes = plt.subplots(1, 3, figsize=(14, 5), sharey=True)
-    for i, ch in enumerate(m.CHANNELS):
+    for i, ch in enumerate(CHANNELS):
         w, loop = m.loop_for_plot(scenario, config, i, t0)
         ax = axes[i]
         phase, gain = np.degrees(np.angle(loop)) % 360.0 - 360.0, 20 * np.log10(np.abs(loop))

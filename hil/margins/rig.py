@@ -25,8 +25,8 @@ from typing import Any
 import numpy as np
 
 from autopilot.attitude import AutopilotConfig
-from hil.margins.analysis import EXCURSION_RAD, MODE_DECAYING_PER_S, boundary_run_s, clean
 from hil.margins.modes import binding, binding_delay_margin_ms
+from hil.margins.time_domain import EXCURSION_RAD, MODE_DECAYING_PER_S, boundary_run_s, clean
 from logs.loop_metrics import CHANNEL_ANGLE, bending_growth
 from logs.recording import RunData, read_recording
 from plant_server.command_timing import CommandDelay

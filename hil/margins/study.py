@@ -10,9 +10,12 @@ from typing import Any
 
 from autopilot.attitude import AutopilotConfig
 from hil.margins import report
-from hil.margins.analysis import analyse, fuzzy_axis_slopes, limit_cycle, simulated_oscillation, time_domain
+from hil.margins.analysis import analyse
+from hil.margins.controller_response import fuzzy_axis_slopes
 from hil.margins.measure import measure as measure_loop
+from hil.margins.nonlinear import limit_cycle, simulated_oscillation
 from hil.margins.rig import rig_study
+from hil.margins.time_domain import time_domain
 from plant_server.scenario import Scenario
 
 
