@@ -25,7 +25,7 @@ from typing import NamedTuple
 from plant_server.vehicle import Command
 from rig_support.axes import CHANNELS
 from rig_support.jit import kernel
-from rig_support.swing import CLIPPED, HELD, guarded
+from rig_support.swing import CLIPPED, HELD, clip, guarded
 
 SERVO_KINDS = ("ideal", "first_order", "second_order")
 # The kernels' servo kind is its index in SERVO_KINDS (numba folds these into constants).
@@ -88,6 +88,12 @@ class SwingLimiter:
             out.append(value)
         self.last = (out[0], out[1], out[2])
         return self.last
+
+    def peek(self, command: Command) -> Command:
+        """What a call would give, counting nothing and keeping the last output (a command that
+        never acts, such as the last sample's answer, is not a period against the stop)."""
+        a, b, c = (guarded(v, previous, self.limit_rad)[0] for v, previous in zip(command, self.last))
+        return (a, b, c)
 
 
 # Bits of a servo kernel's "limited" mask: rate limit of channel i at 1 << i, stop at 8 << i.
@@ -218,8 +224,7 @@ def servo_constrain(position: Command, velocity: Command, servo: ServoNumbers) -
 @kernel
 def achieved(position: Command, limit: float) -> Command:
     """The deflection a servo state gives: its position, within the stops."""
-    return (min(limit, max(-limit, position[0])), min(limit, max(-limit, position[1])),
-            min(limit, max(-limit, position[2])))
+    return (clip(position[0], limit), clip(position[1], limit), clip(position[2], limit))
 
 
 @dataclass

@@ -162,7 +162,3 @@ class Disturbance:
         """Move the turbulence on by one period (call once per period, after using it)."""
         if self._turbulent:
             self.turbulence = turbulence_step(self.turbulence, self._decay, self._rms, standard_normals(self.rng))
-
-    def body_accelerations(self, t_s: float) -> tuple[float, float, float]:
-        """(about x: roll, about y: yaw, about z: pitch) at time t within the current period."""
-        return body_accelerations(t_s, self.numbers, self.turbulence)

@@ -36,18 +36,19 @@ import numpy as np
 
 from plant_server.schedule import CoefficientSchedule, interpolated
 from plant_server.vehicle import State
-from rig_support.axes import W_Y, W_Z
+from rig_support.axes import CHANNELS, PITCH, ROLL, W_Y, W_Z, YAW
 from rig_support.jit import kernel
 
-MODE_CHANNELS = ("pitch", "yaw")  # lateral channels; roll torsion is not modelled
+MODE_CHANNELS = CHANNELS[:ROLL]  # the lateral channels (pitch, yaw), their indices the channels' own; no torsion
 BENDING, SLOSH = 0, 1
 # A mode's row: channel index (MODE_CHANNELS), kind, w [rad/s], zeta, gain (bending: g [1/s^2 per
 # rad of swing]; slosh: mu), slope (bending: sigma [rad per unit eta]; slosh: 0).
 MODE_COLUMNS = ("channel", "kind", "frequency_rad_s", "damping_ratio", "gain", "slope")
+COL_CHANNEL, COL_KIND, COL_FREQUENCY, COL_DAMPING, COL_GAIN, COL_SLOPE = range(len(MODE_COLUMNS))
 NO_MODE_SCHEDULE = np.zeros((0, 0, len(MODE_COLUMNS)))
 # A mode's scheduled parameter by its scenario key, and the column of its row it sets.
-MODE_KEY_COLUMNS = {"frequency_rad_s": 2, "damping_ratio": 3, "modal_gain_per_s2": 4, "mass_ratio": 4,
-                    "slope_at_sensor": 5}
+MODE_KEY_COLUMNS = {"frequency_rad_s": COL_FREQUENCY, "damping_ratio": COL_DAMPING, "modal_gain_per_s2": COL_GAIN,
+                    "mass_ratio": COL_GAIN, "slope_at_sensor": COL_SLOPE}
 
 
 @dataclass(frozen=True)
@@ -137,10 +138,10 @@ def slosh_reaction(modes: np.ndarray, q: np.ndarray) -> tuple[float, float]:
     """(about y, about z): the slosh masses' angular accelerations on the body (yaw, pitch)."""
     yaw = pitch = 0.0
     for i in range(modes.shape[0]):
-        if modes[i, 1] == SLOSH:
-            w = modes[i, 2]
-            a = modes[i, 4] * w * w * q[2 * i]
-            if modes[i, 0] == 0.0:
+        if modes[i, COL_KIND] == SLOSH:
+            w = modes[i, COL_FREQUENCY]
+            a = modes[i, COL_GAIN] * w * w * q[2 * i]
+            if modes[i, COL_CHANNEL] == PITCH:
                 pitch += a
             else:
                 yaw += a
@@ -152,11 +153,11 @@ def modal_derivative(modes: np.ndarray, q: np.ndarray, dx: State, deflection: tu
                      out: np.ndarray) -> None:
     """d q / dt into `out`, given the rigid derivative dx (for slosh) and the achieved swing."""
     for i in range(modes.shape[0]):
-        pitch = modes[i, 0] == 0.0
-        w, zeta = modes[i, 2], modes[i, 3]
+        pitch = modes[i, COL_CHANNEL] == PITCH
+        w, zeta = modes[i, COL_FREQUENCY], modes[i, COL_DAMPING]
         eta, rate = q[2 * i], q[2 * i + 1]
-        if modes[i, 1] == BENDING:
-            force = modes[i, 4] * (deflection[0] if pitch else deflection[1])
+        if modes[i, COL_KIND] == BENDING:
+            force = modes[i, COL_GAIN] * (deflection[PITCH] if pitch else deflection[YAW])
         else:
             force = -(dx[W_Z] if pitch else dx[W_Y])
         out[2 * i] = rate
@@ -171,9 +172,9 @@ def sensed(x: State, modes: np.ndarray, q: np.ndarray) -> State:
         return x
     d_pitch = r_pitch = d_yaw = r_yaw = 0.0
     for i in range(modes.shape[0]):
-        if modes[i, 1] == BENDING:
-            sigma = modes[i, 5]
-            if modes[i, 0] == 0.0:
+        if modes[i, COL_KIND] == BENDING:
+            sigma = modes[i, COL_SLOPE]
+            if modes[i, COL_CHANNEL] == PITCH:
                 d_pitch += sigma * q[2 * i]
                 r_pitch += sigma * q[2 * i + 1]
             else:

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from plant_server.vehicle import State, euler_rates
+from rig_support.axes import PHI, PSI, THETA, W_X, W_Y, W_Z
 from rig_support.jit import kernel
 
 ATTITUDE_SOURCES = ("reference", "integrated")
@@ -83,9 +84,9 @@ def sense(true: State, bias: tuple[float, float, float], attitude: tuple[float, 
     if white_sd != 0.0:
         n0, n1, n2 = draws[0] * white_sd, draws[1] * white_sd, draws[2] * white_sd
         o = 3
-    g0 = quantise(true[3] + bias[0] + n0, quantum)
-    g1 = quantise(true[4] + bias[1] + n1, quantum)
-    g2 = quantise(true[5] + bias[2] + n2, quantum)
+    g0 = quantise(true[W_X] + bias[0] + n0, quantum)
+    g1 = quantise(true[W_Y] + bias[1] + n1, quantum)
+    g2 = quantise(true[W_Z] + bias[2] + n2, quantum)
     if walk_sd != 0.0:
         bias = (bias[0] + draws[o] * walk_sd, bias[1] + draws[o + 1] * walk_sd, bias[2] + draws[o + 2] * walk_sd)
         o += 3
@@ -95,10 +96,10 @@ def sense(true: State, bias: tuple[float, float, float], attitude: tuple[float, 
         r = euler_rates(attitude[0], attitude[1], g0, g1, g2)
         attitude = (attitude[0] + period_s * r[0], attitude[1] + period_s * r[1], attitude[2] + period_s * r[2])
     elif attitude_sd != 0.0:
-        angles = (true[0] + draws[o] * attitude_sd, true[1] + draws[o + 1] * attitude_sd,
-                  true[2] + draws[o + 2] * attitude_sd)
+        angles = (true[PHI] + draws[o] * attitude_sd, true[PSI] + draws[o + 1] * attitude_sd,
+                  true[THETA] + draws[o + 2] * attitude_sd)
     else:
-        angles = (true[0], true[1], true[2])
+        angles = (true[PHI], true[PSI], true[THETA])
     return (angles[0], angles[1], angles[2], g0, g1, g2), bias, attitude
 
 
@@ -114,8 +115,8 @@ def delayed(history: np.ndarray, k: int, delay: int, value: State) -> State:
 
 
 class Sensors:
-    """One run's sensors: bias, strapdown attitude, delay queue and random numbers (the shell
-    around `sense`)."""
+    """One run's sensors: bias, strapdown attitude, the delay's history and random numbers (the
+    shell around `sense` and `delayed`)."""
 
     def __init__(self, config: SensorConfig, rate_hz: float, initial: State) -> None:
         self.config = config

@@ -78,7 +78,7 @@ from protocols.messages import (
     VehicleState,
 )
 from protocols.validate import attitude_leaves_the_wire
-from rig_support.axes import CHANNELS
+from rig_support.axes import CHANNELS, channel_angles
 from rig_support.streaming_stats import StreamingQuantiles
 
 MODES = ("realtime", "lockstep")
@@ -186,7 +186,7 @@ class PlantServer:
         self._flight_guidance = Guidance(*scenario.command.as_tuple(),
                                          self._wire_t0_us if link.guidance_carries_time else 0)
         s0 = self.plant.state
-        self.guidance = Guidance(s0[2], s0[1], s0[0]) if n else self._flight_guidance
+        self.guidance = Guidance(*channel_angles(s0)) if n else self._flight_guidance
         self._k = -n  # the period being flown (negative: the countdown)
         self._scratch = scenario.plant() if n else None  # flown through the countdown to keep its path warm
         self.stats = RunStats()

@@ -6,7 +6,7 @@ Channels, and every per-channel tuple (commands delta_theta, delta_psi, delta_ph
 references, counts): (pitch, yaw, roll).
 
 So a channel's angle is the state's slot ANGLE_OF[channel] and its rate RATE_OF[channel], and
-a body axis (x, y, z) is the channel (roll, yaw, pitch). numba folds these module-level integers
+a body axis (x, y, z) turns the channel (roll, yaw, pitch). numba folds these module-level integers
 and tuples into constants, so a kernel indexes by name at no cost.
 """
 
@@ -23,8 +23,6 @@ CHANNELS = ("pitch", "yaw", "roll")
 ANGLE_OF = (THETA, PSI, PHI)
 RATE_OF = (W_Z, W_Y, W_X)
 ANGLE_SLOT = dict(zip(CHANNELS, ANGLE_OF, strict=True))  # by the channel's name
-# The channel each body axis (x, y, z) turns: roll, yaw, pitch.
-CHANNEL_OF_AXIS = (ROLL, YAW, PITCH)
 
 
 @kernel

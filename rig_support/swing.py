@@ -32,5 +32,7 @@ def guarded(value: float, last: float, limit: float) -> tuple[float, int]:
 
 
 def clip3(command: tuple[float, float, float], limit: float) -> tuple[float, float, float]:
-    """Each channel of a finite command clipped."""
-    return (clip(command[0], limit), clip(command[1], limit), clip(command[2], limit))
+    """Each finite channel clipped; a non-finite one passed on as it is, for the caller's guard."""
+    a, b, c = command
+    return (clip(a, limit) if math.isfinite(a) else a, clip(b, limit) if math.isfinite(b) else b,
+            clip(c, limit) if math.isfinite(c) else c)

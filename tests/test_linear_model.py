@@ -1,40 +1,42 @@
-"""The margins' hand-built linear plant (hil/margins/analysis.py `continuous_plant`) against the
-kernels the plant flies, on every preset: A, B and C equal the Jacobians of the plant's own
-right-hand side (vehicle, servos, bending and slosh, the sensor station) at the frozen-time trim,
-taken here by central differences of the kernels themselves.
+"""The margins' hand-built linear plant (hil/margins/linear_plant.py `continuous_plant`) against the
+kernels the plant flies, on every preset: A, B and C equal the Jacobians of one RK4 stage of the
+plant's period (plant_server/period.py `_flex_stage`: vehicle, servos, bending and slosh) and of
+the sensor station (`sensed`) at the frozen-time trim, taken here by central differences.
 
-The linear model leaves out, and says so, the earth-rate terms and the servo's rate limit, dead
-band and stop; the kernels are linearised with those off (and the earth rate's size is checked
-against what the report says it is)."""
+The linear model leaves out, and says so (LEFT_OUT), the earth-rate terms and the servo's rate
+limit, dead band and stop; the kernels are linearised with those off, and the earth rate's share
+is checked to be as small as LEFT_OUT says (of order 1e-4 1/s).
+"""
 
 from __future__ import annotations
 
-import math
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
-m = pytest.importorskip("hil.margins.analysis")
-pytest.importorskip("control")
-
-from plant_server.actuator import SERVO_KINDS, achieved, servo_derivative, servo_numbers  # noqa: E402
-from plant_server.flex import modal_derivative, modes_at, sensed, slosh_reaction  # noqa: E402
-from plant_server.period import coefficients_at  # noqa: E402
-from plant_server.scenario import Scenario, load_scenario, preset_names  # noqa: E402
-from plant_server.schedule import NO_SCHEDULE  # noqa: E402
-from plant_server.vehicle import coefficients_of, vehicle_rhs  # noqa: E402
+from hil.margins.linear_plant import continuous_plant
+from plant_server.actuator import IDEAL, SECOND_ORDER, SERVO_KINDS, servo_numbers
+from plant_server.disturbance import NO_DISTURBANCE
+from plant_server.flex import NO_MODE_SCHEDULE, modes_at, sensed
+from plant_server.period import _flex_stage, coefficients_at
+from plant_server.scenario import Scenario, load_scenario, preset_names
+from plant_server.schedule import NO_SCHEDULE
+from plant_server.vehicle import coefficients_of
+from rig_support.axes import PHI, PSI, THETA, channel_angles
 
 STEP = 1e-6  # central differences of a function that is linear near the trim up to its sines
+EARTH_RATE_ORDER = 1e-4  # 1/s: what LEFT_OUT says the earth-rate terms are of
 
 
 def _kernel_rhs(s: Scenario, time_s: float, earth: bool):
-    """(f(z, u), g(z)): the plant's derivative and its sensed angles (theta, psi, phi) over the
-    stacked state z = (rigid 6, servo positions [and velocities], modal 2 per mode), from the kernels."""
+    """(f(z, u), g(z), n): the period's stage derivative, the sensed angles (pitch, yaw, roll) and
+    the size of the stacked state z = (rigid 6, servo positions [and velocities], modal 2 per mode)."""
     act = replace(s.actuator, rate_limit_rad_s=None, dead_band_rad=0.0)
     servo = servo_numbers(act)
     kind = SERVO_KINDS.index(act.servo)
-    n_servo = (0, 3, 6)[kind]
+    dynamic, second_order = kind != IDEAL, kind == SECOND_ORDER
+    n_servo = 0 if not dynamic else (6 if second_order else 3)
     c = coefficients_of(s.model)
     if not earth:
         c = (*c[:6], 0.0, 0.0, 0.0)
@@ -43,43 +45,39 @@ def _kernel_rhs(s: Scenario, time_s: float, earth: bool):
     c = coefficients_at(time_s, c, start, *table)
     base = s.structure.numbers
     entries = {} if s.schedule is None else s.schedule.mode_values
-    schedule = s.structure.scheduled(len(s.schedule.time_s), entries) if entries else np.zeros((0, 0, 6))
+    schedule = s.structure.scheduled(len(s.schedule.time_s), entries) if entries else NO_MODE_SCHEDULE
     modes = np.array(modes_at(start + time_s, base, table.time_s, schedule, np.zeros_like(base)))
     inertia, kinematic = s.coupling.inertia, s.coupling.kinematic
+    n = 6 + n_servo + 2 * len(modes)
 
     def split(z):
         x = tuple(float(v) for v in z[:6])
-        pos = tuple(float(v) for v in z[6:9]) if n_servo else (0.0, 0.0, 0.0)
-        vel = tuple(float(v) for v in z[9:12]) if n_servo == 6 else (0.0, 0.0, 0.0)
+        pos = tuple(float(v) for v in z[6:9]) if dynamic else (0.0, 0.0, 0.0)
+        vel = tuple(float(v) for v in z[9:12]) if second_order else (0.0, 0.0, 0.0)
         return x, pos, vel, np.array(z[6 + n_servo:], dtype=float)
 
     def f(z, u):
         x, pos, vel, q = split(z)
         cmd = tuple(float(v) for v in u)
-        yaw, pitch = slosh_reaction(modes, q)
-        deflection = cmd if kind == 0 else achieved(pos, servo[0])
-        dx = vehicle_rhs(x, deflection, c, (0.0, yaw, pitch), inertia, kinematic)
-        out = list(dx)
-        if n_servo:
-            dp, dv, _ = servo_derivative(pos, vel, cmd, kind == 2, servo)
-            out += list(dp) + (list(dv) if n_servo == 6 else [])
         dq = np.zeros(len(q))
-        modal_derivative(modes, q, dx, deflection, dq)
+        # An ideal servo's position is the command itself (the period sets it before the stage).
+        dx, dp, dv, _ = _flex_stage(0.0, x, pos if dynamic else cmd, vel, cmd, dynamic, second_order, servo,
+                                    inertia, kinematic, c, False, NO_DISTURBANCE, (0.0, 0.0, 0.0), modes, q, dq)
+        out = list(dx) + (list(dp) if dynamic else []) + (list(dv) if second_order else [])
         return np.array(out + list(dq))
 
     def g(z):
         x, _, _, q = split(z)
-        y = sensed(x, modes, q)
-        return np.array([y[2], y[1], y[0]])
+        return np.array(channel_angles(sensed(x, modes, q)))
 
-    return f, g
+    return f, g, n
 
 
-def _jacobians(s: Scenario, time_s: float, n: int, earth: bool = False):
-    f, g = _kernel_rhs(s, time_s, earth)
+def _jacobians(s: Scenario, time_s: float, earth: bool = False):
+    f, g, n = _kernel_rhs(s, time_s, earth)
     trim = np.zeros(n)
     if s.coupling.kinematic:  # the commanded attitude, at rest
-        trim[0], trim[1], trim[2] = s.command.roll_rad, s.command.yaw_rad, s.command.pitch_rad
+        trim[PHI], trim[PSI], trim[THETA] = s.command.roll_rad, s.command.yaw_rad, s.command.pitch_rad
     u0 = np.zeros(3)
     a, b, c = np.zeros((n, n)), np.zeros((n, 3)), np.zeros((3, n))
     for j in range(n):
@@ -98,7 +96,7 @@ def _cases():
     for name in preset_names():
         s = load_scenario(name)
         times = (0.0,) if s.schedule is None else (0.0, 0.5 * s.duration_s, s.duration_s)
-        for servo in dict.fromkeys((s.actuator.servo, "first_order", "second_order")):
+        for servo in dict.fromkeys((s.actuator.servo, *SERVO_KINDS)):
             for t in times:
                 yield pytest.param(name, servo, t, id=f"{name}-{servo}-t{t:g}")
 
@@ -107,14 +105,15 @@ def _cases():
 def test_the_margins_linear_plant_is_the_kernels_jacobian(name: str, servo: str, time_s: float) -> None:
     s = load_scenario(name)
     s = replace(s, actuator=replace(s.actuator, servo=servo))
-    a, b, c = m.continuous_plant(s, time_s)
-    ja, jb, jc = _jacobians(s, time_s, a.shape[0])
+    a, b, c = continuous_plant(s, time_s)
+    ja, jb, jc = _jacobians(s, time_s)
+    assert a.shape == ja.shape and b.shape == jb.shape and c.shape == jc.shape  # no state more, none less
     for hand, kernel in ((a, ja), (b, jb), (c, jc)):
         assert np.all(np.abs(hand - kernel) <= 1e-6 * np.maximum(1.0, np.abs(kernel))), \
             np.max(np.abs(hand - kernel))
-    # What the model leaves out by name: the earth-rate terms, of order 1e-4 1/s.
-    ea, _, _ = _jacobians(s, time_s, a.shape[0], earth=True)
-    assert np.max(np.abs(ea - ja)) < 1e-4
+    # What the model leaves out by name: the earth-rate terms.
+    ea, _, _ = _jacobians(s, time_s, earth=True)
+    assert np.max(np.abs(ea - ja)) < EARTH_RATE_ORDER
     if s.coupling.kinematic and s.coupling.earth_rotation:
         assert np.max(np.abs(ea - ja)) > 1e-6  # the check above can see them
-    assert not math.isnan(float(np.sum(a)))
+

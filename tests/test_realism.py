@@ -20,7 +20,7 @@ from hil.offline.simulate import record_offline, simulate
 from logs.recorder import Recorder
 from logs.recording import read_recording
 from plant_server.actuator import ActuatorConfig
-from plant_server.disturbance import AxisDisturbance, Disturbance, DisturbanceConfig
+from plant_server.disturbance import AxisDisturbance, Disturbance, DisturbanceConfig, body_accelerations
 from plant_server.plant import Plant
 from plant_server.scenario import ScenarioError, load_scenario, scenario_from_dict
 from plant_server.schedule import CoefficientSchedule
@@ -200,7 +200,7 @@ def test_the_gust_profile_is_its_formula_sample_for_sample():
     d = Disturbance(DisturbanceConfig(yaw=AxisDisturbance(gust_amplitude_rad_s2=a, gust_start_s=t0,
                                                           gust_duration_s=dur)), RATE_HZ)
     t = np.arange(1000) * T
-    got = np.array([d.body_accelerations(tk)[1] for tk in t])
+    got = np.array([body_accelerations(tk, d.numbers, d.turbulence)[1] for tk in t])
     inside = (t >= t0) & (t <= t0 + dur)
     expected = np.where(inside, a / 2 * (1 - np.cos(2 * np.pi * (t - t0) / dur)), 0.0)
     np.testing.assert_allclose(got, expected, rtol=0, atol=1e-15)
@@ -212,7 +212,7 @@ def test_turbulence_has_its_rms_and_its_first_order_correlation():
                                                                      turbulence_time_constant_s=tc)), RATE_HZ)
     x = []
     for _ in range(n):
-        x.append(d.body_accelerations(0.0)[2])
+        x.append(body_accelerations(0.0, d.numbers, d.turbulence)[2])
         d.advance()
     x = np.array(x)
     a = math.exp(-T / tc)

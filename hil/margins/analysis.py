@@ -145,6 +145,7 @@ __all__ = [
     "with_structure",
 ]
 
+MIN_RATE_HZ = 10.0  # a period well inside the model's ~6 rad/s dynamics
 LEFT_OUT = ("servo rate limit, dead band and position stop (no small-signal gain)",
             "an integrated attitude (taken as measured)", "disturbances and sensor noise",
             "earth-rate terms (of order 1e-4 1/s)")
@@ -153,9 +154,9 @@ LEFT_OUT = ("servo rate limit, dead band and position stop (no small-signal gain
 def check_analysable(scenario: Scenario) -> None:
     if all(v == 0.0 for v in scenario.command.as_tuple()):
         raise MarginsError(f"{scenario.source}: no step commanded: nothing to linearise about")
-    if scenario.rate_hz < 10.0:
+    if scenario.rate_hz < MIN_RATE_HZ:
         raise MarginsError(f"{scenario.source}: {scenario.rate_hz:g} Hz is too low a rate for the model's "
-                           "dynamics (about 6 rad/s): at least 10 Hz")
+                           f"dynamics (about 6 rad/s): at least {MIN_RATE_HZ:g} Hz")
 
 
 def analyse(scenario: Scenario, config: AutopilotConfig, command_delay_s: float | None = None,

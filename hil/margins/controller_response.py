@@ -15,8 +15,6 @@ from autopilot.filters import response as filter_response
 from autopilot.fuzzy import TABLE_I, fuzzy_surface, surface_values
 
 SMALL_AMPLITUDE = 1e-6  # of the universe: the describing function's small-signal limit
-
-
 DF_POINTS = 2048  # samples of one period for the describing function's first harmonic
 COARSE_DF_FREQUENCIES = 160  # where the describing function is computed; interpolated between
 

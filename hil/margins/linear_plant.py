@@ -19,6 +19,12 @@ from plant_server.scenario import Scenario
 from plant_server.vehicle import moment_coefficients
 from rig_support.axes import PHI, PITCH, PSI, RATE_OF, ROLL, THETA, W_X, W_Y, W_Z, YAW
 
+# cos psi below this puts the commanded yaw at the Euler kinematics' singularity (|psi| > 89.94 deg).
+MIN_COS_PSI = 1e-3
+# A delay of exactly n periods, less its rounding, is n whole periods and no fraction.
+WHOLE_PERIODS_SLACK = 1e-12
+NO_FRACTION_S = 1e-15
+
 
 def coefficients(scenario: Scenario, time_s: float) -> tuple[float, float, float, float, float]:
     """(a0, a1, b, r1, rb) at run time `time_s`."""
@@ -28,11 +34,13 @@ def coefficients(scenario: Scenario, time_s: float) -> tuple[float, float, float
 
 
 def continuous_plant(scenario: Scenario, time_s: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(A, B, C): states phi, psi, theta, w_x, w_y, w_z (+ servo states), inputs the swing
-    commands (delta_theta, delta_psi, delta_phi), outputs the measured angles (theta, psi, phi)."""
+    """(A, B, C): states phi, psi, theta, w_x, w_y, w_z, then the servo's (first order: three
+    positions; second order: three positions, three velocities), then two per structural mode
+    (`with_structure`); inputs the swing commands (delta_theta, delta_psi, delta_phi); outputs the
+    sensed angles (theta, psi, phi)."""
     a0, a1, b, r1, rb = coefficients(scenario, time_s)
     phi, psi = (scenario.command.roll_rad, scenario.command.yaw_rad) if scenario.coupling.kinematic else (0.0, 0.0)
-    if abs(math.cos(psi)) < 1e-3:
+    if abs(math.cos(psi)) < MIN_COS_PSI:
         raise MarginsError(f"the commanded yaw {psi:g} rad puts the Euler kinematics at their singularity")
     sf, cf, tp, cp = math.sin(phi), math.cos(phi), math.tan(psi), math.cos(psi)
     kin = np.array([[1.0, tp * sf, tp * cf], [0.0, cf, -sf], [0.0, sf / cp, cf / cp]])  # angle rates from w
@@ -124,9 +132,9 @@ def discrete_plant(a: np.ndarray, b: np.ndarray, c: np.ndarray, period_s: float,
                    input_delay_s: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """Zero-order hold with an input delay: (Ad, Bd, Cd, whole periods of it left as z^-n).
     The fraction f of a period: x+ = Phi x + G0 u[k] + G1 u[k-1] (the modified hold)."""
-    whole = math.floor(input_delay_s / period_s + 1e-12)
+    whole = math.floor(input_delay_s / period_s + WHOLE_PERIODS_SLACK)
     frac = input_delay_s - whole * period_s
-    if frac <= 1e-15:
+    if frac <= NO_FRACTION_S:
         phi, gamma = _hold_integrals(a, b, period_s)
         return phi, gamma, c, whole
     phi_rest, g0 = _hold_integrals(a, b, period_s - frac)

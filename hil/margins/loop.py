@@ -32,7 +32,9 @@ def frequency_grid(period_s: float, n: int = N_FREQUENCIES) -> np.ndarray:
     return np.logspace(-2, math.log10(0.999 * math.pi / period_s), n)
 
 
-MODE_POINTS = 201  # per structural mode, across +/- 20 half-power bandwidths of its resonance
+MODE_POINTS = 201  # per structural mode, across +/- MODE_BAND_HALF_WIDTHS half-power bandwidths of its resonance
+MODE_BAND_HALF_WIDTHS = 20.0  # zeta w each: the peak and both its flanks, where the margin is read
+MIN_MODE_DAMPING = 1e-4  # an undamped mode still gets a band
 
 
 def structure_grid(scenario: Scenario, w_rad_s: np.ndarray) -> np.ndarray:
@@ -44,7 +46,8 @@ def structure_grid(scenario: Scenario, w_rad_s: np.ndarray) -> np.ndarray:
     for _, kind, wm, zeta, gain, _ in rows:
         # A slosh mass's resonance with the body sits near w sqrt(1 + mu): the band spans both.
         top = wm * math.sqrt(1.0 + gain) if kind == SLOSH else wm
-        lo, hi = max(wm - 20.0 * max(zeta, 1e-4) * wm, w_rad_s[0]), min(top + 20.0 * max(zeta, 1e-4) * top, w_rad_s[-1])
+        half = MODE_BAND_HALF_WIDTHS * max(zeta, MIN_MODE_DAMPING)  # of the frequency, either side
+        lo, hi = max(wm - half * wm, w_rad_s[0]), min(top + half * top, w_rad_s[-1])
         if hi > lo:  # a mode above the grid (at or past Nyquist) has no band to sample
             dense.append(np.linspace(lo, hi, MODE_POINTS))
     return np.unique(np.concatenate(dense)) if len(dense) > 1 else w_rad_s

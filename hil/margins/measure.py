@@ -10,6 +10,7 @@ transient. The analysis loop of hil margins is the same break, so the two compar
 
 from __future__ import annotations
 
+import json
 import math
 import tempfile
 from dataclasses import replace
@@ -17,8 +18,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from mcap.reader import make_reader
 
+from autopilot.attitude import AutopilotConfig
 from hil.margins import analysis as m
+from hil.rig.processes import free_udp_port
+from hil.rig.rehearse import Rehearsal, run_rehearsal
+from logs.recording import read_recording
+from logs.topics import INJECTION_TOPIC
 from plant_server.scenario import Scenario, to_toml
 
 SETTLE_S = 2.0  # the step's transient, left out of the spectra
@@ -35,11 +42,8 @@ def injected_frequencies(window_s: float = WINDOW_S, bins: tuple[int, ...] = BIN
 
 def _injection(path: Path) -> dict[int, float]:
     """seq -> the pitch injection of that period, from /plant/injection."""
-    import json
 
-    from mcap.reader import make_reader
 
-    from logs.topics import INJECTION_TOPIC
 
     out = {}
     with path.open("rb") as f:
@@ -51,8 +55,6 @@ def _injection(path: Path) -> dict[int, float]:
 
 def measured_loop(path: Path, rate_hz: float, w_rad_s: np.ndarray) -> np.ndarray:
     """L(w) = -U/V at the injected frequencies, from a recording."""
-    from logs.recording import read_recording
-
     run = read_recording(path)
     c = run.commands
     u_by_seq = dict(zip(c["state_seq"].tolist(), c["delta_theta_rad"].tolist()))
@@ -96,10 +98,6 @@ def margins_from_points(w: np.ndarray, loop: np.ndarray) -> dict[str, float | No
 
 def measure(scenario: Scenario, controller: str, out_dir: str | None = None) -> dict[str, Any]:
     """Fly the lockstep rig with the injection; the measured loop beside the analysis."""
-    from autopilot.attitude import AutopilotConfig
-    from hil.rig.processes import free_udp_port
-    from hil.rig.rehearse import Rehearsal, run_rehearsal
-
     if scenario.command.pitch_rad == 0.0:
         raise m.MarginsError(f"{scenario.source}: --measure injects on the pitch loop, which has no step here")
     w = injected_frequencies()

@@ -27,10 +27,15 @@ import numpy as np
 from autopilot.attitude import AutopilotConfig
 from hil.margins.modes import binding, binding_delay_margin_ms
 from hil.margins.time_domain import EXCURSION_RAD, MODE_DECAYING_PER_S, boundary_run_s, clean
+from hil.offline.replay import ANGLE_INDEX, ReplayError, replay
+from hil.offline.simulate import simulate
+from hil.rig.processes import free_udp_port
+from hil.rig.rehearse import Rehearsal, run_rehearsal
 from logs.loop_metrics import CHANNEL_ANGLE, bending_growth
 from logs.recording import RunData, read_recording
 from plant_server.command_timing import CommandDelay
 from plant_server.scenario import Scenario, to_toml
+from plant_server.vehicle import ModelDomainError
 from rig_support.axes import CHANNELS
 
 OFFSETS_PERIODS = (-1.5, 1.5)  # around the boundary: one run each side, clear of it by more than a period
@@ -90,8 +95,6 @@ def reflown_judgement(run: RunData, channels: list[int], reference: tuple[float,
     """(it grows, sigma) of the model flown at the delays the run really flew, each command at the
     period and offset the plant recorded (hil/offline/replay.py): jitter, late answers and
     failsafe periods included. None where the recording cannot be re-flown."""
-    from hil.offline.replay import ANGLE_INDEX, ReplayError, replay
-    from plant_server.vehicle import ModelDomainError
 
     try:
         re = replay(run)
@@ -107,7 +110,6 @@ def model_judgement(scenario: Scenario, controller: str | AutopilotConfig, delay
                     channels: list[int]) -> tuple[bool, float]:
     """(it grows, sigma) of the model at a constant command delay: the scenario flown offline and
     judged as the rig's recordings are (by the bending's growth where the vehicle bends)."""
-    from hil.offline.simulate import simulate
 
     config = AutopilotConfig(controller) if isinstance(controller, str) else controller
     traj = simulate(replace(scenario, command_delay=CommandDelay(delay_ms / 1e3)), config)
@@ -136,8 +138,6 @@ def rig_check(scenario: Scenario, controller: str, boundary_ms: float, duration_
     bending modes a run is judged by the bending's growth as sensed (the boundary is then the
     mode's delay margin where it binds); `config` / `config_path`: the autopilot's configuration
     (its structural filters) for the model and the rig."""
-    from hil.rig.processes import free_udp_port
-    from hil.rig.rehearse import Rehearsal, run_rehearsal
 
     period_ms = 1e3 / scenario.rate_hz
     excited = [i for i, v in enumerate(scenario.command.as_tuple()) if v != 0.0]

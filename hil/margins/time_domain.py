@@ -18,10 +18,11 @@ from plant_server.scenario import Scenario
 from plant_server.sensors import SensorConfig
 from rig_support.axes import ANGLE_OF, CHANNELS
 
-TIME_DOMAIN_LANES = 8
-
-
+TIME_DOMAIN_LANES = 8  # trials per round of the bracket (one batch lane each)
 TIME_DOMAIN_ROUNDS = 3
+# The sweeps' tops: three times the tightest delay margin; 6 dB past the largest gain margin.
+DELAY_SWEEP_TOP, GAIN_SWEEP_ABOVE_DB = 3.0, 6.0
+NO_MARGIN_DELAY_SWEEP_S, NO_MARGIN_GAIN_SWEEP = 0.05, 100.0  # where the analysis found none
 
 
 EXCURSION_RAD = 2.0  # this far from the reference, a small-signal loop has already gone unstable
@@ -57,16 +58,22 @@ def clean(scenario: Scenario) -> Scenario:
     return replace(scenario, sensors=sensors, disturbance=type(scenario.disturbance)())
 
 
+RUN_CROSSOVER_PERIODS = 40  # periods of the slowest crossover a run flies, to see its envelope
+MIN_RUN_S = 4.0
+NO_CROSSOVER_RUN_S = 8.0
+MIN_BENDING_RUN_S = 6.0  # a mode growing near its margin needs seconds to show
+
+
 def run_duration_s(rows: list[dict[str, Any]]) -> float:
-    """Long enough to see the envelope: 40 periods of the slowest crossover, at least 4 s."""
+    """Long enough to see the envelope: RUN_CROSSOVER_PERIODS of the slowest crossover, at least MIN_RUN_S."""
     w = [r["pc_w_rad_s"] for r in rows if r.get("pc_w_rad_s")]
-    return max(4.0, 40 * 2 * math.pi / min(w)) if w else 8.0
+    return max(MIN_RUN_S, RUN_CROSSOVER_PERIODS * 2 * math.pi / min(w)) if w else NO_CROSSOVER_RUN_S
 
 
 def boundary_run_s(scenario: Scenario, rows: list[dict[str, Any]]) -> float:
     """How long the runs around a margin fly (--time-domain, --rig): run_duration_s, and at least
-    6 s with bending modes (a mode growing near its margin needs seconds to show)."""
-    return max(run_duration_s(rows), 6.0) if scenario.structure.bending else run_duration_s(rows)
+    MIN_BENDING_RUN_S with bending modes."""
+    return max(run_duration_s(rows), MIN_BENDING_RUN_S) if scenario.structure.bending else run_duration_s(rows)
 
 
 def with_gain(config: AutopilotConfig, gain: float) -> AutopilotConfig:
@@ -114,7 +121,7 @@ def time_domain(scenario: Scenario, config: AutopilotConfig, rows: list[dict[str
 
     dms = [dm for r in rows if (dm := binding_delay_margin_ms(r)) is not None
            and CHANNELS.index(r["channel"]) in excited]
-    top_s = 3e-3 * max(dms) if dms else 0.05
+    top_s = DELAY_SWEEP_TOP * 1e-3 * max(dms) if dms else NO_MARGIN_DELAY_SWEEP_S
     stable_d, unstable_d = boundary(0.0, top_s, lambda grid: unstable(
         [replace(base, command_delay=CommandDelay(float(d))) for d in grid], [config] * len(grid)))
     out: dict[str, Any] = {"run_s": duration, "delay_stable_ms": None if stable_d is None else 1e3 * stable_d,
@@ -123,7 +130,7 @@ def time_domain(scenario: Scenario, config: AutopilotConfig, rows: list[dict[str
                            "judged_by": "the bending's growth as sensed" if bent else "the attitude's envelope"}
     if config.controller == "pd":
         gms = [r["gm_db"] for r in rows if r["gm_db"] is not None and CHANNELS.index(r["channel"]) in excited]
-        top = 10 ** ((max(gms) + 6.0) / 20) if gms else 100.0
+        top = 10 ** ((max(gms) + GAIN_SWEEP_ABOVE_DB) / 20) if gms else NO_MARGIN_GAIN_SWEEP
         lifted = base.with_swing_limit(math.inf)  # the 1 kHz kick reaches the 400 rad stop at 1.12x gain
         stable_g, unstable_g = boundary(1.0, top, lambda grid: unstable(
             [lifted] * len(grid), [with_gain(config, float(g)) for g in grid]), log=True)

@@ -26,7 +26,7 @@ from logs.structure_growth import fitted_rate_per_s, windows
 from plant_server.actuator import SERVO_KINDS, servo_numbers
 from plant_server.command_timing import ModelledTiming
 from plant_server.disturbance import NO_DISTURBANCE
-from plant_server.flex import MODE_COLUMNS
+from plant_server.flex import MODE_CHANNELS, MODE_COLUMNS
 from plant_server.scenario import Scenario
 from plant_server.schedule import NO_SCHEDULE
 from plant_server.sensors import draw_widths, sensor_numbers
@@ -123,7 +123,7 @@ def simulate_batch(scenarios: list[Scenario], configs: list[AutopilotConfig],
             row[f"{ch}.rate_limit_s"] = float(rate_periods[i, ci]) * dt
             row[f"{ch}.position_limit_s"] = float(stop_periods[i, ci]) * dt
         row["swing.peak_rad"] = None if failed else float(peak[i])
-        for ci, ch in enumerate(("pitch", "yaw")):
+        for ci, ch in enumerate(MODE_CHANNELS):
             if ch in bent:
                 row[f"{ch}.bending_growth_per_s"] = None if failed else fitted_rate_per_s(bending[i, ci], first.rate_hz)
         rows.append(row)

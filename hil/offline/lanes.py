@@ -27,7 +27,7 @@ from plant_server.flex import modes_at, sensed
 from plant_server.period import period
 from plant_server.sensors import delayed, sense
 from plant_server.vehicle import in_domain
-from rig_support.axes import ANGLE_OF, channel_angles
+from rig_support.axes import ANGLE_OF, PSI, THETA, channel_angles
 from rig_support.jit import compiled, kernel
 from rig_support.swing import guarded
 
@@ -125,7 +125,7 @@ def fly_lane(i: int, n: int, period_s: float, substeps: int, servo_kind: int, in
             if sensor_delay:
                 m = delayed(measured, k, sensor_delay, m)
         if bend_windows:
-            dp, dy = m[2] - x[2], m[1] - x[1]
+            dp, dy = m[THETA] - x[THETA], m[PSI] - x[PSI]
             j = k - 1 - bend_start  # the first difference between samples k - 1 and k
             if k >= 1 and j >= 0 and j < bend_windows * bend_width:
                 w = j // bend_width
@@ -176,7 +176,7 @@ def fly_lane(i: int, n: int, period_s: float, substeps: int, servo_kind: int, in
             turbulence = turbulence_step(turbulence, dec, rm, _row3(turbulence_draws[i], k + 1))
         if not in_domain(x):
             failed_at[i] = k
-            failed_psi[i] = x[1]
+            failed_psi[i] = x[PSI]
             return
     peak[i] = top
     rate_periods[i, 0], rate_periods[i, 1], rate_periods[i, 2] = rate0, rate1, rate2

@@ -17,9 +17,17 @@ from pathlib import Path
 import numpy as np
 
 from autopilot.attitude import AttitudeAutopilot, AutopilotConfig
+from logs.recorder import McapSink
+from logs.run_metadata import run_metadata
+from logs.schemas import StepRecord, actuation, step_document, true_state_document
 from logs.step_metrics import StepMetrics, step_metrics
+from logs.structure_growth import growth_rate_per_s
+from logs.topics import STEP_TOPIC, TRUE_STATE_TOPIC
 from plant_server.command_timing import ModelledTiming, timed
 from plant_server.scenario import Scenario
+from protocols.link import WireRecord
+from protocols.memory import encode_json
+from protocols.messages import Guidance, Message, SwingCommand, VehicleState
 from rig_support.axes import ANGLE_SLOT, CHANNELS, channel_angles
 from rig_support.swing import clip3
 
@@ -27,7 +35,6 @@ from rig_support.swing import clip3
 @dataclass
 class Trajectory:
     """Sampled run: row k is the state at t_k and the command computed from it."""
-
     t_s: np.ndarray  # (n,)
     state: np.ndarray  # (n, 6): phi, psi, theta, w_x, w_y, w_z (true)
     command: np.ndarray  # (n, 3): delta_theta, delta_psi, delta_phi achieved (after the actuator)
@@ -53,8 +60,6 @@ class Trajectory:
 
     def structure_growth(self, rate_hz: float, channels: tuple[str, ...]) -> dict[str, float | None]:
         """Per channel with bending: how fast the bending as sensed grows (logs/structure_growth.py)."""
-        from logs.structure_growth import growth_rate_per_s
-
         if self.measured is None:
             return {}
         return {ch: growth_rate_per_s(self.measured[:, ANGLE_SLOT[ch]], self.state[:, ANGLE_SLOT[ch]], rate_hz)
@@ -106,7 +111,9 @@ def simulate(scenario: Scenario, config: AutopilotConfig, delay_steps: int = 0) 
         commanded.append(u)
         if not plant.paper:
             # As the autopilot node does, to the full scale the plant announces: a servo
-            # driven by the unclamped command (the PD's 357 rad kick) would not be the rig's.
+            # driven by the unclamped command (the PD's 357 rad kick) would not be the rig's. A
+            # non-finite one goes on to the plant's guard, which holds the channel and counts it
+            # (the node sends nothing, and the plant holds what it has).
             u = clip3(u, limit)
         if k + 1 < n:
             if timing is None:
@@ -120,7 +127,7 @@ def simulate(scenario: Scenario, config: AutopilotConfig, delay_steps: int = 0) 
             commands.append(plant.applied)
             rate, position = plant.limits_active
         else:  # the last sample's answer is never applied: show where it would leave the nozzle
-            commands.append(plant.limiter(u))
+            commands.append(plant.limiter.peek(u))
             rate, position = [False] * 3, [False] * 3
         rate_limited.append(rate)
         position_limited.append(position)
@@ -138,13 +145,6 @@ def record_offline(tr: Trajectory, scenario: Scenario, controller: str, path: Pa
     with zero latency. log_time is simulated time in ns (see the "clock" metadata). The
     autopilot's configuration file's text, if one was flown, is recorded as a rehearsal's is."""
 
-    from logs.recorder import McapSink
-    from logs.run_metadata import run_metadata
-    from logs.schemas import StepRecord, actuation, step_document, true_state_document
-    from logs.topics import STEP_TOPIC, TRUE_STATE_TOPIC
-    from protocols.link import WireRecord
-    from protocols.memory import encode_json
-    from protocols.messages import Guidance, Message, SwingCommand, VehicleState
 
     period_ns = round(1e9 / scenario.rate_hz)
     sink = McapSink(path, flush_interval_s=0.5)
