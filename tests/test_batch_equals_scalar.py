@@ -5,6 +5,7 @@ together by a test that covered none of these)."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from importlib import resources
 
 import numpy as np
@@ -59,6 +60,17 @@ def _compare(scenarios, configs) -> float:
 def test_every_preset_flown_by_a_lane_equals_the_scalar_loop(preset, controller):
     s = load_scenario(preset)
     assert _compare([s], [AutopilotConfig(controller)]) <= TOLERANCE
+
+
+@pytest.mark.parametrize("controller", ["pd", "fuzzy"])
+@pytest.mark.parametrize("preset", ["realistic-flight", "flexible-flight"])
+def test_a_lane_flies_the_countdown_as_the_scalar_loop_does(preset, controller):
+    """The terminal count moves the sensors' random numbers, their delay and the controllers'
+    state before T-0: lanes with and without one, beside the scalar loop."""
+    s = load_scenario(preset)
+    counted = replace(s, countdown_s=0.2, duration_s=1.0)
+    assert counted.countdown_periods("offline") > 0
+    assert _compare([counted, replace(s, duration_s=1.0)], [AutopilotConfig(controller)] * 2) <= TOLERANCE
 
 
 @pytest.mark.timeout(600)

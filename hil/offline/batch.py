@@ -155,10 +155,14 @@ def _fly_block(scenarios: list[Scenario], configs: list[AutopilotConfig], contro
     sensors = np.array([sensor_numbers(s.sensors, rate_hz) for s in scenarios])
     bias0 = np.array([s.sensors.gyro_bias_rad_s for s in scenarios])
     widths = [sum(draw_widths(s.sensors, rate_hz)) if sensing else 0 for s in scenarios]
-    sensor_draws = np.zeros((b, n, max(widths, default=0)))
+    # The countdown's samples come first, drawn from the same stream (hil simulate's order).
+    countdowns = np.array([s.countdown_periods("offline") for s in scenarios], dtype=np.int64)
+    samples = n + int(countdowns.max(initial=0))
+    sensor_draws = np.zeros((b, samples, max(widths, default=0)))
     for i, (s, w) in enumerate(zip(scenarios, widths)):
         if w:
-            sensor_draws[i, :, :w] = np.random.default_rng(s.sensors.seed).standard_normal((n, w))
+            sensor_draws[i, :n + countdowns[i], :w] = np.random.default_rng(s.sensors.seed).standard_normal(
+                (n + countdowns[i], w))
     timed = any(s.command_delay.active for s in scenarios)
     if timed:
         plans = [_modelled_timing(s, n) for s in scenarios]
@@ -199,7 +203,7 @@ def _fly_block(scenarios: list[Scenario], configs: list[AutopilotConfig], contro
     work = np.zeros((5, modal_state.size))
     filter_state = np.zeros((3, filters.shape[2], 2))
     c = first.coupling
-    fly_lanes(b, n, period_s, first.physics_substeps, SERVO_KINDS.index(first.actuator.servo), c.inertia,
+    fly_lanes(b, n, countdowns, period_s, first.physics_substeps, SERVO_KINDS.index(first.actuator.servo), c.inertia,
               c.kinematic, coefficients, servo, start_time, *schedule, disturbed, dist, decay, rms,
               turbulence_draws, sensing, z.attitude == "integrated", z.delay_periods if sensing else 0, sensors,
               bias0, sensor_draws, first.actuator.delay_periods, timed, act_n, act_offset, act_seq, controller,

@@ -61,10 +61,58 @@ def _disturbance(a: np.ndarray, i: int) -> Disturbances:
 
 
 @kernel
-def fly_lane(i: int, n: int, period_s: float, substeps: int, servo_kind: int, inertia: bool, kinematic: bool,
-             coefficients: np.ndarray, servo: np.ndarray, start_time_s: np.ndarray, times: np.ndarray,
-             values: np.ndarray, scheduled: np.ndarray, disturbed: np.ndarray, dist: np.ndarray, decay: np.ndarray,
-             rms: np.ndarray, turbulence_draws: np.ndarray, sensing: bool, integrated: bool, sensor_delay: int,
+def _measure(x: tuple[float, ...], t_s: float, sample: int, i: int, lane_modes: np.ndarray, times: np.ndarray,
+             lane_schedule: np.ndarray, modes_now: np.ndarray, modal_state: np.ndarray, sensing: bool,
+             bias: tuple[float, float, float], attitude: tuple[float, float, float], sensor_draws: np.ndarray,
+             sn: tuple[float, float, float, float], integrated: bool, period_s: float, sensor_delay: int,
+             measured: np.ndarray) -> tuple[tuple[float, ...], tuple[float, float, float], tuple[float, float, float]]:
+    """What the autopilot receives for sample `sample` (the countdown's first): the sensor station's
+    state at run time t_s through the sensors and their delay; the sensors' next bias and attitude."""
+    m = sensed(x, modes_at(t_s, lane_modes, times, lane_schedule, modes_now), modal_state)
+    if sensing:
+        m, bias, attitude = sense(m, bias, attitude, sensor_draws[i, sample], sn, integrated, period_s)
+        if sensor_delay:
+            m = delayed(measured, sample, sensor_delay, m)
+    return m, bias, attitude
+
+
+@kernel
+def _filtered(m: tuple[float, ...], filtered: bool, lane_filters: np.ndarray,
+              filter_state: np.ndarray) -> tuple[float, float, float]:
+    """The channels' angles (pitch, yaw, roll) after their structural filters."""
+    y0, y1, y2 = channel_angles(m)
+    if filtered:
+        y0 = cascade(lane_filters[0], filter_state[0], y0)
+        y1 = cascade(lane_filters[1], filter_state[1], y1)
+        y2 = cascade(lane_filters[2], filter_state[2], y2)
+    return y0, y1, y2
+
+
+@kernel
+def _control(controller: int, kp: float, kd: float, tau: float, on_measurement: bool, ec: np.ndarray,
+             rc: np.ndarray, table: np.ndarray, s: tuple[float, ...], ref: tuple[float, float, float],
+             y: tuple[float, float, float], period_s: float) -> tuple[tuple[float, float, float], tuple[float, ...]]:
+    """The three channels' answers and the controllers' states after: s holds, per channel (pitch,
+    yaw, roll), the PD's (previous error, previous measurement, derivative filter) or the fuzzy
+    PD's previous error and two unused slots."""
+    e0, a0, f0, e1, a1, f1, e2, a2, f2 = s
+    if controller == PD:
+        u0, e0, a0, f0 = pd_law(kp, kd, tau, on_measurement, e0, a0, f0, ref[0], y[0], period_s)
+        u1, e1, a1, f1 = pd_law(kp, kd, tau, on_measurement, e1, a1, f1, ref[1], y[1], period_s)
+        u2, e2, a2, f2 = pd_law(kp, kd, tau, on_measurement, e2, a2, f2, ref[2], y[2], period_s)
+    else:
+        u0, e0 = fuzzy_law(ec, rc, table, e0, ref[0], y[0], period_s)
+        u1, e1 = fuzzy_law(ec, rc, table, e1, ref[1], y[1], period_s)
+        u2, e2 = fuzzy_law(ec, rc, table, e2, ref[2], y[2], period_s)
+    return (u0, u1, u2), (e0, a0, f0, e1, a1, f1, e2, a2, f2)
+
+
+@kernel
+def fly_lane(i: int, n: int, countdowns: np.ndarray, period_s: float, substeps: int, servo_kind: int,
+             inertia: bool, kinematic: bool, coefficients: np.ndarray, servo: np.ndarray, start_time_s: np.ndarray,
+             times: np.ndarray, values: np.ndarray, scheduled: np.ndarray, disturbed: np.ndarray, dist: np.ndarray,
+             decay: np.ndarray, rms: np.ndarray, turbulence_draws: np.ndarray, sensing: bool, integrated: bool,
+             sensor_delay: int,
              sensor_numbers: np.ndarray, bias0: np.ndarray, sensor_draws: np.ndarray, actuator_delay: int,
              timed: bool, act_n: np.ndarray, act_offset: np.ndarray, act_seq: np.ndarray, controller: int,
              reference: np.ndarray, pd_numbers: np.ndarray, error_centers: np.ndarray, rate_centers: np.ndarray,
@@ -110,20 +158,25 @@ def fly_lane(i: int, n: int, period_s: float, substeps: int, servo_kind: int, in
     attitude = (0.0, 0.0, 0.0)
     pos = vel = acting = (0.0, 0.0, 0.0)
     # Per channel (pitch, yaw, roll): the controller's state.
-    e0 = e1 = e2 = 0.0
-    a0 = a1 = a2 = 0.0
-    f0 = f1 = f2 = 0.0
+    ctl = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # the controllers' states (_control)
     last = (0.0, 0.0, 0.0)
+    cd = countdowns[i]
+    held = channel_angles(x)
+    for j in range(cd):
+        # The terminal count, as hil simulate flies it: the vehicle held at run time 0, the
+        # autopilot answering on the initial attitude; its answers never act.
+        m, bias, attitude = _measure(x, start_time_s[i], j, i, lane_modes, times, lane_schedule, modes_now,
+                                     modal_state, sensing, bias, attitude, sensor_draws, sn, integrated, period_s,
+                                     sensor_delay, measured)
+        _, ctl = _control(controller, kp, kd, tau, on_measurement, ec, rc, table, ctl, held,
+                          _filtered(m, filtered, filters[i], filter_state), period_s)
     rate0 = rate1 = rate2 = stop0 = stop1 = stop2 = 0
     top = 0.0
     for k in range(n):
         angles[k, 0], angles[k, 1], angles[k, 2] = x[0], x[1], x[2]
-        m = sensed(x, modes_at(start_time_s[i] + k * period_s, lane_modes, times, lane_schedule, modes_now),
-                   modal_state)
-        if sensing:
-            m, bias, attitude = sense(m, bias, attitude, sensor_draws[i, k], sn, integrated, period_s)
-            if sensor_delay:
-                m = delayed(measured, k, sensor_delay, m)
+        m, bias, attitude = _measure(x, start_time_s[i] + k * period_s, cd + k, i, lane_modes, times,
+                                     lane_schedule, modes_now, modal_state, sensing, bias, attitude, sensor_draws, sn,
+                                     integrated, period_s, sensor_delay, measured)
         if bend_windows:
             dp, dy = m[THETA] - x[THETA], m[PSI] - x[PSI]
             j = k - 1 - bend_start  # the first difference between samples k - 1 and k
@@ -132,20 +185,10 @@ def fly_lane(i: int, n: int, period_s: float, substeps: int, servo_kind: int, in
                 bending[i, 0, w] += (dp - bend_pitch) ** 2
                 bending[i, 1, w] += (dy - bend_yaw) ** 2
             bend_pitch, bend_yaw = dp, dy
-        y0, y1, y2 = channel_angles(m)
-        if filtered:
-            y0 = cascade(filters[i, 0], filter_state[0], y0)
-            y1 = cascade(filters[i, 1], filter_state[1], y1)
-            y2 = cascade(filters[i, 2], filter_state[2], y2)
-        if controller == PD:
-            u0, e0, a0, f0 = pd_law(kp, kd, tau, on_measurement, e0, a0, f0, ref[0], y0, period_s)
-            u1, e1, a1, f1 = pd_law(kp, kd, tau, on_measurement, e1, a1, f1, ref[1], y1, period_s)
-            u2, e2, a2, f2 = pd_law(kp, kd, tau, on_measurement, e2, a2, f2, ref[2], y2, period_s)
-        else:
-            u0, e0 = fuzzy_law(ec, rc, table, e0, ref[0], y0, period_s)
-            u1, e1 = fuzzy_law(ec, rc, table, e1, ref[1], y1, period_s)
-            u2, e2 = fuzzy_law(ec, rc, table, e2, ref[2], y2, period_s)
-        last = (guarded(u0, last[0], limit)[0], guarded(u1, last[1], limit)[0], guarded(u2, last[2], limit)[0])
+        u, ctl = _control(controller, kp, kd, tau, on_measurement, ec, rc, table, ctl, ref,
+                          _filtered(m, filtered, filters[i], filter_state), period_s)
+        last = (guarded(u[0], last[0], limit)[0], guarded(u[1], last[1], limit)[0],
+                guarded(u[2], last[2], limit)[0])
         answers[k, 0], answers[k, 1], answers[k, 2] = last[0], last[1], last[2]
         if k + 1 == n:
             break
@@ -188,8 +231,8 @@ def fly_lane(i: int, n: int, period_s: float, substeps: int, servo_kind: int, in
 
 
 @compiled
-def fly_lanes(n_lanes: int, n: int, period_s: float, substeps: int, servo_kind: int, inertia: bool,
-              kinematic: bool, coefficients: np.ndarray, servo: np.ndarray, start_time_s: np.ndarray,
+def fly_lanes(n_lanes: int, n: int, countdowns: np.ndarray, period_s: float, substeps: int, servo_kind: int,
+              inertia: bool, kinematic: bool, coefficients: np.ndarray, servo: np.ndarray, start_time_s: np.ndarray,
               times: np.ndarray, values: np.ndarray, scheduled: np.ndarray, disturbed: np.ndarray, dist: np.ndarray,
               decay: np.ndarray, rms: np.ndarray, turbulence_draws: np.ndarray, sensing: bool, integrated: bool,
               sensor_delay: int, sensor_numbers: np.ndarray, bias0: np.ndarray, sensor_draws: np.ndarray,
@@ -206,8 +249,9 @@ def fly_lanes(n_lanes: int, n: int, period_s: float, substeps: int, servo_kind: 
     `keep`, angles is (n_lanes, n, 3) and keeps every trajectory; else (1, n, 3), reused."""
     for i in range(n_lanes):
         lane_angles = angles[i if keep else 0]
-        fly_lane(i, n, period_s, substeps, servo_kind, inertia, kinematic, coefficients, servo, start_time_s, times,
-                 values, scheduled, disturbed, dist, decay, rms, turbulence_draws, sensing, integrated, sensor_delay,
+        fly_lane(i, n, countdowns, period_s, substeps, servo_kind, inertia, kinematic, coefficients, servo,
+                 start_time_s, times, values, scheduled, disturbed, dist, decay, rms, turbulence_draws, sensing,
+                 integrated, sensor_delay,
                  sensor_numbers, bias0, sensor_draws, actuator_delay, timed, act_n, act_offset, act_seq, controller,
                  reference, pd_numbers, error_centers, rate_centers, table, modes, mode_schedule, modes_now, filters,
                  filtered, t_s, measured,
