@@ -20,7 +20,18 @@ import numpy as np
 from autopilot.attitude import AutopilotConfig
 from autopilot.filters import IDENTITY
 from autopilot.fuzzy import TABLE_I
-from hil.offline.lanes import FUZZY, PD, fly_lanes
+from hil.offline.lanes import (
+    FUZZY,
+    PD,
+    LaneControl,
+    LaneDisturbance,
+    LaneModel,
+    LaneOutputs,
+    LaneScratch,
+    LaneSensors,
+    LaneTiming,
+    fly_lanes,
+)
 from logs.step_metrics import METRIC_NAMES
 from logs.structure_growth import fitted_rate_per_s, windows
 from plant_server.actuator import SERVO_KINDS, servo_numbers
@@ -203,10 +214,13 @@ def _fly_block(scenarios: list[Scenario], configs: list[AutopilotConfig], contro
     work = np.zeros((5, modal_state.size))
     filter_state = np.zeros((3, filters.shape[2], 2))
     c = first.coupling
-    fly_lanes(b, n, countdowns, period_s, first.physics_substeps, SERVO_KINDS.index(first.actuator.servo), c.inertia,
-              c.kinematic, coefficients, servo, start_time, *schedule, disturbed, dist, decay, rms,
-              turbulence_draws, sensing, z.attitude == "integrated", z.delay_periods if sensing else 0, sensors,
-              bias0, sensor_draws, first.actuator.delay_periods, timed, act_n, act_offset, act_seq, controller,
-              reference, pd_numbers, error_centers, rate_centers, table, modes, mode_schedule, modes_now, filters,
-              filtered, t_s, measured,
-              answers, offsets, commands, modal_state, work, filter_state, angles, keep, metrics, *outputs)
+    model = LaneModel(period_s, first.physics_substeps, SERVO_KINDS.index(first.actuator.servo), c.inertia,
+                      c.kinematic, coefficients, servo, start_time, *schedule, modes, mode_schedule)
+    disturbance = LaneDisturbance(disturbed, dist, decay, rms, turbulence_draws)
+    lane_sensors = LaneSensors(sensing, z.attitude == "integrated", z.delay_periods if sensing else 0, sensors,
+                               bias0, sensor_draws, countdowns)
+    timing = LaneTiming(first.actuator.delay_periods, timed, act_n, act_offset, act_seq)
+    control = LaneControl(controller, reference, pd_numbers, error_centers, rate_centers, table, filters, filtered)
+    scratch = LaneScratch(measured, answers, offsets, commands, modal_state, work, filter_state, modes_now)
+    fly_lanes(b, n, t_s, model, disturbance, lane_sensors, timing, control, scratch, angles, keep,
+              LaneOutputs(metrics, *outputs))

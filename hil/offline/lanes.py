@@ -15,6 +15,8 @@ This is the one module that imports both the plant's and the controllers' kernel
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from autopilot.filters import cascade
@@ -107,31 +109,111 @@ def _control(controller: int, kp: float, kd: float, tau: float, on_measurement: 
     return (u0, u1, u2), (e0, a0, f0, e1, a1, f1, e2, a2, f2)
 
 
+class LaneModel(NamedTuple):
+    """The lanes' vehicle, servo, schedule and structure: one row per lane, where they differ."""
+
+    period_s: float
+    substeps: int
+    servo_kind: int  # SERVO_KINDS' index
+    inertia: bool
+    kinematic: bool
+    coefficients: np.ndarray  # (lanes, COEFFICIENTS)
+    servo: np.ndarray  # (lanes, ServoNumbers)
+    start_time_s: np.ndarray  # (lanes,): each lane's flight time at its run's start
+    times: np.ndarray  # the coefficient schedule (ScheduleTable), shared
+    values: np.ndarray
+    scheduled: np.ndarray
+    modes: np.ndarray  # (lanes, modes, MODE_COLUMNS)
+    mode_schedule: np.ndarray  # (lanes, times, modes, MODE_COLUMNS), or empty
+
+
+class LaneDisturbance(NamedTuple):
+    disturbed: np.ndarray  # (lanes,) bool
+    numbers: np.ndarray  # (lanes, axis, AXIS_FIELDS)
+    decay: np.ndarray  # (lanes, 3)
+    rms: np.ndarray  # (lanes, 3)
+    draws: np.ndarray  # (lanes, n, 3) standard normals of the turbulence (or (lanes, 1, 3) unread)
+
+
+class LaneSensors(NamedTuple):
+    enabled: bool
+    integrated: bool
+    delay_periods: int
+    numbers: np.ndarray  # (lanes, sensor_numbers)
+    bias0_rad_s: np.ndarray  # (lanes,)
+    draws: np.ndarray  # (lanes, countdown + n, width) standard normals, in the scalar run's order
+    countdowns: np.ndarray  # (lanes,) periods of the terminal count before T-0
+
+
+class LaneTiming(NamedTuple):
+    actuator_delay_periods: int
+    timed: bool  # a modelled command delay: the commands acting in each period are listed
+    counts: np.ndarray  # (lanes, n): commands acting in period k
+    offsets_s: np.ndarray  # (lanes, n, most): their offsets into it
+    seqs: np.ndarray  # (lanes, n, most): the states they answer
+
+
+class LaneControl(NamedTuple):
+    controller: int  # PD or FUZZY
+    reference: np.ndarray  # (lanes, 3): pitch, yaw, roll
+    pd_numbers: np.ndarray  # (lanes, PDGains.numbers)
+    error_centers: np.ndarray  # (lanes, 7)
+    rate_centers: np.ndarray  # (lanes, 7)
+    table: np.ndarray  # TABLE I
+    filters: np.ndarray  # (lanes, 3, sections, 5): per channel (pitch, yaw, roll)
+    filtered: bool
+
+
+class LaneScratch(NamedTuple):
+    """Space a lane works in (a compiled driver allocates nothing)."""
+
+    measured: np.ndarray  # the sensor delay's history
+    answers: np.ndarray  # (n, 3)
+    offsets: np.ndarray
+    commands: np.ndarray
+    modal_state: np.ndarray
+    work: np.ndarray
+    filter_state: np.ndarray
+    modes_now: np.ndarray
+
+
+class LaneOutputs(NamedTuple):
+    metrics: np.ndarray  # (lanes, 3, METRIC_NAMES)
+    peak: np.ndarray  # (lanes,)
+    rate_periods: np.ndarray  # (lanes, 3)
+    stop_periods: np.ndarray  # (lanes, 3)
+    failed_at: np.ndarray  # (lanes,): the period it left the model's domain, or -1
+    failed_psi: np.ndarray  # (lanes,)
+    bend_start: int
+    bend_width: int
+    bending: np.ndarray  # (lanes, 2, windows)
+
+
 @kernel
-def fly_lane(i: int, n: int, countdowns: np.ndarray, period_s: float, substeps: int, servo_kind: int,
-             inertia: bool, kinematic: bool, coefficients: np.ndarray, servo: np.ndarray, start_time_s: np.ndarray,
-             times: np.ndarray, values: np.ndarray, scheduled: np.ndarray, disturbed: np.ndarray, dist: np.ndarray,
-             decay: np.ndarray, rms: np.ndarray, turbulence_draws: np.ndarray, sensing: bool, integrated: bool,
-             sensor_delay: int,
-             sensor_numbers: np.ndarray, bias0: np.ndarray, sensor_draws: np.ndarray, actuator_delay: int,
-             timed: bool, act_n: np.ndarray, act_offset: np.ndarray, act_seq: np.ndarray, controller: int,
-             reference: np.ndarray, pd_numbers: np.ndarray, error_centers: np.ndarray, rate_centers: np.ndarray,
-             table: np.ndarray, modes: np.ndarray, mode_schedule: np.ndarray, modes_now: np.ndarray,
-             filters: np.ndarray, filtered: bool, t_s: np.ndarray, measured: np.ndarray, answers: np.ndarray,
-             offsets: np.ndarray, commands: np.ndarray,
-             modal_state: np.ndarray, work: np.ndarray, filter_state: np.ndarray, angles: np.ndarray,
-             metrics: np.ndarray, peak: np.ndarray, rate_periods: np.ndarray, stop_periods: np.ndarray,
-             failed_at: np.ndarray, failed_psi: np.ndarray, bend_start: int, bend_width: int,
-             bending: np.ndarray) -> None:
-    """Fly lane i for n samples, writing its outputs (metrics[i], peak[i], ...). `angles` is
-    the lane's (n, 3) trajectory; `measured`, `answers`, `offsets`, `commands`, `modal_state`,
-    `work` and `filter_state` are scratch. modes[i]: the lane's structure (plant_server/flex.py);
-    filters[i]: its structural filters, (3, sections, 5) per channel (pitch, yaw, roll). bending[i]:
-    per window of bend_width first differences from bend_start, the sum of the squared first
-    differences of the sent less the true pitch and yaw angle (logs/structure_growth.py), when
-    it has windows."""
-    c = _coefficients(coefficients, i)
-    sv = _servo(servo, i)
+def fly_lane(i: int, n: int, t_s: np.ndarray, model: LaneModel, disturbance: LaneDisturbance,
+             sensors: LaneSensors, timing: LaneTiming, control: LaneControl, scratch: LaneScratch,
+             angles: np.ndarray, out: LaneOutputs) -> None:
+    """Fly lane i for n samples (after its countdown), writing its row of `out`. `angles` is the
+    lane's (n, 3) trajectory. out.bending[i]: per window of bend_width first differences from
+    bend_start, the sum of the squared first differences of the sent less the true pitch and yaw
+    angle (logs/structure_growth.py), when it has windows."""
+    period_s, substeps, servo_kind, inertia, kinematic = (model.period_s, model.substeps, model.servo_kind,
+                                                          model.inertia, model.kinematic)
+    times, values, scheduled, start_time_s = model.times, model.values, model.scheduled, model.start_time_s
+    disturbed, dist, decay, rms, turbulence_draws = (disturbance.disturbed, disturbance.numbers, disturbance.decay,
+                                                     disturbance.rms, disturbance.draws)
+    sensing, integrated, sensor_delay, sensor_numbers, bias0, sensor_draws = (
+        sensors.enabled, sensors.integrated, sensors.delay_periods, sensors.numbers, sensors.bias0_rad_s,
+        sensors.draws)
+    actuator_delay, timed, act_n, act_offset, act_seq = (timing.actuator_delay_periods, timing.timed, timing.counts,
+                                                         timing.offsets_s, timing.seqs)
+    controller, table, filters, filtered = control.controller, control.table, control.filters, control.filtered
+    measured, answers, offsets, commands = scratch.measured, scratch.answers, scratch.offsets, scratch.commands
+    modal_state, work, filter_state, modes_now = scratch.modal_state, scratch.work, scratch.filter_state, \
+        scratch.modes_now
+    bending, bend_start, bend_width = out.bending, out.bend_start, out.bend_width
+    c = _coefficients(model.coefficients, i)
+    sv = _servo(model.servo, i)
     d = _disturbance(dist, i)
     lane_disturbed = disturbed[i]
     dec, rm = _row3(decay, i), _row3(rms, i)
@@ -144,12 +226,13 @@ def fly_lane(i: int, n: int, countdowns: np.ndarray, period_s: float, substeps: 
     sn = (sensor_numbers[i, 0], sensor_numbers[i, 1], sensor_numbers[i, 2], sensor_numbers[i, 3])
     b0 = bias0[i]
     bias = (b0, b0, b0)
-    ref = _row3(reference, i)  # pitch, yaw, roll
-    kp, kd, tau, on_measurement = pd_numbers[i, 0], pd_numbers[i, 1], pd_numbers[i, 2], pd_numbers[i, 3] != 0.0
-    ec, rc = error_centers[i], rate_centers[i]
+    ref = _row3(control.reference, i)  # pitch, yaw, roll
+    pd = control.pd_numbers[i]  # PDGains.numbers
+    kp, kd, tau, on_measurement = pd[0], pd[1], pd[2], pd[3] != 0.0
+    ec, rc = control.error_centers[i], control.rate_centers[i]
     limit = sv.limit_rad
-    lane_modes = modes[i]
-    lane_schedule = mode_schedule[i]  # (times, modes, columns), or none
+    lane_modes = model.modes[i]
+    lane_schedule = model.mode_schedule[i]  # (times, modes, columns), or none
     modal_state[:] = 0.0
     filter_state[:] = 0.0
     x = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
@@ -160,7 +243,7 @@ def fly_lane(i: int, n: int, countdowns: np.ndarray, period_s: float, substeps: 
     # Per channel (pitch, yaw, roll): the controller's state.
     ctl = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # the controllers' states (_control)
     last = (0.0, 0.0, 0.0)
-    cd = countdowns[i]
+    cd = sensors.countdowns[i]
     held = channel_angles(x)
     for j in range(cd):
         # The terminal count, as hil simulate flies it: the vehicle held at run time 0, the
@@ -218,42 +301,23 @@ def fly_lane(i: int, n: int, countdowns: np.ndarray, period_s: float, substeps: 
         if turbulent:
             turbulence = turbulence_step(turbulence, dec, rm, _row3(turbulence_draws[i], k + 1))
         if not in_domain(x):
-            failed_at[i] = k
-            failed_psi[i] = x[PSI]
+            out.failed_at[i] = k
+            out.failed_psi[i] = x[PSI]
             return
-    peak[i] = top
-    rate_periods[i, 0], rate_periods[i, 1], rate_periods[i, 2] = rate0, rate1, rate2
-    stop_periods[i, 0], stop_periods[i, 1], stop_periods[i, 2] = stop0, stop1, stop2
+    out.peak[i] = top
+    out.rate_periods[i, 0], out.rate_periods[i, 1], out.rate_periods[i, 2] = rate0, rate1, rate2
+    out.stop_periods[i, 0], out.stop_periods[i, 1], out.stop_periods[i, 2] = stop0, stop1, stop2
     for ci in range(3):
         numbers = step_metric_numbers(t_s, angles[:, ANGLE_OF[ci]], ref[ci])
         for q in range(len(numbers)):
-            metrics[i, ci, q] = numbers[q]
+            out.metrics[i, ci, q] = numbers[q]
 
 
 @compiled
-def fly_lanes(n_lanes: int, n: int, countdowns: np.ndarray, period_s: float, substeps: int, servo_kind: int,
-              inertia: bool, kinematic: bool, coefficients: np.ndarray, servo: np.ndarray, start_time_s: np.ndarray,
-              times: np.ndarray, values: np.ndarray, scheduled: np.ndarray, disturbed: np.ndarray, dist: np.ndarray,
-              decay: np.ndarray, rms: np.ndarray, turbulence_draws: np.ndarray, sensing: bool, integrated: bool,
-              sensor_delay: int, sensor_numbers: np.ndarray, bias0: np.ndarray, sensor_draws: np.ndarray,
-              actuator_delay: int, timed: bool, act_n: np.ndarray, act_offset: np.ndarray, act_seq: np.ndarray,
-              controller: int, reference: np.ndarray, pd_numbers: np.ndarray, error_centers: np.ndarray,
-              rate_centers: np.ndarray, table: np.ndarray, modes: np.ndarray, mode_schedule: np.ndarray,
-              modes_now: np.ndarray, filters: np.ndarray, filtered: bool,
-              t_s: np.ndarray, measured: np.ndarray, answers: np.ndarray, offsets: np.ndarray, commands: np.ndarray,
-              modal_state: np.ndarray, work: np.ndarray, filter_state: np.ndarray, angles: np.ndarray, keep: bool,
-              metrics: np.ndarray, peak: np.ndarray, rate_periods: np.ndarray, stop_periods: np.ndarray,
-              failed_at: np.ndarray, failed_psi: np.ndarray, bend_start: int, bend_width: int,
-              bending: np.ndarray) -> None:
+def fly_lanes(n_lanes: int, n: int, t_s: np.ndarray, model: LaneModel, disturbance: LaneDisturbance,
+              sensors: LaneSensors, timing: LaneTiming, control: LaneControl, scratch: LaneScratch,
+              angles: np.ndarray, keep: bool, out: LaneOutputs) -> None:
     """Every lane of a block, one after the other (a lane's numbers stay in cache). With
     `keep`, angles is (n_lanes, n, 3) and keeps every trajectory; else (1, n, 3), reused."""
     for i in range(n_lanes):
-        lane_angles = angles[i if keep else 0]
-        fly_lane(i, n, countdowns, period_s, substeps, servo_kind, inertia, kinematic, coefficients, servo,
-                 start_time_s, times, values, scheduled, disturbed, dist, decay, rms, turbulence_draws, sensing,
-                 integrated, sensor_delay,
-                 sensor_numbers, bias0, sensor_draws, actuator_delay, timed, act_n, act_offset, act_seq, controller,
-                 reference, pd_numbers, error_centers, rate_centers, table, modes, mode_schedule, modes_now, filters,
-                 filtered, t_s, measured,
-                 answers, offsets, commands, modal_state, work, filter_state, lane_angles, metrics, peak, rate_periods,
-                 stop_periods, failed_at, failed_psi, bend_start, bend_width, bending)
+        fly_lane(i, n, t_s, model, disturbance, sensors, timing, control, scratch, angles[i if keep else 0], out)
