@@ -9,7 +9,7 @@ Modes:
   realtime  steps on absolute wall-clock deadlines. Misses, overruns and period lateness
             are counted and recorded.
 
-When a command acts (plant_server/command_timing.py). Realtime, `arrival` (the default):
+When a command acts (plant_server/arbiter.py decides, plant_server/command_timing.py queues). Realtime, `arrival` (the default):
 each command takes effect at its receive time, measured from the sampling instant of the
 period it lands in (the deadline at which that period's state was taken), and the period
 is flown piecewise around it; an answer that lands after the deadline acts in the next
@@ -56,8 +56,9 @@ from logs.flags import (
 from logs.percentiles import percentiles_us
 from logs.recorder import Recorder
 from logs.schemas import StepRecord, actuation, true_state_document
-from plant_server.command_timing import COMMAND_TIMINGS, Actuation, ArrivalQueue, ModelledTiming, timed
-from plant_server.failsafe import FAILSAFE_POLICIES, Failsafe, LateCommands
+from plant_server.arbiter import CommandArbiter
+from plant_server.command_timing import COMMAND_TIMINGS, Actuation, timed
+from plant_server.failsafe import FAILSAFE_POLICIES, Failsafe
 from plant_server.injection import Multisine, Sines
 from plant_server.pacing import PacerStats, RealtimePacer
 from plant_server.scenario import Scenario
@@ -126,12 +127,6 @@ FAILSAFE_WARN_SHARE = 0.5
 
 
 @dataclass
-class _Latched:
-    command: SwingCommand
-    rx_ns: int
-
-
-@dataclass
 class CountdownStats:
     """The exchanges before T-0: reviewed on their own, never in the step metrics."""
 
@@ -154,7 +149,6 @@ class RunStats:
     steps: int = 0
     latency_ns: StreamingQuantiles = field(default_factory=StreamingQuantiles)
     command_timeouts: int = 0
-    late: LateCommands = field(default_factory=LateCommands)  # commands that never acted, by why
     watchdog_stale: int = 0  # realtime: the newest command was too old; failsafe engaged
     clipped_commands: int = 0  # applied commands the autopilot flagged as clipped to full scale (CAN)
     attitude_wrapped: int = 0  # times the sent attitude left the range the wire carries as itself
@@ -192,15 +186,12 @@ class PlantServer:
         self.stats = RunStats()
         self.stop_requested: str | None = None
         self.mode = Mode.INIT
-        self._latched: _Latched | None = None
-        # Realtime, arrival rule: commands received and not yet flown, with their receive times.
-        self._arrivals: ArrivalQueue[SwingCommand] = ArrivalQueue()
         self._period_start_ns = 0  # realtime: the wall instant of the current period's start
         self._acting_seq: int | None = None  # the state the command in effect answers
         self._injection = Multisine(config.multisine, self.period_s) if config.multisine else None
         delay = scenario.command_delay
-        self._timing: ModelledTiming[SwingCommand] | None = \
-            ModelledTiming(delay, self.period_s) if delay.active and config.mode == "lockstep" else None
+        self.arbiter: CommandArbiter[SwingCommand] = CommandArbiter(config.mode, config.command_timing, delay,
+                                                                    self.period_s)
         self.failsafe = Failsafe(config.failsafe)
         self._state_tx_ns: dict[int, int] = {}
         self._last_latency_ns = 0
@@ -295,7 +286,7 @@ class PlantServer:
         rec = f" rec backlog {backlog >> 10} KiB" if backlog >= RECORDER_BEHIND_BYTES else ""
         print(f"plant-server: t={k * self.period_s:7.3f} s step {k:7d} "
               f"rate {rate:8.1f} Hz misses {misses} (+{window_misses}){behind_note} latency p50/p99 {lat} "
-              f"rejected {self.link.counters.rejected_total} late {self.stats.late.total} "
+              f"rejected {self.link.counters.rejected_total} late {self.arbiter.late.total} "
               f"stale {self.stats.watchdog_stale} failsafe {'ON' if self.failsafe.engaged else 'off'}{rec}",
               file=self.log, flush=True)
 
@@ -311,11 +302,12 @@ class PlantServer:
                 msg = replace(msg, state_seq=msg.state_seq - self.countdown_periods)  # from T-0
             if self._parameter_changes:
                 self._record_parameter_changes(msg.state_seq)
-            latched = self._latched
-            if latched is not None and msg.state_seq <= latched.command.state_seq:
-                self.stats.late.answers_an_older_state += 1
+            # Realtime past the first period, and not the countdown's: held for the arrival rule.
+            queue = bool(self._pacer.deadline_ns) and msg.state_seq >= 0
+            applied = self.arbiter.latched_seq
+            if not self.arbiter.receive(msg, got.rx_time_ns, queue):
                 self._event("late_command", seq=self.plant.step_index,
-                            detail=f"answers state {msg.state_seq}, already applied {latched.command.state_seq}")
+                            detail=f"answers state {msg.state_seq}, already applied {applied}")
                 return None
             tx = self._state_tx_ns.pop(msg.state_seq, None)
             if tx is not None:
@@ -324,9 +316,6 @@ class PlantServer:
                 (self.stats if msg.state_seq >= 0 else self.countdown).latency_ns.add(lat)
                 if self.log is not None:  # only the status line drains this
                     self._status_latency.append(lat)
-            self._latched = _Latched(msg, got.rx_time_ns)
-            if self._pacer.deadline_ns and msg.state_seq >= 0:  # realtime, past the first period; not the countdown's
-                self._arrivals.add(got.rx_time_ns, msg.state_seq, msg)
             return msg
         if isinstance(msg, ParameterValue):
             self._on_parameter(msg)
@@ -425,8 +414,7 @@ class PlantServer:
     def _failsafe_actuation(self, k: int) -> list[Actuation[Command]]:
         if self.failsafe.engage():
             self._event("failsafe_engaged", seq=k, detail=f"policy {self.failsafe.policy}")
-        if self._timing is not None:
-            self.stats.late.dropped_by_failsafe += self._timing.drop_pending()
+        self.arbiter.failsafe_engaged()
         return [Actuation(0.0, self.failsafe.command, None)]
 
     def _realtime_actuations(self, k: int, fresh: bool) -> list[Actuation[Command]]:
@@ -434,20 +422,13 @@ class PlantServer:
         start_ns = self._period_start_ns
         end_ns = start_ns + self._pacer.period_ns
         self._period_start_ns = self._pacer.deadline_ns - self._pacer.period_ns
-        due = self._arrivals.take(start_ns, end_ns)
+        due = self.arbiter.realtime(start_ns, end_ns)
         if not fresh:
             return self._failsafe_actuation(k)
-        if self._latched is None or self._latched.command.state_seq < 0:
-            return self._fresh(k, [])  # nothing commanded yet (a countdown answer never acts): at rest
-        if self.config.command_timing == "deadline":
-            return self._fresh(k, [(0.0, self._latched.command)])
-        return self._fresh(k, [(a.offset_ns / 1e9, a.command) for a in due])
+        return self._fresh(k, due)
 
     def _lockstep_actuations(self, k: int, cmd: SwingCommand) -> list[Actuation[Command]]:
-        if self._timing is None:
-            return self._fresh(k, [(0.0, cmd)])
-        self.stats.late.overtaken += self._timing.answer(k, cmd)
-        return self._fresh(k, [(a.offset_s, a.command) for a in self._timing.due(k)])
+        return self._fresh(k, self.arbiter.lockstep(k, cmd))
 
     def _hold(self, k: int, answered: bool) -> None:
         """A countdown period: the vehicle stays as it is (no integration, no disturbance, no
@@ -583,15 +564,12 @@ class PlantServer:
             if not housekept:
                 self._periodic()
             return
-        latched = self._latched
-        # Until the first command the run's start stands for one (answering "state -1"): a first
-        # answer that needs a period or two is the autopilot starting, not a stale link.
-        age = k + 1 if latched is None else k - latched.command.state_seq
+        age = self.arbiter.age(k)
         fresh = age <= self.config.stale_after_periods
         if not fresh and not self.failsafe.engaged:
             self.stats.watchdog_stale += 1
             self._event("watchdog_stale", seq=k, detail=f"newest command answers state {k - age}"
-                        if latched is not None else f"no command in the first {k + 1} periods")
+                        if self.arbiter.latched is not None else f"no command in the first {k + 1} periods")
         self._step(k, self._realtime_actuations(k, fresh), lateness_ns)
         if not housekept:
             self._periodic()  # no answer this period: heartbeats must go on all the same
@@ -684,8 +662,8 @@ class PlantServer:
             "latency_p50_us": p50, "latency_p99_us": p99, "latency_max_us": pmax,
             "latency_samples": len(self.stats.latency_ns),
             "failsafe_engaged": self.failsafe.engagements, "failsafe_steps": self.failsafe.steps,
-            "command_timeouts": self.stats.command_timeouts, "late_commands": self.stats.late.total,
-            "late_commands_by_reason": self.stats.late.as_dict(),
+            "command_timeouts": self.stats.command_timeouts, "late_commands": self.arbiter.late.total,
+            "late_commands_by_reason": self.arbiter.late.as_dict(),
             "watchdog_stale": self.stats.watchdog_stale,
             # Realtime: the share of status windows (one a status period) with more than
             # MISS_FLAG_SHARE of their periods late, i.e. how much of the run was flown behind.

@@ -1,0 +1,85 @@
+"""Which commands act in a period, and what becomes of the rest: the plant server's command
+arbiter, apart from its sockets and clocks (plant_server/server.py receives, paces and records;
+this decides, docs/command-timing.md says why).
+
+- A command answering an older state than one already latched (or the same one again) is late:
+  discarded, never applied (`answers_an_older_state`).
+- Lockstep: the command answering state k acts in period k, at the scenario's modelled delay
+  (default none); one that a newer command would act before is late (`overtaken`).
+- Realtime, `arrival` (the default): each command acts at its receive time, in the period it
+  lands in; `deadline`: the newest latched one acts over the whole period. A countdown's answer
+  never acts.
+- When the failsafe engages, what is still queued answers states the watchdog gave up on: late
+  (`dropped_by_failsafe`).
+"""
+
+from __future__ import annotations
+
+from typing import Generic, Protocol, TypeVar
+
+from plant_server.command_timing import ArrivalQueue, CommandDelay, ModelledTiming
+from plant_server.failsafe import LateCommands
+
+
+class Answer(Protocol):
+    @property
+    def state_seq(self) -> int: ...
+
+
+C = TypeVar("C", bound=Answer)  # a received command: the wire's SwingCommand
+
+
+class CommandArbiter(Generic[C]):
+    def __init__(self, mode: str, command_timing: str, delay: CommandDelay, period_s: float) -> None:
+        self.command_timing = command_timing
+        self.latched: C | None = None  # the newest command received in time
+        self.late = LateCommands()
+        self._arrivals: ArrivalQueue[C] = ArrivalQueue()  # realtime, arrival rule: in monotonic ns
+        self._timing: ModelledTiming[C] | None = \
+            ModelledTiming(delay, period_s) if delay.active and mode == "lockstep" else None
+
+    @property
+    def latched_seq(self) -> int | None:
+        return None if self.latched is None else self.latched.state_seq
+
+    def receive(self, command: C, rx_ns: int, queue: bool) -> bool:
+        """Latch a received command (and, `queue`, hold it for the realtime arrival rule at its
+        receive time); False, and counted late, where it answers no newer state than the latched one."""
+        seq = command.state_seq
+        latched = self.latched_seq
+        if latched is not None and seq <= latched:
+            self.late.answers_an_older_state += 1
+            return False
+        self.latched = command
+        if queue:
+            self._arrivals.add(rx_ns, seq, command)
+        return True
+
+    def age(self, k: int) -> int:
+        """Periods from the newest latched command's state to state k. Until the first command the
+        run's start stands for one (answering "state -1"): a first answer that needs a period or two
+        is the autopilot starting, not a stale link."""
+        latched = self.latched_seq
+        return k + 1 if latched is None else k - latched
+
+    def lockstep(self, k: int, command: C) -> list[tuple[float, C]]:
+        """(offset_s, command) of each command acting in period k, the one answering state k in."""
+        if self._timing is None:
+            return [(0.0, command)]
+        self.late.overtaken += self._timing.answer(k, command)
+        return [(a.offset_s, a.command) for a in self._timing.due(k)]
+
+    def realtime(self, start_ns: int, end_ns: int) -> list[tuple[float, C]]:
+        """(offset_s, command) of each command acting in the period [start_ns, end_ns) of the
+        monotonic clock (every arrival before end_ns is taken, whatever then acts)."""
+        due = self._arrivals.take(start_ns, end_ns)
+        latched = self.latched
+        if latched is None or latched.state_seq < 0:
+            return []  # nothing commanded yet (a countdown answer never acts): at rest
+        if self.command_timing == "deadline":
+            return [(0.0, latched)]
+        return [(a.offset_ns / 1e9, a.command) for a in due]
+
+    def failsafe_engaged(self) -> None:
+        if self._timing is not None:
+            self.late.dropped_by_failsafe += self._timing.drop_pending()
