@@ -10,9 +10,9 @@ Modes:
             are counted and recorded.
 
 When a command acts (plant_server/arbiter.py decides it, plant_server/command_timing.py queues).
-Realtime, `arrival` (the default): each command takes effect at its receive time, measured from the sampling instant of the
-period it lands in (the deadline at which that period's state was taken), and the period
-is flown piecewise around it; an answer that lands after the deadline acts in the next
+Realtime, `arrival` (the default): each command takes effect at its receive time, measured
+from the sampling instant of the period it lands in (the deadline at which that period's state
+was taken), and the period is flown piecewise around it; an answer that lands after the deadline acts in the next
 period at its offset. Realtime, `deadline`: the freshest command in by the deadline acts
 over the whole period (the old rule, kept for comparison). Lockstep: the scenario's
 modelled delay (default zero: the answer to state k acts from k T). The first realtime
