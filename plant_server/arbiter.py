@@ -9,7 +9,7 @@ this decides, docs/command-timing.md says why).
 - Realtime, `arrival` (the default): each command acts at its receive time, in the period it
   lands in; `deadline`: the newest latched one acts over the whole period. A countdown's answer
   never acts.
-- When the failsafe engages, what is still queued answers states the watchdog gave up on: late
+- In a period flown in failsafe, what is still queued answers states the watchdog gave up on: late
   (`dropped_by_failsafe`).
 """
 
@@ -80,6 +80,7 @@ class CommandArbiter(Generic[C]):
             return [(0.0, latched)]
         return [(a.offset_ns / 1e9, a.command) for a in due]
 
-    def failsafe_engaged(self) -> None:
+    def in_failsafe(self) -> None:
+        """A period flown in failsafe: drop what is queued (late)."""
         if self._timing is not None:
             self.late.dropped_by_failsafe += self._timing.drop_pending()

@@ -23,7 +23,7 @@ class LateCommands:
 
     answers_an_older_state: int = 0  # it arrived answering an older state than one already applied
     overtaken: int = 0  # modelled delay: a newer command would have acted before it
-    dropped_by_failsafe: int = 0  # still queued when the failsafe engaged
+    dropped_by_failsafe: int = 0  # still queued when a period was flown in failsafe
 
     @property
     def total(self) -> int:

@@ -129,6 +129,11 @@ class Plant:
         """(rate limited, position limited) per channel during the last period."""
         return self.servos.rate_limited, self.servos.position_limited
 
+    def preview(self, command: Command) -> Command:
+        """What the plant's guard would make of `command`, counting nothing and keeping its state
+        (the offline loop's last answer, which never acts)."""
+        return (self.limiter if self.paper else self._finite).peek(command)
+
     def measure(self) -> State:
         """What the autopilot receives for the current sample (call once per sample)."""
         at_sensor = self.state

@@ -28,7 +28,7 @@ fresh command arrives. Both edges are events. A command that arrives answering a
 older state than one already applied is discarded (`late_command`), never applied. The
 summary counts the commands that never acted by why (`late_commands_by_reason`,
 plant_server/failsafe.py): that one; one a newer command overtook under a modelled delay;
-one still queued when the failsafe engaged.
+one still queued when a period was flown in failsafe.
 
 A stop (signal) ends the run at once: in lockstep no step is taken for the state
 whose answer was awaited, and no timeout or failsafe is recorded for it.
@@ -414,7 +414,7 @@ class PlantServer:
     def _failsafe_actuation(self, k: int) -> list[Actuation[Command]]:
         if self.failsafe.engage():
             self._event("failsafe_engaged", seq=k, detail=f"policy {self.failsafe.policy}")
-        self.arbiter.failsafe_engaged()
+        self.arbiter.in_failsafe()
         return [Actuation(0.0, self.failsafe.command, None)]
 
     def _realtime_actuations(self, k: int, fresh: bool) -> list[Actuation[Command]]:

@@ -14,14 +14,16 @@ at its swing command with the other two closed (launch-vehicle practice). Left o
 small-signal loop, and said so in every report: the servo's rate limit, dead band and
 position stop (no small-signal gain), an integrated attitude (taken as measured), disturbances.
 
-python-control does the linear algebra: `stability_margins` on the loop's frequency response,
-`disk_margins` where the loop is a transfer function. It is the `[analysis]` extra.
+python-control does the linear algebra (`stability_margins` on the loop's frequency response; the
+disk margin follows from the same response, and the tests check it against python-control's
+`disk_margins` on a transfer function). It is the `[analysis]` extra.
 
 The parts, one job each: the linear plant (hil/margins/linear_plant.py), the controllers'
 responses (controller_response.py), the broken loops, their margins and the closed loop's poles
 (loop.py), the structural modes' verdicts (modes.py), the time-domain check (time_domain.py), the
-limit cycle beyond small signal (nonlinear.py), the timing budget (budget.py). This module runs
-the study over the schedule's points (`analyse`, and `case_margins` per campaign case).
+limit cycle beyond small signal (nonlinear.py), the timing budget (budget.py), the error and the
+extra's loaders (extra.py). This module runs the study over the schedule's points (`analyse`, and
+`case_margins` per campaign case); study.py assembles what `hil margins` prints per controller.
 """
 
 from __future__ import annotations

@@ -32,8 +32,8 @@ def frequency_grid(period_s: float, n: int = N_FREQUENCIES) -> np.ndarray:
     return np.logspace(-2, math.log10(0.999 * math.pi / period_s), n)
 
 
-MODE_POINTS = 201  # per structural mode, across +/- MODE_BAND_HALF_WIDTHS half-power bandwidths of its resonance
-MODE_BAND_HALF_WIDTHS = 20.0  # zeta w each: the peak and both its flanks, where the margin is read
+MODE_POINTS = 201  # per structural mode, across its resonance's band
+MODE_BAND_HALF_WIDTHS = 20.0  # the band: +/- this many zeta w (ten half-power bandwidths, 2 zeta w each) either side
 MIN_MODE_DAMPING = 1e-4  # an undamped mode still gets a band
 
 

@@ -42,9 +42,6 @@ def injected_frequencies(window_s: float = WINDOW_S, bins: tuple[int, ...] = BIN
 
 def _injection(path: Path) -> dict[int, float]:
     """seq -> the pitch injection of that period, from /plant/injection."""
-
-
-
     out = {}
     with path.open("rb") as f:
         for _, _, message in make_reader(f).iter_messages(topics=[INJECTION_TOPIC]):

@@ -95,7 +95,6 @@ def reflown_judgement(run: RunData, channels: list[int], reference: tuple[float,
     """(it grows, sigma) of the model flown at the delays the run really flew, each command at the
     period and offset the plant recorded (hil/offline/replay.py): jitter, late answers and
     failsafe periods included. None where the recording cannot be re-flown."""
-
     try:
         re = replay(run)
     except ModelDomainError:
@@ -110,7 +109,6 @@ def model_judgement(scenario: Scenario, controller: str | AutopilotConfig, delay
                     channels: list[int]) -> tuple[bool, float]:
     """(it grows, sigma) of the model at a constant command delay: the scenario flown offline and
     judged as the rig's recordings are (by the bending's growth where the vehicle bends)."""
-
     config = AutopilotConfig(controller) if isinstance(controller, str) else controller
     traj = simulate(replace(scenario, command_delay=CommandDelay(delay_ms / 1e3)), config)
     bent = scenario.structure.bent_channels
@@ -138,7 +136,6 @@ def rig_check(scenario: Scenario, controller: str, boundary_ms: float, duration_
     bending modes a run is judged by the bending's growth as sensed (the boundary is then the
     mode's delay margin where it binds); `config` / `config_path`: the autopilot's configuration
     (its structural filters) for the model and the rig."""
-
     period_ms = 1e3 / scenario.rate_hz
     excited = [i for i, v in enumerate(scenario.command.as_tuple()) if v != 0.0]
     rows = []

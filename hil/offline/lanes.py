@@ -1,7 +1,9 @@
 """The batch engine's lane loop: the offline closed loop (hil/offline/simulate.py) for many
 cases, compiled, over the same kernels the plant and the autopilot run.
 
-Per lane and sample k, in the order of the scalar loop: the true angles are kept for the
+Per lane, first its countdown (the vehicle held, the controllers answering on the initial
+attitude, their answers never acting); then per sample k, in the order of the scalar loop: the
+true angles are kept for the
 metrics; the sensors measure (`sense`, with the lane's pre-drawn standard normals); the
 controller answers (`pd_law` / `fuzzy_law`, per channel); the command is guarded (a
 non-finite channel holds its last value) and clipped to the swing limit; and the period is
@@ -240,7 +242,6 @@ def fly_lane(i: int, n: int, t_s: np.ndarray, model: LaneModel, disturbance: Lan
     bend_pitch = bend_yaw = 0.0  # the last sample's sent less true angles
     attitude = (0.0, 0.0, 0.0)
     pos = vel = acting = (0.0, 0.0, 0.0)
-    # Per channel (pitch, yaw, roll): the controller's state.
     ctl = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # the controllers' states (_control)
     last = (0.0, 0.0, 0.0)
     cd = sensors.countdowns[i]

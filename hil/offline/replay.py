@@ -201,4 +201,5 @@ def replay(run: RunData) -> Replay:
         rec[seqs[keep], i] = recorded_states[name][order][keep]
     metrics = {ch: step_metrics(t, state[:, ANGLE_INDEX[f]], r) for (ch, f), r in zip(CHANNEL_ANGLE.items(), ref)}
     rec_metrics = {ch: step_metrics(t, rec[:, ANGLE_INDEX[f]], r) for (ch, f), r in zip(CHANNEL_ANGLE.items(), ref)}
-    return Replay(t, state, rec, metrics, rec_metrics, controller, config_source, replay_tolerance_rad(transport))
+    return Replay(t, state, rec, metrics, rec_metrics, controller, config_source,
+                  replay_tolerance_rad(run.run.get("transport", "mavlink")))  # no transport said: the looser

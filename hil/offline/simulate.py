@@ -127,7 +127,7 @@ def simulate(scenario: Scenario, config: AutopilotConfig, delay_steps: int = 0) 
             commands.append(plant.applied)
             rate, position = plant.limits_active
         else:  # the last sample's answer is never applied: show where it would leave the nozzle
-            commands.append(plant.limiter.peek(u))
+            commands.append(plant.preview(u))
             rate, position = [False] * 3, [False] * 3
         rate_limited.append(rate)
         position_limited.append(position)
@@ -144,8 +144,6 @@ def record_offline(tr: Trajectory, scenario: Scenario, controller: str, path: Pa
     HIL run: states sent and commands received at the same (simulated) instant, i.e. a loop
     with zero latency. log_time is simulated time in ns (see the "clock" metadata). The
     autopilot's configuration file's text, if one was flown, is recorded as a rehearsal's is."""
-
-
     period_ns = round(1e9 / scenario.rate_hz)
     sink = McapSink(path, flush_interval_s=0.5)
     sink.handle(("meta", run_metadata(
