@@ -14,7 +14,7 @@ from typing import Any
 
 from autopilot.attitude import AutopilotConfig
 from autopilot.config import autopilot_config_from_text
-from hil.margins import analysis as m
+from hil.margins.extra import MarginsError
 from hil.margins.modes import binding, binding_delay_margin_ms
 from logs.tables import format_table
 from plant_server.command_timing import CommandDelay
@@ -32,6 +32,10 @@ def timing_budget(scenario: Scenario, config: AutopilotConfig, delay_us: dict[st
     # The campaign's coarser grid and no eigenvalues: the budget needs the delay margins only,
     # and runs after every rehearsal (under the VM's emulated CPU too).
     # With a structure the poles say which modes are unstable (a 0 dB crossing's phase cannot).
+    # Here, not at import: the command line imports this module for DEFAULT_BUDGET, and every
+    # `hil` command would otherwise load the whole analysis (0.14 s measured) to print its help.
+    from hil.margins import analysis as m
+
     rows = m.analyse(replace_delay(scenario), config, n_frequencies=m.CAMPAIGN_FREQUENCIES,
                      with_radius=scenario.structure.active)
     points = m.schedule_points(scenario)
@@ -99,7 +103,7 @@ def budget_for_run(run: Any, loop: dict[str, Any], budget: float = DEFAULT_BUDGE
             text, controller, f"{run.path} (recorded autopilot config)")
         steps = loop.get("steps") or 0
         out = timing_budget(scenario, config, delay, budget, flown_s=steps / scenario.rate_hz)
-    except (m.MarginsError, ValueError) as exc:
+    except (MarginsError, ValueError) as exc:
         return {"unavailable": str(exc)}
     out["controller"] = controller
     return out
