@@ -15,10 +15,26 @@ this decides, docs/command-timing.md says why).
 
 from __future__ import annotations
 
+from dataclasses import dataclass, fields
 from typing import Generic, Protocol, TypeVar
 
 from plant_server.command_timing import ArrivalQueue, CommandDelay, ModelledTiming
-from plant_server.failsafe import LateCommands
+
+
+@dataclass
+class LateCommands:
+    """Commands that never acted because they came too late, by why."""
+
+    answers_an_older_state: int = 0  # it arrived answering an older state than one already applied
+    overtaken: int = 0  # modelled delay: a newer command would have acted before it
+    dropped_by_failsafe: int = 0  # still queued when a period was flown in failsafe
+
+    @property
+    def total(self) -> int:
+        return self.answers_an_older_state + self.overtaken + self.dropped_by_failsafe
+
+    def as_dict(self) -> dict[str, int]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
 class Answer(Protocol):

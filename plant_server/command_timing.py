@@ -140,24 +140,19 @@ class ModelledTiming(Generic[P]):
         self.period_s = period_s
         self._draws = DelayDraws(delay)
         self._queue: ActuationQueue[P] = ActuationQueue()
-        self.late = 0  # discarded: would have acted after a newer command (or dropped, drop_pending)
 
     def answer(self, k: int, command: P) -> int:
         """The command answering state k has been computed (or received); returns how many
         queued commands it overtakes (late: they would have acted after it)."""
-        overtaken = self._queue.add(k * self.period_s + self._draws.next_s(), k, command)
-        self.late += overtaken
-        return overtaken
+        return self._queue.add(k * self.period_s + self._draws.next_s(), k, command)
 
     def due(self, k: int) -> list[Actuation[P]]:
         """What acts in period k ([k T, (k + 1) T)), with offsets into it."""
         return self._queue.take(k * self.period_s, (k + 1) * self.period_s)
 
     def drop_pending(self) -> int:
-        """Failsafe: queued commands answer states the watchdog gave up on; they are late."""
-        n = self._queue.clear()
-        self.late += n
-        return n
+        """Failsafe: queued commands answer states the watchdog gave up on; returns how many (late)."""
+        return self._queue.clear()
 
 
 def timed(actuations: list[Actuation[Command]]) -> list[tuple[float, Command]]:

@@ -1,36 +1,20 @@
-"""The plant's failsafe and its count of late commands: policies of the plant server kept apart
-from its sockets and clocks (plant_server/server.py decides when, these what).
+"""The plant's failsafe: a policy of the plant server kept apart from its sockets and clocks
+(plant_server/server.py decides when, this what).
 
 The failsafe engages when the watchdog gives up on the autopilot (no command for a state within
 the timeout, lockstep; the newest command too old, realtime) and clears with the next valid
 command. While engaged, the actuator is held at the last valid command ("hold") or centred
 ("neutral"); a command still queued to act (a modelled delay) answers a state the watchdog gave up
-on, so it is dropped, and counted late.
+on, so the arbiter drops it and counts it late (plant_server/arbiter.py).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 from plant_server.vehicle import Command
 
 FAILSAFE_POLICIES = ("hold", "neutral")
-
-
-@dataclass
-class LateCommands:
-    """Commands that never acted because they came too late, by why."""
-
-    answers_an_older_state: int = 0  # it arrived answering an older state than one already applied
-    overtaken: int = 0  # modelled delay: a newer command would have acted before it
-    dropped_by_failsafe: int = 0  # still queued when a period was flown in failsafe
-
-    @property
-    def total(self) -> int:
-        return self.answers_an_older_state + self.overtaken + self.dropped_by_failsafe
-
-    def as_dict(self) -> dict[str, int]:
-        return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
 @dataclass

@@ -27,7 +27,7 @@ command) or `neutral` (zero swing), from the next step on; it clears as soon as 
 fresh command arrives. Both edges are events. A command that arrives answering an
 older state than one already applied is discarded (`late_command`), never applied. The
 summary counts the commands that never acted by why (`late_commands_by_reason`,
-plant_server/failsafe.py): that one; one a newer command overtook under a modelled delay;
+plant_server/arbiter.py): that one; one a newer command overtook under a modelled delay;
 one still queued when a period was flown in failsafe.
 
 A stop (signal) ends the run at once: in lockstep no step is taken for the state

@@ -35,6 +35,7 @@ from rig_support.swing import clip3
 @dataclass
 class Trajectory:
     """Sampled run: row k is the state at t_k and the command computed from it."""
+
     t_s: np.ndarray  # (n,)
     state: np.ndarray  # (n, 6): phi, psi, theta, w_x, w_y, w_z (true)
     command: np.ndarray  # (n, 3): delta_theta, delta_psi, delta_phi achieved (after the actuator)
