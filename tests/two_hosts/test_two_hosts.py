@@ -27,7 +27,8 @@ FAST_TIMEOUT = ("--command-timeout-s", "0.2")
 
 def _run(tmp_path, name, **kw):
     res = run_two_hosts(out=str(tmp_path / f"{name}.mcap"), **kw)
-    assert res["exit_status"]["plant"] == 0, res.get("warnings")
+    # The plant exits non-zero on a warning of its own (its summary's), which the run's may lack.
+    assert res["exit_status"]["plant"] == 0, (res.get("warnings"), res.get("plant", {}).get("warnings"))
     return res
 
 
