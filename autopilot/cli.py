@@ -91,6 +91,7 @@ def params_main(argv: list[str]) -> int:
 
 
 def node_parser() -> argparse.ArgumentParser:
+    from autopilot.node import LOCKSTEP_SPIN_S
     from protocols.config import add_link_arguments
     from rig_support.cli_types import nonneg_int, positive_float, rt_priority
 
@@ -107,6 +108,10 @@ def node_parser() -> argparse.ArgumentParser:
     p.add_argument("--stale-after-s", type=positive_float, default=0.5, help="no state for this long: FAILSAFE")
     p.add_argument("--max-runtime-s", type=positive_float, help="exit after this long in any case")
     p.add_argument("--keep-running", action="store_true", help="do not exit when the plant reports STOPPED")
+    p.add_argument("--spin-us", type=nonneg_int, metavar="US",
+                   help="while states come faster than twice real time (a lockstep plant): poll this long for "
+                        f"the next before blocking (default {round(LOCKSTEP_SPIN_S * 1e6)}, or 0 with --sched-fifo; "
+                        "0: block at once)")
     p.add_argument("--summary-json", metavar="FILE", help="write the run summary as JSON")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--sched-fifo", type=rt_priority, metavar="PRIO", help="SCHED_FIFO at this priority if permitted")
@@ -120,7 +125,7 @@ def node_main(argv: list[str]) -> int:
 
     from autopilot.config import ConfigError, load_autopilot_config
     from autopilot.gcs import ParameterServer
-    from autopilot.node import AutopilotNode, NodeConfig
+    from autopilot.node import LOCKSTEP_SPIN_S, AutopilotNode, NodeConfig
     from autopilot.parameters import ParameterError, ParameterSet
     from protocols.config import link_config, open_link
     from protocols.mavlink_signing import SigningKeyError
@@ -140,14 +145,16 @@ def node_main(argv: list[str]) -> int:
             gcs.close()
         print(f"autopilot: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    from rig_support.process_tuning import tune_process
+    from rig_support.process_tuning import spin_s, tune_process
 
     for note in tune_process(args.sched_fifo, args.cpu, args.freeze_gc):
         if not args.quiet:
             print(f"autopilot: {note}", file=sys.stderr)
     node = AutopilotNode(link, controller, NodeConfig(stale_after_s=args.stale_after_s,
                                                       exit_on_plant_stop=not args.keep_running,
-                                                      max_runtime_s=args.max_runtime_s),
+                                                      max_runtime_s=args.max_runtime_s,
+                                                      lockstep_spin_s=spin_s(args.spin_us, args.sched_fifo,
+                                                                              LOCKSTEP_SPIN_S)),
                          None if args.quiet else sys.stderr, gcs)
 
     def on_signal(signum: int, _frame: object) -> None:

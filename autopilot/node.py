@@ -45,12 +45,19 @@ _CLIPPED_FLAG = int(CommandFlags.CLIPPED)
 _RUN_OVER = (Mode.STOPPED, Mode.INIT, Mode.WAITING)  # a plant heartbeat in these: no run is going on
 
 
+# Lockstep: how long the node polls for the next state before it blocks (protocols/link.py).
+# The plant's period takes 50-150 us here; a blocked wait woken by the state cost about 50 us
+# more (this VM).
+LOCKSTEP_SPIN_S = 500e-6
+
+
 @dataclass(frozen=True)
 class NodeConfig:
     stale_after_s: float = 0.5
     heartbeat_period_s: float = 1.0
     exit_on_plant_stop: bool = True
     max_runtime_s: float | None = None
+    lockstep_spin_s: float = LOCKSTEP_SPIN_S  # 0: never poll
 
 
 @dataclass
@@ -228,6 +235,17 @@ class AutopilotNode:
             self._say(f"stale attitude: no state for {self.config.stale_after_s:g} s, FAILSAFE")
             self._next_heartbeat = 0.0
 
+    def _poll_if_lockstep(self, state: VehicleState, now: float) -> None:
+        """Poll for the next state (protocols/link.py) while states come faster than twice real
+        time: the plant is in lockstep, waiting on each answer. (The wire carries no lockstep flag:
+        MAVLink's state message has no field for it.) In realtime the next state is a period away."""
+        prev = self._last_state
+        if prev is not None and state.sim_time_us > prev.sim_time_us:
+            sim_gap_s = (state.sim_time_us - prev.sim_time_us) * 1e-6
+            fast = now - self._last_state_mono < 0.5 * sim_gap_s
+            self.link.spin_s = self.config.lockstep_spin_s if fast else 0.0
+        self._last_state_mono = now
+
     def run(self) -> dict[str, Any]:
         start = time.monotonic()
         self._cpu_start_s = time.process_time()
@@ -258,7 +276,7 @@ class AutopilotNode:
                         self._say("attitude back, RUNNING")
                     self.mode = Mode.RUNNING
                     self._next_heartbeat = 0.0
-                self._last_state_mono = time.monotonic()
+                self._poll_if_lockstep(msg, time.monotonic())
                 self._answer(msg)
                 # In the slack after the answer: sent before it, the heartbeat would delay it.
                 self._heartbeat(self._last_state_mono)

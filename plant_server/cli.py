@@ -14,13 +14,13 @@ from logs.recorder import OutputsUnavailable, Recorder
 from logs.run_metadata import run_metadata
 from plant_server.command_timing import COMMAND_TIMINGS, command_timing_label
 from plant_server.scenario import ScenarioError, load_scenario
-from plant_server.server import FAILSAFE_POLICIES, MODES, NoAutopilot, PlantServer, ServerConfig
+from plant_server.server import FAILSAFE_POLICIES, LOCKSTEP_SPIN_S, MODES, NoAutopilot, PlantServer, ServerConfig
 from protocols.config import add_link_arguments, link_config, open_link
 from protocols.mavlink_signing import SigningKeyError
 from protocols.messages import Node
 from protocols.peer_binding import parse_address
 from rig_support.cli_types import nonneg_float, nonneg_int, positive_float, positive_int, rt_priority
-from rig_support.process_tuning import hold_cpu_latency, tune_process
+from rig_support.process_tuning import hold_cpu_latency, spin_s, tune_process
 
 # 4: the run finished but did not test the autopilot (loop never closed, mostly failsafe,
 # recording failed): its summary's "warnings" say why.
@@ -60,6 +60,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="add a multisine (rad/s, amplitude rad each, Schroeder phases) to the pitch command the "
                         "plant applies, recorded on /plant/injection: a loop-break injection (hil margins --measure)")
     p.add_argument("--command-timeout-s", type=positive_float, default=1.0, help="lockstep: wait per command")
+    p.add_argument("--spin-us", type=nonneg_int, metavar="US",
+                   help="lockstep: poll this long for each answer before blocking, which spares the wake-up of "
+                        f"a blocked wait (default {round(LOCKSTEP_SPIN_S * 1e6)}, or 0 with --sched-fifo; "
+                        "0: block at once)")
     p.add_argument("--wait-s", type=positive_float, default=30.0, help="wait this long for the autopilot's heartbeat")
     p.add_argument("--sched-fifo", type=rt_priority, metavar="PRIO", help="SCHED_FIFO at this priority if permitted")
     p.add_argument("--cpu", type=nonneg_int, help="pin to this CPU")
@@ -110,7 +114,8 @@ def main(argv: list[str] | None = None) -> int:
         config = ServerConfig(mode=args.mode, wait_for_autopilot_s=args.wait_s,
                               command_timeout_s=args.command_timeout_s,
                               stale_after_periods=args.stale_after_periods, failsafe=args.failsafe,
-                              command_timing=args.command_timing, multisine=args.multisine or ())
+                              command_timing=args.command_timing, multisine=args.multisine or (),
+                              lockstep_spin_s=spin_s(args.spin_us, args.sched_fifo, LOCKSTEP_SPIN_S))
         address = None if args.autopilot_address is None else parse_address(args.autopilot_address)
         link = open_link(Node.PLANT, replace(link_config(args), peer_system_id=args.autopilot_sysid,
                                              peer_address=address))

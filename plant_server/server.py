@@ -84,6 +84,9 @@ from rig_support.streaming_stats import StreamingQuantiles
 
 MODES = ("realtime", "lockstep")
 STOP_POLL_S = 0.1
+# Lockstep: how long the plant polls for an answer before it blocks (protocols/link.py). An
+# answer takes 30-100 us here; a blocked wait woken by it cost about 50 us more (this VM).
+LOCKSTEP_SPIN_S = 500e-6
 
 
 @dataclass(frozen=True)
@@ -99,6 +102,7 @@ class ServerConfig:
     heartbeat_lost_after_s: float = 3.0
     drain_s: float = 1.0  # after the run: wait this long for the autopilot's last words
     command_timing: str = "arrival"  # realtime: "arrival" or "deadline"
+    lockstep_spin_s: float = LOCKSTEP_SPIN_S  # 0: block at once
     # A loop-break multisine on the pitch command (hil margins --measure): (w rad/s, amplitude rad, phase rad).
     multisine: Sines = ()
 
@@ -274,6 +278,11 @@ class PlantServer:
         backlog = self.recorder.backlog_bytes if self.recorder is not None else 0
         if (backlog >= RECORDER_BEHIND_BYTES) != self._recorder_behind:
             self._recorder_behind = not self._recorder_behind
+            if self.config.mode == "lockstep":
+                # A plant polling for its answers leaves the recorder no core while the autopilot
+                # computes (two cores, or SCHED_FIFO, where yielding does not reach it): it blocks
+                # until the recorder has caught up.
+                self.link.spin_s = 0.0 if self._recorder_behind else self.config.lockstep_spin_s
             self._event("recorder_behind" if self._recorder_behind else "recorder_caught_up", seq=k,
                         detail=f"backlog {backlog / 2**20:.1f} MiB held in the plant")
         if self.log is None:
@@ -585,6 +594,8 @@ class PlantServer:
         outcome = "completed"
         start = time.monotonic()
         cpu_start = time.process_time()
+        if self.config.mode == "lockstep":
+            self.link.spin_s = self.config.lockstep_spin_s
         if self.config.mode == "realtime" and self.config.command_timing == "arrival":
             # The clock starts as the first state is taken (the countdown's, if any), so its
             # answer acts at its own latency like every other (a cold first answer shows, as it
@@ -622,6 +633,7 @@ class PlantServer:
             self._event("model_domain_error", seq=self.plant.step_index, detail=str(exc))
         wall = time.monotonic() - start
         self._cpu_s = time.process_time() - cpu_start
+        self.link.spin_s = 0.0
         self.mode = Mode.STOPPED
         for _ in range(3):
             self.link.send(Heartbeat(Node.PLANT, Mode.STOPPED, Health.OK))

@@ -110,6 +110,15 @@ class CanCodec:
         self.peer_events: list[tuple[str, str, int]] = []
 
     @property
+    def tx_counters(self) -> dict[int, int]:
+        """The alive counter each frame id last went out with (a copy); the next is one more."""
+        return dict(self._tx_counter)
+
+    @tx_counters.setter
+    def tx_counters(self, counters: dict[int, int]) -> None:
+        self._tx_counter = {frame_id: c % COUNTER_MODULUS for frame_id, c in counters.items()}
+
+    @property
     def deflection_step_rad(self) -> float:
         """The DBC's resolution of a swing command."""
         return self._deflection_step

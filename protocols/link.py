@@ -11,10 +11,16 @@ adapter implements five methods:
     _read(timeout_s) -> bytes | None            one raw unit from the wire (or None)
     _decode(raw) -> list[Message | Rejection | Ignored]   what that unit completes, or why not
     _close()
+
+A lockstep peer answers within tens of microseconds, and on many machines (this one's VM:
+about 50 us a hop) waking a process blocked in a wait costs more than that. So `recv` can
+poll the wire for `spin_s` before it blocks (`_read(0.0)`, yielding the core between polls
+to whatever else wants it); 0, the default, blocks at once.
 """
 
 from __future__ import annotations
 
+import os
 import time
 from abc import ABC, abstractmethod
 from collections import Counter, OrderedDict, deque
@@ -157,6 +163,7 @@ class Link(ABC):
         # is at full scale (CAN quantises toward zero there; MAVLink carries it exactly).
         self.deflection_step_rad = 0.0
         self._pending: deque[Received] = deque()
+        self.spin_s = 0.0  # recv polls this long before it blocks (module docstring)
         self._closed = False
         self._faults: dict[str, FaultPath] = {}
 
@@ -228,16 +235,20 @@ class Link(ABC):
         """
         if self._pending:
             return self._pending.popleft()
-        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        now = time.monotonic()
+        deadline = None if timeout_s is None else now + timeout_s
+        spin_until = now + self.spin_s
         rx_faults = self._faults.get("rx")
         while True:
-            remaining = 3600.0 if deadline is None else max(0.0, deadline - time.monotonic())
+            now = time.monotonic()
+            remaining = 3600.0 if deadline is None else max(0.0, deadline - now)
             if self._faults:
                 self._release_tx()
                 wake = self._wake_ns()
                 if wake is not None:
                     remaining = min(remaining, max(0.0, (wake - time.monotonic_ns()) / 1e9))
-            raw = self._read(remaining)
+            spinning = remaining > 0.0 and now < spin_until
+            raw = self._read(0.0 if spinning else remaining)
             if rx_faults is None:
                 if raw is not None:
                     self._accept(raw, self.clock())
@@ -250,6 +261,8 @@ class Link(ABC):
                 return self._pending.popleft()
             if deadline is not None and time.monotonic() >= deadline:
                 return None
+            if spinning and raw is None:
+                os.sched_yield()
 
     def _accept(self, raw: bytes, rx_ns: int) -> None:
         self.counters.rx_units += 1

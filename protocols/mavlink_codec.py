@@ -136,6 +136,15 @@ class MavlinkCodec:
         self.binding: PeerBinding | None = None
         self.rx_address: Address = None
 
+    @property
+    def tx_sequence(self) -> int:
+        """The packet sequence number the next packet goes out with (MAVLink's seq, modulo 256)."""
+        return self._encoder.seq
+
+    @tx_sequence.setter
+    def tx_sequence(self, seq: int) -> None:
+        self._encoder.seq = seq % 256
+
     # -- encoding ------------------------------------------------------------------------
     def _pack_fast(self, msgid: int, *values: object) -> bytes:
         """The loop-rate messages, packed (and signed) as pymavlink packs and signs them."""

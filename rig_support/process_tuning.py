@@ -54,6 +54,17 @@ class RtPlan:
                 *(["--cpu", str(self.autopilot_cpu)] if self.autopilot_cpu is not None else [])]
 
 
+def spin_s(requested_us: int | None, sched_fifo: int | None, default_s: float) -> float:
+    """How long a lockstep process polls its link before blocking (protocols/link.py): as asked,
+    else `default_s`, or none under SCHED_FIFO. A real-time process that polls yields its core to
+    nothing of lower priority, so the recorder sharing it (RtPlan) would wait out every run; and
+    --rt's CPU latency QoS already spares the wake-up (idle CPUs poll): measured, lockstep at 1 kHz
+    gained nothing from polling under --rt and lost a third with recording when the plant polled."""
+    if requested_us is not None:
+        return requested_us / 1e6
+    return 0.0 if sched_fifo else default_s
+
+
 def rt_permitted() -> tuple[bool, str]:
     """Whether this process may use SCHED_FIFO (tried, then undone), and why not."""
     if not hasattr(os, "sched_setscheduler"):

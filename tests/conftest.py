@@ -37,7 +37,7 @@ PARALLEL_MODULES = frozenset({
     "test_quaternion", "test_realism", "test_recording_reader", "test_scenarios_cli", "test_step_metrics",
     "test_streaming_stats", "test_vehicle", "test_wire_replay", "test_attitude_wrap",
     "test_flex", "test_filters", "test_margins_flex", "test_c_autopilot", "test_conformance", "test_parameters",
-    "test_linear_model",
+    "test_linear_model", "test_lockstep_polling",
 })
 
 

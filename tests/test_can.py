@@ -332,3 +332,15 @@ def test_command_beyond_wire_range_is_clipped_and_flagged():
     [out] = accepted(feed(p, autopilot().encode(SwingCommand(0, 0, 900.0, -2.0, 0.0, 2_000_000))))
     assert out.delta_theta_rad == pytest.approx(512.0, abs=DEFLECTION_RES) and out.flags & 2
     assert out.compute_time_us == 2**20 - 1
+
+
+def test_tx_counters_set_the_alive_counter_the_next_frame_of_each_id_goes_with():
+    codec = plant()
+    db = strict_db()
+    first = codec.encode(Heartbeat(Node.PLANT, Mode.RUNNING, Health.OK))
+    frame_id, _, data = unpack_frame(first[0])
+    assert codec.tx_counters == {frame_id: db.decode_message(frame_id, data)["Counter"]}
+    codec.tx_counters = {frame_id: 20}  # held modulo the counter's 16
+    assert codec.tx_counters == {frame_id: 4}
+    frame_id_again, _, data = unpack_frame(codec.encode(Heartbeat(Node.PLANT, Mode.RUNNING, Health.OK))[0])
+    assert frame_id_again == frame_id and db.decode_message(frame_id, data)["Counter"] == 5

@@ -109,3 +109,46 @@ def test_context_manager_closes_once():
         assert isinstance(link, Link)
     link.close()
     assert closed == [True]
+
+
+class _ReadLog(MemoryLink):
+    """Records the timeout of every read the base asks of it."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.read_timeouts: list[float] = []
+
+    def _read(self, timeout_s):
+        self.read_timeouts.append(timeout_s)
+        return super()._read(timeout_s)
+
+
+def test_a_spinning_recv_polls_without_blocking_then_blocks_for_the_rest_of_its_timeout():
+    a, _ = MemoryLink.pair()
+    link = _ReadLog(Node.AUTOPILOT, a._outbox, a._inbox)
+    link.spin_s = 0.02
+    t0 = time.monotonic()
+    assert link.recv(0.2) is None
+    waited = time.monotonic() - t0
+    polls = [t for t in link.read_timeouts if t == 0.0]
+    blocking = [t for t in link.read_timeouts if t > 0.0]
+    assert len(polls) >= 2  # it polled, more than once
+    assert link.read_timeouts[:len(polls)] == polls  # all the polls came first
+    assert blocking and 0.0 < blocking[0] <= 0.2 - 0.02 + 1e-3  # then one wait for what was left
+    assert 0.19 <= waited < 5.0  # the whole timeout, no less
+
+
+def test_a_spinning_recv_returns_what_arrives_while_it_polls_and_a_zero_spin_never_polls():
+    plant, _ = MemoryLink.pair()
+    link = _ReadLog(Node.AUTOPILOT, plant._outbox, plant._inbox)
+    link.spin_s = 5.0  # longer than the message takes to come
+    threading.Timer(0.05, lambda: plant.send(ALL[1])).start()
+    assert link.recv(10.0).message == ALL[1]
+    assert set(link.read_timeouts) == {0.0}  # it never blocked
+    link.spin_s = 0.0
+    link.read_timeouts.clear()
+    assert link.recv(0.05) is None
+    assert link.read_timeouts and link.read_timeouts[0] > 0.0  # blocked at once
+    link.read_timeouts.clear()
+    link.spin_s = 1.0
+    assert link.recv(0.0) is None and link.read_timeouts == [0.0]  # a poll stays one read

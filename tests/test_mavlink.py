@@ -335,3 +335,14 @@ def test_a_rogue_with_the_plants_ids_elsewhere_does_not_make_the_plants_packets_
     autopilot.rx_address = ("127.0.0.1", 14560)
     got = [autopilot.decode_datagram(plant.encode(beat)[0])[0] for _ in range(4)]
     assert all(isinstance(g, Heartbeat) for g in got), got
+
+
+def test_tx_sequence_is_the_seq_of_the_next_packet_on_either_path_and_wraps():
+    codec = plant_codec()
+    codec.tx_sequence = 257
+    assert codec.tx_sequence == 1
+    heartbeat = codec.encode(Heartbeat(Node.PLANT, Mode.RUNNING, Health.OK))[0]  # pymavlink packs it
+    state = codec.encode(VehicleState(0, 0, 0.1, 0.0, 0.0, 0.0, 0.0, 0.0))[0]  # the fast path
+    parser = reference_dialect.MAVLink(None)
+    assert [parser.decode(bytearray(raw)).get_seq() for raw in (heartbeat, state)] == [1, 2]
+    assert codec.tx_sequence == 3

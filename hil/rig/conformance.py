@@ -111,9 +111,9 @@ class _Plant:
         self.link = self._open()
         self.seq = 0
         if self.on_can:
-            self.link.codec._tx_counter = {i: (c - 8) % 16 for i, c in old.codec._tx_counter.items()}
+            self.link.codec.tx_counters = {i: c - 8 for i, c in old.codec.tx_counters.items()}
         else:
-            self.link.codec._encoder.seq = (old.codec._encoder.seq - 100) % 256
+            self.link.codec.tx_sequence = old.codec.tx_sequence - 100
 
     def state(self, seq: int, theta_rad: float = 0.0) -> VehicleState:
         return VehicleState(seq, round(seq * 1e6 / RATE_HZ), 0.0, 0.0, theta_rad, 0.0, 0.0, 0.0)
@@ -428,8 +428,8 @@ def _signing(command: str, port: int) -> Clause:
         # The unsigned state continues the signed stream's packet sequence, so a build that refuses
         # it can only have refused it for want of a signature.
         codec = MavlinkCodec(Node.PLANT, attitude_every=0)
-        encoder = plant.link.codec._encoder
-        codec._encoder.seq, encoder.seq = encoder.seq, (encoder.seq + 1) % 256
+        codec.tx_sequence = plant.link.codec.tx_sequence
+        plant.link.codec.tx_sequence += 1
         state = plant.state(3)
         plant.link.sent_states.add(state)
         plant.link._write(codec.encode(state)[0])
