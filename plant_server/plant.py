@@ -93,18 +93,27 @@ class Plant:
         self._offsets = np.zeros(4)
         self._commands = np.zeros((4, 3))
         # Compile (or load from the cache) now, not in the first period of a paced loop (on a
-        # copy of the structure's states: the period moves them in place).
-        self._fly(self.state, 0, 0.0, self.modal_state.copy())
+        # copy of the structure's states: the period moves them in place). Later periods call
+        # what was compiled directly (rig_support/jit.py), for the arguments as they will be: the
+        # state and the servo's as the kernel returns them, the rest this plant's own. Should
+        # those differ from the warm-up's, nothing was compiled for them and numba dispatches.
+        self.state = tuple(float(v) for v in self.state)
+        warm_up = self._arguments(self.state, 0, 0.0, self.modal_state.copy())
+        state, position, velocity, _, acting, _ = fly_period(*warm_up)
+        self._period = fly_period.specialised(state, position, velocity, acting, *warm_up[4:])
 
-    def _fly(self, state: State, n_commands: int, t_s: float, modal_state: np.ndarray) -> tuple:
+    def _arguments(self, state: State, n_commands: int, t_s: float, modal_state: np.ndarray) -> tuple:
         sv = self.servos
         dist = self._disturbance
         turbulence = (0.0, 0.0, 0.0) if dist is None else dist.turbulence
-        return fly_period(state, sv.position_rad, sv.velocity_rad_s, self._acting, self._offsets, self._commands,
-                          n_commands, t_s, self.period_s, self.substeps, sv.kind, sv.numbers,
-                          self.model.coupling.inertia, self.model.coupling.kinematic, self._coefficients,
-                          self._start_time_s, *self._schedule, dist is not None, self._dist, turbulence, self._modes,
-                          self._mode_schedule, self._modes_now, modal_state, self._work)
+        return (state, sv.position_rad, sv.velocity_rad_s, self._acting, self._offsets, self._commands,
+                n_commands, t_s, self.period_s, self.substeps, sv.kind, sv.numbers,
+                self.model.coupling.inertia, self.model.coupling.kinematic, self._coefficients,
+                self._start_time_s, *self._schedule, dist is not None, self._dist, turbulence, self._modes,
+                self._mode_schedule, self._modes_now, modal_state, self._work)
+
+    def _fly(self, state: State, n_commands: int, t_s: float, modal_state: np.ndarray) -> tuple:
+        return self._period(*self._arguments(state, n_commands, t_s, modal_state))
 
     @property
     def time_s(self) -> float:

@@ -209,6 +209,22 @@ class _Driver:
         impl = self._impl or self._build()
         return impl(*args)
 
+    def specialised(self, *args: Any) -> Callable[..., Any]:
+        """This driver as compiled for arguments of exactly these types, called without numba's
+        dispatch: typing the period's arguments (some 75 numbers, most in tuples) at every call
+        cost 5.1 of its 6.2 us (paper-coupled, measured). Where it has not been compiled for them
+        (call it first), or runs interpreted, the driver itself.
+
+        The caller keeps each argument's type for every later call: the compiled entry converts
+        a number to the type it was compiled for (an int where a float was) and refuses another
+        dtype or tuple length, but reads an array of another number of dimensions as this one."""
+        impl = self._impl or self._build()
+        overloads = getattr(impl, "overloads", None)
+        if overloads is None:
+            return impl
+        compiled_for = overloads.get(tuple(impl.typeof_pyval(a) for a in args))
+        return self if compiled_for is None else compiled_for.entry_point
+
     @property
     def is_compiled(self) -> bool:
         return (self._impl or self._build()) is not self.py_func

@@ -10,6 +10,7 @@ import shutil
 import subprocess
 import sys
 import textwrap
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -298,3 +299,47 @@ def test_the_kernels_servo_numbers_are_the_actuators_servo_kinds():
     from plant_server.period import IDEAL, SECOND_ORDER
 
     assert [SERVO_KINDS.index(k) for k in ("ideal", "second_order")] == [IDEAL, SECOND_ORDER]
+
+
+@compiled
+def _sum_pair(x: tuple[float, float], a: np.ndarray) -> float:
+    return x[0] + x[1] + a[0]
+
+
+def test_a_specialised_driver_is_the_compiled_entry_for_exactly_those_types_or_the_driver():
+    a = np.ones(3)
+    assert _sum_pair((1.0, 2.0), a) == 4.0
+    entry = _sum_pair.specialised((1.0, 2.0), a)
+    assert entry is not _sum_pair and entry((0.5, 0.25), a) == 1.75
+    assert _sum_pair.specialised((1, 2), a) is _sum_pair  # never compiled for ints: dispatched
+    assert _sum_pair.specialised((1.0, 2.0, 3.0), a) is _sum_pair
+
+
+def _realism_variants(scenario):
+    from plant_server.actuator import ActuatorConfig
+    from plant_server.sensors import SensorConfig
+
+    limit = scenario.swing_limit_rad
+    servos = {kind: ActuatorConfig(swing_limit_rad=limit, servo=kind, rate_limit_rad_s=0.5, dead_band_rad=1e-4,
+                                   delay_periods=2) for kind in ("first_order", "second_order")}
+    sensors = SensorConfig(enabled=True, seed=7, gyro_noise_density_rad_s_per_rthz=1e-4,
+                           gyro_bias_walk_rad_s_per_rts=1e-5, attitude_noise_rad=1e-4, delay_periods=3)
+    return {"as shipped": scenario, **{k: replace(scenario, actuator=a) for k, a in servos.items()},
+            "sensors": replace(scenario, sensors=sensors)}
+
+
+@pytest.mark.parametrize("name", ["paper-nominal", "paper-coupled", "realistic-flight", "flexible-flight"])
+def test_a_plant_calls_its_period_compiled_entry_with_the_numbers_numba_dispatch_gives(name):
+    from plant_server.period import fly_period
+
+    for variant, scenario in _realism_variants(load_scenario(name)).items():
+        fast, dispatched = scenario.plant(), scenario.plant()
+        assert fast._period is not fly_period, f"{name} ({variant}): the plant's period is dispatched"
+        dispatched._period = fly_period
+        rng = np.random.default_rng(3)
+        for k in range(300):
+            command = tuple(float(v) for v in rng.normal(0.0, 0.02, 3))
+            timed = ((0.0, command),) if k % 3 else ((0.4e-3, command), (0.7e-3, (0.0, 0.0, 0.0)))
+            assert fast.step_timed(timed) == dispatched.step_timed(timed), f"{name} ({variant}), period {k}"
+            assert (fast.applied, fast.limits_active) == (dispatched.applied, dispatched.limits_active)
+        np.testing.assert_array_equal(fast.modal_state, dispatched.modal_state)
