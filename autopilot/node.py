@@ -46,8 +46,8 @@ _RUN_OVER = (Mode.STOPPED, Mode.INIT, Mode.WAITING)  # a plant heartbeat in thes
 
 
 # Lockstep: how long the node polls for the next state before it blocks (protocols/link.py).
-# The plant's period takes 50-150 us here; a blocked wait woken by the state cost about 50 us
-# more (this VM).
+# The plant's period took 50-150 us here, and a blocked wait woken by the state about 50 us more
+# (this VM); as long as the plant's window (plant_server/server.py) for the same reason.
 LOCKSTEP_SPIN_S = 500e-6
 
 

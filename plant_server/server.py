@@ -85,7 +85,9 @@ from rig_support.streaming_stats import StreamingQuantiles
 MODES = ("realtime", "lockstep")
 STOP_POLL_S = 0.1
 # Lockstep: how long the plant polls for an answer before it blocks (protocols/link.py). An
-# answer takes 30-100 us here; a blocked wait woken by it cost about 50 us more (this VM).
+# answer took 30-100 us here, and a blocked wait woken by it about 50 us more (this VM); but the
+# recorder's time slices outlast a short window, and each window that runs out makes the next 32
+# waits block: recording, 500 us windows ran 5.0-5.4x real time, 200-300 us ones 4.0-4.4x.
 LOCKSTEP_SPIN_S = 500e-6
 
 
@@ -669,6 +671,9 @@ class PlantServer:
             "realtime_factor": self.plant.time_s / wall_s if wall_s > 0 else None,
             # This process's CPU (user + system) per step: the loop's own cost, without its waits.
             "cpu_us_per_step": self._cpu_s / self.stats.steps * 1e6 if self.stats.steps else None,
+            # Lockstep: how long each wait polled before blocking (its windows that ran out are
+            # link.polls_run_out); a polling process's CPU is its wall time.
+            "lockstep_spin_us": self.config.lockstep_spin_s * 1e6 if self.config.mode == "lockstep" else None,
             "deadline_misses": pacer.misses, "overruns": pacer.overruns,
             "lateness_p99_us": jitter,
             "latency_p50_us": p50, "latency_p99_us": p99, "latency_max_us": pmax,

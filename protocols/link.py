@@ -15,7 +15,9 @@ adapter implements five methods:
 A lockstep peer answers within tens of microseconds, and on many machines (this one's VM:
 about 50 us a hop) waking a process blocked in a wait costs more than that. So `recv` can
 poll the wire for `spin_s` before it blocks (`_read(0.0)`, yielding the core between polls
-to whatever else wants it); 0, the default, blocks at once.
+to whatever else wants it); 0, the default, blocks at once. A window that runs out with
+nothing come says the peer is slower than polling pays for (a loaded machine, a slow peer):
+the next SPIN_BACKOFF_WAITS receives block at once, so a busy machine's cores go to its work.
 """
 
 from __future__ import annotations
@@ -31,6 +33,8 @@ from types import TracebackType
 from protocols.faults import FaultPath, paths_for
 from protocols.messages import Message, Node, SwingCommand, VehicleState
 from protocols.validate import rejection_reason
+
+SPIN_BACKOFF_WAITS = 32
 
 
 @dataclass(frozen=True, slots=True)
@@ -77,6 +81,7 @@ class LinkCounters:
     ignored: Counter[str] = field(default_factory=Counter)  # by kind
     tx_units: int = 0
     rx_units: int = 0
+    polls_run_out: int = 0  # polling windows that ran out with nothing come (module docstring)
     # Integrity events per peer that are not rejections: "lost", "out_of_order", ...
     peers: dict[str, Counter[str]] = field(default_factory=dict)
 
@@ -105,7 +110,7 @@ class LinkCounters:
         return {
             "sent": dict(self.sent), "received": dict(self.received), "rejected": dict(self.rejected),
             "ignored": dict(self.ignored),
-            "tx_units": self.tx_units, "rx_units": self.rx_units,
+            "tx_units": self.tx_units, "rx_units": self.rx_units, "polls_run_out": self.polls_run_out,
             "peers": {p: dict(c) for p, c in self.peers.items()},
         }
 
@@ -141,6 +146,12 @@ class SentStates:
         return None if t is None else (seq, t)
 
 
+def _give_way() -> None:
+    """Between two polls: the core to any other task that wants it (a frame of its own, so
+    that `hil bench profile` counts the time as waiting)."""
+    os.sched_yield()
+
+
 class Link(ABC):
     """Send and receive typed messages; see the module docstring for the split of work."""
 
@@ -164,6 +175,7 @@ class Link(ABC):
         self.deflection_step_rad = 0.0
         self._pending: deque[Received] = deque()
         self.spin_s = 0.0  # recv polls this long before it blocks (module docstring)
+        self._spin_backoff = 0  # receives left that block at once, after a window ran out
         self._closed = False
         self._faults: dict[str, FaultPath] = {}
 
@@ -237,7 +249,9 @@ class Link(ABC):
             return self._pending.popleft()
         now = time.monotonic()
         deadline = None if timeout_s is None else now + timeout_s
-        spin_until = now + self.spin_s
+        polls = self.spin_s > 0.0 and not self._spin_backoff
+        self._spin_backoff = max(0, self._spin_backoff - 1)
+        spin_until = now + self.spin_s if polls else now
         rx_faults = self._faults.get("rx")
         while True:
             now = time.monotonic()
@@ -248,6 +262,10 @@ class Link(ABC):
                 if wake is not None:
                     remaining = min(remaining, max(0.0, (wake - time.monotonic_ns()) / 1e9))
             spinning = remaining > 0.0 and now < spin_until
+            if polls and now >= spin_until:
+                polls = False
+                self._spin_backoff = SPIN_BACKOFF_WAITS
+                self.counters.polls_run_out += 1
             raw = self._read(0.0 if spinning else remaining)
             if rx_faults is None:
                 if raw is not None:
@@ -262,7 +280,7 @@ class Link(ABC):
             if deadline is not None and time.monotonic() >= deadline:
                 return None
             if spinning and raw is None:
-                os.sched_yield()
+                _give_way()
 
     def _accept(self, raw: bytes, rx_ns: int) -> None:
         self.counters.rx_units += 1

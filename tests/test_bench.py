@@ -90,6 +90,8 @@ def test_profile_puts_each_loop_sample_in_its_innermost_category():
     lines = [
         f"{run};PlantServer._lockstep_period (s.py:1);PlantServer._handle_one (s.py:2);Link.recv (l.py:3);"
         "MavlinkLink._read (m.py:4) 7",
+        f"{run};PlantServer._lockstep_period (s.py:1);PlantServer._handle_one (s.py:2);Link.recv (l.py:3);"
+        "_give_way (l.py:4) 4",  # yielding the core between polls: waiting too
         f"{run};PlantServer._publish (s.py:1);Link.send (l.py:2);Recorder.tap (r.py:3);encode_wire (p.py:4) 3",
         f"{run};PlantServer._publish (s.py:1);Link.send (l.py:2);MavlinkLink._write (m.py:3) 5",
         f"{run};PlantServer._lockstep_period (s.py:1);PlantServer._step (s.py:2);Plant.step (p.py:3) 2",
@@ -99,7 +101,7 @@ def test_profile_puts_each_loop_sample_in_its_innermost_category():
         "",
     ]
     got = categorise(lines, LOOP_MARKERS["plant"], PLANT_CATEGORIES)
-    assert got == {"waiting in select for the autopilot's answer": 7,
+    assert got == {"waiting for the autopilot's answer (polling, yielding, select)": 7 + 4,
                    "recording: wire taps, step record, pipe commit": 3, "sendto of the state": 5,
                    "the vehicle's RK4 step": 2,
                    "the server loop itself (latching, failsafe, step bookkeeping)": 1}
@@ -116,5 +118,5 @@ def test_bench_profile_samples_both_processes(capsys):
     assert doc["steps"] == 3000
     for process in ("plant", "autopilot"):
         periods = doc["us_per_period"][process]
-        assert any(k.startswith("waiting in select") for k in periods)
+        assert any(k.startswith("waiting for") for k in periods)
         assert 0 < sum(periods.values()) <= 1.05 * doc["wall_us_per_period"]  # samples never exceed the time

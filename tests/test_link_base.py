@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from protocols.link import Link, Rejection, WireRecord
+from protocols.link import SPIN_BACKOFF_WAITS, Link, Rejection, WireRecord
 from protocols.memory import MemoryLink, decode_json, encode_json
 from protocols.messages import (
     Counters,
@@ -136,6 +136,21 @@ def test_a_spinning_recv_polls_without_blocking_then_blocks_for_the_rest_of_its_
     assert link.read_timeouts[:len(polls)] == polls  # all the polls came first
     assert blocking and 0.0 < blocking[0] <= 0.2 - 0.02 + 1e-3  # then one wait for what was left
     assert 0.19 <= waited < 5.0  # the whole timeout, no less
+
+
+def test_a_polling_window_that_ran_out_makes_the_next_receives_block_at_once():
+    a, _ = MemoryLink.pair()
+    link = _ReadLog(Node.AUTOPILOT, a._outbox, a._inbox)
+    link.spin_s = 0.005
+    assert link.recv(0.02) is None  # the window runs out: the peer is slower than polling pays for
+    assert link.counters.polls_run_out == 1 and link.counters.as_dict()["polls_run_out"] == 1
+    for _ in range(SPIN_BACKOFF_WAITS):
+        link.read_timeouts.clear()
+        assert link.recv(0.001) is None
+        assert link.read_timeouts and 0.0 not in link.read_timeouts  # blocked at once
+    link.read_timeouts.clear()
+    assert link.recv(0.02) is None
+    assert link.read_timeouts[0] == 0.0  # polling again
 
 
 def test_a_spinning_recv_returns_what_arrives_while_it_polls_and_a_zero_spin_never_polls():

@@ -10,10 +10,15 @@ from hil.rig.rehearse import Rehearsal, run_rehearsal
 from logs.percentiles import percentiles_us
 from logs.tables import format_table
 
+# Lockstep with neither end polling its link before it blocks (docs/rehearsal.md), for comparison.
+NO_POLLING = ("--spin-us", "0")
 
-def _run(mode: str, record: bool, duration_s: float, rate_hz: float, out: str) -> dict[str, Any]:
+
+def _run(mode: str, record: bool, duration_s: float, rate_hz: float, out: str, poll: bool = True) -> dict[str, Any]:
+    extra = () if poll else NO_POLLING
     res = run_rehearsal(Rehearsal("paper-coupled", "mavlink", mode, "fuzzy", out, free_udp_port(),
-                                  duration_s=duration_s, rate_hz=rate_hz, quiet=True, record=record))
+                                  duration_s=duration_s, rate_hz=rate_hz, quiet=True, record=record,
+                                  plant_args=extra, autopilot_args=extra))
     if res["exit_status"]["plant"] != 0 or res["plant"] is None:
         raise RuntimeError(f"{mode} run failed: {res['exit_status']}")
     return res["plant"]
@@ -26,6 +31,10 @@ def run_loop_benchmark(duration_s: float = 5.0, rate_hz: float = 1000.0, out_dir
         "realtime, no recording": _run("realtime", False, duration_s, rate_hz, f"{out_dir}/unused.mcap"),
         "lockstep, recording": _run("lockstep", True, duration_s, rate_hz, f"{out_dir}/lockstep.mcap"),
         "lockstep, no recording": _run("lockstep", False, duration_s, rate_hz, f"{out_dir}/unused.mcap"),
+        "lockstep, recording, blocking at once": _run("lockstep", True, duration_s, rate_hz,
+                                                      f"{out_dir}/unused.mcap", poll=False),
+        "lockstep, no recording, blocking at once": _run("lockstep", False, duration_s, rate_hz,
+                                                         f"{out_dir}/unused.mcap", poll=False),
     }
     floor_p50, floor_p99, floor_max = percentiles_us(floor_ns, (50, 99, 100))
     rt = runs["realtime, recording"]
@@ -39,6 +48,8 @@ def run_loop_benchmark(duration_s: float = 5.0, rate_hz: float = 1000.0, out_dir
         "latency_over_floor": rt["latency_p50_us"] / floor_p50,
         "deadline_miss_rate": rt["deadline_misses"] / max(1, rt["steps"]),
         "lockstep_realtime_factor": ls["realtime_factor"],
+        "lockstep_polling_gain": ls["realtime_factor"]
+        / runs["lockstep, recording, blocking at once"]["realtime_factor"],
         "recording_cost_of_lockstep_step": (step_cost - bare_cost) / bare_cost,
         "recording_latency_delta_us": rt["latency_p50_us"] - runs["realtime, no recording"]["latency_p50_us"],
     }
@@ -61,7 +72,8 @@ def format_loop_benchmark(b: dict) -> str:
         table,
         f"latency p50 / floor p50: {b['latency_over_floor']:.2f}",
         f"deadline-miss rate (realtime, recording): {100 * b['deadline_miss_rate']:.2f} %",
-        f"lockstep speed: {b['lockstep_realtime_factor']:.1f}x real time",
+        f"lockstep speed: {b['lockstep_realtime_factor']:.1f}x real time "
+        f"({b['lockstep_polling_gain']:.1f}x what it is with both ends blocking at once, --spin-us 0)",
         f"recording cost: {100 * b['recording_cost_of_lockstep_step']:.1f} % of a lockstep step, "
         f"{b['recording_latency_delta_us']:+.0f} us on realtime latency p50",
     ])

@@ -25,7 +25,7 @@ from logs.tables import format_table
 
 # (category, markers): a frame matches when its "function (file)" text starts with a marker.
 PLANT_CATEGORIES: tuple[tuple[str, tuple[str, ...]], ...] = (
-    ("waiting in select for the autopilot's answer", ("MavlinkLink._read",)),
+    ("waiting for the autopilot's answer (polling, yielding, select)", ("MavlinkLink._read", "_give_way")),
     ("sendto of the state", ("MavlinkLink._write",)),
     ("recording: wire taps, step record, pipe commit", ("Recorder.",)),
     ("decoding the command (fast path, CRC, signature, sequence, binding)", ("MavlinkCodec.decode_datagram",)),
@@ -37,7 +37,7 @@ PLANT_CATEGORIES: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("the server loop itself (latching, failsafe, step bookkeeping)", ("PlantServer.",)),
 )
 AUTOPILOT_CATEGORIES: tuple[tuple[str, tuple[str, ...]], ...] = (
-    ("waiting in select for the next state", ("MavlinkLink._read",)),
+    ("waiting for the next state (polling, yielding, select)", ("MavlinkLink._read", "_give_way")),
     ("sendto of the command", ("MavlinkLink._write",)),
     ("decoding the state (fast path, CRC, signature, sequence, quaternion)", ("MavlinkCodec.decode_datagram",)),
     ("checking the state and queueing it", ("Link._accept", "MavlinkLink._decode")),
