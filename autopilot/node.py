@@ -310,7 +310,8 @@ class AutopilotNode:
             "parameter_sets": self.gcs.accepted if self.gcs else 0,
             "parameter_sets_refused": self.gcs.refused if self.gcs else 0,
             "compute_p50_us": p50, "compute_p99_us": p99, "compute_max_us": pmax,
-            # This process's CPU (user + system) per answer, start-up included: what answering costs.
+            # This process's CPU (user + system) per answer, start-up included: what answering costs
+            # (in lockstep, its polls for the next state too).
             "cpu_us_per_answer": (time.process_time() - self._cpu_start_s) / self.stats.answered * 1e6
             if self.stats.answered else None,
             "link": self.link.counters.as_dict(),

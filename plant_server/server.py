@@ -669,10 +669,11 @@ class PlantServer:
             "wall_time_s": wall_s,
             "achieved_rate_hz": self.stats.steps / wall_s if wall_s > 0 else None,
             "realtime_factor": self.plant.time_s / wall_s if wall_s > 0 else None,
-            # This process's CPU (user + system) per step: the loop's own cost, without its waits.
+            # This process's CPU (user + system) per step: the loop's own cost, without its blocked
+            # waits (a lockstep plant's polls are in it: polling, its CPU is about its wall time).
             "cpu_us_per_step": self._cpu_s / self.stats.steps * 1e6 if self.stats.steps else None,
             # Lockstep: how long each wait polled before blocking (its windows that ran out are
-            # link.polls_run_out); a polling process's CPU is its wall time.
+            # link.polls_run_out).
             "lockstep_spin_us": self.config.lockstep_spin_s * 1e6 if self.config.mode == "lockstep" else None,
             "deadline_misses": pacer.misses, "overruns": pacer.overruns,
             "lateness_p99_us": jitter,
