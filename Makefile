@@ -30,13 +30,14 @@ rehearse: $(STAMP)
 	$(BIN)/hil rehearse --scenario paper-nominal --transport mavlink --mode realtime --rt auto --out out/rehearsal.mcap
 
 # The tests that measure no time run on every core first (tests/conftest.py: PARALLEL_MODULES),
-# then the rest one at a time, with the vcan and two-host tests beside them in a one-CPU VM
-# (tools/alongside: their output follows); `pytest` alone runs them all one at a time.
+# then the rest one at a time, with the vcan and two-host tests beside them (tools/alongside:
+# their output follows), in a VM of one CPU where there is no vcan0; `pytest` alone runs them all
+# one at a time. (`make`, not $(MAKE), in that line: make -n would run a line that holds $(MAKE).)
 test: $(STAMP)
 	$(BIN)/ruff check .
 	@$(MAKE) --no-print-directory c-autopilot
 	$(BIN)/pytest -m parallel -n auto --dist loadfile
-	@tools/alongside "HIL_VCAN_VM_CPUS=1 $(MAKE) --no-print-directory test-vcan" $(BIN)/pytest -m "not parallel"
+	@tools/alongside "HIL_VCAN_VM_CPUS=1 make --no-print-directory test-vcan" $(BIN)/pytest -m "not parallel"
 
 # The C reference autopilot (examples/c-autopilot): the MAVLink C library and its tables generated
 # from the pinned pymavlink and the Python autopilot, built with the system C compiler.

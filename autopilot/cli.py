@@ -91,8 +91,8 @@ def params_main(argv: list[str]) -> int:
 
 
 def node_parser() -> argparse.ArgumentParser:
-    from autopilot.node import LOCKSTEP_SPIN_S
     from protocols.config import add_link_arguments
+    from protocols.link import LOCKSTEP_SPIN_S
     from rig_support.cli_types import nonneg_int, positive_float, rt_priority
 
     p = argparse.ArgumentParser(
@@ -125,9 +125,10 @@ def node_main(argv: list[str]) -> int:
 
     from autopilot.config import ConfigError, load_autopilot_config
     from autopilot.gcs import ParameterServer
-    from autopilot.node import LOCKSTEP_SPIN_S, AutopilotNode, NodeConfig
+    from autopilot.node import AutopilotNode, NodeConfig
     from autopilot.parameters import ParameterError, ParameterSet
     from protocols.config import link_config, open_link
+    from protocols.link import LOCKSTEP_SPIN_S
     from protocols.mavlink_signing import SigningKeyError
     from protocols.messages import Node
 
@@ -145,16 +146,19 @@ def node_main(argv: list[str]) -> int:
             gcs.close()
         print(f"autopilot: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    from rig_support.process_tuning import spin_s, tune_process
+    from rig_support.process_tuning import polling_note, running_realtime, spin_s, tune_process
 
     for note in tune_process(args.sched_fifo, args.cpu, args.freeze_gc):
         if not args.quiet:
             print(f"autopilot: {note}", file=sys.stderr)
+    lockstep_spin_s = spin_s(args.spin_us, running_realtime(), LOCKSTEP_SPIN_S)
+    if not args.quiet:
+        waiting_for = "the next state (while states come faster than twice real time)"
+        print(f"autopilot: {polling_note(lockstep_spin_s, waiting_for)}", file=sys.stderr)
     node = AutopilotNode(link, controller, NodeConfig(stale_after_s=args.stale_after_s,
                                                       exit_on_plant_stop=not args.keep_running,
                                                       max_runtime_s=args.max_runtime_s,
-                                                      lockstep_spin_s=spin_s(args.spin_us, args.sched_fifo,
-                                                                              LOCKSTEP_SPIN_S)),
+                                                      lockstep_spin_s=lockstep_spin_s),
                          None if args.quiet else sys.stderr, gcs)
 
     def on_signal(signum: int, _frame: object) -> None:

@@ -24,7 +24,7 @@ from autopilot.attitude import AttitudeAutopilot, AutopilotConfig
 from autopilot.filters import FilterError
 from autopilot.gcs import ParameterChange, ParameterServer
 from autopilot.guidance import GuidanceSchedule
-from protocols.link import Link
+from protocols.link import LOCKSTEP_SPIN_S, Link
 from protocols.messages import (
     CommandFlags,
     Counters,
@@ -44,11 +44,6 @@ from rig_support.swing import clip
 _CLIPPED_FLAG = int(CommandFlags.CLIPPED)
 _RUN_OVER = (Mode.STOPPED, Mode.INIT, Mode.WAITING)  # a plant heartbeat in these: no run is going on
 
-
-# Lockstep: how long the node polls for the next state before it blocks (protocols/link.py).
-# The plant's period took 50-150 us here, and a blocked wait woken by the state about 50 us more
-# (this VM); as long as the plant's window (plant_server/server.py) for the same reason.
-LOCKSTEP_SPIN_S = 500e-6
 
 
 @dataclass(frozen=True)
@@ -221,6 +216,7 @@ class AutopilotNode:
         if self._last_state is None:
             return
         self.autopilot = AttitudeAutopilot(self.controller_config, self.autopilot.rate_hz)
+        self.link.spin_s = 0.0  # the next run's pace is judged anew
         self._last_state = None
         self.guidance.clear()  # the next run's plant sends its own
         self._primed = False
@@ -232,13 +228,15 @@ class AutopilotNode:
             self.mode = Mode.FAILSAFE
             self.stats.failsafe_engaged += 1
             self._primed = False
+            self.link.spin_s = 0.0  # no states: nothing to poll for
             self._say(f"stale attitude: no state for {self.config.stale_after_s:g} s, FAILSAFE")
             self._next_heartbeat = 0.0
 
     def _poll_if_lockstep(self, state: VehicleState, now: float) -> None:
         """Poll for the next state (protocols/link.py) while states come faster than twice real
-        time: the plant is in lockstep, waiting on each answer. (The wire carries no lockstep flag:
-        MAVLink's state message has no field for it.) In realtime the next state is a period away."""
+        time: the plant is in lockstep, waiting on each answer. (Judged by the pace on every
+        transport: MAVLink's state message has no field for the plant's lockstep flag.) In realtime
+        the next state is a period away; a lockstep plant slower than twice real time goes unpolled."""
         prev = self._last_state
         if prev is not None and state.sim_time_us > prev.sim_time_us:
             sim_gap_s = (state.sim_time_us - prev.sim_time_us) * 1e-6

@@ -14,13 +14,14 @@ from logs.recorder import OutputsUnavailable, Recorder
 from logs.run_metadata import run_metadata
 from plant_server.command_timing import COMMAND_TIMINGS, command_timing_label
 from plant_server.scenario import ScenarioError, load_scenario
-from plant_server.server import FAILSAFE_POLICIES, LOCKSTEP_SPIN_S, MODES, NoAutopilot, PlantServer, ServerConfig
+from plant_server.server import FAILSAFE_POLICIES, MODES, NoAutopilot, PlantServer, ServerConfig
 from protocols.config import add_link_arguments, link_config, open_link
+from protocols.link import LOCKSTEP_SPIN_S
 from protocols.mavlink_signing import SigningKeyError
 from protocols.messages import Node
 from protocols.peer_binding import parse_address
 from rig_support.cli_types import nonneg_float, nonneg_int, positive_float, positive_int, rt_priority
-from rig_support.process_tuning import hold_cpu_latency, spin_s, tune_process
+from rig_support.process_tuning import hold_cpu_latency, polling_note, running_realtime, spin_s, tune_process
 
 # 4: the run finished but did not test the autopilot (loop never closed, mostly failsafe,
 # recording failed): its summary's "warnings" say why.
@@ -114,8 +115,7 @@ def main(argv: list[str] | None = None) -> int:
         config = ServerConfig(mode=args.mode, wait_for_autopilot_s=args.wait_s,
                               command_timeout_s=args.command_timeout_s,
                               stale_after_periods=args.stale_after_periods, failsafe=args.failsafe,
-                              command_timing=args.command_timing, multisine=args.multisine or (),
-                              lockstep_spin_s=spin_s(args.spin_us, args.sched_fifo, LOCKSTEP_SPIN_S))
+                              command_timing=args.command_timing, multisine=args.multisine or ())
         address = None if args.autopilot_address is None else parse_address(args.autopilot_address)
         link = open_link(Node.PLANT, replace(link_config(args), peer_system_id=args.autopilot_sysid,
                                              peer_address=address))
@@ -130,6 +130,9 @@ def main(argv: list[str] | None = None) -> int:
     sys.setswitchinterval(50e-6)
     for note in tune_process(args.sched_fifo, args.cpu, args.freeze_gc):
         print(f"plant-server: {note}", file=sys.stderr)
+    config = replace(config, lockstep_spin_s=spin_s(args.spin_us, running_realtime(), LOCKSTEP_SPIN_S))
+    if args.mode == "lockstep":
+        print(f"plant-server: {polling_note(config.lockstep_spin_s, 'each answer')}", file=sys.stderr)
     if args.cpu_latency_us is not None:
         print(f"plant-server: {hold_cpu_latency(args.cpu_latency_us)}", file=sys.stderr)
     labels = {}

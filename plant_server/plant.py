@@ -88,19 +88,26 @@ class Plant:
         self._mode_schedule = self.structure.scheduled(len(self.schedule.time_s), entries) if entries \
             else NO_MODE_SCHEDULE
         self._modes_now = np.zeros_like(self._modes)
-        self.modal_state = np.zeros(2 * len(self._modes))  # per mode: displacement, its rate
-        self._work = np.zeros((5, len(self.modal_state)))
+        self._modal_state = np.zeros(2 * len(self._modes))  # per mode: displacement, its rate
+        self._work = np.zeros((5, len(self._modal_state)))
         self._offsets = np.zeros(4)
         self._commands = np.zeros((4, 3))
         # Compile (or load from the cache) now, not in the first period of a paced loop (on a
         # copy of the structure's states: the period moves them in place). Later periods call
         # what was compiled directly (rig_support/jit.py), for the arguments as they will be: the
-        # state and the servo's as the kernel returns them, the rest this plant's own. Should
-        # those differ from the warm-up's, nothing was compiled for them and numba dispatches.
+        # state and the servo's as the kernel returns them (a state set from outside is a tuple,
+        # which the entry converts or refuses), the arrays this plant's own, never replaced by
+        # another dtype or shape (`modal_state` is read only). Should the kernel's outputs differ
+        # in type from the warm-up's inputs, nothing was compiled for them and numba dispatches.
         self.state = tuple(float(v) for v in self.state)
-        warm_up = self._arguments(self.state, 0, 0.0, self.modal_state.copy())
+        warm_up = self._arguments(self.state, 0, 0.0, self._modal_state.copy())
         state, position, velocity, _, acting, _ = fly_period(*warm_up)
         self._period = fly_period.specialised(state, position, velocity, acting, *warm_up[4:])
+
+    @property
+    def modal_state(self) -> np.ndarray:
+        """The structure's states (per mode: displacement, its rate), moved in place each period."""
+        return self._modal_state
 
     def _arguments(self, state: State, n_commands: int, t_s: float, modal_state: np.ndarray) -> tuple:
         sv = self.servos

@@ -63,7 +63,7 @@ from plant_server.injection import Multisine, Sines
 from plant_server.pacing import PacerStats, RealtimePacer
 from plant_server.scenario import Scenario
 from plant_server.vehicle import Command, ModelDomainError
-from protocols.link import Link
+from protocols.link import LOCKSTEP_SPIN_S, Link
 from protocols.messages import (
     CommandFlags,
     Counters,
@@ -84,11 +84,10 @@ from rig_support.streaming_stats import StreamingQuantiles
 
 MODES = ("realtime", "lockstep")
 STOP_POLL_S = 0.1
-# Lockstep: how long the plant polls for an answer before it blocks (protocols/link.py). An
-# answer took 30-100 us here, and a blocked wait woken by it about 50 us more (this VM); but the
-# recorder's time slices outlast a short window, and each window that runs out makes the next 32
-# waits block: recording, 500 us windows ran 5.0-5.4x real time, 200-300 us ones 4.0-4.4x.
-LOCKSTEP_SPIN_S = 500e-6
+# Below this backlog a lockstep plant that stopped polling while its recorder was behind polls
+# again: resuming at the threshold that stopped it, polling's own cost to the recorder would
+# toggle it every status period.
+POLL_AGAIN_BELOW_BYTES = RECORDER_BEHIND_BYTES // 4
 
 
 @dataclass(frozen=True)
@@ -280,13 +279,16 @@ class PlantServer:
         backlog = self.recorder.backlog_bytes if self.recorder is not None else 0
         if (backlog >= RECORDER_BEHIND_BYTES) != self._recorder_behind:
             self._recorder_behind = not self._recorder_behind
-            if self.config.mode == "lockstep":
-                # A plant polling for its answers leaves the recorder no core while the autopilot
-                # computes (two cores, or SCHED_FIFO, where yielding does not reach it): it blocks
-                # until the recorder has caught up.
-                self.link.spin_s = 0.0 if self._recorder_behind else self.config.lockstep_spin_s
             self._event("recorder_behind" if self._recorder_behind else "recorder_caught_up", seq=k,
                         detail=f"backlog {backlog / 2**20:.1f} MiB held in the plant")
+        if self.config.mode == "lockstep":
+            # While both ends poll, the recorder gets a core only when one of them yields: behind,
+            # the plant blocks for its answers, and its core is the recorder's while the autopilot
+            # computes (the autopilot polls on), until the backlog is well down.
+            if backlog >= RECORDER_BEHIND_BYTES:
+                self.link.spin_s = 0.0
+            elif backlog < POLL_AGAIN_BELOW_BYTES:
+                self.link.spin_s = self.config.lockstep_spin_s
         if self.log is None:
             return
         rate = (k - k0) / (now - t0) if now > t0 else 0.0
@@ -597,7 +599,7 @@ class PlantServer:
         start = time.monotonic()
         cpu_start = time.process_time()
         if self.config.mode == "lockstep":
-            self.link.spin_s = self.config.lockstep_spin_s
+            self.link.spin_s = self.config.lockstep_spin_s  # (the recorder cannot be behind yet)
         if self.config.mode == "realtime" and self.config.command_timing == "arrival":
             # The clock starts as the first state is taken (the countdown's, if any), so its
             # answer acts at its own latency like every other (a cold first answer shows, as it
@@ -633,9 +635,10 @@ class PlantServer:
         except ModelDomainError as exc:
             outcome = f"diverged: {exc}"
             self._event("model_domain_error", seq=self.plant.step_index, detail=str(exc))
+        finally:
+            self.link.spin_s = 0.0  # the drain, and whatever the link serves after the run, block
         wall = time.monotonic() - start
         self._cpu_s = time.process_time() - cpu_start
-        self.link.spin_s = 0.0
         self.mode = Mode.STOPPED
         for _ in range(3):
             self.link.send(Heartbeat(Node.PLANT, Mode.STOPPED, Health.OK))

@@ -16,8 +16,10 @@ A lockstep peer answers within tens of microseconds, and on many machines (this 
 about 50 us a hop) waking a process blocked in a wait costs more than that. So `recv` can
 poll the wire for `spin_s` before it blocks (`_read(0.0)`, yielding the core between polls
 to whatever else wants it); 0, the default, blocks at once. A window that runs out with
-nothing come says the peer is slower than polling pays for (a loaded machine, a slow peer):
-the next SPIN_BACKOFF_WAITS receives block at once, so a busy machine's cores go to its work.
+nothing come (or a wait that ends inside its window) says the peer is slower than polling pays
+for (a loaded machine, a slow peer): the next SPIN_BACKOFF_WAITS waits block at once, so a busy
+machine's cores go to its work. A receive that does not wait (timeout 0) neither polls past
+its one read nor counts as one of those waits.
 """
 
 from __future__ import annotations
@@ -35,6 +37,12 @@ from protocols.messages import Message, Node, SwingCommand, VehicleState
 from protocols.validate import rejection_reason
 
 SPIN_BACKOFF_WAITS = 32
+# The window each end of a lockstep loop polls for the other's message (plant_server/server.py,
+# autopilot/node.py). An answer took 30-100 us here, and a blocked wait woken by it about 50 us
+# more (this VM); but the recorder's time slices outlast a short window, and a window that runs
+# out makes the next waits block: recording, 500 us windows ran 5.0-5.4x real time, 200-300 us
+# ones 4.0-4.4x.
+LOCKSTEP_SPIN_S = 500e-6
 
 
 @dataclass(frozen=True, slots=True)
@@ -249,8 +257,10 @@ class Link(ABC):
             return self._pending.popleft()
         now = time.monotonic()
         deadline = None if timeout_s is None else now + timeout_s
-        polls = self.spin_s > 0.0 and not self._spin_backoff
-        self._spin_backoff = max(0, self._spin_backoff - 1)
+        waits = timeout_s is None or timeout_s > 0.0
+        polls = waits and self.spin_s > 0.0 and not self._spin_backoff
+        if waits and self._spin_backoff:
+            self._spin_backoff -= 1
         spin_until = now + self.spin_s if polls else now
         rx_faults = self._faults.get("rx")
         while True:
@@ -264,8 +274,7 @@ class Link(ABC):
             spinning = remaining > 0.0 and now < spin_until
             if polls and now >= spin_until:
                 polls = False
-                self._spin_backoff = SPIN_BACKOFF_WAITS
-                self.counters.polls_run_out += 1
+                self._polls_ran_out()
             raw = self._read(0.0 if spinning else remaining)
             if rx_faults is None:
                 if raw is not None:
@@ -278,9 +287,15 @@ class Link(ABC):
             if self._pending:
                 return self._pending.popleft()
             if deadline is not None and time.monotonic() >= deadline:
+                if polls:  # the wait ended inside its window, nothing come
+                    self._polls_ran_out()
                 return None
             if spinning and raw is None:
                 _give_way()
+
+    def _polls_ran_out(self) -> None:
+        self._spin_backoff = SPIN_BACKOFF_WAITS
+        self.counters.polls_run_out += 1
 
     def _accept(self, raw: bytes, rx_ns: int) -> None:
         self.counters.rx_units += 1

@@ -213,11 +213,13 @@ class _Driver:
         """This driver as compiled for arguments of exactly these types, called without numba's
         dispatch: typing the period's arguments (some 75 numbers, most in tuples) at every call
         cost 5.1 of its 6.2 us (paper-coupled, measured). Where it has not been compiled for them
-        (call it first), or runs interpreted, the driver itself.
+        (call it first), the driver itself; running interpreted, the plain function.
 
-        The caller keeps each argument's type for every later call: the compiled entry converts
-        a number to the type it was compiled for (an int where a float was) and refuses another
-        dtype or tuple length, but reads an array of another number of dimensions as this one."""
+        The caller must pass every later call arguments of these very types, since the compiled
+        entry checks little: it converts a number to the type compiled for (an int where a float
+        was) and refuses a tuple of another length, but reads an array of another dtype of the
+        same item size, another number of dimensions or another layout as this one (numba's
+        boxing: "mismatching dtype will still work and causes potential memory corruption")."""
         impl = self._impl or self._build()
         overloads = getattr(impl, "overloads", None)
         if overloads is None:

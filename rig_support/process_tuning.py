@@ -54,15 +54,33 @@ class RtPlan:
                 *(["--cpu", str(self.autopilot_cpu)] if self.autopilot_cpu is not None else [])]
 
 
-def spin_s(requested_us: int | None, sched_fifo: int | None, default_s: float) -> float:
+def spin_s(requested_us: int | None, realtime: bool, default_s: float) -> float:
     """How long a lockstep process polls its link before blocking (protocols/link.py): as asked,
-    else `default_s`, or none under SCHED_FIFO. A real-time process that polls yields its core to
-    nothing of lower priority, so the recorder sharing it (RtPlan) would wait out every run; and
-    --rt's CPU latency QoS already spares the wake-up (idle CPUs poll): measured, lockstep at 1 kHz
-    gained nothing from polling under --rt and lost a third with recording when the plant polled."""
+    else `default_s`, or none when it runs under a real-time policy (`running_realtime()`). A
+    real-time process that polls yields its core to nothing of lower priority, so the recorder
+    sharing it (RtPlan) would wait out every run; and --rt's CPU latency QoS already spares the
+    wake-up (idle CPUs poll). Measured under --rt, lockstep at 1 kHz: 4.1-5.7x as shipped; both
+    ends polling 6.6-6.9x, with the recorder's backlog 2.5-3.2 MiB after 10 s and growing."""
     if requested_us is not None:
         return requested_us / 1e6
-    return 0.0 if sched_fifo else default_s
+    return 0.0 if realtime else default_s
+
+
+def polling_note(spin_s: float, what: str) -> str:
+    """The line a lockstep process prints about its polling (every run says how it waited)."""
+    if spin_s > 0.0:
+        return f"lockstep: polls {spin_s * 1e6:.0f} us for {what} before it blocks"
+    return f"lockstep: blocks at once for {what}" + (" (a real-time policy: see --spin-us)" if running_realtime()
+                                                     else "")
+
+
+def running_realtime() -> bool:
+    """Whether this process runs under a real-time policy (SCHED_FIFO or SCHED_RR): what was
+    granted, not what was asked for."""
+    try:
+        return os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR)
+    except (OSError, AttributeError):
+        return False
 
 
 def rt_permitted() -> tuple[bool, str]:

@@ -153,6 +153,20 @@ def test_a_polling_window_that_ran_out_makes_the_next_receives_block_at_once():
     assert link.read_timeouts[0] == 0.0  # polling again
 
 
+def test_a_wait_that_ends_inside_its_window_backs_off_and_a_receive_that_does_not_wait_never_counts():
+    a, _ = MemoryLink.pair()
+    link = _ReadLog(Node.AUTOPILOT, a._outbox, a._inbox)
+    link.spin_s = 1.0
+    assert link.recv(0.01) is None  # polled the whole (shorter) wait: nothing came
+    assert link.counters.polls_run_out == 1
+    for _ in range(3 * SPIN_BACKOFF_WAITS):  # polls that do not wait neither count nor use the back-off
+        assert link.recv(0.0) is None
+    assert link.counters.polls_run_out == 1
+    link.read_timeouts.clear()
+    assert link.recv(0.001) is None
+    assert 0.0 not in link.read_timeouts  # still backing off
+
+
 def test_a_spinning_recv_returns_what_arrives_while_it_polls_and_a_zero_spin_never_polls():
     plant, _ = MemoryLink.pair()
     link = _ReadLog(Node.AUTOPILOT, plant._outbox, plant._inbox)

@@ -1,6 +1,7 @@
 """When each end of the loop polls its link before blocking (protocols/link.py: `spin_s`):
 the plant through a lockstep run, the autopilot while states come faster than twice real
-time, neither under SCHED_FIFO unless asked, and the plant not while its recorder is behind."""
+time, neither under a real-time policy unless asked, and the plant not while its recorder is
+behind."""
 
 from __future__ import annotations
 
@@ -13,10 +14,10 @@ from autopilot.attitude import AutopilotConfig
 from autopilot.node import AutopilotNode, NodeConfig
 from logs.flags import RECORDER_BEHIND_BYTES
 from plant_server.scenario import load_scenario
-from plant_server.server import PlantServer, ServerConfig
+from plant_server.server import POLL_AGAIN_BELOW_BYTES, PlantServer, ServerConfig
 from protocols.memory import MemoryLink
-from protocols.messages import VehicleState
-from rig_support.process_tuning import spin_s
+from protocols.messages import Mode, VehicleState
+from rig_support.process_tuning import running_realtime, spin_s
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -49,10 +50,31 @@ def test_a_repeated_state_leaves_the_polling_as_it_was():
     assert ap_link.spin_s == SPIN_S
 
 
-@pytest.mark.parametrize(("requested_us", "fifo", "expected_s"), [
-    (None, None, 500e-6), (None, 50, 0.0), (200, 50, 200e-6), (0, None, 0.0), (250, None, 250e-6)])
-def test_polling_is_off_under_sched_fifo_unless_asked_for(requested_us, fifo, expected_s):
-    assert spin_s(requested_us, fifo, 500e-6) == expected_s
+@pytest.mark.parametrize(("requested_us", "realtime", "expected_s"), [
+    (None, False, 500e-6), (None, True, 0.0), (200, True, 200e-6), (0, False, 0.0), (250, False, 250e-6)])
+def test_polling_is_off_under_a_real_time_policy_unless_asked_for(requested_us, realtime, expected_s):
+    assert spin_s(requested_us, realtime, 500e-6) == expected_s
+
+
+def test_the_policy_judged_is_the_one_granted():
+    import os
+
+    assert running_realtime() == (os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR))
+
+
+def test_the_autopilot_stops_polling_in_failsafe_and_for_a_new_run():
+    _, ap_link = MemoryLink.pair()
+    node = AutopilotNode(ap_link, AutopilotConfig("pd"), NodeConfig(lockstep_spin_s=SPIN_S, stale_after_s=0.5))
+    node._last_state = _state(0)
+    node._last_state_mono = 10.0
+    node._poll_if_lockstep(_state(1), 10.0001)
+    assert ap_link.spin_s == SPIN_S
+    node.mode = Mode.RUNNING
+    node._watchdog(11.0)  # no state for longer than stale_after_s
+    assert node.mode is Mode.FAILSAFE and ap_link.spin_s == 0.0
+    ap_link.spin_s = SPIN_S
+    node._new_run()
+    assert ap_link.spin_s == 0.0
 
 
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
@@ -95,6 +117,9 @@ def test_the_plant_stops_polling_while_its_recorder_is_behind_and_polls_again_on
     recorder.backlog_bytes = RECORDER_BEHIND_BYTES
     server._status_window(1.0)
     assert recorder.events == ["recorder_behind"] and plant_link.spin_s == 0.0
-    recorder.backlog_bytes = 0
+    recorder.backlog_bytes = RECORDER_BEHIND_BYTES // 2  # caught up, but not well down: still blocking
     server._status_window(2.0)
+    assert recorder.events == ["recorder_behind", "recorder_caught_up"] and plant_link.spin_s == 0.0
+    recorder.backlog_bytes = POLL_AGAIN_BELOW_BYTES - 1
+    server._status_window(3.0)
     assert recorder.events == ["recorder_behind", "recorder_caught_up"] and plant_link.spin_s == SPIN_S

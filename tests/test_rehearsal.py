@@ -7,6 +7,7 @@ import itertools
 import json
 import math
 import os
+import select
 import signal
 import subprocess
 import sys
@@ -129,6 +130,20 @@ def _start_pair(procs, port, tmp_path, *plant_args, autopilot_args=()):
     return plant, ap, rec, summary
 
 
+def _await_connected(plant, timeout_s=60.0):
+    """Read the plant's log until it says the autopilot connected (its readiness signal), so that
+    what a test does to the autopilot next is not done to one still starting."""
+    deadline = time.monotonic() + timeout_s
+    while (left := deadline - time.monotonic()) > 0:
+        ready, _, _ = select.select([plant.stderr], [], [], left)
+        line = plant.stderr.readline() if ready else ""
+        if "autopilot_connected" in line:
+            return
+        if ready and not line:
+            break  # the plant exited
+    raise AssertionError(f"the plant saw no autopilot connect within {timeout_s:g} s")
+
+
 def _step_records(path):
     from mcap.reader import make_reader
 
@@ -142,6 +157,7 @@ def test_autopilot_killed_then_restarted_failsafe_and_recovery(procs, tmp_path, 
     # run flown normally, or the plant rightly ends with exit 4 (over half in failsafe).
     plant, ap, rec, summary = _start_pair(procs, free_udp_port, tmp_path, "--mode", "realtime", "--rate-hz", "200",
                                           "--duration-s", "9", "--stale-after-periods", str(stale_after))
+    _await_connected(plant)
     time.sleep(2.0)
     ap.send_signal(signal.SIGKILL)
     ap.wait(10)
@@ -172,6 +188,7 @@ def test_autopilot_killed_then_restarted_failsafe_and_recovery(procs, tmp_path, 
 def test_neutral_failsafe_applies_zero_swing(procs, tmp_path, free_udp_port):
     plant, ap, rec, _ = _start_pair(procs, free_udp_port, tmp_path, "--mode", "realtime", "--rate-hz", "200",
                                     "--duration-s", "2", "--failsafe", "neutral")
+    _await_connected(plant)  # (a bare second's sleep killed an autopilot still starting on a loaded machine)
     time.sleep(1.0)
     ap.kill()
     plant.communicate(timeout=60)
@@ -205,6 +222,7 @@ def test_sigkill_of_the_plant_leaves_a_finished_recording(procs, tmp_path, free_
 def test_recording_cut_by_sigkill_of_everything_is_readable_to_its_last_chunk(procs, tmp_path, free_udp_port):
     plant, ap, rec, _ = _start_pair(procs, free_udp_port, tmp_path, "--mode", "realtime", "--rate-hz", "250",
                                     "--duration-s", "30")
+    _await_connected(plant)
     time.sleep(3.0)
     children = Path(f"/proc/{plant.pid}/task/{plant.pid}/children").read_text().split()
     assert children, "the recorder process is a child of the plant"

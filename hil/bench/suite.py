@@ -281,7 +281,9 @@ def _output_table_rows(doc: dict[str, Any]) -> list[list[str]]:
 def _lockstep_text(doc: dict[str, Any]) -> str:
     def cpu(ls: dict[str, Any]) -> str:
         p, a = ls.get("plant_cpu_us_per_step"), ls.get("autopilot_cpu_us_per_answer")
-        return "" if p is None or a is None else f", CPU per period: plant {p:.0f} us + autopilot {a:.0f} us"
+        # Without --rt both ends poll for each other (docs/rehearsal.md): their polls are in it.
+        polls = "" if ls["rt"] else ", polls included"
+        return "" if p is None or a is None else f", CPU per period: plant {p:.0f} us + autopilot {a:.0f} us{polls}"
 
     return "; ".join(f"{ls['realtime_factor']:.1f}x real time{' with --rt' if ls['rt'] else ''} "
                      f"(latency p50 {ls['latency_p50_us']:.0f} us{cpu(ls)})" for ls in doc["lockstep"])
