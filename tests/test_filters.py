@@ -122,9 +122,10 @@ def test_the_node_designs_its_filters_for_the_announced_rate_and_recovers_from_o
     """A plant at a rate the filters cannot be designed for: no state answered (counted); the next
     run at the configured rate answers again; filter states are reset with each run."""
     from autopilot.node import AutopilotNode
+    from protocols.memory import MemoryLink
 
     config = AutopilotConfig("pd", filters=FilterConfig(pitch=(SECTIONS[0],)))  # a notch at 140 rad/s
-    node = AutopilotNode(None, config)  # type: ignore[arg-type]  # the link is not used here
+    node = AutopilotNode(MemoryLink.pair()[1], config)  # nothing is sent; a new run resets its polling
     node._filters_for(40.0)  # Nyquist 125.7 rad/s: the notch cannot be designed
     assert node._filter_problem is not None
     node._filters_for(RATE_HZ)
