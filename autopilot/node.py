@@ -85,6 +85,7 @@ class AutopilotNode:
         self._filter_problem: str | None = None
         self._next_heartbeat = 0.0
         self._cpu_start_s = time.process_time()
+        self._run_start_mono = time.monotonic()
         # A ground station's parameter changes (autopilot/gcs.py): accepted between states, in force
         # from the next state answered, and reported to the plant for its recording.
         self.gcs = gcs
@@ -245,7 +246,7 @@ class AutopilotNode:
         self._last_state_mono = now
 
     def run(self) -> dict[str, Any]:
-        start = time.monotonic()
+        start = self._run_start_mono = time.monotonic()
         self._cpu_start_s = time.process_time()
         outcome = "stopped"
         self._say(f"{self.controller_config.controller} controller on {self.link.transport}, waiting for the plant")
@@ -312,6 +313,9 @@ class AutopilotNode:
             # (in lockstep, its polls for the next state too).
             "cpu_us_per_answer": (time.process_time() - self._cpu_start_s) / self.stats.answered * 1e6
             if self.stats.answered else None,
+            # The whole of run(), from waiting for the plant to its stop: longer than the plant's
+            # loop, so a sampler's count of this process is bounded by this, not by the plant's.
+            "wall_time_s": time.monotonic() - self._run_start_mono,
             "link": self.link.counters.as_dict(),
             "faults": self.link.fault_counters,
         }

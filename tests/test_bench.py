@@ -116,7 +116,12 @@ def test_bench_profile_samples_both_processes(capsys):
     assert code == 0, out.err
     doc = json.loads(out.out)
     assert doc["steps"] == 3000
+    # Samples never exceed the time each process's loop ran (py-spy keeps to its schedule and
+    # never catches up with extra samples). The autopilot's run() starts before the plant's loop
+    # and ends after it, so each is held to its own wall time.
+    walls = {"plant": doc["wall_us_per_period"], "autopilot": doc["autopilot_wall_us_per_period"]}
+    assert walls["autopilot"] >= walls["plant"]
     for process in ("plant", "autopilot"):
         periods = doc["us_per_period"][process]
         assert any(k.startswith("waiting for") for k in periods)
-        assert 0 < sum(periods.values()) <= 1.05 * doc["wall_us_per_period"]  # samples never exceed the time
+        assert 0 < sum(periods.values()) <= 1.05 * walls[process]

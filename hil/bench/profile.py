@@ -101,7 +101,11 @@ def run_profile(sim_seconds: float = 30.0, rate_hz: int = 1000, out_dir: str = "
         for name, categories in (("plant", PLANT_CATEGORIES), ("autopilot", AUTOPILOT_CATEGORIES)):
             counts = categorise(files[name].read_text().splitlines(), LOOP_MARKERS[name], categories)
             per_process[name] = {c: n / rate_hz / steps * 1e6 for c, n in counts.most_common()}
+    autopilot_wall_s = (res["autopilot"] or {}).get("wall_time_s")
     return {"steps": steps, "rate_hz": rate_hz, "wall_us_per_period": res["plant"]["wall_time_s"] / steps * 1e6,
+            # The autopilot's run() starts before the plant's loop and ends after it, so its samples
+            # can exceed the plant's period; this is its own bound.
+            "autopilot_wall_us_per_period": autopilot_wall_s / steps * 1e6 if autopilot_wall_s else None,
             "plant_cpu_us_per_step": res["plant"]["cpu_us_per_step"],
             "autopilot_cpu_us_per_answer": (res["autopilot"] or {}).get("cpu_us_per_answer"),
             "us_per_period": per_process}
