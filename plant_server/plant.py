@@ -48,11 +48,12 @@ def is_paper(actuator: ActuatorConfig, disturbance: DisturbanceConfig, schedule:
 class Plant:
     model: VehicleModel
     rate_hz: float
-    swing_limit_rad: float
+    # The servo, its position limit (the swing limit of every run, the paper's ideal actuator's
+    # too) included: the one place the limit is said.
+    actuator: ActuatorConfig = field(default_factory=ActuatorConfig)
     substeps: int = 1
     state: State = ZERO_STATE
     step_index: int = 0
-    actuator: ActuatorConfig | None = None  # None: ideal, at swing_limit_rad
     sensors: SensorConfig = field(default_factory=SensorConfig)
     disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
     schedule: CoefficientSchedule | None = None
@@ -63,11 +64,6 @@ class Plant:
             raise ValueError(f"rate_hz must be positive, got {self.rate_hz!r}")
         if self.substeps < 1:
             raise ValueError(f"substeps must be >= 1, got {self.substeps!r}")
-        if self.actuator is None:
-            self.actuator = ActuatorConfig(swing_limit_rad=self.swing_limit_rad)
-        elif self.actuator.swing_limit_rad != self.swing_limit_rad:  # one limit, said once
-            raise ValueError(f"swing_limit_rad {self.swing_limit_rad!r} is not the actuator's "
-                             f"{self.actuator.swing_limit_rad!r}")
         self.limiter = SwingLimiter(self.actuator.swing_limit_rad)
         self.period_s = 1.0 / self.rate_hz
         self.applied: Command = (0.0, 0.0, 0.0)  # achieved deflection at the end of the last period
@@ -103,6 +99,10 @@ class Plant:
         warm_up = self._arguments(self.state, 0, 0.0, self._modal_state.copy())
         state, position, velocity, _, acting, _ = fly_period(*warm_up)
         self._period = fly_period.specialised(state, position, velocity, acting, *warm_up[4:])
+
+    @property
+    def swing_limit_rad(self) -> float:
+        return self.actuator.swing_limit_rad
 
     @property
     def modal_state(self) -> np.ndarray:

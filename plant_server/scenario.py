@@ -96,9 +96,8 @@ class Scenario:
         """A fresh plant core for this scenario (the offline simulator and the server use it)."""
         from plant_server.plant import Plant
 
-        return Plant(self.model, self.rate_hz, self.swing_limit_rad, self.physics_substeps,
-                     actuator=self.actuator, sensors=self.sensors, disturbance=self.disturbance,
-                     schedule=self.schedule, structure=self.structure)
+        return Plant(self.model, self.rate_hz, self.actuator, self.physics_substeps, sensors=self.sensors,
+                     disturbance=self.disturbance, schedule=self.schedule, structure=self.structure)
 
     @property
     def steps(self) -> int:

@@ -35,8 +35,7 @@ PAPER = VehicleParams()
 
 
 def servo_plant(**actuator) -> Plant:
-    return Plant(VehicleModel(), RATE_HZ, actuator.get("swing_limit_rad", 400.0),
-                 actuator=ActuatorConfig(**{"swing_limit_rad": 400.0, **actuator}))
+    return Plant(VehicleModel(), RATE_HZ, ActuatorConfig(**{"swing_limit_rad": 400.0, **actuator}))
 
 
 def response(plant: Plant, command: tuple[float, float, float], n: int) -> np.ndarray:
@@ -180,7 +179,7 @@ def test_an_integrated_attitude_drifts_with_the_gyro_bias_and_a_delay_delays():
 
 # -- disturbances ----------------------------------------------------------------------------------
 def open_loop(scenario_disturbance: DisturbanceConfig, n: int) -> np.ndarray:
-    plant = Plant(VehicleModel(), RATE_HZ, 400.0, disturbance=scenario_disturbance)
+    plant = Plant(VehicleModel(), RATE_HZ, disturbance=scenario_disturbance)
     return np.array([plant.state] + [plant.step((0.0, 0.0, 0.0)) for _ in range(n)])
 
 
@@ -227,7 +226,7 @@ def test_turbulence_has_its_rms_and_its_first_order_correlation():
 def test_a_two_row_schedule_matches_solve_ivp_of_the_time_varying_system():
     times, a0s, bs = (30.0, 40.0), (30.0, 50.0), (40.0, 60.0)
     sched = CoefficientSchedule(times, {"pitch_stiffness_per_s2": a0s, "pitch_control_per_s2": bs}, 32.0)
-    plant = Plant(VehicleModel(), RATE_HZ, 400.0, schedule=sched)
+    plant = Plant(VehicleModel(), RATE_HZ, schedule=sched)
     delta = 0.02
     x = np.array([plant.state] + [plant.step((delta, 0.0, 0.0)) for _ in range(3000)])
 

@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from autopilot.attitude import AutopilotConfig
 from hil.offline.simulate import simulate
-from plant_server.actuator import SwingLimiter
+from plant_server.actuator import ActuatorConfig, SwingLimiter
 from plant_server.plant import Plant
 from plant_server.scenario import load_scenario
 from plant_server.vehicle import (
@@ -173,7 +173,7 @@ def test_realistic_preset_saturates_and_counts():
 
 
 def test_plant_time_has_no_drift():
-    plant = Plant(COUPLED, rate_hz=1000.0, swing_limit_rad=1.0)
+    plant = Plant(COUPLED, rate_hz=1000.0, actuator=ActuatorConfig(swing_limit_rad=1.0))
     for _ in range(3000):
         plant.step((0.0, 0.0, 0.0))
     assert plant.time_s == 3.0
