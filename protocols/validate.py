@@ -115,11 +115,13 @@ def guidance_problem(transport: str, pitch_rad: float, yaw_rad: float, roll_rad:
     return None
 
 
-def angles_as_carried(transport: str, phi_rad: float, psi_rad: float, theta_rad: float) -> tuple[float, float, float]:
+def angles_as_carried(transport: str | None, phi_rad: float, psi_rad: float,
+                      theta_rad: float) -> tuple[float, float, float]:
     """(phi, psi, theta) as the autopilot receives them over `transport`, to float64: MAVLink
     carries the attitude as a quaternion, so the angles come back from its Euler decomposition
     (theta and phi in (-pi, pi], psi in [-pi/2, pi/2]); CAN wraps each angle to [-pi, pi); the
-    in-memory link carries them as they are. A vehicle that pitches past pi is seen 2 pi away."""
+    in-memory link (or a transport not said, None) carries them as they are. A vehicle that
+    pitches past pi is seen 2 pi away."""
     if transport == "mavlink":
         from protocols.quaternion import euler_to_quaternion, quaternion_to_euler
 

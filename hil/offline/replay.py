@@ -40,7 +40,9 @@ ANGLE_INDEX = {"phi_rad": PHI, "psi_rad": PSI, "theta_rad": THETA}  # a record's
 REPLAY_TOLERANCE_RAD = {"mavlink": 1e-5, "can": 1e-3, "memory": 1e-9, "none": 1e-9}
 
 
-def replay_tolerance_rad(transport: str) -> float:
+def replay_tolerance_rad(transport: str | None) -> float:
+    """How close the replay must come over `transport`; None (a recording that does not say) or
+    one unknown here: MAVLink's, the looser of the float links'."""
     return REPLAY_TOLERANCE_RAD.get(transport, REPLAY_TOLERANCE_RAD["mavlink"])
 
 
@@ -156,7 +158,9 @@ def replay(run: RunData) -> Replay:
                 dt = k * period - previous_time_s if previous_time_s is not None else period
                 autopilot(channel_angles(s0), angles, dt)
                 previous_time_s = k * period
-    transport = run.run.get("transport", "memory")
+    # A recording that does not say how the wire carried the angles (None) is replayed with them
+    # as recorded, and judged at the looser float tolerance.
+    transport = run.run.get("transport")
     for k in range(n_steps + 1):
         states.append(plant.state)
         m = plant.measure()
@@ -202,4 +206,4 @@ def replay(run: RunData) -> Replay:
     metrics = {ch: step_metrics(t, state[:, ANGLE_INDEX[f]], r) for (ch, f), r in zip(CHANNEL_ANGLE.items(), ref)}
     rec_metrics = {ch: step_metrics(t, rec[:, ANGLE_INDEX[f]], r) for (ch, f), r in zip(CHANNEL_ANGLE.items(), ref)}
     return Replay(t, state, rec, metrics, rec_metrics, controller, config_source,
-                  replay_tolerance_rad(run.run.get("transport", "mavlink")))  # no transport said: the looser
+                  replay_tolerance_rad(transport))

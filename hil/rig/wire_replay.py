@@ -303,7 +303,7 @@ def fly_again(path: str | Path, autopilot: str, port: int, out: str | Path | Non
     if mode != "lockstep":
         warnings.append(f"the recording was flown {mode}: its timing is not flown again, so its metrics are shown "
                         "beside this flight's, not judged (hil review --replay-delays re-flies its timing)")
-    tol = replay_tolerance_rad(run.run.get("transport", "mavlink")) if tolerance is None else tolerance
+    tol = replay_tolerance_rad(run.run.get("transport")) if tolerance is None else tolerance
     return FlyAgain(mode, str(out_path), metrics, tol, res.get("exit_status", {}), warnings)
 
 
