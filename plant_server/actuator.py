@@ -18,7 +18,6 @@ many periods late (zero before). Servo states are integrated with the vehicle
 from __future__ import annotations
 
 import math
-from collections import deque
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -227,6 +226,14 @@ def achieved(position: Command, limit: float) -> Command:
     return (clip(position[0], limit), clip(position[1], limit), clip(position[2], limit))
 
 
+@kernel
+def arrival_period(k: int, delay_periods: int) -> int:
+    """The period whose arrivals act in period k under a transport delay of whole periods (-1:
+    none yet, the servo holds what it had). The plant's live arrivals and the lanes' planned ones
+    are looked up by this one rule."""
+    return k - delay_periods if k >= delay_periods else -1
+
+
 @dataclass
 class Servos:
     """The three channels' servo states, the transport delay's queue, and what limited them:
@@ -242,15 +249,18 @@ class Servos:
     def __post_init__(self) -> None:
         self.numbers = servo_numbers(self.config)
         self.kind = SERVO_KINDS.index(self.config.servo)
-        # One list of (offset_s, command) per period: the delay shifts arrivals by whole periods.
-        self._delayed: deque[list[tuple[float, Command]]] = deque([[] for _ in range(self.config.delay_periods)])
+        # Each period's arrivals, (offset_s, command) in a list, kept for as many periods as they wait.
+        self._arrivals: list[list[tuple[float, Command]]] = [[] for _ in range(self.config.delay_periods + 1)]
 
-    def delayed(self, actuations: list[tuple[float, Command]]) -> list[tuple[float, Command]]:
-        """The commands that act this period (those that arrived `delay_periods` periods ago)."""
-        if not self._delayed:
+    def delayed(self, k: int, actuations: list[tuple[float, Command]]) -> list[tuple[float, Command]]:
+        """The commands that act in period k (`arrival_period`), `actuations` having arrived in it."""
+        d = self.config.delay_periods
+        if not d:
             return actuations
-        self._delayed.append(actuations)
-        return self._delayed.popleft()
+        slots = len(self._arrivals)
+        self._arrivals[k % slots] = actuations
+        source = arrival_period(k, d)
+        return self._arrivals[source % slots] if source >= 0 else []
 
     @property
     def rate_limited(self) -> list[bool]:

@@ -169,7 +169,7 @@ class Plant:
         if actuations:
             self.commanded = actuations[-1][1]
         guard = self.limiter if self.paper else self._finite
-        due = self.servos.delayed([(offset, guard(command)) for offset, command in actuations])
+        due = self.servos.delayed(self.step_index, [(offset, guard(command)) for offset, command in actuations])
         n = len(due)
         if n > len(self._offsets):
             self._offsets, self._commands = np.zeros(n), np.zeros((n, 3))

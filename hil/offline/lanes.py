@@ -25,7 +25,7 @@ from autopilot.filters import cascade
 from autopilot.fuzzy import fuzzy_law
 from autopilot.pd import pd_law
 from logs.step_metrics import step_metric_numbers
-from plant_server.actuator import ServoNumbers, limits_of
+from plant_server.actuator import ServoNumbers, arrival_period, limits_of
 from plant_server.disturbance import AxisNumbers, Disturbances, stationary_turbulence, turbulence_step
 from plant_server.flex import modes_at, sensed
 from plant_server.period import period
@@ -276,7 +276,7 @@ def fly_lane(i: int, n: int, t_s: np.ndarray, model: LaneModel, disturbance: Lan
         answers[k, 0], answers[k, 1], answers[k, 2] = last[0], last[1], last[2]
         if k + 1 == n:
             break
-        arrived = k - actuator_delay  # the period whose arrivals act now
+        arrived = arrival_period(k, actuator_delay)
         count = 0
         if arrived >= 0:
             if timed:
