@@ -25,7 +25,7 @@ import numpy as np
 from plant_server.actuator import ActuatorConfig, Servos, SwingLimiter
 from plant_server.disturbance import NO_DISTURBANCE, Disturbance, DisturbanceConfig
 from plant_server.flex import NO_MODE_SCHEDULE, NO_STRUCTURE, Structure, modes_at, sensed
-from plant_server.period import fly_period
+from plant_server.period import Arrivals, FlexState, Frame, ServoState, fly_period
 from plant_server.schedule import NO_SCHEDULE, CoefficientSchedule
 from plant_server.sensors import SensorConfig, Sensors
 from plant_server.vehicle import (
@@ -78,14 +78,18 @@ class Plant:
         self._coefficients = coefficients_of(self.model)
         self._schedule = NO_SCHEDULE if self.schedule is None else self.schedule.table
         self._start_time_s = 0.0 if self.schedule is None else self.schedule.start_time_s
-        self._dist = NO_DISTURBANCE if self._disturbance is None else self._disturbance.numbers
         self._modes = self.structure.numbers
         entries = {} if self.schedule is None else self.schedule.mode_values
         self._mode_schedule = self.structure.scheduled(len(self.schedule.time_s), entries) if entries \
             else NO_MODE_SCHEDULE
+        self._frame = Frame(self.period_s, self.substeps, self.servos.kind, self.servos.numbers,
+                            self.model.coupling.inertia, self.model.coupling.kinematic, self._coefficients,
+                            self._start_time_s, self._schedule, self._disturbance is not None,
+                            NO_DISTURBANCE if self._disturbance is None else self._disturbance.numbers,
+                            self._modes, self._mode_schedule)
         self._modes_now = np.zeros_like(self._modes)
         self._modal_state = np.zeros(2 * len(self._modes))  # per mode: displacement, its rate
-        self._work = np.zeros((5, len(self._modal_state)))
+        self._flex = FlexState(self._modal_state, self._modes_now, np.zeros((5, len(self._modal_state))))
         self._offsets = np.zeros(4)
         self._commands = np.zeros((4, 3))
         # Compile (or load from the cache) now, not in the first period of a paced loop (on a
@@ -96,9 +100,10 @@ class Plant:
         # another dtype or shape (`modal_state` is read only). Should the kernel's outputs differ
         # in type from the warm-up's inputs, nothing was compiled for them and numba dispatches.
         self.state = tuple(float(v) for v in self.state)
-        warm_up = self._arguments(self.state, 0, 0.0, self._modal_state.copy())
-        state, position, velocity, _, acting, _ = fly_period(*warm_up)
-        self._period = fly_period.specialised(state, position, velocity, acting, *warm_up[4:])
+        warm_up = self._arguments(self.state, 0, 0.0)
+        warm_up = (*warm_up[:-1], self._flex._replace(q=self._modal_state.copy()))
+        state, servo, _, _ = fly_period(*warm_up)
+        self._period = fly_period.specialised(state, servo, *warm_up[2:])
 
     @property
     def swing_limit_rad(self) -> float:
@@ -109,18 +114,12 @@ class Plant:
         """The structure's states (per mode: displacement, its rate), moved in place each period."""
         return self._modal_state
 
-    def _arguments(self, state: State, n_commands: int, t_s: float, modal_state: np.ndarray) -> tuple:
+    def _arguments(self, state: State, n_commands: int, t_s: float) -> tuple:
         sv = self.servos
         dist = self._disturbance
         turbulence = (0.0, 0.0, 0.0) if dist is None else dist.turbulence
-        return (state, sv.position_rad, sv.velocity_rad_s, self._acting, self._offsets, self._commands,
-                n_commands, t_s, self.period_s, self.substeps, sv.kind, sv.numbers,
-                self.model.coupling.inertia, self.model.coupling.kinematic, self._coefficients,
-                self._start_time_s, *self._schedule, dist is not None, self._dist, turbulence, self._modes,
-                self._mode_schedule, self._modes_now, modal_state, self._work)
-
-    def _fly(self, state: State, n_commands: int, t_s: float, modal_state: np.ndarray) -> tuple:
-        return self._period(*self._arguments(state, n_commands, t_s, modal_state))
+        return (state, ServoState(sv.position_rad, sv.velocity_rad_s, self._acting),
+                Arrivals(n_commands, self._offsets, self._commands), t_s, turbulence, self._frame, self._flex)
 
     @property
     def time_s(self) -> float:
@@ -178,8 +177,8 @@ class Plant:
             self._commands[j] = command
         sv = self.servos
         try:
-            state, sv.position_rad, sv.velocity_rad_s, applied, self._acting, limited = self._fly(
-                self.state, n, self.time_s, self.modal_state)
+            state, servo, applied, limited = self._period(*self._arguments(self.state, n, self.time_s))
+            sv.position_rad, sv.velocity_rad_s, self._acting = servo
             sv.end_period(limited)
             if self._disturbance is not None:
                 self._disturbance.advance()

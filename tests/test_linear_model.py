@@ -1,6 +1,6 @@
 """The margins' hand-built linear plant (hil/margins/linear_plant.py `continuous_plant`) against the
 kernels the plant flies, on every preset: A, B and C equal the Jacobians of one RK4 stage of the
-plant's period (plant_server/period.py `_flex_stage`: vehicle, servos, bending and slosh) and of
+plant's period (plant_server/period.py `flex_stage`: vehicle, servos, bending and slosh) and of
 the sensor station (`sensed`) at the frozen-time trim, taken here by central differences.
 
 The linear model leaves out, and says so (LEFT_OUT), the earth-rate terms and the servo's rate
@@ -19,7 +19,7 @@ from hil.margins.linear_plant import continuous_plant
 from plant_server.actuator import IDEAL, SECOND_ORDER, SERVO_KINDS, servo_numbers
 from plant_server.disturbance import NO_DISTURBANCE
 from plant_server.flex import NO_MODE_SCHEDULE, modes_at, sensed
-from plant_server.period import _flex_stage, coefficients_at
+from plant_server.period import Frame, coefficients_at, flex_stage
 from plant_server.scenario import Scenario, load_scenario, preset_names
 from plant_server.schedule import NO_SCHEDULE
 from plant_server.vehicle import coefficients_of
@@ -42,12 +42,13 @@ def _kernel_rhs(s: Scenario, time_s: float, earth: bool):
         c = (*c[:6], 0.0, 0.0, 0.0)
     table = NO_SCHEDULE if s.schedule is None else s.schedule.table
     start = 0.0 if s.schedule is None else s.schedule.start_time_s
-    c = coefficients_at(time_s, c, start, *table)
     base = s.structure.numbers
     entries = {} if s.schedule is None else s.schedule.mode_values
     schedule = s.structure.scheduled(len(s.schedule.time_s), entries) if entries else NO_MODE_SCHEDULE
+    frame = Frame(1.0 / s.rate_hz, 1, kind, servo, s.coupling.inertia, s.coupling.kinematic, c, start, table, False,
+                  NO_DISTURBANCE, base, schedule)
+    c = coefficients_at(time_s, frame)
     modes = np.array(modes_at(start + time_s, base, table.time_s, schedule, np.zeros_like(base)))
-    inertia, kinematic = s.coupling.inertia, s.coupling.kinematic
     n = 6 + n_servo + 2 * len(modes)
 
     def split(z):
@@ -61,8 +62,7 @@ def _kernel_rhs(s: Scenario, time_s: float, earth: bool):
         cmd = tuple(float(v) for v in u)
         dq = np.zeros(len(q))
         # An ideal servo's position is the command itself (the period sets it before the stage).
-        dx, dp, dv, _ = _flex_stage(0.0, x, pos if dynamic else cmd, vel, cmd, dynamic, second_order, servo,
-                                    inertia, kinematic, c, False, NO_DISTURBANCE, (0.0, 0.0, 0.0), modes, q, dq)
+        dx, dp, dv, _ = flex_stage(0.0, x, pos if dynamic else cmd, vel, cmd, frame, c, (0.0, 0.0, 0.0), modes, q, dq)
         out = list(dx) + (list(dp) if dynamic else []) + (list(dv) if second_order else [])
         return np.array(out + list(dq))
 

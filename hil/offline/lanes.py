@@ -28,7 +28,8 @@ from logs.step_metrics import step_metric_numbers
 from plant_server.actuator import ServoNumbers, arrival_period, limits_of
 from plant_server.disturbance import AxisNumbers, Disturbances, stationary_turbulence, turbulence_step
 from plant_server.flex import modes_at, sensed
-from plant_server.period import period
+from plant_server.period import Arrivals, FlexState, Frame, ServoState, period
+from plant_server.schedule import ScheduleTable
 from plant_server.sensors import delayed, sense
 from plant_server.vehicle import in_domain
 from rig_support.axes import ANGLE_OF, PSI, THETA, channel_angles
@@ -214,10 +215,14 @@ def fly_lane(i: int, n: int, t_s: np.ndarray, model: LaneModel, disturbance: Lan
     modal_state, work, filter_state, modes_now = scratch.modal_state, scratch.work, scratch.filter_state, \
         scratch.modes_now
     bending, bend_start, bend_width = out.bending, out.bend_start, out.bend_width
-    c = _coefficients(model.coefficients, i)
     sv = _servo(model.servo, i)
-    d = _disturbance(dist, i)
     lane_disturbed = disturbed[i]
+    lane_modes = model.modes[i]
+    lane_schedule = model.mode_schedule[i]  # (times, modes, columns), or none
+    frame = Frame(period_s, substeps, servo_kind, sv, inertia, kinematic, _coefficients(model.coefficients, i),
+                  start_time_s[i], ScheduleTable(times, values, scheduled), lane_disturbed, _disturbance(dist, i),
+                  lane_modes, lane_schedule)
+    flex = FlexState(modal_state, modes_now, work)
     dec, rm = _row3(decay, i), _row3(rms, i)
     turbulence = (0.0, 0.0, 0.0)
     if lane_disturbed and (rm[0] != 0.0 or rm[1] != 0.0 or rm[2] != 0.0):
@@ -233,15 +238,13 @@ def fly_lane(i: int, n: int, t_s: np.ndarray, model: LaneModel, disturbance: Lan
     kp, kd, tau, on_measurement = pd[0], pd[1], pd[2], pd[3] != 0.0
     ec, rc = control.error_centers[i], control.rate_centers[i]
     limit = sv.limit_rad
-    lane_modes = model.modes[i]
-    lane_schedule = model.mode_schedule[i]  # (times, modes, columns), or none
     modal_state[:] = 0.0
     filter_state[:] = 0.0
     x = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     bend_windows = bending.shape[2]
     bend_pitch = bend_yaw = 0.0  # the last sample's sent less true angles
     attitude = (0.0, 0.0, 0.0)
-    pos = vel = acting = (0.0, 0.0, 0.0)
+    servo = ServoState((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
     ctl = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # the controllers' states (_control)
     last = (0.0, 0.0, 0.0)
     cd = sensors.countdowns[i]
@@ -290,10 +293,8 @@ def fly_lane(i: int, n: int, t_s: np.ndarray, model: LaneModel, disturbance: Lan
                 offsets[0] = 0.0
                 commands[0, 0], commands[0, 1], commands[0, 2] = answers[arrived, 0], answers[arrived, 1], \
                     answers[arrived, 2]
-        x, pos, vel, deflection, acting, limited = period(
-            x, pos, vel, acting, offsets, commands, count, k * period_s, period_s, substeps, servo_kind, sv, inertia,
-            kinematic, c, start_time_s[i], times, values, scheduled, lane_disturbed, d, turbulence, lane_modes,
-            lane_schedule, modes_now, modal_state, work)
+        x, servo, deflection, limited = period(x, servo, Arrivals(count, offsets, commands), k * period_s,
+                                               turbulence, frame, flex)
         if limited:
             rate, stop = limits_of(limited)
             rate0, rate1, rate2 = rate0 + rate[0], rate1 + rate[1], rate2 + rate[2]
