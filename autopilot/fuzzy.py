@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 from rig_support.jit import compiled, kernel
 
@@ -114,14 +114,25 @@ def rule_surface(error_centers: tuple[float, ...], rate_centers: tuple[float, ..
     return num / (m00 + m01 + m10 + m11)
 
 
+class FuzzyState(NamedTuple):
+    """One channel's fuzzy PD between samples."""
+
+    previous_error_rad: float = 0.0
+
+
+def fuzzy_primed(reference_rad: float, angle_rad: float) -> FuzzyState:
+    """The state that starts the fuzzy PD at this operating point without a derivative kick."""
+    return FuzzyState(angle_rad - reference_rad)
+
+
 @kernel
 def fuzzy_law(error_centers: tuple[float, ...], rate_centers: tuple[float, ...],
-              table: tuple[tuple[float, ...], ...], previous_error_rad: float, reference_rad: float,
-              angle_rad: float, dt_s: float) -> tuple[float, float]:
-    """(u, error): u = F(angle - reference, d/dt of that), and the next sample's state."""
+              table: tuple[tuple[float, ...], ...], state: FuzzyState, reference_rad: float,
+              angle_rad: float, dt_s: float) -> tuple[float, FuzzyState]:
+    """(u, the next sample's state): u = F(angle - reference, d/dt of that)."""
     error = angle_rad - reference_rad
-    rate = (error - previous_error_rad) / dt_s
-    return rule_surface(error_centers, rate_centers, table, error, rate), error
+    rate = (error - state.previous_error_rad) / dt_s
+    return rule_surface(error_centers, rate_centers, table, error, rate), FuzzyState(error)
 
 
 @compiled
@@ -142,15 +153,14 @@ class FuzzyPDController:
     """Fuzzy PD for one channel: u = F(angle - reference, d/dt of that).
 
     The sign convention is fact (a) above: TABLE I expects e = angle - reference.
-    `previous_error_rad` starts at 0 for the same reason as the classical PD.
+    The state starts at 0 for the same reason as the classical PD's.
     """
 
     def __init__(self, layout: MembershipLayout = MembershipLayout(),
-                 table: tuple[tuple[float, ...], ...] = TABLE_I,
-                 previous_error_rad: float = 0.0) -> None:
+                 table: tuple[tuple[float, ...], ...] = TABLE_I, state: FuzzyState = FuzzyState()) -> None:
         self.layout = layout
         self.table = table
-        self.previous_error_rad = previous_error_rad
+        self.state = state
 
     def retune(self, layout: MembershipLayout) -> None:
         """This layout from the next sample on; the state carries on (a ground station's PARAM_SET)."""
@@ -158,9 +168,9 @@ class FuzzyPDController:
 
     def prime(self, reference_rad: float, angle_rad: float) -> None:
         """Start from this operating point without a derivative kick (bumpless start)."""
-        self.previous_error_rad = angle_rad - reference_rad
+        self.state = fuzzy_primed(reference_rad, angle_rad)
 
     def __call__(self, reference_rad: float, angle_rad: float, dt_s: float) -> float:
-        u, self.previous_error_rad = fuzzy_law(self.layout.error_centers_rad, self.layout.error_rate_centers_rad_s,
-                                               self.table, self.previous_error_rad, reference_rad, angle_rad, dt_s)
+        u, self.state = fuzzy_law(self.layout.error_centers_rad, self.layout.error_rate_centers_rad_s, self.table,
+                                  self.state, reference_rad, angle_rad, dt_s)
         return u

@@ -19,8 +19,8 @@ import pytest
 numba = pytest.importorskip("numba")
 
 from autopilot.attitude import AutopilotConfig  # noqa: E402
-from autopilot.fuzzy import TABLE_I, MembershipLayout, fuzzy_law, fuzzy_surface, surface_values  # noqa: E402
-from autopilot.pd import pd_law  # noqa: E402
+from autopilot.fuzzy import TABLE_I, FuzzyState, MembershipLayout, fuzzy_law, fuzzy_surface, surface_values  # noqa: E402
+from autopilot.pd import PDState, pd_law  # noqa: E402
 from plant_server.scenario import load_scenario  # noqa: E402
 from plant_server.vehicle import coefficients_of, vehicle_rk4  # noqa: E402
 from rig_support.jit import ENV_CACHE, ENV_JIT, compiled  # noqa: E402
@@ -33,7 +33,7 @@ RNG = np.random.default_rng(20261217)
 def _pd_many(inputs: np.ndarray, out: np.ndarray) -> None:
     for i in range(inputs.shape[0]):
         r = inputs[i]
-        u, e, a, f = pd_law(r[0], r[1], r[2], r[3] > 0.5, r[4], r[5], r[6], r[7], r[8], r[9])
+        u, (e, a, f) = pd_law(r[0], r[1], r[2], r[3] > 0.5, PDState(r[4], r[5], r[6]), r[7], r[8], r[9])
         out[i, 0], out[i, 1], out[i, 2], out[i, 3] = u, e, a, f
 
 
@@ -41,7 +41,7 @@ def _pd_many(inputs: np.ndarray, out: np.ndarray) -> None:
 def _fuzzy_many(inputs: np.ndarray, ec: np.ndarray, rc: np.ndarray, table: np.ndarray, out: np.ndarray) -> None:
     for i in range(inputs.shape[0]):
         r = inputs[i]
-        u, e = fuzzy_law(ec, rc, table, r[0], r[1], r[2], r[3])
+        u, (e,) = fuzzy_law(ec, rc, table, FuzzyState(r[0]), r[1], r[2], r[3])
         out[i, 0], out[i, 1] = u, e
 
 
@@ -63,7 +63,8 @@ def test_the_pd_law_compiled_is_the_interpreted_one_bit_for_bit():
     out = np.empty((n, 4))
     _pd_many(inputs, out)
     assert _pd_many.is_compiled
-    expected = np.array([pd_law(r[0], r[1], r[2], r[3] > 0.5, r[4], r[5], r[6], r[7], r[8], r[9]) for r in inputs])
+    expected = np.array([(u, *state) for u, state in (
+        pd_law(r[0], r[1], r[2], r[3] > 0.5, PDState(r[4], r[5], r[6]), r[7], r[8], r[9]) for r in inputs)])
     assert np.array_equal(out, expected)
 
 
@@ -86,7 +87,9 @@ def test_the_fuzzy_law_compiled_is_the_interpreted_one_bit_for_bit():
     out = np.empty((n, 2))
     _fuzzy_many(inputs, np.array(lay.error_centers_rad), np.array(lay.error_rate_centers_rad_s),
                 np.array(TABLE_I, dtype=float), out)
-    expected = np.array([fuzzy_law(lay.error_centers_rad, lay.error_rate_centers_rad_s, TABLE_I, *r) for r in inputs])
+    expected = np.array([(u, *state) for u, state in (
+        fuzzy_law(lay.error_centers_rad, lay.error_rate_centers_rad_s, TABLE_I, FuzzyState(r[0]), *r[1:])
+        for r in inputs)])
     assert np.array_equal(out, expected)
 
 

@@ -22,8 +22,8 @@ from typing import NamedTuple
 import numpy as np
 
 from autopilot.filters import cascade
-from autopilot.fuzzy import fuzzy_law
-from autopilot.pd import pd_law
+from autopilot.fuzzy import FuzzyState, fuzzy_law
+from autopilot.pd import PDState, pd_law
 from logs.step_metrics import step_metric_numbers
 from plant_server.actuator import ServoNumbers, arrival_period, limits_of
 from plant_server.disturbance import AxisNumbers, Disturbances, stationary_turbulence, turbulence_step
@@ -94,22 +94,24 @@ def _filtered(m: tuple[float, ...], filtered: bool, lane_filters: np.ndarray,
 
 
 @kernel
-def _control(controller: int, kp: float, kd: float, tau: float, on_measurement: bool, ec: np.ndarray,
-             rc: np.ndarray, table: np.ndarray, s: tuple[float, ...], ref: tuple[float, float, float],
-             y: tuple[float, float, float], period_s: float) -> tuple[tuple[float, float, float], tuple[float, ...]]:
-    """The three channels' answers and the controllers' states after: s holds, per channel (pitch,
-    yaw, roll), the PD's (previous error, previous measurement, derivative filter) or the fuzzy
-    PD's previous error and two unused slots."""
-    e0, a0, f0, e1, a1, f1, e2, a2, f2 = s
+def _control(controller: int, pd: tuple[float, float, float, bool], ec: np.ndarray, rc: np.ndarray,
+             table: np.ndarray, pd_states: tuple[PDState, PDState, PDState],
+             fuzzy_states: tuple[FuzzyState, FuzzyState, FuzzyState], ref: tuple[float, float, float],
+             y: tuple[float, float, float], period_s: float) -> tuple[tuple[float, float, float],
+                                                                    tuple[PDState, PDState, PDState],
+                                                                    tuple[FuzzyState, FuzzyState, FuzzyState]]:
+    """The three channels' answers (pitch, yaw, roll) and the controllers' states after, each in
+    its law's own shape (the one in use moves; the other stays as it was)."""
     if controller == PD:
-        u0, e0, a0, f0 = pd_law(kp, kd, tau, on_measurement, e0, a0, f0, ref[0], y[0], period_s)
-        u1, e1, a1, f1 = pd_law(kp, kd, tau, on_measurement, e1, a1, f1, ref[1], y[1], period_s)
-        u2, e2, a2, f2 = pd_law(kp, kd, tau, on_measurement, e2, a2, f2, ref[2], y[2], period_s)
-    else:
-        u0, e0 = fuzzy_law(ec, rc, table, e0, ref[0], y[0], period_s)
-        u1, e1 = fuzzy_law(ec, rc, table, e1, ref[1], y[1], period_s)
-        u2, e2 = fuzzy_law(ec, rc, table, e2, ref[2], y[2], period_s)
-    return (u0, u1, u2), (e0, a0, f0, e1, a1, f1, e2, a2, f2)
+        kp, kd, tau, on_measurement = pd
+        u0, s0 = pd_law(kp, kd, tau, on_measurement, pd_states[0], ref[0], y[0], period_s)
+        u1, s1 = pd_law(kp, kd, tau, on_measurement, pd_states[1], ref[1], y[1], period_s)
+        u2, s2 = pd_law(kp, kd, tau, on_measurement, pd_states[2], ref[2], y[2], period_s)
+        return (u0, u1, u2), (s0, s1, s2), fuzzy_states
+    u0, f0 = fuzzy_law(ec, rc, table, fuzzy_states[0], ref[0], y[0], period_s)
+    u1, f1 = fuzzy_law(ec, rc, table, fuzzy_states[1], ref[1], y[1], period_s)
+    u2, f2 = fuzzy_law(ec, rc, table, fuzzy_states[2], ref[2], y[2], period_s)
+    return (u0, u1, u2), pd_states, (f0, f1, f2)
 
 
 class LaneModel(NamedTuple):
@@ -234,8 +236,8 @@ def fly_lane(i: int, n: int, t_s: np.ndarray, model: LaneModel, disturbance: Lan
     b0 = bias0[i]
     bias = (b0, b0, b0)
     ref = _row3(control.reference, i)  # pitch, yaw, roll
-    pd = control.pd_numbers[i]  # PDGains.numbers
-    kp, kd, tau, on_measurement = pd[0], pd[1], pd[2], pd[3] != 0.0
+    row = control.pd_numbers[i]  # PDGains.numbers
+    pd = (row[0], row[1], row[2], row[3] != 0.0)
     ec, rc = control.error_centers[i], control.rate_centers[i]
     limit = sv.limit_rad
     modal_state[:] = 0.0
@@ -245,7 +247,8 @@ def fly_lane(i: int, n: int, t_s: np.ndarray, model: LaneModel, disturbance: Lan
     bend_pitch = bend_yaw = 0.0  # the last sample's sent less true angles
     attitude = (0.0, 0.0, 0.0)
     servo = ServoState((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
-    ctl = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # the controllers' states (_control)
+    pd_states = (PDState(0.0, 0.0, 0.0), PDState(0.0, 0.0, 0.0), PDState(0.0, 0.0, 0.0))
+    fuzzy_states = (FuzzyState(0.0), FuzzyState(0.0), FuzzyState(0.0))
     last = (0.0, 0.0, 0.0)
     cd = sensors.countdowns[i]
     held = channel_angles(x)
@@ -255,8 +258,8 @@ def fly_lane(i: int, n: int, t_s: np.ndarray, model: LaneModel, disturbance: Lan
         m, bias, attitude = _measure(x, start_time_s[i], j, i, lane_modes, times, lane_schedule, modes_now,
                                      modal_state, sensing, bias, attitude, sensor_draws, sn, integrated, period_s,
                                      sensor_delay, measured)
-        _, ctl = _control(controller, kp, kd, tau, on_measurement, ec, rc, table, ctl, held,
-                          _filtered(m, filtered, filters[i], filter_state), period_s)
+        _, pd_states, fuzzy_states = _control(controller, pd, ec, rc, table, pd_states, fuzzy_states, held,
+                                              _filtered(m, filtered, filters[i], filter_state), period_s)
     rate0 = rate1 = rate2 = stop0 = stop1 = stop2 = 0
     top = 0.0
     for k in range(n):
@@ -272,8 +275,8 @@ def fly_lane(i: int, n: int, t_s: np.ndarray, model: LaneModel, disturbance: Lan
                 bending[i, 0, w] += (dp - bend_pitch) ** 2
                 bending[i, 1, w] += (dy - bend_yaw) ** 2
             bend_pitch, bend_yaw = dp, dy
-        u, ctl = _control(controller, kp, kd, tau, on_measurement, ec, rc, table, ctl, ref,
-                          _filtered(m, filtered, filters[i], filter_state), period_s)
+        u, pd_states, fuzzy_states = _control(controller, pd, ec, rc, table, pd_states, fuzzy_states, ref,
+                                              _filtered(m, filtered, filters[i], filter_state), period_s)
         last = (guarded(u[0], last[0], limit)[0], guarded(u[1], last[1], limit)[0],
                 guarded(u[2], last[2], limit)[0])
         answers[k, 0], answers[k, 1], answers[k, 2] = last[0], last[1], last[2]
