@@ -78,7 +78,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="recorded in the run metadata (e.g. controller=fuzzy); repeatable")
     p.add_argument("--quiet", action="store_true", help="no status lines")
     p.add_argument("--ready-file", metavar="FILE",
-                   help="create FILE once the link is open and recording, e.g. for a launcher to wait on")
+                   help="create FILE (a line 'ready') once the link is open and recording, and add a line "
+                        "'connected' once the autopilot has connected, e.g. for a launcher to wait on")
     return p
 
 
@@ -174,7 +175,9 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     if args.ready_file:
-        Path(args.ready_file).write_text("ready\n", encoding="utf-8")
+        ready_file = Path(args.ready_file)
+        ready_file.write_text("ready\n", encoding="utf-8")
+        server.on_connected = lambda: ready_file.write_text("ready\nconnected\n", encoding="utf-8")
     status = 0
     try:
         summary = server.run()

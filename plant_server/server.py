@@ -42,6 +42,7 @@ in priority, either would otherwise delay the answer past the deadline.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any, TextIO
 
@@ -171,6 +172,8 @@ class PlantServer:
         self.config = config
         self.recorder = recorder
         self.log = log
+        # Called once the autopilot has connected, the loop about to close (the CLI's ready file).
+        self.on_connected: Callable[[], None] | None = None
         self.plant = scenario.plant()
         self.period_s = self.plant.period_s
         self._period_ns = round(self.period_s * 1e9)
@@ -379,6 +382,8 @@ class PlantServer:
                                   f"on {self.link.transport}" + (f"; {heard}" if heard else ""))
             self._handle_one(0.1)
         self._event("autopilot_connected")
+        if self.on_connected is not None:
+            self.on_connected()
         self._send_announcements()
 
     # -- stepping ----------------------------------------------------------------------

@@ -151,6 +151,24 @@ def _step_records(path):
         return [json.loads(m.data) for _, _, m in make_reader(f).iter_messages(topics=["/plant/step"])]
 
 
+def test_the_ready_file_says_ready_then_connected(procs, tmp_path, free_udp_port):
+    """A launcher's two signals: 'ready' once the plant listens, 'connected' only once an autopilot
+    has connected (the faults campaign waits on it before it kills either process)."""
+    from hil.rig.processes import wait_until_connected, wait_until_ready
+
+    ready = tmp_path / "ready"
+    plant = spawn(procs, "plant_server.cli", "--mavlink", f"udpin:127.0.0.1:{free_udp_port}", "--mode", "lockstep",
+                  "--duration-s", "0.2", "--quiet", "--ready-file", str(ready), stderr=subprocess.PIPE, text=True)
+    assert wait_until_ready(plant, ready, 60)
+    assert ready.read_text().splitlines() == ["ready"]
+    assert not wait_until_connected(plant, ready, 0.5)  # no autopilot yet
+    spawn(procs, "autopilot.cli", "--mavlink", f"udpout:127.0.0.1:{free_udp_port}", "--quiet")
+    assert wait_until_connected(plant, ready, 60)
+    assert ready.read_text().splitlines() == ["ready", "connected"]
+    _, err = plant.communicate(timeout=60)
+    assert plant.returncode == 0, err
+
+
 def test_autopilot_killed_then_restarted_failsafe_and_recovery(procs, tmp_path, free_udp_port):
     stale_after = 5
     # 9 s: the restarted autopilot's start-up (1-1.5 s here under load) must leave most of the

@@ -56,6 +56,18 @@ def wait_until_ready(proc: subprocess.Popen, ready_file: Path, timeout_s: float 
     return True
 
 
+def wait_until_connected(proc: subprocess.Popen, ready_file: Path, timeout_s: float = 60.0) -> bool:
+    """Wait for a plant-server started with --ready-file to say the autopilot connected (so what
+    is done next to either process is done to a closed loop, not to one still starting); False if
+    it exited or the timeout passed first."""
+    deadline = time.monotonic() + timeout_s
+    while not (ready_file.exists() and "connected" in ready_file.read_text(encoding="utf-8")):
+        if proc.poll() is not None or time.monotonic() > deadline:
+            return False
+        time.sleep(0.02)
+    return True
+
+
 def stop(proc: subprocess.Popen, grace_s: float = 5.0) -> int:
     """SIGTERM, wait up to grace_s, then SIGKILL; returns the exit status."""
     if proc.poll() is None:

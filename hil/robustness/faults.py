@@ -19,7 +19,15 @@ from typing import Any
 
 import numpy as np
 
-from hil.rig.processes import free_udp_port, python_module, session_signing_env, start, stop, wait_until_ready
+from hil.rig.processes import (
+    free_udp_port,
+    python_module,
+    session_signing_env,
+    start,
+    stop,
+    wait_until_connected,
+    wait_until_ready,
+)
 from logs.loop_metrics import latencies_ns, run_results
 from logs.recording import read_recording
 from logs.tables import format_table
@@ -75,6 +83,9 @@ def run_case(case: FaultCase, rec: Path, rate_hz: float, duration_s: float, stal
     wait_until_ready(plant, ready)
     procs = [start(ap_argv, env)]
     try:
+        if case.process is not None and not wait_until_connected(plant, ready):
+            stop(plant)
+            raise RuntimeError(f"{case.name}: the plant saw no autopilot connect, so there is nothing to kill")
         if case.process == "kill-autopilot":
             time.sleep(1.5)
             procs[0].send_signal(signal.SIGKILL)
