@@ -4,6 +4,7 @@ plant's own piecewise integration for the fractional delay, and the nonlinear si
 
 from __future__ import annotations
 
+import json
 import math
 import subprocess
 import sys
@@ -174,7 +175,8 @@ def test_the_rig_confirms_the_delay_margin_within_a_period(tmp_path):
                                                                                   ("lockstep", True)]
     assert [r["mode"] for r in runs] == ["lockstep", "lockstep", "realtime", "realtime"]
     assert all(r["expected_from"] == "re-flight" for r in runs)
-    assert all(r["agrees"] for r in runs), runs
+    # Each row whole (a repr of the list is cut short), so a disagreement shows both sigmas.
+    assert all(r["agrees"] for r in runs), "\n".join(json.dumps(r) for r in runs)
     # Not asserted (timing): in realtime the delay flown is the fault's plus the loop's own.
     print("\nrig runs:", [(r["mode"], round(r["delay_asked_ms"], 3), r["actuation_delay_p50_ms"],
                            round(r["sigma_per_s"], 3), r["reflown_sigma_per_s"], round(r["model_sigma_per_s"], 3))
