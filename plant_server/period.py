@@ -60,7 +60,9 @@ class Frame(NamedTuple):
 
 class ServoState(NamedTuple):
     """What the servos carry from one period to the next (an ideal servo's position is its
-    deflection; its velocity stays 0)."""
+    deflection; its velocity stays 0). `period` takes one, or a plain tuple of its fields, and
+    returns a plain tuple of them: numba boxes a named tuple for Python by calling its class,
+    which cost the plant 2.2 us a period (measured), so the plant passes back the tuple it got."""
 
     position_rad: Command
     velocity_rad_s: Command
@@ -69,7 +71,8 @@ class ServoState(NamedTuple):
 
 class Arrivals(NamedTuple):
     """The commands that take effect in a period: the first `count` rows, at their offsets
-    (ascending; clipped into the period)."""
+    (ascending; clipped into the period). A plain tuple of its fields will do (the plant builds
+    one each period, for less than a named tuple costs)."""
 
     count: int
     offsets_s: np.ndarray
@@ -242,15 +245,15 @@ def fly_piece(x: State, pos: Command, vel: Command, cmd: Command, t_s: float, le
 
 @kernel
 def period(x: State, servo: ServoState, arrivals: Arrivals, t_s: float, turbulence: tuple[float, float, float],
-           frame: Frame, flex: FlexState) -> tuple[State, ServoState, Command, int]:
+           frame: Frame, flex: FlexState) -> tuple[State, tuple[Command, Command, Command], Command, int]:
     """Fly [t, t + T) with the arrivals taking effect at their offsets (before the first, the
     command already acting) and the structure's states advancing in place.
 
-    Returns (state, the servos' state at the end, the deflection at the end, the limited mask).
-    An ideal servo's position is its deflection."""
+    Returns (state, the servos' state at the end as a tuple of ServoState's fields, the
+    deflection at the end, the limited mask). An ideal servo's position is its deflection."""
     period_s = frame.period_s
-    pos, vel, cmd = servo.position_rad, servo.velocity_rad_s, servo.acting
-    offsets, commands, n_commands = arrivals.offsets_s, arrivals.commands, arrivals.count
+    pos, vel, cmd = servo  # (a ServoState's fields)
+    n_commands, offsets, commands = arrivals  # (an Arrivals' fields)
     start = 0.0
     limited = 0
     for j in range(n_commands + 1):
@@ -262,7 +265,7 @@ def period(x: State, servo: ServoState, arrivals: Arrivals, t_s: float, turbulen
         if j < n_commands:
             cmd = (float(commands[j, 0]), float(commands[j, 1]), float(commands[j, 2]))
     deflection = pos if frame.servo_kind == IDEAL else achieved(pos, frame.servo.limit_rad)
-    return x, ServoState(pos, vel, cmd), deflection, limited
+    return x, (pos, vel, cmd), deflection, limited
 
 
 fly_period = compiled(period)

@@ -25,7 +25,7 @@ import numpy as np
 from plant_server.actuator import ActuatorConfig, Servos, SwingLimiter
 from plant_server.disturbance import NO_DISTURBANCE, Disturbance, DisturbanceConfig
 from plant_server.flex import NO_MODE_SCHEDULE, NO_STRUCTURE, Structure, modes_at, sensed
-from plant_server.period import Arrivals, FlexState, Frame, ServoState, fly_period
+from plant_server.period import FlexState, Frame, fly_period
 from plant_server.schedule import NO_SCHEDULE, CoefficientSchedule
 from plant_server.sensors import SensorConfig, Sensors
 from plant_server.vehicle import (
@@ -118,8 +118,10 @@ class Plant:
         sv = self.servos
         dist = self._disturbance
         turbulence = (0.0, 0.0, 0.0) if dist is None else dist.turbulence
-        return (state, ServoState(sv.position_rad, sv.velocity_rad_s, self._acting),
-                Arrivals(n_commands, self._offsets, self._commands), t_s, turbulence, self._frame, self._flex)
+        # The servos' state and the arrivals as plain tuples of ServoState's and Arrivals' fields
+        # (plant_server/period.py: cheaper than named ones, each period).
+        return (state, (sv.position_rad, sv.velocity_rad_s, self._acting), (n_commands, self._offsets, self._commands),
+                t_s, turbulence, self._frame, self._flex)
 
     @property
     def time_s(self) -> float:

@@ -296,8 +296,9 @@ def fly_lane(i: int, n: int, t_s: np.ndarray, model: LaneModel, disturbance: Lan
                 offsets[0] = 0.0
                 commands[0, 0], commands[0, 1], commands[0, 2] = answers[arrived, 0], answers[arrived, 1], \
                     answers[arrived, 2]
-        x, servo, deflection, limited = period(x, servo, Arrivals(count, offsets, commands), k * period_s,
-                                               turbulence, frame, flex)
+        x, (position, velocity, acting), deflection, limited = period(
+            x, servo, Arrivals(count, offsets, commands), k * period_s, turbulence, frame, flex)
+        servo = ServoState(position, velocity, acting)
         if limited:
             rate, stop = limits_of(limited)
             rate0, rate1, rate2 = rate0 + rate[0], rate1 + rate[1], rate2 + rate[2]
