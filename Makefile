@@ -31,13 +31,13 @@ rehearse: $(STAMP)
 
 # The tests that measure no time run on every core first (tests/conftest.py: PARALLEL_MODULES),
 # then the rest one at a time, with the vcan and two-host tests beside them (tools/alongside:
-# their output follows; on a machine busy with other work, after them), in a VM of one CPU where
+# their output follows; on a machine busy with other work, after them and at a raised priority), in a VM of one CPU where
 # there is no vcan0; `pytest` alone runs them all one at a time. (`make`, not $(MAKE), in that line: make -n would run a line that holds $(MAKE).)
 test: $(STAMP)
 	$(BIN)/ruff check .
 	@$(MAKE) --no-print-directory c-autopilot
 	$(BIN)/pytest -m parallel -n auto --dist loadfile
-	@tools/alongside --when-idle 60 "HIL_VCAN_VM_CPUS=1 make --no-print-directory test-vcan" $(BIN)/pytest -m "not parallel"
+	@tools/alongside --when-idle 60 --busy-nice -10 "HIL_VCAN_VM_CPUS=1 make --no-print-directory test-vcan" $(BIN)/pytest -m "not parallel"
 
 # The C reference autopilot (examples/c-autopilot): the MAVLink C library and its tables generated
 # from the pinned pymavlink and the Python autopilot, built with the system C compiler.
