@@ -31,8 +31,8 @@ rehearse: $(STAMP)
 
 # The tests that measure no time run on every core first (tests/conftest.py: PARALLEL_MODULES),
 # then the rest one at a time, with the vcan and two-host tests beside them (tools/alongside:
-# their output follows; on a machine busy with other work, after them and at a raised priority), in a VM of one CPU where
-# there is no vcan0; `pytest` alone runs them all one at a time. (`make`, not $(MAKE), in that line: make -n would run a line that holds $(MAKE).)
+# their output follows; on a machine busy with other work, after them and at a raised priority),
+# in a VM of one CPU where there is no vcan0; `pytest` alone runs them all one at a time. (`make`, not $(MAKE), in that line: make -n would run a line that holds $(MAKE).)
 test: $(STAMP)
 	$(BIN)/ruff check .
 	@$(MAKE) --no-print-directory c-autopilot

@@ -236,8 +236,8 @@ def arrival_period(k: int, delay_periods: int) -> int:
 
 @dataclass
 class Servos:
-    """The three channels' servo states, the transport delay's queue, and what limited them:
-    the shell around the kernels above (plant_server/period.py flies them)."""
+    """The three channels' servo states, the transport delay's arrivals (a ring of periods), and
+    what limited them: the shell around the kernels above (plant_server/period.py flies them)."""
 
     config: ActuatorConfig
     position_rad: Command = (0.0, 0.0, 0.0)

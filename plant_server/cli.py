@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import signal
 import sys
 from dataclasses import replace
@@ -97,6 +98,18 @@ def multisine(text: str) -> tuple[tuple[float, float, float], ...]:
     return tuple((w, a, -math.pi * i * (i - 1) / n) for i, w in enumerate(ws, start=1))
 
 
+
+def _write_whole(path: Path, text: str) -> None:
+    """Replace `path` with `text` at once (a reader never sees it empty or half written); a file
+    that cannot be written is said, and the run goes on."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}")
+    try:
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, path)
+    except OSError as exc:
+        print(f"plant-server: cannot write the ready file {path}: {exc.strerror or exc}", file=sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
@@ -176,8 +189,8 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     if args.ready_file:
         ready_file = Path(args.ready_file)
-        ready_file.write_text("ready\n", encoding="utf-8")
-        server.on_connected = lambda: ready_file.write_text("ready\nconnected\n", encoding="utf-8")
+        _write_whole(ready_file, "ready\n")
+        server.on_connected = lambda: _write_whole(ready_file, "ready\nconnected\n")
     status = 0
     try:
         summary = server.run()

@@ -169,7 +169,6 @@ def _rk4_flexible(t: float, x: State, pos: Command, vel: Command, cmd: Command, 
     c1 = coefficients_at(t + h, frame)
     k1, k2, k3, k4, qs = work[0], work[1], work[2], work[3], work[4]
     flight_s = frame.start_time_s + t  # the schedule's clock at the step's start
-    # (a kernel built without reference counts returns only arrays it was passed, so not a field)
     modes, times, schedule, now = frame.modes, frame.schedule.time_s, frame.mode_schedule, flex.modes_now
     x1, p1, v1, f1 = flex_stage(t, x, pos, vel, cmd, frame, c0, turbulence,
                                 modes_at(flight_s, modes, times, schedule, now), q, k1)

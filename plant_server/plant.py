@@ -11,7 +11,8 @@ period at a time, so what is tested offline is what runs against the autopilot.
 
 The period itself is one kernel (plant_server/period.py) that the batch engine's lanes fly
 too; this class is its shell: the guard against non-finite commands, the transport delay's
-queue, the counts of limited periods, the sensors' and turbulence's random numbers.
+arrivals (a ring of periods), the counts of limited periods, the sensors' and turbulence's
+random numbers.
 """
 
 from __future__ import annotations
@@ -68,7 +69,7 @@ class Plant:
         self.period_s = 1.0 / self.rate_hz
         self.applied: Command = (0.0, 0.0, 0.0)  # achieved deflection at the end of the last period
         self.commanded: Command = (0.0, 0.0, 0.0)  # the command in effect at the end of the last period
-        self._acting: Command = (0.0, 0.0, 0.0)  # after the guard and the delay queue: what the servo follows
+        self._acting: Command = (0.0, 0.0, 0.0)  # after the guard and the transport delay: what the servo follows
         self.paper = is_paper(self.actuator, self.disturbance, self.schedule)
         self.servos = Servos(self.actuator)
         self._finite = SwingLimiter(math.inf)  # the general path's guard against NaN and inf

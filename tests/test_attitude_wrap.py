@@ -38,12 +38,12 @@ def test_the_wire_carries_a_pitch_past_pi_a_turn_away():
     assert angles_as_carried("can", 0.0, 0.0, 3.2)[2] == pytest.approx(3.2 - 2 * math.pi, abs=1e-12)
     assert angles_as_carried("memory", 0.0, 0.0, 3.2)[2] == 3.2
     assert angles_as_carried(None, 0.0, 0.0, 3.2)[2] == 3.2  # a recording that does not say: as recorded
+    assert attitude_leaves_the_wire("mavlink", 0.0, 0.0, 3.2) and not attitude_leaves_the_wire("mavlink", 0.1, 0.2, 3.1)
+    assert attitude_leaves_the_wire("mavlink", 0.0, 1.6, 0.0) and not attitude_leaves_the_wire("can", 0.0, 1.6, 0.0)
 
 
 def test_a_recording_that_names_no_transport_is_judged_at_the_looser_float_tolerance():
     assert replay_tolerance_rad(None) == replay_tolerance_rad("mavlink") > replay_tolerance_rad("memory")
-    assert attitude_leaves_the_wire("mavlink", 0.0, 0.0, 3.2) and not attitude_leaves_the_wire("mavlink", 0.1, 0.2, 3.1)
-    assert attitude_leaves_the_wire("mavlink", 0.0, 1.6, 0.0) and not attitude_leaves_the_wire("can", 0.0, 1.6, 0.0)
 
 
 def test_the_issue_run_is_the_wrap_a_kick_held_six_periods_ends_a_turn_away():

@@ -79,21 +79,27 @@ def run_case(case: FaultCase, rec: Path, rate_hz: float, duration_s: float, stal
     ap_argv = python_module("autopilot.cli", [
         "--mavlink", f"udpout:127.0.0.1:{port}", "--quiet", "--max-runtime-s", str(duration_s * 10 + 60),
         *[a for f in case.autopilot_faults for a in ("--fault", f)]])
+    ready.unlink(missing_ok=True)  # an earlier run's in the same --out would say 'connected' at once
     plant = start(plant_argv, env)
     wait_until_ready(plant, ready)
     procs = [start(ap_argv, env)]
     try:
         if case.process is not None and not wait_until_connected(plant, ready):
+            exited = plant.poll()
             stop(plant)
-            raise RuntimeError(f"{case.name}: the plant saw no autopilot connect, so there is nothing to kill")
+            raise RuntimeError(f"{case.name}: " + (f"the plant exited ({exited}) before an autopilot connected"
+                                                   if exited is not None else "the plant saw no autopilot connect")
+                               + ", so there was nothing to kill")
+        # One second into the loop (its countdown), as a second and a half from the autopilot's
+        # start was on an idle machine before the campaign waited for the connection.
         if case.process == "kill-autopilot":
-            time.sleep(1.5)
+            time.sleep(1.0)
             procs[0].send_signal(signal.SIGKILL)
             procs[0].wait(10)
             time.sleep(0.5)
             procs.append(start(ap_argv, env))
         elif case.process == "kill-plant":
-            time.sleep(1.5)
+            time.sleep(1.0)
             plant.send_signal(signal.SIGKILL)
         plant.wait(duration_s * 10 + 60)
     except subprocess.TimeoutExpired:
