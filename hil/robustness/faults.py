@@ -2,7 +2,7 @@
 (realtime, MAVLink on 127.0.0.1), judged from its recording.
 
 Per fault: what detected it, how many periods until the failsafe engaged (counted from the
-last fresh command), how long after traffic returned the loop recovered, whether anything
+newest state a command answered, as the watchdog counts), how long after traffic returned the loop recovered, whether anything
 the plant saw is missing from its recording (must be 0), and the effect on the step metrics.
 """
 
@@ -138,8 +138,12 @@ def judge(case: FaultCase, rec: Path, plant_summary: dict | None, plant_status: 
     if failsafe.any():
         first = int(np.argmax(failsafe))
         seqs, cmd_seq = st["seq"], st["command_seq"]
-        fresh = np.nonzero((cmd_seq == seqs)[:first])[0]  # steps applying the answer to their own state
-        engaged_after = int(first - fresh[-1]) if fresh.size else None
+        # From the newest state answered before it, as the watchdog counts (stale when a step is
+        # more than stale_after past the state its command answers): not from the last step whose
+        # command answered its own state, which a loaded machine's one-period-late answers never
+        # give (the hog run of d9a0962 found none, and the bound could not be checked).
+        answered = cmd_seq[:first][cmd_seq[:first] >= 0]
+        engaged_after = int(seqs[first] - answered.max()) if answered.size else None
         cleared = [e["log_time"] for e in run.events if e["kind"] == "failsafe_cleared"]
         returned = c["rx_ns"][c["state_seq"] >= seqs[first]] if len(c["state_seq"]) else np.empty(0)
         back_ns = int(returned.min()) if returned.size else None
