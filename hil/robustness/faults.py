@@ -2,8 +2,9 @@
 (realtime, MAVLink on 127.0.0.1), judged from its recording.
 
 Per fault: what detected it, how many periods until the failsafe engaged (counted from the
-newest state a command answered, as the watchdog counts), how long after traffic returned the loop recovered, whether anything
-the plant saw is missing from its recording (must be 0), and the effect on the step metrics.
+newest state a command answered, as the watchdog counts), how long after traffic returned the
+loop recovered, whether anything the plant saw is missing from its recording (must be 0), and
+the effect on the step metrics.
 """
 
 from __future__ import annotations
