@@ -98,7 +98,6 @@ def multisine(text: str) -> tuple[tuple[float, float, float], ...]:
     return tuple((w, a, -math.pi * i * (i - 1) / n) for i, w in enumerate(ws, start=1))
 
 
-
 def _write_whole(path: Path, text: str) -> None:
     """Replace `path` with `text` at once (a reader never sees it empty or half written); a file
     that cannot be written is said, and the run goes on."""

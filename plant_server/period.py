@@ -62,7 +62,8 @@ class ServoState(NamedTuple):
     """What the servos carry from one period to the next (an ideal servo's position is its
     deflection; its velocity stays 0). `period` takes one, or a plain tuple of its fields, and
     returns a plain tuple of them: numba boxes a named tuple for Python by calling its class,
-    which cost the plant 2.2 us a period (measured), so the plant passes back the tuple it got."""
+    which cost the plant 2.2 us a period (measured), so the plant's calls pass and take plain
+    tuples."""
 
     position_rad: Command
     velocity_rad_s: Command

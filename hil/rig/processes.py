@@ -9,7 +9,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 from protocols.mavlink_signing import KEY_ENV
@@ -45,27 +45,30 @@ def session_signing_env(signing: bool) -> dict[str, str]:
     return {KEY_ENV: secrets.token_hex(32)} if signing else {}
 
 
-def wait_until_ready(proc: subprocess.Popen, ready_file: Path, timeout_s: float = 60.0) -> bool:
-    """Wait for a plant-server started with --ready-file to say it listens; False if it
-    exited or the timeout passed first."""
+def _wait_for(proc: subprocess.Popen, ready_file: Path, said: Callable[[Path], bool], timeout_s: float) -> bool:
+    """Poll a plant-server's --ready-file until `said` holds; False if it exited or the timeout
+    passed first."""
     deadline = time.monotonic() + timeout_s
-    while not ready_file.exists():
+    while not said(ready_file):
         if proc.poll() is not None or time.monotonic() > deadline:
             return False
         time.sleep(0.02)
     return True
+
+
+def wait_until_ready(proc: subprocess.Popen, ready_file: Path, timeout_s: float = 60.0) -> bool:
+    """Wait for a plant-server started with --ready-file to say it listens; False if it
+    exited or the timeout passed first."""
+    return _wait_for(proc, ready_file, Path.exists, timeout_s)
 
 
 def wait_until_connected(proc: subprocess.Popen, ready_file: Path, timeout_s: float = 60.0) -> bool:
     """Wait for a plant-server started with --ready-file to say the autopilot connected (so what
     is done next to either process is done to a closed loop, not to one still starting); False if
-    it exited or the timeout passed first."""
-    deadline = time.monotonic() + timeout_s
-    while not (ready_file.exists() and "connected" in ready_file.read_text(encoding="utf-8")):
-        if proc.poll() is not None or time.monotonic() > deadline:
-            return False
-        time.sleep(0.02)
-    return True
+    it exited or the timeout passed first. (The plant replaces the file whole: once it exists, it
+    stays.)"""
+    return _wait_for(proc, ready_file, lambda f: f.exists() and "connected" in f.read_text(encoding="utf-8"),
+                     timeout_s)
 
 
 def stop(proc: subprocess.Popen, grace_s: float = 5.0) -> int:
