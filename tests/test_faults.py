@@ -127,12 +127,14 @@ def test_detection_mechanisms(campaign):
 def test_failsafe_within_the_bound_and_recovery(campaign):
     stale_after = 5
     for name in ("command path: stall 0.5 s", "state path: stall 0.5 s", "autopilot killed, restarted"):
-        row = campaign[name]
-        assert row["failsafe_engaged_after_periods"] <= stale_after + 1, name
-        assert row["recovered"] is True, name
+        row = campaign[name]  # whole in each message: a row that fails says how it went
+        assert row["failsafe_engaged_after_periods"] <= stale_after + 1, row
+        assert row["recovered"] is True, row
         # Recovery is on the next step (4 ms); a quarter second only a defect (recovering on a
         # later watchdog cycle, or never) or an extreme stall of this 2-core machine exceeds.
-        assert row["recovered_after_s"] is not None and row["recovered_after_s"] < 0.25, name
+        assert row["recovered_after_s"] is not None and row["recovered_after_s"] < 0.25, row
+    restarted = campaign["autopilot killed, restarted"]["restarted_autopilot"]
+    assert restarted["status"] == 0 and restarted["answered"] > 0, restarted
 
 
 @pytest.mark.timeout(600)

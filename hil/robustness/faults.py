@@ -33,6 +33,16 @@ from logs.loop_metrics import latencies_ns, run_results
 from logs.recording import read_recording
 from logs.tables import format_table
 from logs.topics import RAW_RX_TOPIC, RAW_TX_TOPIC
+from plant_server.scenario import countdown_periods
+
+# A process is killed this far into the flight, past T-0: killed in the countdown, the watchdog
+# would count from a countdown answer, and the failsafe's periods would not be the fault's.
+KILL_INTO_FLIGHT_S = 0.25
+# The restarted autopilot's run is this much longer: a new process's start-up (imports, binding,
+# the plant's announcements) takes ~0.3 s idle here and several times that on a loaded machine
+# (its first answer came 0.32 s after its start idle, 0.35-0.41 s beside tools/cpu-hog; a
+# 4 s run left about 3.3 s for it, and a fresh-clone CI of 574a6f2 ended one in failsafe).
+RESTART_ALLOWANCE_S = 4.0
 
 
 @dataclass(frozen=True)
@@ -41,6 +51,9 @@ class FaultCase:
     plant_faults: tuple[str, ...] = ()
     autopilot_faults: tuple[str, ...] = ()
     process: str | None = None  # "kill-autopilot" (killed, restarted) or "kill-plant"
+
+    def duration_s(self, base_s: float) -> float:
+        return base_s + (RESTART_ALLOWANCE_S if self.process == "kill-autopilot" else 0.0)
 
 
 def cases(quick: bool) -> list[FaultCase]:
@@ -72,6 +85,8 @@ def run_case(case: FaultCase, rec: Path, rate_hz: float, duration_s: float, stal
     env = session_signing_env(signing)
     summary = rec.with_suffix(".plant.json")
     ready = rec.with_suffix(".ready")
+    restart_summary = rec.with_suffix(".restarted-autopilot.json")
+    restarted_ns: int | None = None
     plant_argv = python_module("plant_server.cli", [
         "--mavlink", f"udpin:127.0.0.1:{port}", "--mode", "realtime", "--rate-hz", str(rate_hz),
         "--duration-s", str(duration_s), "--record", str(rec), "--summary-json", str(summary),
@@ -91,16 +106,18 @@ def run_case(case: FaultCase, rec: Path, rate_hz: float, duration_s: float, stal
             raise RuntimeError(f"{case.name}: " + (f"the plant exited ({exited}) before an autopilot connected"
                                                    if exited is not None else "the plant saw no autopilot connect")
                                + ", so there was nothing to kill")
-        # One second into the loop (its countdown), as a second and a half from the autopilot's
-        # start was on an idle machine before the campaign waited for the connection.
+        # The countdown is paced from the connection, so this is at least KILL_INTO_FLIGHT_S past
+        # T-0 (seeing the ready file late only makes it later).
+        if case.process is not None:
+            time.sleep(countdown_periods(None, "realtime", rate_hz) / rate_hz + KILL_INTO_FLIGHT_S)
         if case.process == "kill-autopilot":
-            time.sleep(1.0)
             procs[0].send_signal(signal.SIGKILL)
             procs[0].wait(10)
             time.sleep(0.5)
-            procs.append(start(ap_argv, env))
+            restart_summary.unlink(missing_ok=True)
+            restarted_ns = time.monotonic_ns()  # the clock the plant stamps its receptions with
+            procs.append(start([*ap_argv, "--summary-json", str(restart_summary)], env))
         elif case.process == "kill-plant":
-            time.sleep(1.0)
             plant.send_signal(signal.SIGKILL)
         plant.wait(duration_s * 10 + 60)
     except subprocess.TimeoutExpired:
@@ -115,7 +132,22 @@ def run_case(case: FaultCase, rec: Path, rate_hz: float, duration_s: float, stal
     while case.process == "kill-plant" and time.monotonic() < deadline and not read_recording(rec).complete:
         time.sleep(0.2)  # the recorder process finishes the file once the plant's pipe closes
     plant_summary = json.loads(summary.read_text()) if summary.exists() else None
-    return judge(case, rec, plant_summary, plant.returncode)
+    row = judge(case, rec, plant_summary, plant.returncode)
+    if restarted_ns is not None:
+        row["restarted_autopilot"] = restart_report(procs[-1], restart_summary, rec, restarted_ns)
+    return row
+
+
+def restart_report(proc: subprocess.Popen, summary: Path, rec: Path, started_ns: int) -> dict[str, Any]:
+    """How the restarted autopilot fared, so a row that did not recover says whether it came up
+    late, answered nothing, or died."""
+    doc = json.loads(summary.read_text()) if summary.exists() else {}
+    rx_ns = read_recording(rec).commands.get("rx_ns", np.empty(0, np.int64))
+    after = rx_ns[rx_ns >= started_ns]
+    return {"status": proc.returncode, "outcome": doc.get("outcome"), "answered": doc.get("answered"),
+            # From its process's start to the plant's first command from it: imports, binding and
+            # the plant's announcements, which load stretches (None: none came).
+            "first_answer_after_s": round(int(after.min() - started_ns) / 1e9, 3) if after.size else None}
 
 
 def judge(case: FaultCase, rec: Path, plant_summary: dict | None, plant_status: int) -> dict:
@@ -142,9 +174,9 @@ def judge(case: FaultCase, rec: Path, plant_summary: dict | None, plant_status: 
         # From the newest state answered before it, as the watchdog counts (stale when a step is
         # more than stale_after past the state its command answers): not from the last step whose
         # command answered its own state, which a loaded machine's one-period-late answers never
-        # give (the hog run of d9a0962 found none, and the bound could not be checked).
-        answered = cmd_seq[:first][cmd_seq[:first] >= 0]
-        engaged_after = int(seqs[first] - answered.max()) if answered.size else None
+        # give. A step's -1 is "no command yet", which the watchdog counts as answering state -1;
+        # a command still in effect from the countdown answers a negative state.
+        engaged_after = int(seqs[first] - (cmd_seq[:first].max() if first else -1))
         cleared = [e["log_time"] for e in run.events if e["kind"] == "failsafe_cleared"]
         returned = c["rx_ns"][c["state_seq"] >= seqs[first]] if len(c["state_seq"]) else np.empty(0)
         back_ns = int(returned.min()) if returned.size else None
@@ -172,7 +204,10 @@ def judge(case: FaultCase, rec: Path, plant_summary: dict | None, plant_status: 
         "process": case.process, "plant_status": plant_status, "recording_complete": run.complete,
         "detected_by": detection, "failsafe_engaged_after_periods": engaged_after,
         "failsafe_steps": int(failsafe.sum()), "recovered_after_s": recovered_s,
-        "recovered": bool(failsafe.any() and not failsafe[-1]) if failsafe.any() else None,
+        # The failsafe the fault engaged was cleared once commands came back. Not "off at the end":
+        # a stall of this machine's in the last periods can engage it again there, a second
+        # engagement that detected_by counts and that is not this fault's.
+        "recovered": recovered_s is not None if failsafe.any() else None,
         "lost_in_recording": lost_in_recording,
         "latency_min_us": float(latencies_ns(run).min()) / 1e3 if loop["latency"]["samples"] else None,
         "latency_p50_us": loop["latency"]["p50_us"], "latency_max_us": loop["latency"]["max_us"],
@@ -193,7 +228,6 @@ def not_clean(rows: list[dict[str, Any]]) -> list[str]:
 
 def run_campaign(quick: bool = False, out_dir: str | None = None, progress: Any = None,
                  signing: bool = True) -> list[dict[str, Any]]:
-    # The restarted autopilot needs ~1 s to come up; shorter runs could end before it does.
     rate, duration = (200.0, 4.0) if quick else (250.0, 4.0)
     rows = []
     with tempfile.TemporaryDirectory(prefix="hil-faults-") as tmp:
@@ -203,7 +237,7 @@ def run_campaign(quick: bool = False, out_dir: str | None = None, progress: Any 
         for i, case in enumerate(todo):
             if progress:
                 progress(i, len(todo), case.name)
-            rows.append(run_case(case, base / f"fault-{i:02d}.mcap", rate, duration, 5, signing))
+            rows.append(run_case(case, base / f"fault-{i:02d}.mcap", rate, case.duration_s(duration), 5, signing))
         if progress:
             progress(len(todo), len(todo), "done")
     baseline = rows[0]["pitch"]
