@@ -32,12 +32,13 @@ rehearse: $(STAMP)
 # The tests that measure no time run on every core first (tests/conftest.py: PARALLEL_MODULES),
 # then the rest one at a time, with the vcan and two-host tests beside them (tools/alongside:
 # their output follows; on a machine busy with other work, after them and at a raised priority),
-# in a VM of one CPU where there is no vcan0; `pytest` alone runs them all one at a time. (`make`, not $(MAKE), in that line: make -n would run a line that holds $(MAKE).)
+# in a VM of one CPU where there is no vcan0; `pytest` alone runs them all one at a time. Each
+# half prints its slowest tests (--durations), so a CI run near its time limit says where it went. (`make`, not $(MAKE), in that line: make -n would run a line that holds $(MAKE).)
 test: $(STAMP)
 	$(BIN)/ruff check .
 	@$(MAKE) --no-print-directory c-autopilot
-	$(BIN)/pytest -m parallel -n auto --dist loadfile
-	@tools/alongside --when-idle 60 --busy-nice -10 "HIL_VCAN_VM_CPUS=1 make --no-print-directory test-vcan" $(BIN)/pytest -m "not parallel"
+	$(BIN)/pytest -m parallel -n auto --dist loadfile --durations=15
+	@tools/alongside --when-idle 60 --busy-nice -10 "HIL_VCAN_VM_CPUS=1 make --no-print-directory test-vcan" $(BIN)/pytest -m "not parallel" --durations=25
 
 # The C reference autopilot (examples/c-autopilot): the MAVLink C library and its tables generated
 # from the pinned pymavlink and the Python autopilot, built with the system C compiler.
