@@ -10,7 +10,6 @@ flown as the plant flies it: the vehicle held, every state answered, no answer a
 
 from __future__ import annotations
 
-from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,6 +22,7 @@ from logs.schemas import StepRecord, actuation, step_document, true_state_docume
 from logs.step_metrics import StepMetrics, step_metrics
 from logs.structure_growth import growth_rate_per_s
 from logs.topics import STEP_TOPIC, TRUE_STATE_TOPIC
+from plant_server.actuator import arrival_period
 from plant_server.command_timing import ModelledTiming, timed
 from plant_server.scenario import Scenario
 from protocols.link import WireRecord
@@ -80,7 +80,9 @@ def simulate(scenario: Scenario, config: AutopilotConfig, delay_steps: int = 0) 
     """Run the scenario for its duration at its control rate.
 
     `delay_steps` > 0 applies each command that many periods after the state it
-    answers (zero command before), to show what a late command does to the loop.
+    answers (zero command before), to show what a late command does to the loop. It is a
+    study's delay, not the actuator's (`[actuator] delay_periods`, which takes the plant off the
+    paper's ideal path), but picked by the same rule (`arrival_period`).
     """
     plant = scenario.plant()
     autopilot = AttitudeAutopilot(config, scenario.rate_hz)
@@ -94,7 +96,7 @@ def simulate(scenario: Scenario, config: AutopilotConfig, delay_steps: int = 0) 
     position_limited: list[list[bool]] = []
     dt = plant.period_s
     limit = scenario.swing_limit_rad
-    pending: deque[tuple[float, float, float]] = deque([(0.0, 0.0, 0.0)] * delay_steps)
+    answers: list[tuple[float, float, float]] = []  # by the period whose state each answers
     timing = ModelledTiming(scenario.command_delay, dt) if scenario.command_delay.active else None
     actuations: list[tuple[tuple[float, int], ...]] = []
     s0 = plant.state
@@ -107,8 +109,9 @@ def simulate(scenario: Scenario, config: AutopilotConfig, delay_steps: int = 0) 
         states.append(plant.state)
         m = plant.measure()
         measured.append(m)
-        pending.append(autopilot(ref, channel_angles(m), dt))
-        u = pending.popleft()
+        answers.append(autopilot(ref, channel_angles(m), dt))
+        j = arrival_period(k, delay_steps)
+        u = answers[j] if j >= 0 else (0.0, 0.0, 0.0)  # none yet: the servos' start
         commanded.append(u)
         if not plant.paper:
             # As the autopilot node does, to the full scale the plant announces: a servo
