@@ -340,6 +340,9 @@ def cmd_faults(args: argparse.Namespace) -> int:
 
     rows = run_campaign(args.quick, args.out, None if args.json else ProgressBar(), signing=not args.no_signing)
     print(json.dumps(rows, indent=2, default=str) if args.json else format_campaign(rows))
+    for r in rows:
+        if r.get("error"):
+            print(f"hil faults: {r['fault']}: not run: {r['error']}", file=sys.stderr)
     bad = not_clean(rows)
     if bad:
         print(f"hil faults: not clean: {', '.join(bad)}", file=sys.stderr)

@@ -146,3 +146,19 @@ def test_command_path_delay_shows_up_in_review_latency_as_itself(campaign):
         assert row["latency_min_us"] >= delay_us, (name, row["latency_min_us"])
         print(f"\n{name}: latency min {row['latency_min_us']:.0f} us, p50 {row['latency_p50_us']:.0f} us "
               f"(baseline p50 {campaign['none (baseline)']['latency_p50_us']:.0f} us)")
+
+
+def test_a_case_that_cannot_run_is_said_and_the_campaign_goes_on(monkeypatch, tmp_path):
+    """A plant that exits at start (a fault spec it refuses) costs its row, not the campaign's
+    rows after it, and the campaign is not clean."""
+    import hil.robustness.faults as faults
+
+    bad = [faults.FaultCase("melting", ("rx:melt=0.1",)), faults.FaultCase("killed before it starts",
+                                                                          ("rx:drop=2",), process="kill-plant")]
+    monkeypatch.setattr(faults, "cases", lambda quick: bad)
+    rows = faults.run_campaign(out_dir=str(tmp_path))
+    assert [r["fault"] for r in rows] == ["melting", "killed before it starts"]
+    for r in rows:
+        assert "RuntimeError" in r["error"] and "exited (2)" in r["error"], r
+    assert faults.not_clean(rows) == ["melting", "killed before it starts"]
+    assert faults.format_campaign(rows).count("NOT RUN") == 2

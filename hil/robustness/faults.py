@@ -97,12 +97,13 @@ def run_case(case: FaultCase, rec: Path, rate_hz: float, duration_s: float, stal
         *[a for f in case.autopilot_faults for a in ("--fault", f)]])
     ready.unlink(missing_ok=True)  # an earlier run's in the same --out would say 'connected' at once
     plant = start(plant_argv, env)
-    wait_until_ready(plant, ready)
-    procs = [start(ap_argv, env)]
+    procs: list[subprocess.Popen] = []
     try:
+        if not wait_until_ready(plant, ready):
+            raise RuntimeError(f"{case.name}: the plant exited ({plant.poll()}) or never said it was ready")
+        procs.append(start(ap_argv, env))
         if case.process is not None and not wait_until_connected(plant, ready):
             exited = plant.poll()
-            stop(plant)
             raise RuntimeError(f"{case.name}: " + (f"the plant exited ({exited}) before an autopilot connected"
                                                    if exited is not None else "the plant saw no autopilot connect")
                                + ", so there was nothing to kill")
@@ -123,6 +124,8 @@ def run_case(case: FaultCase, rec: Path, rate_hz: float, duration_s: float, stal
     except subprocess.TimeoutExpired:
         stop(plant)
     finally:
+        if plant.poll() is None:  # only when something above raised
+            stop(plant)
         for p in procs:
             try:
                 p.wait(5)
@@ -219,11 +222,23 @@ def judge(case: FaultCase, rec: Path, plant_summary: dict | None, plant_status: 
 
 
 def not_clean(rows: list[dict[str, Any]]) -> list[str]:
-    """The faults the rig did not survive cleanly: records lost, or a failsafe never left. A
-    killed plant cannot leave its failsafe (nothing runs to leave it), so that row is judged by
-    its recording alone."""
-    return [r["fault"] for r in rows if r["lost_in_recording"] not in (0, None)
+    """The faults the rig did not survive cleanly: a case that could not be run, records lost, or
+    a failsafe never left. A killed plant cannot leave its failsafe (nothing runs to leave it), so
+    that row is judged by its recording alone."""
+    return [r["fault"] for r in rows if r.get("error") or r["lost_in_recording"] not in (0, None)
             or (r["failsafe_steps"] and r["recovered"] is False and r["process"] != "kill-plant")]
+
+
+def failed_row(case: FaultCase, exc: Exception) -> dict[str, Any]:
+    """A case that could not be run or judged: said in its row, and the campaign goes on (its
+    recording, if any, stays in --out)."""
+    row: dict[str, Any] = dict.fromkeys((
+        "plant_status", "recording_complete", "failsafe_engaged_after_periods", "recovered_after_s", "recovered",
+        "lost_in_recording", "latency_min_us", "latency_p50_us", "latency_max_us", "step_lateness_max_us",
+        "command_silence_max_us", "plant_faults_applied"))
+    return {**row, "fault": case.name, "specs": [*case.plant_faults, *[f"autopilot {f}" for f in case.autopilot_faults]],
+            "process": case.process, "detected_by": {}, "failsafe_steps": 0, "pitch": {"sse": None, "overshoot": None},
+            "error": f"{type(exc).__name__}: {exc}"}
 
 
 def run_campaign(quick: bool = False, out_dir: str | None = None, progress: Any = None,
@@ -237,7 +252,10 @@ def run_campaign(quick: bool = False, out_dir: str | None = None, progress: Any 
         for i, case in enumerate(todo):
             if progress:
                 progress(i, len(todo), case.name)
-            rows.append(run_case(case, base / f"fault-{i:02d}.mcap", rate, case.duration_s(duration), 5, signing))
+            try:
+                rows.append(run_case(case, base / f"fault-{i:02d}.mcap", rate, case.duration_s(duration), 5, signing))
+            except Exception as exc:  # one case's failure must not cost the others' rows
+                rows.append(failed_row(case, exc))
         if progress:
             progress(len(todo), len(todo), "done")
     baseline = rows[0]["pitch"]
@@ -258,7 +276,7 @@ def format_campaign(rows: list[dict[str, Any]]) -> str:
     for r in rows:
         dp = r["pitch_delta"]
         table.append([
-            r["fault"], det(r["detected_by"])[:70],
+            r["fault"], f"NOT RUN: {r['error']}"[:70] if r.get("error") else det(r["detected_by"])[:70],
             "-" if r["failsafe_engaged_after_periods"] is None else str(r["failsafe_engaged_after_periods"]),
             "-" if r["recovered"] is None else (("yes" if r["recovered"] else "NO")
                                                 + ("" if r["recovered_after_s"] is None
