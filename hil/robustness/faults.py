@@ -52,6 +52,10 @@ class FaultCase:
     autopilot_faults: tuple[str, ...] = ()
     process: str | None = None  # "kill-autopilot" (killed, restarted) or "kill-plant"
 
+    @property
+    def specs(self) -> list[str]:
+        return [*self.plant_faults, *[f"autopilot {f}" for f in self.autopilot_faults]]
+
     def duration_s(self, base_s: float) -> float:
         return base_s + (RESTART_ALLOWANCE_S if self.process == "kill-autopilot" else 0.0)
 
@@ -203,7 +207,7 @@ def judge(case: FaultCase, rec: Path, plant_summary: dict | None, plant_status: 
     heard_ns = np.sort(np.concatenate([tx[:1], rx, tx[-1:]])) if tx.size and rx.size else np.empty(0)
     silence_us = float(np.diff(heard_ns).max()) / 1e3 if heard_ns.size > 1 else None
     return {
-        "fault": case.name, "specs": [*case.plant_faults, *[f"autopilot {f}" for f in case.autopilot_faults]],
+        "fault": case.name, "specs": case.specs,
         "process": case.process, "plant_status": plant_status, "recording_complete": run.complete,
         "detected_by": detection, "failsafe_engaged_after_periods": engaged_after,
         "failsafe_steps": int(failsafe.sum()), "recovered_after_s": recovered_s,
@@ -236,9 +240,8 @@ def failed_row(case: FaultCase, exc: Exception) -> dict[str, Any]:
         "plant_status", "recording_complete", "failsafe_engaged_after_periods", "recovered_after_s", "recovered",
         "lost_in_recording", "latency_min_us", "latency_p50_us", "latency_max_us", "step_lateness_max_us",
         "command_silence_max_us", "plant_faults_applied"))
-    return {**row, "fault": case.name, "specs": [*case.plant_faults, *[f"autopilot {f}" for f in case.autopilot_faults]],
-            "process": case.process, "detected_by": {}, "failsafe_steps": 0, "pitch": {"sse": None, "overshoot": None},
-            "error": f"{type(exc).__name__}: {exc}"}
+    return {**row, "fault": case.name, "specs": case.specs, "process": case.process, "detected_by": {},
+            "failsafe_steps": 0, "pitch": {"sse": None, "overshoot": None}, "error": f"{type(exc).__name__}: {exc}"}
 
 
 def run_campaign(quick: bool = False, out_dir: str | None = None, progress: Any = None,
