@@ -85,3 +85,25 @@ def test_dispersed_realistic_flight_lanes_equal_the_scalar_loop(tmp_path, subste
     spec = load_spec(tmp_path / "spec.toml")
     cases = [spec.case(spec.draws(c), controller) for c in range(50)]  # 4 x 50 = 200 dispersed cases
     assert _compare([s for s, _ in cases], [cfg for _, cfg in cases]) <= TOLERANCE
+
+
+def test_a_lane_that_leaves_the_domain_fails_where_the_scalar_loop_does():
+    """paper-coupled behind a 50 ms command delay: the PD's yaw drives psi to the Euler
+    singularity. The lane fails in the same period as the scalar loop raises, and none of its
+    metrics is reported (limit times included: it stopped before counting them), while a lane
+    beside it that stays in the domain is unaffected."""
+    import re
+
+    from plant_server.command_timing import CommandDelay
+    from plant_server.vehicle import ModelDomainError
+
+    nominal = load_scenario("paper-coupled")
+    late = replace(nominal, command_delay=CommandDelay(0.05))
+    with pytest.raises(ModelDomainError) as raised:
+        simulate(late, AutopilotConfig("pd"))
+    step = int(re.search(r"\(step (\d+)\)", str(raised.value)).group(1))
+    run = simulate_batch([late, nominal], [AutopilotConfig("pd")] * 2)
+    failed, fine = run.metrics
+    assert failed["failed"] and f"(step {step})" in failed["error"], failed["error"]
+    assert all(v is None for k, v in failed.items() if k not in ("failed", "error")), failed
+    assert not fine["failed"] and fine["pitch.rate_limit_s"] is not None and fine["pitch.sse"] is not None

@@ -131,8 +131,9 @@ def simulate_batch(scenarios: list[Scenario], configs: list[AutopilotConfig],
         for ci, ch in enumerate(CHANNELS):
             for name, value in zip(METRIC_NAMES, metrics[i, ci].tolist()):
                 row[f"{ch}.{name}"] = None if failed or math.isnan(value) else value
-            row[f"{ch}.rate_limit_s"] = float(rate_periods[i, ci]) * dt
-            row[f"{ch}.position_limit_s"] = float(stop_periods[i, ci]) * dt
+            # A failed lane stopped before it wrote its counts: none, as its other metrics.
+            row[f"{ch}.rate_limit_s"] = None if failed else float(rate_periods[i, ci]) * dt
+            row[f"{ch}.position_limit_s"] = None if failed else float(stop_periods[i, ci]) * dt
         row["swing.peak_rad"] = None if failed else float(peak[i])
         for ci, ch in enumerate(MODE_CHANNELS):
             if ch in bent:
