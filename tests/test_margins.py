@@ -207,10 +207,13 @@ def test_the_rig_shows_a_phase_stabilised_mode_growing_just_beyond_its_delay_mar
 def test_the_loop_measured_in_the_rig_equals_the_analysis(tmp_path):
     """A multisine injected at the plant's pitch command in a lockstep rehearsal, the loop
     estimated from the recording alone: within 1 dB and 5 degrees near crossover, and the
-    margins derived from the measurement within 10 % of hil margins'."""
+    margins derived from the measurement within 10 % of hil margins'. Then with --config (a pitch
+    lead/lag): the rig's autopilot runs the filter and the analysis beside it includes it; the
+    filter's lead there is 20-40 degrees, so either side without it would miss."""
+    from autopilot.config import load_autopilot_config
     from hil.margins.measure import measure
 
-    r = measure(load_scenario("paper-nominal"), "pd", str(tmp_path))
+    r = measure(load_scenario("paper-nominal"), "pd", str(tmp_path / "plain"))
     near = [f for f in r["frequencies"] if 10.0 <= f["w_rad_s"] <= 60.0]
     assert len(near) >= 4
     for f in near:
@@ -219,6 +222,19 @@ def test_the_loop_measured_in_the_rig_equals_the_analysis(tmp_path):
     a = r["analysis"]
     for key in ("pm_deg", "dm_ms", "pc_w_rad_s", "gm_db"):
         assert r["measured"][key] == pytest.approx(a[key], rel=0.1), key
+
+    path = tmp_path / "lead.toml"
+    path.write_text('[filters]\nrate_hz = 1000.0\n\n[[filters.pitch]]\nkind = "lead_lag"\nzero_rad_s = 40.0\n'
+                    'pole_rad_s = 180.0\n', encoding="utf-8")
+    config = load_autopilot_config(str(path), "pd")
+    lead = measure(load_scenario("paper-nominal"), "pd", str(tmp_path / "lead"), config=config, config_path=str(path))
+    for f, g in zip(lead["frequencies"], r["frequencies"]):
+        if 10.0 <= f["w_rad_s"] <= 60.0:
+            assert abs(f["measured_db"] - f["analysis_db"]) < 1.0, f
+            assert abs((f["measured_deg"] - f["analysis_deg"] + 180) % 360 - 180) < 5.0, f
+        if 20.0 <= f["w_rad_s"] <= 60.0:
+            assert (f["measured_deg"] - g["measured_deg"] + 180) % 360 - 180 > 15.0, (f, g)  # the lead acts
+    assert lead["analysis"]["pm_deg"] > a["pm_deg"] + 10.0
 
 
 def test_the_timing_budget_reads_the_actuation_delay_against_each_channels_delay_margin(tmp_path):

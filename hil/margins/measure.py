@@ -22,11 +22,13 @@ from mcap.reader import make_reader
 
 from autopilot.attitude import AutopilotConfig
 from hil.margins import analysis as m
+from hil.margins.controller_response import filtered_controllers
 from hil.rig.processes import free_udp_port
 from hil.rig.rehearse import Rehearsal, run_rehearsal
 from logs.recording import read_recording
 from logs.topics import INJECTION_TOPIC
 from plant_server.scenario import Scenario, to_toml
+from rig_support.axes import PITCH
 
 SETTLE_S = 2.0  # the step's transient, left out of the spectra
 WINDOW_S = 4.0  # the analysed stretch: every injected frequency makes whole cycles in it
@@ -93,8 +95,11 @@ def margins_from_points(w: np.ndarray, loop: np.ndarray) -> dict[str, float | No
     return out
 
 
-def measure(scenario: Scenario, controller: str, out_dir: str | None = None) -> dict[str, Any]:
-    """Fly the lockstep rig with the injection; the measured loop beside the analysis."""
+def measure(scenario: Scenario, controller: str, out_dir: str | None = None, config: AutopilotConfig | None = None,
+            config_path: str | None = None) -> dict[str, Any]:
+    """Fly the lockstep rig with the injection; the measured loop beside the analysis. `config` /
+    `config_path`: the autopilot's configuration (its gains and structural filters) for the
+    analysis and the rig's autopilot alike (default: the paper's)."""
     if scenario.command.pitch_rad == 0.0:
         raise m.MarginsError(f"{scenario.source}: --measure injects on the pitch loop, which has no step here")
     w = injected_frequencies()
@@ -110,14 +115,14 @@ def measure(scenario: Scenario, controller: str, out_dir: str | None = None) -> 
         path.write_text(to_toml(flown.to_dict()), encoding="utf-8")
         rec = folder / "measure.mcap"
         res = run_rehearsal(Rehearsal(str(path), "mavlink", "lockstep", controller, str(rec), free_udp_port(),
-                                      quiet=True, plant_args=("--multisine", spec)))
+                                      quiet=True, autopilot_config=config_path, plant_args=("--multisine", spec)))
         if res["exit_status"]["plant"] != 0:
             raise m.MarginsError(f"the measuring run failed: {(res.get('plant') or {}).get('outcome')}")
         loop = measured_loop(rec, flown.rate_hz, w)
-    config = AutopilotConfig(controller)
+    config = config or AutopilotConfig(controller)
     period = 1.0 / flown.rate_hz
-    analytic = m.broken_loop(m.plant_response(flown, w, m.schedule_points(flown)[0][1]),
-                             m.controller_response(config, w, period), 0)
+    c = filtered_controllers(config, m.controller_response(config, w, period), w, flown.rate_hz)
+    analytic = m.broken_loop(m.plant_response(flown, w, m.schedule_points(flown)[0][1]), c, PITCH)
     rows = [{"w_rad_s": float(wk), "measured_db": 20 * math.log10(abs(a)), "analysis_db": 20 * math.log10(abs(b)),
              "measured_deg": math.degrees(np.angle(a)), "analysis_deg": math.degrees(np.angle(b))}
             for wk, a, b in zip(w, loop, analytic)]

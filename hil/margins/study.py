@@ -37,5 +37,5 @@ def study(scenario: Scenario, config: AutopilotConfig, *, with_time_domain: bool
         if found is not None:
             entry["rig"] = found
     if measure:
-        entry["measured"] = measure_loop(scenario, config.controller, out_dir)
+        entry["measured"] = measure_loop(scenario, config.controller, out_dir, config, config_path)
     return entry
