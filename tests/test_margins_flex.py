@@ -161,3 +161,22 @@ def test_the_time_domain_finds_the_phase_stabilised_modes_delay_margin_within_a_
     assert td["channels_judged"] == ["pitch", "yaw"]
     assert td["delay_stable_ms"] < td["delay_unstable_ms"]
     assert abs(td["delay_stable_ms"] - dm_ms) < 1.0 and abs(td["delay_unstable_ms"] - dm_ms) < 1.0, (td, dm_ms)
+
+
+def test_the_fuzzy_amplitude_study_reads_the_margins_as_analyse_does():
+    """Each row of the amplitude study is analyse's rigid margins at that error amplitude (the
+    first schedule point, pitch): on flexible-flight with its structural filters, whose lead
+    moves the phase margin by tens of degrees, the study once left them (and the modes' grid)
+    out and printed another loop's margins beside analyse's rows."""
+    from pathlib import Path
+
+    from autopilot.config import load_autopilot_config
+    from hil.margins import report
+
+    path = Path(__file__).resolve().parents[1] / "autopilot" / "configs" / "fuzzy-flexible-flight.toml"
+    s, c = load_scenario("flexible-flight"), load_autopilot_config(str(path), "fuzzy")
+    [study] = report.amplitude_study(s, c, amplitudes=(1.0,))
+    first = next(r for r in m.analyse(s, c, amplitude_rad=1.0, with_radius=False) if r["channel"] == "pitch")
+    for key in ("gm_db", "pm_deg", "pc_w_rad_s", "dm_ms"):
+        assert study[key] == first[key], key
+    assert study["dm_ms"] is not None  # a loop with a delay margin at all: the unfiltered one has none here

@@ -42,6 +42,7 @@ from hil.margins.controller_response import (
     describing_function,
     filtered_controllers,
     fuzzy_axis_slopes,
+    loop_controllers,
     pd_response,
 )
 from hil.margins.extra import (
@@ -63,6 +64,7 @@ from hil.margins.loop import (
     MODE_POINTS,
     N_FREQUENCIES,
     Margins,
+    analysis_grid,
     broken_loop,
     closed_loop_poles,
     closed_loop_spectral_radius,
@@ -71,7 +73,7 @@ from hil.margins.loop import (
     margins_of,
     structure_grid,
 )
-from hil.margins.modes import binding_delay_margin_ms, mode_margins, rigid, structure_modes
+from hil.margins.modes import binding_delay_margin_ms, mode_margins, rigid_body, structure_modes
 from hil.margins.nonlinear import (
     DUAL_POINTS,
     dual_input_df,
@@ -168,13 +170,10 @@ def analyse(scenario: Scenario, config: AutopilotConfig, command_delay_s: float 
     PD's axis-slope linearisation beside its describing-function limit."""
     check_analysable(scenario)
     period = 1.0 / scenario.rate_hz
-    w = structure_grid(scenario, frequency_grid(period, n_frequencies))
-    c = filtered_controllers(config, controller_response(config, w, period, amplitude_rad=amplitude_rad), w,
-                             scenario.rate_hz)
-    c_slopes = filtered_controllers(config, controller_response(config, w, period, "slopes"), w, scenario.rate_hz) \
-        if config.controller == "fuzzy" else None
-    modes = structure_modes(scenario)
-    rigid_scenario = rigid(scenario) if modes else scenario
+    w = analysis_grid(scenario, n_frequencies)
+    c = loop_controllers(config, w, scenario.rate_hz, amplitude_rad=amplitude_rad)
+    c_slopes = loop_controllers(config, w, scenario.rate_hz, "slopes") if config.controller == "fuzzy" else None
+    rigid_scenario = rigid_body(scenario)
     rows = []
     for label, t in schedule_points(scenario):
         modes = structure_modes(scenario, t)
@@ -200,10 +199,8 @@ def analyse(scenario: Scenario, config: AutopilotConfig, command_delay_s: float 
 
 def loop_for_plot(scenario: Scenario, config: AutopilotConfig, channel: int,
                   time_s: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    period = 1.0 / scenario.rate_hz
-    w = structure_grid(scenario, frequency_grid(period))
-    c = filtered_controllers(config, controller_response(config, w, period), w, scenario.rate_hz)
-    return w, broken_loop(plant_response(scenario, w, time_s), c, channel)
+    w = analysis_grid(scenario)
+    return w, broken_loop(plant_response(scenario, w, time_s), loop_controllers(config, w, scenario.rate_hz), channel)
 
 
 CAMPAIGN_FREQUENCIES = 600

@@ -91,3 +91,19 @@ def filtered_controllers(config: AutopilotConfig, c: np.ndarray, w_rad_s: np.nda
         return c
     sos = config.filters.design(rate_hz)
     return np.stack([c * filter_response(sos[i], w_rad_s, rate_hz) for i in range(3)], axis=1)
+
+
+
+def loop_controllers(config: AutopilotConfig, w_rad_s: np.ndarray, rate_hz: float, fuzzy_model: str = "describing",
+                     amplitude_rad: float | None = None) -> np.ndarray:
+    """The controllers as the loop sees them: the law's response after each channel's structural
+    filter (as filtered_controllers)."""
+    c = controller_response(config, w_rad_s, 1.0 / rate_hz, fuzzy_model, amplitude_rad=amplitude_rad)
+    return filtered_controllers(config, c, w_rad_s, rate_hz)
+
+
+def channel_filter(config: AutopilotConfig, channel: int, w_rad_s: np.ndarray, rate_hz: float) -> np.ndarray:
+    """One channel's structural filter F(e^{iwT}) on the sensed angle (ones without filters)."""
+    if not config.filters.active:
+        return np.ones(len(w_rad_s), dtype=complex)
+    return filter_response(config.filters.design(rate_hz)[channel], w_rad_s, rate_hz)

@@ -53,6 +53,11 @@ def structure_grid(scenario: Scenario, w_rad_s: np.ndarray) -> np.ndarray:
     return np.unique(np.concatenate(dense)) if len(dense) > 1 else w_rad_s
 
 
+def analysis_grid(scenario: Scenario, n: int = N_FREQUENCIES) -> np.ndarray:
+    """The frequencies the margins are read on: the rate's log grid, dense across each mode."""
+    return structure_grid(scenario, frequency_grid(1.0 / scenario.rate_hz, n))
+
+
 def broken_loop(p: np.ndarray, c: np.ndarray, channel: int) -> np.ndarray:
     """L_i(w): channel i broken at its command, the other two closed (u_j = -C_j y_j). c is one
     controller for every channel (nw,) or one per channel (nw, 3)."""

@@ -22,7 +22,7 @@ from mcap.reader import make_reader
 
 from autopilot.attitude import AutopilotConfig
 from hil.margins import analysis as m
-from hil.margins.controller_response import filtered_controllers
+from hil.margins.controller_response import loop_controllers
 from hil.rig.processes import free_udp_port
 from hil.rig.rehearse import Rehearsal, run_rehearsal
 from logs.recording import read_recording
@@ -120,8 +120,7 @@ def measure(scenario: Scenario, controller: str, out_dir: str | None = None, con
             raise m.MarginsError(f"the measuring run failed: {(res.get('plant') or {}).get('outcome')}")
         loop = measured_loop(rec, flown.rate_hz, w)
     config = config or AutopilotConfig(controller)
-    period = 1.0 / flown.rate_hz
-    c = filtered_controllers(config, m.controller_response(config, w, period), w, flown.rate_hz)
+    c = loop_controllers(config, w, flown.rate_hz)
     analytic = m.broken_loop(m.plant_response(flown, w, m.schedule_points(flown)[0][1]), c, PITCH)
     rows = [{"w_rad_s": float(wk), "measured_db": 20 * math.log10(abs(a)), "analysis_db": 20 * math.log10(abs(b)),
              "measured_deg": math.degrees(np.angle(a)), "analysis_deg": math.degrees(np.angle(b))}

@@ -34,6 +34,11 @@ def rigid(scenario: Scenario) -> Scenario:
     return replace(scenario, structure=NO_STRUCTURE, schedule=schedule)
 
 
+def rigid_body(scenario: Scenario) -> Scenario:
+    """The scenario the rigid margins are read on: without its modes, where it has any."""
+    return rigid(scenario) if structure_modes(scenario) else scenario
+
+
 def structure_modes(scenario: Scenario, time_s: float = 0.0) -> list[dict[str, Any]]:
     """Each mode: its channel, kind and frequency at run time `time_s` (a schedule may move it)."""
     out = []

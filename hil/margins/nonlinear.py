@@ -14,6 +14,7 @@ import numpy as np
 from autopilot.attitude import AutopilotConfig
 from autopilot.fuzzy import TABLE_I, fuzzy_surface
 from hil.margins.controller_response import (
+    channel_filter,
     derivative_response,
 )
 from hil.margins.linear_plant import (
@@ -25,6 +26,7 @@ from plant_server.scenario import Scenario
 from rig_support.axes import CHANNELS
 
 DUAL_POINTS = 256  # samples of one period for the biased (dual-input) describing function
+NEAR_DC_RAD_S = 1e-7  # the loop's mean, read where the plant's response has its DC value
 
 
 def dual_input_df(config: AutopilotConfig, bias_rad: float, amplitude_rad: float, w_rad_s: float,
@@ -60,8 +62,13 @@ def limit_cycle(scenario: Scenario, config: AutopilotConfig, channel: int = 0) -
     period = 1.0 / scenario.rate_hz
     t0 = schedule_points(scenario)[0][1]
     w = np.geomspace(2.0, min(200.0, 0.9 * math.pi / period), 36)
-    p = plant_response(scenario, w, t0)[:, channel, channel]
-    dc = float(plant_response(scenario, np.array([1e-7]), t0)[0, channel, channel].real)
+    # The channel's structural filter is on the sensed angle, ahead of the law: the law's input
+    # sees F P, its mean F(0) P(0) (the filters' DC gain is one here, but not by rule).
+    near_dc = np.array([NEAR_DC_RAD_S])
+    rate_hz = scenario.rate_hz
+    p = plant_response(scenario, w, t0)[:, channel, channel] * channel_filter(config, channel, w, rate_hz)
+    dc = float((plant_response(scenario, near_dc, t0)[0, channel, channel]
+                * channel_filter(config, channel, near_dc, rate_hz)[0]).real)
     ref = scenario.command.as_tuple()[channel]
     limit, rate = scenario.swing_limit_rad, scenario.actuator.rate_limit_rad_s
     universe = max(abs(c) for c in config.fuzzy_layout.error_centers_rad)

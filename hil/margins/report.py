@@ -10,7 +10,9 @@ import numpy as np
 
 from autopilot.attitude import AutopilotConfig
 from hil.margins import analysis as m
-from hil.margins.modes import binding, binding_delay_margin_ms
+from hil.margins.controller_response import loop_controllers
+from hil.margins.loop import analysis_grid
+from hil.margins.modes import binding, binding_delay_margin_ms, rigid_body
 from logs.plotting import save_figure
 from logs.tables import format_table
 from plant_server.scenario import Scenario
@@ -62,13 +64,14 @@ def format_modes(rows: list[dict[str, Any]]) -> str | None:
 def amplitude_study(scenario: Scenario, config: AutopilotConfig, channel: int = 0,
                     amplitudes: tuple[float, ...] = AMPLITUDES_RAD) -> list[dict[str, Any]]:
     """The fuzzy PD's margins with its describing function at error amplitude A (first
-    schedule point): how much delay the loop bears as the error grows."""
-    period = 1.0 / scenario.rate_hz
-    w = m.frequency_grid(period)
-    p = m.plant_response(scenario, w, m.schedule_points(scenario)[0][1])
+    schedule point): how much delay the loop bears as the error grows. The rigid margins as
+    `analyse` reads them (its grid, the structural filters in, the modes out), so each row is
+    analyse's at that amplitude."""
+    w = analysis_grid(scenario)
+    p = m.plant_response(rigid_body(scenario), w, m.schedule_points(scenario)[0][1])
     rows = []
     for a in amplitudes:
-        c = m.controller_response(config, w, period, amplitude_rad=a)
+        c = loop_controllers(config, w, scenario.rate_hz, amplitude_rad=a)
         rows.append({"amplitude_rad": a, **m.margins_of(m.broken_loop(p, c, channel), w).as_dict()})
     return rows
 
