@@ -57,6 +57,7 @@ from logs.flags import (
 from logs.percentiles import percentiles_us
 from logs.recorder import Recorder
 from logs.schemas import StepRecord, actuation, true_state_document
+from plant_server.actuator import saturated_channels
 from plant_server.arbiter import CommandArbiter
 from plant_server.command_timing import COMMAND_TIMINGS, Actuation, timed
 from plant_server.failsafe import FAILSAFE_POLICIES, Failsafe
@@ -497,8 +498,8 @@ class PlantServer:
         # A command held at full scale is saturated, whatever the transport: within one
         # received step of it (CAN quantises toward zero there), or at the stop.
         at_full_scale = self.scenario.swing_limit_rad - self.link.deflection_step_rad
-        commands = [self.plant.commanded, *(a.command for a in actuations)]
-        channels = [position_limited[i] or any(abs(c[i]) >= at_full_scale for c in commands) for i in range(3)]
+        channels = saturated_channels(position_limited, [self.plant.commanded, *(a.command for a in actuations)],
+                                      at_full_scale)
         for name, flag in zip(CHANNELS, channels):
             self.stats.saturated[name] += flag
         saturated = any(channels) or self.stats.clipped_commands != clipped_before

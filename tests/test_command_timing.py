@@ -175,6 +175,44 @@ def test_lockstep_with_a_modelled_delay_is_the_offline_loop_bit_for_bit(delay_s,
         assert summary["late_commands"] > 0
 
 
+@pytest.mark.parametrize("name", ["paper-coupled", "realistic-flight"])
+def test_an_offline_recording_with_a_modelled_delay_says_what_the_plant_records(tmp_path, name):
+    """A lockstep run's step records (the plant's own) against the offline run's recording, with
+    commands overtaken and periods without an arrival: the command in effect, what acted when, and
+    which channels were saturated. (The offline record once said state k's command was in effect in
+    every period none arrived, and judged saturation by it.)"""
+    import json
+
+    from hil.offline.simulate import record_offline
+    from logs.recorder import Recorder
+    from logs.recording import read_recording
+
+    scenario = _delayed(name, 2.5e-3, 1.5e-3, seed=2, duration_s=0.6)
+    plant_link, ap_link = MemoryLink.pair()
+    live = tmp_path / "lockstep.mcap"
+    rec = Recorder(live, {"scenario": {"json": json.dumps(scenario.to_dict()), "name": scenario.name},
+                          "run": {"role": "plant-server", "label.controller": "pd"}})
+    plant_link.tap = rec.tap
+    node = AutopilotNode(ap_link, AutopilotConfig("pd"), NodeConfig(max_runtime_s=60))
+    t = threading.Thread(target=node.run, daemon=True)
+    t.start()
+    summary = PlantServer(scenario, plant_link, ServerConfig(mode="lockstep"), rec).run()
+    t.join(30)
+    rec.close()
+    assert summary["outcome"] == "completed"
+    offline = read_recording(record_offline(simulate(scenario, AutopilotConfig("pd")), scenario, "pd",
+                                            tmp_path / "offline.mcap"))
+    plant = read_recording(live)
+    for col in ("seq", "command_seq", "saturated", "saturated_pitch", "saturated_yaw", "saturated_roll"):
+        np.testing.assert_array_equal(offline.steps[col], plant.steps[col], err_msg=col)
+    for col in ("step_seq", "offset_ns", "command_seq", "delay_ns"):
+        np.testing.assert_array_equal(offline.actuations[col], plant.actuations[col], err_msg=col)
+    held = len(plant.steps["seq"]) - len(np.unique(plant.actuations["step_seq"]))
+    assert held > 0  # periods in which no command arrived: the case the record got wrong
+    if name == "realistic-flight":
+        assert plant.steps["saturated"].any()
+
+
 # -- bad input ------------------------------------------------------------------------------------
 @pytest.mark.parametrize(("run", "key"), [
     ({"command_delay_s": -0.001}, "command_delay_s"),

@@ -22,7 +22,7 @@ from logs.schemas import StepRecord, actuation, step_document, true_state_docume
 from logs.step_metrics import StepMetrics, step_metrics
 from logs.structure_growth import growth_rate_per_s
 from logs.topics import STEP_TOPIC, TRUE_STATE_TOPIC
-from plant_server.actuator import arrival_period
+from plant_server.actuator import arrival_period, saturated_channels
 from plant_server.command_timing import ModelledTiming, timed
 from plant_server.scenario import Scenario
 from protocols.link import WireRecord
@@ -110,9 +110,9 @@ def simulate(scenario: Scenario, config: AutopilotConfig, delay_steps: int = 0) 
         m = plant.measure()
         measured.append(m)
         answers.append(autopilot(ref, channel_angles(m), dt))
+        commanded.append(answers[k])  # the answer to state k, whenever it acts
         j = arrival_period(k, delay_steps)
         u = answers[j] if j >= 0 else (0.0, 0.0, 0.0)  # none yet: the servos' start
-        commanded.append(u)
         if not plant.paper:
             # As the autopilot node does, to the full scale the plant announces: a servo
             # driven by the unclamped command (the PD's 357 rad kick) would not be the rig's. A
@@ -122,7 +122,7 @@ def simulate(scenario: Scenario, config: AutopilotConfig, delay_steps: int = 0) 
         if k + 1 < n:
             if timing is None:
                 plant.step(u)
-                actuations.append(((0.0, k),))
+                actuations.append(((0.0, j),) if j >= 0 else ())
             else:
                 timing.answer(k, u)
                 due = timing.due(k)
@@ -163,6 +163,7 @@ def record_offline(tr: Trajectory, scenario: Scenario, controller: str, path: Pa
     commanded = tr.commanded
     n = len(tr.t_s)
     sent = tr.state if tr.measured is None else tr.measured
+    acting: int | None = None  # the state the command in effect answers (None: none has acted)
     for k in range(n):
         t_ns = k * period_ns
         t_us = round(k * 1e6 / scenario.rate_hz)
@@ -176,14 +177,14 @@ def record_offline(tr: Trajectory, scenario: Scenario, controller: str, path: Pa
             rate = [bool(v) for v in tr.rate_limited[k]]
             position = [bool(v) for v in tr.position_limited[k]]
             acts = tuple(actuation(k, period_ns, round(offset * 1e9), seq) for offset, seq in tr.actuations[k]) \
-                if tr.actuations is not None else ()
-            acting = acts[-1][1] if acts else k
-            # As the plant counts it: at the stop, or a command acting at full scale.
-            acted = [commanded[seq] for _, seq, _ in acts] or [commanded[acting]]
-            channels = [position[i] or any(abs(float(u[i])) >= scenario.swing_limit_rad for u in acted)
-                        for i in range(3)]
+                if tr.actuations is not None else (actuation(k, period_ns, 0, k),)
+            if acts:  # else the command in effect holds, as the plant's does
+                acting = acts[-1][1]
+            in_effect = (0.0, 0.0, 0.0) if acting is None else tuple(map(float, commanded[acting]))
+            channels = saturated_channels(position, [in_effect, *(commanded[seq] for _, seq, _ in acts)],
+                                          scenario.swing_limit_rad)
             sink.json(STEP_TOPIC, t_ns, step_document(StepRecord(
-                k, t_us, tuple(map(float, a)), tuple(map(float, c)), acting, False, any(channels), rate, position,
+                k, t_us, tuple(map(float, a)), in_effect, acting, False, any(channels), rate, position,
                 None, acts, channels)))
     sink.finish()
     return path
