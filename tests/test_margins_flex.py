@@ -180,3 +180,23 @@ def test_the_fuzzy_amplitude_study_reads_the_margins_as_analyse_does():
     for key in ("gm_db", "pm_deg", "pc_w_rad_s", "dm_ms"):
         assert study[key] == first[key], key
     assert study["dm_ms"] is not None  # a loop with a delay margin at all: the unfiltered one has none here
+
+
+def test_a_mode_past_nyquist_is_said_not_judged_and_the_others_are():
+    """A second bending mode at 6000 rad/s on a 1 kHz loop (Nyquist 3142 rad/s): no band of the
+    grid is its own, so it is said (not a crash, as it was), and the first mode is judged as
+    without it. The table prints it."""
+    from hil.margins import report
+    from hil.margins.modes import ABOVE_NYQUIST
+
+    s = load_scenario("flexible-flight")
+    first = s.structure.bending[0]
+    far = replace(s, structure=replace(s.structure, bending=(first, replace(first, frequency_rad_s=6000.0))),
+                  schedule=None)
+    alone = replace(s, structure=replace(s.structure, bending=(first,)), schedule=None)
+    rows, base = m.analyse(far, AutopilotConfig("pd")), m.analyse(alone, AutopilotConfig("pd"))
+    pitch = next(r for r in rows if r["channel"] == "pitch")
+    statuses = [md["status"] for md in pitch["modes"]]
+    assert statuses[1] == ABOVE_NYQUIST and pitch["modes"][1]["peak_db"] is None
+    assert statuses[0] == next(r for r in base if r["channel"] == "pitch")["modes"][0]["status"]
+    assert ABOVE_NYQUIST in report.format_modes(rows)

@@ -26,6 +26,7 @@ from plant_server.flex import BENDING, MODE_CHANNELS, NO_STRUCTURE, rows_at
 from plant_server.scenario import Scenario
 
 MODE_BAND = 1.5  # a mode's band: [w / 1.5, 1.5 w]; modes closer than this share their crossings
+ABOVE_NYQUIST = "above Nyquist (not judged)"  # a mode whose band lies wholly past the loop's Nyquist frequency
 
 
 def rigid(scenario: Scenario) -> Scenario:
@@ -61,6 +62,11 @@ def mode_margins(loop: np.ndarray, w_rad_s: np.ndarray, frequency_rad_s: float, 
     the mode is UNSTABLE when more poles lie outside the unit circle in its band than the rigid
     loop's own (`rigid_poles`: an unstable rigid loop crossing over in the band is not the mode's)."""
     band = (w_rad_s >= frequency_rad_s / MODE_BAND) & (w_rad_s <= frequency_rad_s * MODE_BAND)
+    if not band.any():
+        # Past Nyquist by more than the band: the sampled loop folds it down among the others, and
+        # no band of this grid is its own. Said, not judged (the closed loop's radius still is).
+        return {"peak_db": None, "peak_w_rad_s": None, "attenuation_db": None, "pm_deg": None,
+                "crossing_w_rad_s": None, "dm_ms": None, "status": ABOVE_NYQUIST}
     wb, lb = w_rad_s[band], loop[band]
     gain = np.abs(lb)
     i = int(np.argmax(gain))

@@ -47,8 +47,9 @@ def format_modes(rows: list[dict[str, Any]]) -> str | None:
             margin = {"gain-stabilised": f"{_f(md['attenuation_db'])} dB below 0 dB",
                       "phase-stabilised": f"PM {_f(md['pm_deg'])} deg @ {_f(md['crossing_w_rad_s'], 1)}"
                       if md["pm_deg"] is not None else "above 0 dB across its band"}.get(md["status"], "-")
+            peak = "-" if md["peak_db"] is None else f"{md['peak_db']:.1f} @ {md['peak_w_rad_s']:.0f}"
             out.append([r["controller"], r["point"], r["channel"], f"{md['kind']} {md['frequency_rad_s']:g}",
-                        md["status"], f"{md['peak_db']:.1f} @ {md['peak_w_rad_s']:.0f}", margin,
+                        md["status"], peak, margin,
                         _f(md["dm_ms"], 2) if md["status"] == "phase-stabilised" else "-"])
     if not out:
         return None
