@@ -257,3 +257,18 @@ def test_the_timing_budget_reads_the_actuation_delay_against_each_channels_delay
     assert "roll: actuation delay p99" in flagged and "pitch: actuation delay p99" not in flagged  # 14 % vs 11 %
     assert "pitch: actuation delay max exceeds" in flagged
     assert "FLAG" in format_budget(b)
+
+
+def test_an_oscillation_that_leaves_the_domain_is_said_not_raised():
+    """The simulated check beside the harmonic balance runs exactly where the small signal grows:
+    paper-coupled behind a 50 ms delay drives psi to the Euler singularity, which the study says
+    (it once raised through hil margins)."""
+    from hil.margins.nonlinear import simulated_oscillation
+    from hil.margins.report import format_limit_cycle
+    from plant_server.command_timing import CommandDelay
+
+    s = replace(load_scenario("paper-coupled"), command_delay=CommandDelay(0.05))
+    sim = simulated_oscillation(s, AutopilotConfig("pd"), duration_s=3.0)
+    assert "Euler kinematics singular" in sim["diverged"], sim
+    text = format_limit_cycle({"predicted": {"note": "n", "cycle": None}, "simulated": sim})
+    assert "left the model's domain" in text

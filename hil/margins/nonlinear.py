@@ -23,6 +23,7 @@ from hil.margins.linear_plant import (
 )
 from hil.offline.simulate import simulate
 from plant_server.scenario import Scenario
+from plant_server.vehicle import ModelDomainError
 from rig_support.axes import CHANNELS
 
 DUAL_POINTS = 256  # samples of one period for the biased (dual-input) describing function
@@ -124,8 +125,12 @@ def limit_cycle(scenario: Scenario, config: AutopilotConfig, channel: int = 0) -
 def simulated_oscillation(scenario: Scenario, config: AutopilotConfig, channel: int = 0,
                           duration_s: float = 30.0) -> dict[str, float]:
     """The offline simulation's oscillation on the channel over its second half: the
-    frequency of its spectral peak and half its peak-to-peak."""
-    tr = simulate(replace(scenario, duration_s=duration_s), config)
+    frequency of its spectral peak and half its peak-to-peak; `diverged` (the model's message)
+    where the oscillation left the model's domain instead."""
+    try:
+        tr = simulate(replace(scenario, duration_s=duration_s), config)
+    except ModelDomainError as exc:  # asked for exactly where the small signal grows
+        return {"diverged": str(exc), "run_s": duration_s}
     x = tr.angle(CHANNELS[channel])[len(tr.t_s) // 2:]
     x = x - x.mean()
     spectrum = np.abs(np.fft.rfft(x * np.hanning(len(x))))

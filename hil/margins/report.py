@@ -182,6 +182,9 @@ def format_limit_cycle(lc: dict[str, Any]) -> str:
         lines.append(f"  predicted: a limit cycle of {cycle['amplitude_rad']:.3f} rad at "
                      f"{cycle['frequency_hz']:.2f} Hz ({cycle['w_rad_s']:.2f} rad/s) about an error of "
                      f"{cycle['bias_rad']:+.3f} rad")
+    if "diverged" in sim:
+        lines.append(f"  simulated (hil simulate, {sim['run_s']:g} s): left the model's domain: {sim['diverged']}")
+        return "\n".join(lines)
     lines.append(f"  simulated (hil simulate, {sim['run_s']:g} s, second half): {sim['amplitude_rad']:.3f} rad at "
                  f"{sim['frequency_hz']:.2f} Hz")
     if cycle is not None:
