@@ -111,6 +111,7 @@ def _write_whole(path: Path, text: str) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    link = None
     try:
         scenario = load_scenario(args.scenario)
         if args.rate_hz is not None:
@@ -136,6 +137,8 @@ def main(argv: list[str] | None = None) -> int:
         if faults:
             link.inject_faults(faults, scenario.fault_seed if args.fault_seed is None else args.fault_seed)
     except (ScenarioError, SigningKeyError, ValueError) as exc:
+        if link is not None:  # a fault spec refused after the link opened
+            link.close()
         print(f"plant-server: {exc}", file=sys.stderr)
         return EXIT_USAGE
     # The recorder thread must hand the GIL back within 50 us when the loop wakes up,
@@ -179,7 +182,16 @@ def main(argv: list[str] | None = None) -> int:
             print(f"plant-server: ground-station stream on {args.gcs} (read-only)", file=sys.stderr)
         link.tap = recorder.tap
     log = None if args.quiet else sys.stderr
-    server = PlantServer(scenario, link, config, recorder, log)
+    try:  # compiles the kernels and announces the link: seconds, in which a stop or an error may come
+        server = PlantServer(scenario, link, config, recorder, log)
+    except BaseException as exc:
+        link.close()
+        if recorder is not None:
+            recorder.close()  # the recording says what it has: the metadata, no steps
+        if isinstance(exc, KeyboardInterrupt):
+            print("plant-server: stopped by SIGINT while starting", file=sys.stderr)
+            return EXIT_FAILED
+        raise
 
     def on_signal(signum: int, _frame: object) -> None:
         server.request_stop(signal.Signals(signum).name)
@@ -213,7 +225,12 @@ def main(argv: list[str] | None = None) -> int:
             status = EXIT_DEGRADED
     text = json.dumps(summary, indent=2, default=str)
     if args.summary_json:
-        Path(args.summary_json).write_text(text, encoding="utf-8")
+        try:
+            Path(args.summary_json).write_text(text, encoding="utf-8")
+        except OSError as exc:  # the run is done and recorded: said, and the run's status kept
+            print(f"plant-server: cannot write --summary-json {args.summary_json}: {exc.strerror or exc}",
+                  file=sys.stderr)
+            status = status or EXIT_DEGRADED
     if not args.quiet:
         print(format_summary(summary), file=sys.stderr)
     return status

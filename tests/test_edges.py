@@ -207,6 +207,20 @@ def test_a_bad_fault_spec_names_file_and_key_everywhere(tmp_path, capsys):
     assert proc.returncode == 2 and "bad.toml: [faults] specs" in proc.stderr
 
 
+def test_a_fault_spec_refused_after_the_link_opened_closes_it(free_udp_port, capsys):
+    """--fault is checked once the link is open (it wraps the link): refused, the plant exits 2
+    and gives its port back (run in-process, so a socket left open would still hold it)."""
+    import socket
+
+    from plant_server.cli import main as plant_main
+
+    argv = ["--mavlink", f"udpin:127.0.0.1:{free_udp_port}", "--fault", "rx:melt=0.1", "--quiet"]
+    assert plant_main(argv) == 2
+    assert "melt" in capsys.readouterr().err
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as again:
+        again.bind(("127.0.0.1", free_udp_port))  # OSError (address in use) if the plant kept it
+
+
 def test_the_faults_section_reaches_the_plant_link():
     s = load_scenario(str(REPO / "tests" / "data" / "faulty.toml"))
     assert s.faults == ("rx:drop=0.1", "tx:delay=2ms+-1ms") and s.fault_seed == 3
