@@ -5,12 +5,13 @@ this decides, docs/command-timing.md says why).
 - A command answering an older state than one already latched (or the same one again) is late:
   discarded, never applied (`answers_an_older_state`).
 - Lockstep: the command answering state k acts in period k, at the scenario's modelled delay
-  (default none); one that a newer command would act before is late (`overtaken`).
+  (default none); one that a newer command would act before is late (`overtaken`); one that
+  comes once its period was flown without it (the timeout passed) is late (`after_its_period`).
 - Realtime, `arrival` (the default): each command acts at its receive time, in the period it
-  lands in; `deadline`: the newest latched one acts over the whole period. A countdown's answer
-  never acts.
-- In a period flown in failsafe, what is still queued answers states the watchdog gave up on: late
-  (`dropped_by_failsafe`).
+  lands in (of two received at one instant, the newer: the other `overtaken`); `deadline`: the
+  newest latched one acts over the whole period. A countdown's answer never acts.
+- In a period flown in failsafe, what is queued or arrives in it answers states the watchdog gave
+  up on: late (`dropped_by_failsafe`).
 """
 
 from __future__ import annotations
@@ -26,12 +27,13 @@ class LateCommands:
     """Commands that never acted because they came too late, by why."""
 
     answers_an_older_state: int = 0  # it arrived answering an older state than one already applied
-    overtaken: int = 0  # modelled delay: a newer command would have acted before it
-    dropped_by_failsafe: int = 0  # still queued when a period was flown in failsafe
+    overtaken: int = 0  # a newer command would have acted before (or with) it
+    dropped_by_failsafe: int = 0  # still queued, or just arrived, when a period was flown in failsafe
+    after_its_period: int = 0  # lockstep: its state's period was flown without it (the timeout passed)
 
     @property
     def total(self) -> int:
-        return self.answers_an_older_state + self.overtaken + self.dropped_by_failsafe
+        return sum(getattr(self, f.name) for f in fields(self))
 
     def as_dict(self) -> dict[str, int]:
         return {f.name: getattr(self, f.name) for f in fields(self)}
@@ -68,8 +70,12 @@ class CommandArbiter(Generic[C]):
             return False
         self.latched = command
         if queue:
-            self._arrivals.add(rx_ns, seq, command)
+            self.late.overtaken += self._arrivals.add(rx_ns, seq, command)
         return True
+
+    def flown_without(self, command: C) -> None:
+        """Lockstep: `command` came after its state's period was flown without it."""
+        self.late.after_its_period += 1
 
     def age(self, k: int) -> int:
         """Periods from the newest latched command's state to state k. Until the first command the
@@ -85,10 +91,14 @@ class CommandArbiter(Generic[C]):
         self.late.overtaken += self._timing.answer(k, command)
         return [(a.offset_s, a.command) for a in self._timing.due(k)]
 
-    def realtime(self, start_ns: int, end_ns: int) -> list[tuple[float, C]]:
+    def realtime(self, start_ns: int, end_ns: int, fresh: bool = True) -> list[tuple[float, C]]:
         """(offset_s, command) of each command acting in the period [start_ns, end_ns) of the
-        monotonic clock (every arrival before end_ns is taken, whatever then acts)."""
+        monotonic clock (every arrival before end_ns is taken, whatever then acts); none in a
+        period the watchdog flies in failsafe (`fresh` False), whose arrivals are late."""
         due = self._arrivals.take(start_ns, end_ns)
+        if not fresh:
+            self.late.dropped_by_failsafe += len(due)
+            return []
         latched = self.latched
         if latched is None or latched.state_seq < 0:
             return []  # nothing commanded yet (a countdown answer never acts): at rest

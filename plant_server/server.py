@@ -441,7 +441,7 @@ class PlantServer:
         start_ns = self._period_start_ns
         end_ns = start_ns + self._pacer.period_ns
         self._period_start_ns = self._pacer.deadline_ns - self._pacer.period_ns
-        due = self.arbiter.realtime(start_ns, end_ns)
+        due = self.arbiter.realtime(start_ns, end_ns, fresh)
         if not fresh:
             return self._failsafe_actuation(k)
         return self._fresh(k, due)
@@ -534,6 +534,8 @@ class PlantServer:
                 else:
                     self._step(k, self._lockstep_actuations(k, cmd), None)
                 return
+            if cmd is not None and 0 <= cmd.state_seq < k:
+                self.arbiter.flown_without(cmd)  # its period went by in failsafe: it never acts
             if self.stop_requested:
                 return  # a stop is not a lost command
             if time.monotonic() >= deadline:

@@ -280,3 +280,26 @@ def test_a_can_recording_replays_within_its_transport_tolerance(tmp_path):
     recorder.close()
     r = replay(read_recording(out))
     assert 0.0 < r.max_angle_error_rad <= replay_tolerance_rad("can")
+
+
+def test_the_arbiter_counts_every_command_that_never_acts_by_why():
+    """Realtime: two commands received at one instant act as the newer (the other overtaken); one
+    answering a state already latched is older; what arrives in a period flown in failsafe is
+    dropped. Lockstep: an answer after its period was flown without it. The total is their sum."""
+    from typing import NamedTuple
+
+    from plant_server.arbiter import CommandArbiter
+
+    class Cmd(NamedTuple):
+        state_seq: int
+
+    a = CommandArbiter("realtime", "arrival", CommandDelay(), 1e-3)
+    assert a.receive(Cmd(0), 100, True) and a.receive(Cmd(1), 100, True)
+    assert not a.receive(Cmd(1), 200, True)
+    assert [c.state_seq for _, c in a.realtime(0, 1000)] == [1]
+    assert a.receive(Cmd(2), 1500, True) and a.receive(Cmd(3), 1700, True)
+    assert a.realtime(1000, 2000, fresh=False) == []
+    assert (a.late.overtaken, a.late.answers_an_older_state, a.late.dropped_by_failsafe) == (1, 1, 2)
+    b = CommandArbiter("lockstep", "arrival", CommandDelay(), 1e-3)
+    b.flown_without(Cmd(5))
+    assert b.late.after_its_period == 1 and a.late.total == 4 and b.late.total == 1

@@ -265,3 +265,39 @@ def test_saturation_is_counted_per_channel_the_same_way_over_can_and_the_exact_l
     assert reviewed == can["plant"]["saturation_counts"]
     for ch, n in exact["plant"]["saturation_counts"].items():
         assert n > 0 and abs(can["plant"]["saturation_counts"][ch] - n) <= 2, (ch, can["plant"]["saturation_counts"])
+
+
+def test_a_lockstep_answer_that_comes_after_its_period_is_counted_late():
+    """A hand-written autopilot answers state 3 after the plant's timeout, then the states queued
+    behind it: their periods were flown in failsafe meanwhile, so those answers never act, and
+    each is counted (`after_its_period`), not lost from the summary; the loop then recovers."""
+    import time
+
+    from protocols.messages import SwingCommand, VehicleState
+
+    scenario = replace(load_scenario("paper-nominal"), duration_s=1.0)
+    plant_link, ap_link = MemoryLink.pair()
+    ap_link.send(Heartbeat(Node.AUTOPILOT, Mode.WAITING, Health.OK))
+    server = PlantServer(scenario, plant_link, ServerConfig(mode="lockstep", command_timeout_s=0.05))
+    done = threading.Event()
+
+    def autopilot() -> None:
+        while not done.is_set():
+            got = ap_link.recv(0.05)
+            if got is None or not isinstance(got.message, VehicleState):
+                continue
+            s = got.message
+            if s.seq == 3:
+                time.sleep(0.2)  # well past the 50 ms timeout
+            ap_link.send(SwingCommand(s.seq, s.sim_time_us, 0.0, 0.0, 0.0))
+
+    t = threading.Thread(target=autopilot, daemon=True)
+    t.start()
+    summary = server.run()
+    done.set()
+    t.join(5)
+    assert summary["outcome"] == "completed" and summary["command_timeouts"] == 1
+    late = summary["late_commands_by_reason"]
+    assert late["after_its_period"] >= 1, late  # at least state 3's: the plant flew on a period a wait
+    assert summary["late_commands"] == sum(late.values())
+    assert summary["failsafe_engaged"] == 1 and summary["failsafe_steps"] < summary["steps"]  # it recovered
