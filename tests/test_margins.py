@@ -127,13 +127,14 @@ def test_time_domain_margins_agree_with_the_frequency_domain_for_the_pd():
     (["--scenario", "no-such-preset"], "no-such-preset"),
     (["--scenario", "STEPLESS"], "no step"),
     (["--scenario", "SLOW"], "too low a rate"),
+    (["--scenario", "SIDEWAYS"], "beyond the model's domain"),  # 87 deg of yaw: the plant refuses it too
 ])
 def test_bad_input_is_one_line_and_exit_2(tmp_path, args, needle):
-    stepless = tmp_path / "stepless.toml"
-    stepless.write_text("[command]\npitch_rad = 0.0\n")
-    slow = tmp_path / "slow.toml"
-    slow.write_text("[run]\nrate_hz = 5\n")
-    args = [str(stepless) if a == "STEPLESS" else str(slow) if a == "SLOW" else a for a in args]
+    files = {"STEPLESS": "[command]\npitch_rad = 0.0\n", "SLOW": "[run]\nrate_hz = 5\n",
+             "SIDEWAYS": "[coupling]\nkinematic = true\n\n[command]\nyaw_rad = 1.52\n"}
+    for name, text in files.items():
+        (tmp_path / f"{name}.toml").write_text(text)
+    args = [str(tmp_path / f"{a}.toml") if a in files else a for a in args]
     p = subprocess.run([sys.executable, "-m", "hil.cli", "margins", *args], capture_output=True, text=True, timeout=120)
     assert p.returncode == 2
     lines = p.stderr.strip().splitlines()

@@ -16,11 +16,9 @@ import numpy as np
 from hil.margins.extra import MarginsError, scipy_module
 from plant_server.flex import BENDING, SLOSH, rows_at
 from plant_server.scenario import Scenario
-from plant_server.vehicle import moment_coefficients
+from plant_server.vehicle import MAX_ABS_PSI_RAD, moment_coefficients
 from rig_support.axes import PHI, PITCH, PSI, RATE_OF, ROLL, THETA, W_X, W_Y, W_Z, YAW
 
-# cos psi below this puts the commanded yaw at the Euler kinematics' singularity (|psi| > 89.94 deg).
-MIN_COS_PSI = 1e-3
 # A delay of exactly n periods, less its rounding, is n whole periods and no fraction.
 WHOLE_PERIODS_SLACK = 1e-12
 NO_FRACTION_S = 1e-15
@@ -40,8 +38,9 @@ def continuous_plant(scenario: Scenario, time_s: float = 0.0) -> tuple[np.ndarra
     sensed angles (theta, psi, phi)."""
     a0, a1, b, r1, rb = coefficients(scenario, time_s)
     phi, psi = (scenario.command.roll_rad, scenario.command.yaw_rad) if scenario.coupling.kinematic else (0.0, 0.0)
-    if abs(math.cos(psi)) < MIN_COS_PSI:
-        raise MarginsError(f"the commanded yaw {psi:g} rad puts the Euler kinematics at their singularity")
+    if abs(psi) > MAX_ABS_PSI_RAD:  # the plant's own domain: margins of a trim it cannot fly mean nothing
+        raise MarginsError(f"the commanded yaw {psi:g} rad is beyond the model's domain (|psi| <= "
+                           f"{math.degrees(MAX_ABS_PSI_RAD):g} deg, where the Euler kinematics stay well conditioned)")
     sf, cf, tp, cp = math.sin(phi), math.cos(phi), math.tan(psi), math.cos(psi)
     kin = np.array([[1.0, tp * sf, tp * cf], [0.0, cf, -sf], [0.0, sf / cp, cf / cp]])  # angle rates from w
     a = np.zeros((6, 6))
