@@ -1,5 +1,5 @@
 """docs/can.md's route for a machine without SocketCAN, run as written: tools/vcan-vm around
-`hil rehearse --transport can --can-channel vcan0 --mode lockstep`, from the host.
+`hil rehearse --transport can --can-channel vcan0 --mode lockstep --duration-s 1.2`, from the host.
 
 Where this kernel has vcan0 the route is not needed (the vcan tests run natively); without qemu
 (and without root to install it) it cannot run, and says so.
@@ -19,7 +19,8 @@ from logs.recording import read_recording
 from protocols.can_link import vcan0_available
 
 REPO = Path(__file__).resolve().parents[1]
-COMMAND = [".venv/bin/hil", "rehearse", "--transport", "can", "--can-channel", "vcan0", "--mode", "lockstep"]
+COMMAND = [".venv/bin/hil", "rehearse", "--transport", "can", "--can-channel", "vcan0", "--mode", "lockstep",
+           "--duration-s", "1.2"]
 OUT = REPO / "out" / "paper-nominal-pd-can-lockstep.mcap"
 
 
