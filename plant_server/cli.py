@@ -250,7 +250,8 @@ def format_summary(s: dict) -> str:
         f"  latency p50 {us(s['latency_p50_us'])}, p99 {us(s['latency_p99_us'])}, max {us(s['latency_max_us'])}"
         f" over {s['latency_samples']} samples",
         f"  deadline misses {s['deadline_misses']} ({100 * s['deadline_misses'] / max(1, s['steps']):.2f} % of the "
-        f"periods flown late; behind its clock in {s['behind_windows']} of {s['status_windows']} one-second windows), "
+        f"periods flown late; behind its clock in {s['behind_windows']} of {s['status_windows']} "
+        f"{s['status_window_s']:g} s windows), "
         f"overruns {s['overruns']}, lateness p99 {us(s['lateness_p99_us'])}",
         f"  failsafe engaged {s['failsafe_engaged']}x ({s['failsafe_steps']} steps), command timeouts "
         f"{s['command_timeouts']}, watchdog stale {s['watchdog_stale']}, late commands discarded "

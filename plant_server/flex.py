@@ -91,7 +91,6 @@ class Structure:
                  for m in self.slosh]
         return np.array(rows, dtype=float).reshape(len(rows), len(MODE_COLUMNS))
 
-
     def row_of(self, kind: str, channel: str, index: int) -> int | None:
         """The row in `numbers` of the index-th mode of that kind in that channel (None: none)."""
         modes = self.bending if kind == "bending" else self.slosh

@@ -14,19 +14,19 @@ from dataclasses import dataclass, field, replace
 from importlib import resources
 from itertools import pairwise
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from plant_server.actuator import SERVO_KINDS, ActuatorConfig
 from plant_server.command_timing import CommandDelay
 from plant_server.disturbance import AxisDisturbance, DisturbanceConfig
 from plant_server.flex import MODE_CHANNELS, NO_STRUCTURE, BendingMode, SloshMode, Structure
+from plant_server.plant import Plant
 from plant_server.schedule import POSITIVE, SCHEDULED, CoefficientSchedule
 from plant_server.sensors import ATTITUDE_SOURCES, SensorConfig
 from plant_server.vehicle import CouplingConfig, VehicleModel, VehicleParams
+from protocols.faults import Fault, FaultSpecError
+from protocols.validate import guidance_problem
 from rig_support.axes import CHANNELS
-
-if TYPE_CHECKING:
-    from plant_server.plant import Plant
 
 
 class ScenarioError(ValueError):
@@ -86,16 +86,12 @@ class Scenario:
 
     def check_transport(self, transport: str) -> None:
         """Refuse command angles the transport cannot carry as themselves (ScenarioError)."""
-        from protocols.validate import guidance_problem
-
         problem = guidance_problem(transport, *self.command.as_tuple())
         if problem is not None:
             raise ScenarioError(f"{self.source}: [command] {problem[0]}: {problem[1]}")
 
     def plant(self) -> Plant:
         """A fresh plant core for this scenario (the offline simulator and the server use it)."""
-        from plant_server.plant import Plant
-
         return Plant(self.model, self.rate_hz, self.actuator, self.physics_substeps, sensors=self.sensors,
                      disturbance=self.disturbance, schedule=self.schedule, structure=self.structure)
 
@@ -218,8 +214,6 @@ def _check_value(where: str, kind: str, value: Any) -> Any:
             raise ScenarioError(f"{where}: expected true or false, got {value!r}")
         return value
     if kind == "fault_list":
-        from protocols.faults import Fault, FaultSpecError
-
         if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
             raise ScenarioError(f"{where}: expected a list of fault specs like [\"rx:drop=0.1\"], got {value!r}")
         try:

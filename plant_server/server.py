@@ -122,7 +122,6 @@ class NoAutopilot(RuntimeError):
     pass
 
 
-
 # Recorded but not printed: those that can come once a period (summed on the status line)
 # and the end record (the summary says it).
 _UNPRINTED_EVENTS = frozenset({"rejected", "deadline_miss", "late_command", "watchdog_stale", "run_end"})
@@ -344,8 +343,8 @@ class PlantServer:
                 self._event("heartbeat_recovered", seq=self._k)
             if self._autopilot_seen_ns is None or was_lost or msg.mode in (Mode.INIT, Mode.WAITING):
                 # A (re)started autopilot, or one back after its heartbeats stopped, needs scale
-                # and reference now. (Until 2026-12-19 the flag was cleared before this test, so
-                # one that came back got them only with the next periodic sends.)
+                # and reference now, not with the next periodic sends (was_lost is read before
+                # the flag is cleared for that).
                 self._send_announcements()
             self._autopilot_seen_ns = got.rx_time_ns
         return None
@@ -697,6 +696,7 @@ class PlantServer:
             # Realtime: the share of status windows (one a status period) with more than
             # MISS_FLAG_SHARE of their periods late, i.e. how much of the run was flown behind.
             "behind_windows": self.stats.behind_windows, "status_windows": self.stats.windows,
+            "status_window_s": self.config.status_period_s,
             "recorder_backlog_max_bytes": self.recorder.backlog_max_bytes if self.recorder is not None else 0,
             "non_finite_commands": self.plant.non_finite_counts,
             "saturation_counts": dict(self.stats.saturated),

@@ -31,7 +31,7 @@ NEAR_DC_RAD_S = 1e-7  # the loop's mean, read where the plant's response has its
 
 
 def dual_input_df(config: AutopilotConfig, bias_rad: float, amplitude_rad: float, w_rad_s: float,
-                  period_s: float, limit_rad: float, rate_limit: float | None) -> tuple[float, complex]:
+                  period_s: float, limit_rad: float, rate_limit_rad_s: float | None) -> tuple[float, complex]:
     """(mean, first harmonic / A) of the command the plant gets for e = e0 + A sin(wt): the
     surface, the stop (the autopilot clips to full scale) and the servo's rate limit in cascade."""
     lay = config.fuzzy_layout
@@ -40,9 +40,9 @@ def dual_input_df(config: AutopilotConfig, bias_rad: float, amplitude_rad: float
     e = bias_rad + amplitude_rad * np.sin(theta)
     de = amplitude_rad * abs(d) * np.sin(theta + np.angle(d))
     u = np.clip([fuzzy_surface(lay, TABLE_I, a, b) for a, b in zip(e, de)], -limit_rad, limit_rad)
-    if rate_limit is not None and np.max(np.abs(np.diff(np.append(u, u[0])))) * DUAL_POINTS * w_rad_s \
-            / (2 * math.pi) > rate_limit:
-        step = rate_limit * 2 * math.pi / (w_rad_s * DUAL_POINTS)
+    if rate_limit_rad_s is not None and np.max(np.abs(np.diff(np.append(u, u[0])))) * DUAL_POINTS * w_rad_s \
+            / (2 * math.pi) > rate_limit_rad_s:
+        step = rate_limit_rad_s * 2 * math.pi / (w_rad_s * DUAL_POINTS)
         y, out = float(u.mean()), np.empty(3 * DUAL_POINTS)
         for k in range(3 * DUAL_POINTS):
             y += min(step, max(-step, u[k % DUAL_POINTS] - y))
@@ -71,7 +71,7 @@ def limit_cycle(scenario: Scenario, config: AutopilotConfig, channel: int = 0) -
     dc = float((plant_response(scenario, near_dc, t0)[0, channel, channel]
                 * channel_filter(config, channel, near_dc, rate_hz)[0]).real)
     ref = scenario.command.as_tuple()[channel]
-    limit, rate = scenario.swing_limit_rad, scenario.actuator.rate_limit_rad_s
+    limit_rad, rate_limit_rad_s = scenario.swing_limit_rad, scenario.actuator.rate_limit_rad_s
     universe = max(abs(c) for c in config.fuzzy_layout.error_centers_rad)
 
     def trimmed(a: float, wk: float) -> tuple[float, complex]:
@@ -79,14 +79,14 @@ def limit_cycle(scenario: Scenario, config: AutopilotConfig, channel: int = 0) -
         lo, hi = -universe, universe
         for _ in range(18):
             mid = 0.5 * (lo + hi)
-            mean, _ = dual_input_df(config, mid, a, wk, period, limit, rate)
+            mean, _ = dual_input_df(config, mid, a, wk, period, limit_rad, rate_limit_rad_s)
             # F falls with e: above the root the mean command is below what ref + e0 needs
             if mean - (ref + mid) / dc < 0:
                 hi = mid
             else:
                 lo = mid
         e0 = 0.5 * (lo + hi)
-        return e0, dual_input_df(config, e0, a, wk, period, limit, rate)[1]
+        return e0, dual_input_df(config, e0, a, wk, period, limit_rad, rate_limit_rad_s)[1]
 
     found = []
     for a in np.geomspace(2e-3, 1.0, 18):

@@ -132,7 +132,7 @@ def rig_check(scenario: Scenario, controller: str, boundary_ms: float, duration_
               offsets_periods: tuple[float, ...] = OFFSETS_PERIODS, config: AutopilotConfig | None = None,
               config_path: str | None = None) -> list[dict[str, Any]]:
     """Runs of the rig `offsets_periods` (default one and a half periods) either side of
-    `boundary_ms`, per mode, each `duration_s` long (hil.margins.analysis.run_duration_s). With
+    `boundary_ms`, per mode, each `duration_s` long (hil.margins.time_domain.boundary_run_s). With
     bending modes a run is judged by the bending's growth as sensed (the boundary is then the
     mode's delay margin where it binds); `config` / `config_path`: the autopilot's configuration
     (its structural filters) for the model and the rig."""

@@ -20,7 +20,8 @@ from rig_support.axes import ANGLE_OF, CHANNELS
 
 TIME_DOMAIN_LANES = 8  # trials per round of the bracket (one batch lane each)
 TIME_DOMAIN_ROUNDS = 3
-# The sweeps' tops: three times the tightest delay margin; 6 dB past the largest gain margin.
+# The sweeps' tops: three times the widest delay margin of the channels judged (so every
+# channel's boundary lies inside); 6 dB past the largest gain margin.
 DELAY_SWEEP_TOP, GAIN_SWEEP_ABOVE_DB = 3.0, 6.0
 NO_MARGIN_DELAY_SWEEP_S, NO_MARGIN_GAIN_SWEEP = 0.05, 100.0  # where the analysis found none
 

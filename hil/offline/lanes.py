@@ -72,7 +72,8 @@ def _measure(x: tuple[float, ...], t_s: float, sample: int, i: int, lane_modes: 
              sn: tuple[float, float, float, float], integrated: bool, period_s: float, sensor_delay: int,
              measured: np.ndarray) -> tuple[tuple[float, ...], tuple[float, float, float], tuple[float, float, float]]:
     """What the autopilot receives for sample `sample` (the countdown's first): the sensor station's
-    state at run time t_s through the sensors and their delay; the sensors' next bias and attitude."""
+    state at flight time t_s (the schedule's clock: its start time plus the periods flown) through
+    the sensors and their delay; the sensors' next bias and attitude."""
     m = sensed(x, modes_at(t_s, lane_modes, times, lane_schedule, modes_now), modal_state)
     if sensing:
         m, bias, attitude = sense(m, bias, attitude, sensor_draws[i, sample], sn, integrated, period_s)
