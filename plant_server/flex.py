@@ -36,7 +36,7 @@ import numpy as np
 
 from plant_server.schedule import CoefficientSchedule, interpolated
 from plant_server.vehicle import State
-from rig_support.axes import CHANNELS, PITCH, ROLL, W_Y, W_Z, YAW
+from rig_support.axes import CHANNELS, PHI, PITCH, PSI, ROLL, THETA, W_X, W_Y, W_Z, YAW
 from rig_support.jit import kernel
 
 MODE_CHANNELS = CHANNELS[:ROLL]  # the lateral channels (pitch, yaw), their indices the channels' own; no torsion
@@ -179,7 +179,7 @@ def sensed(x: State, modes: np.ndarray, q: np.ndarray) -> State:
             else:
                 d_yaw += sigma * q[2 * i]
                 r_yaw += sigma * q[2 * i + 1]
-    return (x[0], x[1] + d_yaw, x[2] + d_pitch, x[3], x[4] + r_yaw, x[5] + r_pitch)
+    return (x[PHI], x[PSI] + d_yaw, x[THETA] + d_pitch, x[W_X], x[W_Y] + r_yaw, x[W_Z] + r_pitch)
 
 
 def rows_at(structure: Structure, schedule: CoefficientSchedule | None, t_s: float) -> np.ndarray:

@@ -320,7 +320,7 @@ def _schedule(where: str, table: Any) -> CoefficientSchedule:
 
 
 # One entry of a mode list, as [vehicle.schedule] and campaigns name it: "bending.pitch.frequency_rad_s[0]".
-MODE_ENTRY = re.compile(r"^(bending|slosh)\.(pitch|yaw)\.([a-z_0-9]+)\[(\d+)\]$")
+MODE_ENTRY = re.compile(rf"^(bending|slosh)\.({'|'.join(MODE_CHANNELS)})\.([a-z_0-9]+)\[(\d+)\]$")
 # Per mode kind: its keys, the check of each, and the dataclass field each fills.
 _MODE_KEYS: dict[str, dict[str, tuple[str, str]]] = {
     "bending": {"frequency_rad_s": ("pos", "frequency_rad_s"), "damping_ratio": ("nonneg", "damping_ratio"),

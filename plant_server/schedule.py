@@ -11,12 +11,11 @@ from typing import NamedTuple
 
 import numpy as np
 
-from plant_server.vehicle import VehicleParams, moment_coefficients
+from plant_server.vehicle import MOMENT_PARAMETERS, VehicleParams, moment_coefficients
 from rig_support.jit import kernel
 
 # The coefficients a schedule may carry, in the order the model's rhs takes them.
-SCHEDULED = ("pitch_stiffness_per_s2", "pitch_damping_per_s", "pitch_control_per_s2", "roll_damping_per_s",
-             "roll_control_per_s2")
+SCHEDULED = MOMENT_PARAMETERS
 POSITIVE = ("pitch_control_per_s2", "roll_control_per_s2")
 
 

@@ -127,7 +127,7 @@ class Sensors:
         self.integrated = config.attitude == "integrated"
         b = config.gyro_bias_rad_s
         self.bias = (b, b, b)
-        self.attitude = (initial[0], initial[1], initial[2])  # the integrated solution (phi, psi, theta)
+        self.attitude = (initial[PHI], initial[PSI], initial[THETA])  # the integrated solution
         self._history = np.zeros((config.delay_periods + 1, 6))
         self._samples = 0
         self._none = np.zeros(0)

@@ -81,7 +81,7 @@ from protocols.messages import (
     VehicleState,
 )
 from protocols.validate import attitude_leaves_the_wire
-from rig_support.axes import CHANNELS, channel_angles
+from rig_support.axes import CHANNELS, PHI, PSI, THETA, channel_angles
 from rig_support.streaming_stats import StreamingQuantiles
 
 MODES = ("realtime", "lockstep")
@@ -398,18 +398,19 @@ class PlantServer:
             flags |= _FAILSAFE_FLAG
         if any(self.plant.limits_active[1]):
             flags |= _SATURATED_FLAG
-        state = VehicleState(wire_seq, t_us, s[0], s[1], s[2], s[3], s[4], s[5], flags)
+        state = VehicleState(wire_seq, t_us, *s, flags)  # the state's slots are the message's fields, in order
         if self.recorder is not None and (self.scenario.sensors.enabled or self.scenario.structure.active):
             self.recorder.true_state(time.monotonic_ns(), true_state_document(wire_seq, t_us, self.plant.state))
         t = self.link.send(state)
         if self.recorder is not None:
             self.recorder.commit()  # now, while the autopilot computes its answer (never blocks)
-        if attitude_leaves_the_wire(self.link.transport, s[0], s[1], s[2]) != self._wrapped:
+        if attitude_leaves_the_wire(self.link.transport, s[PHI], s[PSI], s[THETA]) != self._wrapped:
             self._wrapped = not self._wrapped
             if self._wrapped:
                 self.stats.attitude_wrapped += 1
-                self._event("attitude_wrapped", seq=k, detail=f"phi/psi/theta {s[0]:.3f}/{s[1]:.3f}/{s[2]:.3f} rad: "
-                            f"past what {self.link.transport} carries as itself: the autopilot sees other angles")
+                self._event("attitude_wrapped", seq=k,
+                            detail=f"phi/psi/theta {s[PHI]:.3f}/{s[PSI]:.3f}/{s[THETA]:.3f} rad: past what "
+                            f"{self.link.transport} carries as itself: the autopilot sees other angles")
         self._state_tx_ns[k] = t
         if len(self._state_tx_ns) > 4096:
             self._state_tx_ns.pop(next(iter(self._state_tx_ns)))

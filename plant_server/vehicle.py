@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from rig_support.axes import PSI
 from rig_support.jit import kernel
 
 EARTH_RATE_RAD_S = 7.292115e-5
@@ -111,10 +112,15 @@ class VehicleModel:
 COEFFICIENTS = ("a0", "a1", "b", "r1", "rb", "k", "earth_x", "earth_y", "earth_z")
 
 
+# The VehicleParams fields of (a0, a1, b, r1, rb), in that order: what a schedule may move.
+MOMENT_PARAMETERS = ("pitch_stiffness_per_s2", "pitch_damping_per_s", "pitch_control_per_s2", "roll_damping_per_s",
+                     "roll_control_per_s2")
+
+
 def moment_coefficients(p: VehicleParams) -> tuple[float, float, float, float, float]:
     """(a0, a1, b, r1, rb): the moment coefficients, the part of COEFFICIENTS a schedule moves."""
-    return (p.pitch_stiffness_per_s2, p.pitch_damping_per_s, p.pitch_control_per_s2, p.roll_damping_per_s,
-            p.roll_control_per_s2)
+    a0, a1, b, r1, rb = (getattr(p, name) for name in MOMENT_PARAMETERS)
+    return (a0, a1, b, r1, rb)
 
 
 def coefficients_of(model: VehicleModel) -> tuple[float, ...]:
@@ -215,7 +221,7 @@ def in_domain(x: State) -> bool:
     for value in x:
         if not math.isfinite(value):
             return False
-    return abs(x[1]) <= MAX_ABS_PSI_RAD
+    return abs(x[PSI]) <= MAX_ABS_PSI_RAD
 
 
 def check_domain(state: State) -> None:
@@ -226,6 +232,6 @@ def check_domain(state: State) -> None:
         if not math.isfinite(value):
             raise ModelDomainError(f"non-finite state {state!r}")
     raise ModelDomainError(
-        f"|psi| = {abs(state[1]):.3f} rad exceeds {MAX_ABS_PSI_RAD:.3f} rad:"
+        f"|psi| = {abs(state[PSI]):.3f} rad exceeds {MAX_ABS_PSI_RAD:.3f} rad:"
         " Euler kinematics singular (cos psi -> 0)"
     )

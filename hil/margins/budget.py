@@ -13,12 +13,11 @@ from dataclasses import replace
 from typing import Any
 
 from autopilot.attitude import AutopilotConfig
-from autopilot.config import autopilot_config_from_text
 from hil.margins.extra import MarginsError
 from hil.margins.modes import binding, binding_delay_margin_ms
 from logs.tables import format_table
 from plant_server.command_timing import CommandDelay
-from plant_server.scenario import Scenario, scenario_from_dict
+from plant_server.scenario import Scenario
 from rig_support.axes import CHANNELS
 
 DEFAULT_BUDGET = 0.10
@@ -34,11 +33,12 @@ def timing_budget(scenario: Scenario, config: AutopilotConfig, delay_us: dict[st
     # With a structure the poles say which modes are unstable (a 0 dB crossing's phase cannot).
     # Here, not at import: the command line imports this module for DEFAULT_BUDGET, and every
     # `hil` command would otherwise load the whole analysis (0.14 s measured) to print its help.
-    from hil.margins import analysis as m
+    from hil.margins.analysis import CAMPAIGN_FREQUENCIES, analyse
+    from hil.margins.linear_plant import schedule_points
 
-    rows = m.analyse(replace_delay(scenario), config, n_frequencies=m.CAMPAIGN_FREQUENCIES,
-                     with_radius=scenario.structure.active)
-    points = m.schedule_points(scenario)
+    rows = analyse(replace_delay(scenario), config, n_frequencies=CAMPAIGN_FREQUENCIES,
+                   with_radius=scenario.structure.active)
+    points = schedule_points(scenario)
     if flown_s is not None and scenario.schedule is not None:
         inside = [t for _, t in points if t <= flown_s + 1e-9] or [points[0][1]]
         rows = [r for r in rows if r["time_s"] in inside]
@@ -96,11 +96,12 @@ def budget_for_run(run: Any, loop: dict[str, Any], budget: float = DEFAULT_BUDGE
     controller = run.run.get("label.controller")
     if controller not in ("pd", "fuzzy"):
         return {"unavailable": "the recording does not say which controller flew (label.controller)"}
+    # Here, not at the top: every `hil` command imports this module for DEFAULT_BUDGET, and the
+    # re-flight's imports cost a third of a second that only a review needs.
+    from hil.offline.replay import recorded_setup
+
     try:
-        scenario = scenario_from_dict(run.scenario, source=f"{run.path} (recorded scenario)")
-        text = run.run.get("label.autopilot_config")
-        config = AutopilotConfig(controller) if text is None else autopilot_config_from_text(
-            text, controller, f"{run.path} (recorded autopilot config)")
+        scenario, config, _, _ = recorded_setup(run)  # as a re-flight reads them
         steps = loop.get("steps") or 0
         out = timing_budget(scenario, config, delay, budget, flown_s=steps / scenario.rate_hz)
     except (MarginsError, ValueError) as exc:

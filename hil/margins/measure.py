@@ -21,8 +21,11 @@ import numpy as np
 from mcap.reader import make_reader
 
 from autopilot.attitude import AutopilotConfig
-from hil.margins import analysis as m
+from hil.margins.analysis import analyse
 from hil.margins.controller_response import loop_controllers
+from hil.margins.extra import MarginsError
+from hil.margins.linear_plant import plant_response, schedule_points
+from hil.margins.loop import broken_loop
 from hil.rig.processes import free_udp_port
 from hil.rig.rehearse import Rehearsal, run_rehearsal
 from logs.recording import read_recording
@@ -63,7 +66,7 @@ def measured_loop(path: Path, rate_hz: float, w_rad_s: np.ndarray) -> np.ndarray
     seqs = range(start, start + n)
     missing = [k for k in seqs if k not in u_by_seq or k not in d_by_seq]
     if missing:
-        raise m.MarginsError(f"{path}: the recording lacks commands or injections for {len(missing)} of the "
+        raise MarginsError(f"{path}: the recording lacks commands or injections for {len(missing)} of the "
                              f"{n} analysed periods (from step {missing[0]})")
     u = np.array([u_by_seq[k] for k in seqs])
     d = np.array([d_by_seq[k] for k in seqs])
@@ -101,7 +104,7 @@ def measure(scenario: Scenario, controller: str, out_dir: str | None = None, con
     `config_path`: the autopilot's configuration (its gains and structural filters) for the
     analysis and the rig's autopilot alike (default: the paper's)."""
     if scenario.command.pitch_rad == 0.0:
-        raise m.MarginsError(f"{scenario.source}: --measure injects on the pitch loop, which has no step here")
+        raise MarginsError(f"{scenario.source}: --measure injects on the pitch loop, which has no step here")
     w = injected_frequencies()
     if w.max() >= math.pi * scenario.rate_hz:
         w = w[w < 0.9 * math.pi * scenario.rate_hz]
@@ -117,15 +120,15 @@ def measure(scenario: Scenario, controller: str, out_dir: str | None = None, con
         res = run_rehearsal(Rehearsal(str(path), "mavlink", "lockstep", controller, str(rec), free_udp_port(),
                                       quiet=True, autopilot_config=config_path, plant_args=("--multisine", spec)))
         if res["exit_status"]["plant"] != 0:
-            raise m.MarginsError(f"the measuring run failed: {(res.get('plant') or {}).get('outcome')}")
+            raise MarginsError(f"the measuring run failed: {(res.get('plant') or {}).get('outcome')}")
         loop = measured_loop(rec, flown.rate_hz, w)
     config = config or AutopilotConfig(controller)
     c = loop_controllers(config, w, flown.rate_hz)
-    analytic = m.broken_loop(m.plant_response(flown, w, m.schedule_points(flown)[0][1]), c, PITCH)
+    analytic = broken_loop(plant_response(flown, w, schedule_points(flown)[0][1]), c, PITCH)
     rows = [{"w_rad_s": float(wk), "measured_db": 20 * math.log10(abs(a)), "analysis_db": 20 * math.log10(abs(b)),
              "measured_deg": math.degrees(np.angle(a)), "analysis_deg": math.degrees(np.angle(b))}
             for wk, a, b in zip(w, loop, analytic)]
     return {"frequencies": rows, "measured": margins_from_points(w, loop),
             "analysis_points": margins_from_points(w, analytic),
-            "analysis": next(r for r in m.analyse(flown, config) if r["channel"] == "pitch"),
+            "analysis": next(r for r in analyse(flown, config) if r["channel"] == "pitch"),
             "amplitude_rad": AMPLITUDE_RAD, "window_s": WINDOW_S, "settle_s": SETTLE_S}

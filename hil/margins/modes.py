@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from plant_server.flex import BENDING, MODE_CHANNELS, NO_STRUCTURE, rows_at
+from plant_server.flex import BENDING, COL_CHANNEL, COL_FREQUENCY, COL_KIND, MODE_CHANNELS, NO_STRUCTURE, rows_at
 from plant_server.scenario import Scenario
 
 MODE_BAND = 1.5  # a mode's band: [w / 1.5, 1.5 w]; modes closer than this share their crossings
@@ -44,7 +44,7 @@ def structure_modes(scenario: Scenario, time_s: float = 0.0) -> list[dict[str, A
     """Each mode: its channel, kind and frequency at run time `time_s` (a schedule may move it)."""
     out = []
     for row in rows_at(scenario.structure, scenario.schedule, time_s):
-        channel, kind, w = int(row[0]), int(row[1]), float(row[2])
+        channel, kind, w = int(row[COL_CHANNEL]), int(row[COL_KIND]), float(row[COL_FREQUENCY])
         out.append({"channel": MODE_CHANNELS[channel], "kind": "bending" if kind == BENDING else "slosh",
                     "frequency_rad_s": w})
     return out

@@ -9,9 +9,10 @@ from typing import Any
 import numpy as np
 
 from autopilot.attitude import AutopilotConfig
-from hil.margins import analysis as m
+from hil.margins.analysis import loop_for_plot
 from hil.margins.controller_response import loop_controllers
-from hil.margins.loop import analysis_grid
+from hil.margins.linear_plant import plant_response, schedule_points
+from hil.margins.loop import analysis_grid, broken_loop, margins_of
 from hil.margins.modes import binding, binding_delay_margin_ms, rigid_body
 from logs.plotting import save_figure
 from logs.tables import format_table
@@ -69,11 +70,11 @@ def amplitude_study(scenario: Scenario, config: AutopilotConfig, channel: int = 
     `analyse` reads them (its grid, the structural filters in, the modes out), so each row is
     analyse's at that amplitude."""
     w = analysis_grid(scenario)
-    p = m.plant_response(rigid_body(scenario), w, m.schedule_points(scenario)[0][1])
+    p = plant_response(rigid_body(scenario), w, schedule_points(scenario)[0][1])
     rows = []
     for a in amplitudes:
         c = loop_controllers(config, w, scenario.rate_hz, amplitude_rad=a)
-        rows.append({"amplitude_rad": a, **m.margins_of(m.broken_loop(p, c, channel), w).as_dict()})
+        rows.append({"amplitude_rad": a, **margins_of(broken_loop(p, c, channel), w).as_dict()})
     return rows
 
 
@@ -105,11 +106,11 @@ def write_plots(scenario: Scenario, configs: list[AutopilotConfig], rows: list[d
     plt = pyplot()
     out.mkdir(parents=True, exist_ok=True)
     written = []
-    t0 = m.schedule_points(scenario)[0][1]
+    t0 = schedule_points(scenario)[0][1]
     for config in configs:
         fig, axes = plt.subplots(2, 3, figsize=(13, 6), sharex=True)
         for i, ch in enumerate(CHANNELS):
-            w, loop = m.loop_for_plot(scenario, config, i, t0)
+            w, loop = loop_for_plot(scenario, config, i, t0)
             mag, ph = 20 * np.log10(np.abs(loop)), np.degrees(np.unwrap(np.angle(loop)))
             axes[0, i].semilogx(w, mag)
             axes[0, i].axhline(0.0, color="grey", lw=0.8)
@@ -132,7 +133,7 @@ def write_plots(scenario: Scenario, configs: list[AutopilotConfig], rows: list[d
         axes[0, 0].set_ylabel("|L| [dB]")
         axes[1, 0].set_ylabel("arg L [deg]")
         structure = "; the loop with the structure in, the rigid margins marked" if scenario.structure.active else ""
-        fig.suptitle(f"hil margins: {scenario.name} at {scenario.rate_hz:g} Hz ({m.schedule_points(scenario)[0][0]}"
+        fig.suptitle(f"hil margins: {scenario.name} at {scenario.rate_hz:g} Hz ({schedule_points(scenario)[0][0]}"
                      f"{structure})")
         path = out / f"margins-{scenario.name}-{config.controller}.png"
         save_figure(fig, path, dpi=110)
@@ -148,7 +149,7 @@ def _nichols(plt: Any, scenario: Scenario, config: AutopilotConfig, rows: list[d
     to [-360, 0)), the critical point at (-180, 0 dB), each mode's peak marked with its verdict."""
     fig, axes = plt.subplots(1, 3, figsize=(14, 5), sharey=True)
     for i, ch in enumerate(CHANNELS):
-        w, loop = m.loop_for_plot(scenario, config, i, t0)
+        w, loop = loop_for_plot(scenario, config, i, t0)
         ax = axes[i]
         phase, gain = np.degrees(np.angle(loop)) % 360.0 - 360.0, 20 * np.log10(np.abs(loop))
         jumps = np.flatnonzero(np.abs(np.diff(phase)) > 180.0) + 1  # the wrap: no line across the chart
@@ -165,7 +166,7 @@ def _nichols(plt: Any, scenario: Scenario, config: AutopilotConfig, rows: list[d
         ax.set_xlabel("arg L [deg]")
         ax.grid(True, alpha=0.3)
     axes[0].set_ylabel("|L| [dB]")
-    fig.suptitle(f"hil margins: {scenario.name}, the structure in the loop ({m.schedule_points(scenario)[0][0]})")
+    fig.suptitle(f"hil margins: {scenario.name}, the structure in the loop ({schedule_points(scenario)[0][0]})")
     path = out / f"nichols-{scenario.name}-{config.controller}.png"
     save_figure(fig, path, dpi=110)
     return path

@@ -27,7 +27,7 @@ import numpy as np
 from autopilot.attitude import AutopilotConfig
 from hil.margins.modes import binding, binding_delay_margin_ms
 from hil.margins.time_domain import EXCURSION_RAD, MODE_DECAYING_PER_S, boundary_run_s, clean
-from hil.offline.replay import ANGLE_INDEX, ReplayError, replay
+from hil.offline.replay import ReplayError, replay
 from hil.offline.simulate import simulate
 from hil.rig.processes import free_udp_port
 from hil.rig.rehearse import Rehearsal, run_rehearsal
@@ -36,7 +36,7 @@ from logs.recording import RunData, read_recording
 from plant_server.command_timing import CommandDelay
 from plant_server.scenario import Scenario, to_toml
 from plant_server.vehicle import ModelDomainError
-from rig_support.axes import CHANNELS
+from rig_support.axes import ANGLE_OF, CHANNELS
 
 OFFSETS_PERIODS = (-1.5, 1.5)  # around the boundary: one run each side, clear of it by more than a period
 
@@ -101,7 +101,7 @@ def reflown_judgement(run: RunData, channels: list[int], reference: tuple[float,
         return True, math.inf  # the model left its domain at those delays, as a diverged run does
     except (ReplayError, ValueError):
         return None
-    angles = [re.state[:, ANGLE_INDEX[CHANNEL_ANGLE[CHANNELS[i]]]] for i in channels]
+    angles = [re.state[:, ANGLE_OF[i]] for i in channels]
     return judge_angles(angles, [reference[i] for i in channels], rate_hz)
 
 

@@ -4,9 +4,11 @@
 This module is the lane loop's shell: it lays the lanes' numbers out as arrays, draws each
 lane's random numbers from its own seeds in the scalar run's order (sensors, turbulence, the
 modelled command delay), hands the loop blocks of lanes, and turns its outputs into rows.
-Memory stays bounded: a block's random numbers are drawn when it flies, the step metrics are
-computed in the loop, lane by lane, and the true angles (n x B x 3 floats) are kept only when
-asked.
+Memory is bounded in the number of cases, not in the run's length: a block's random numbers are
+drawn when it flies (one block of BLOCK_LANES at a time), the step metrics are computed in the
+loop, lane by lane, and the true angles (n x B x 3 floats) are kept only when asked. A block's
+draws hold every sample of its run: with sensors (up to 9 draws a sample) and turbulence (3),
+about 18 + 6 MB per second of flight at 1 kHz, so a 60 s run needs some 1.5 GB.
 """
 
 from __future__ import annotations
@@ -157,10 +159,10 @@ def _fly_block(scenarios: list[Scenario], configs: list[AutopilotConfig], contro
     decay = np.array([s.disturbance.decay(rate_hz) for s in scenarios])
     rms = np.array([s.disturbance.rms for s in scenarios])
     # The lane loop reads a lane's draws only when it is turbulent: without one, no n x b x 3 block.
-    turbulent = any(s.disturbance.active and s.disturbance.turbulent for s in scenarios)
-    turbulence_draws = np.zeros((b, n if turbulent else 1, 3))
+    turbulent = [s.disturbance.active and s.disturbance.turbulent for s in scenarios]
+    turbulence_draws = np.zeros((b, n if any(turbulent) else 1, 3))
     for i, s in enumerate(scenarios):
-        if s.disturbance.active and s.disturbance.turbulent:
+        if turbulent[i]:
             turbulence_draws[i] = np.random.default_rng(s.disturbance.seed).standard_normal((n, 3))
     z = first.sensors
     sensing = z.enabled

@@ -32,7 +32,7 @@ from plant_server.period import Arrivals, FlexState, Frame, ServoState, period
 from plant_server.schedule import ScheduleTable
 from plant_server.sensors import delayed, sense
 from plant_server.vehicle import in_domain
-from rig_support.axes import ANGLE_OF, PSI, THETA, channel_angles
+from rig_support.axes import ANGLE_OF, PHI, PSI, THETA, channel_angles
 from rig_support.jit import compiled, kernel
 from rig_support.swing import guarded
 
@@ -264,7 +264,7 @@ def fly_lane(i: int, n: int, t_s: np.ndarray, model: LaneModel, disturbance: Lan
     rate0 = rate1 = rate2 = stop0 = stop1 = stop2 = 0
     top = 0.0
     for k in range(n):
-        angles[k, 0], angles[k, 1], angles[k, 2] = x[0], x[1], x[2]
+        angles[k, PHI], angles[k, PSI], angles[k, THETA] = x[PHI], x[PSI], x[THETA]
         m, bias, attitude = _measure(x, start_time_s[i] + k * period_s, cd + k, i, lane_modes, times,
                                      lane_schedule, modes_now, modal_state, sensing, bias, attitude, sensor_draws, sn,
                                      integrated, period_s, sensor_delay, measured)

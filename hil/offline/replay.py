@@ -20,12 +20,12 @@ import numpy as np
 from autopilot.attitude import AttitudeAutopilot, AutopilotConfig
 from autopilot.config import autopilot_config_from_text
 from autopilot.parameters import ParameterError, ParameterSet
-from logs.loop_metrics import CHANNEL_ANGLE
 from logs.recording import RunData
 from logs.step_metrics import StepMetrics, step_metrics
+from plant_server.failsafe import Failsafe
 from plant_server.scenario import Scenario, scenario_from_dict
 from protocols.validate import angles_as_carried
-from rig_support.axes import PHI, PSI, THETA, channel_angles
+from rig_support.axes import ANGLE_SLOT, CHANNELS, PHI, PSI, THETA, W_X, channel_angles
 from rig_support.swing import clip3
 
 ANGLE_INDEX = {"phi_rad": PHI, "psi_rad": PSI, "theta_rad": THETA}  # a record's field: its state slot
@@ -129,7 +129,10 @@ def replay(run: RunData) -> Replay:
     retune = _Retuner(run, config, scenario.rate_hz)
     ref = scenario.command.as_tuple()
     limit = scenario.swing_limit_rad
-    hold = run.run.get("failsafe", "hold") == "hold"
+    try:  # what the plant applied in its failsafe periods, by its own policy object
+        failsafe = Failsafe(run.run.get("failsafe", "hold"))
+    except ValueError as exc:
+        raise ReplayError(f"the recording's failsafe: {exc}") from None
 
     answered = np.unique(run.commands["state_seq"]) if len(run.commands.get("state_seq", ())) else np.empty(0, int)
     answered_set = set(answered.tolist())
@@ -138,7 +141,6 @@ def replay(run: RunData) -> Replay:
         by_step.setdefault(k, []).append((offset / 1e9, seq))
     n_steps = int(st["seq"].max()) + 1
     computed: dict[int, tuple[float, float, float]] = {}
-    last_valid = (0.0, 0.0, 0.0)
     previous_time_s: float | None = None
     states = []
     period = plant.period_s
@@ -165,7 +167,7 @@ def replay(run: RunData) -> Replay:
         states.append(plant.state)
         m = plant.measure()
         # What the autopilot received: past a half turn the wire's Euler angles wrap.
-        m = (*angles_as_carried(transport, m[0], m[1], m[2]), *m[3:])
+        m = (*angles_as_carried(transport, m[PHI], m[PSI], m[THETA]), *m[W_X:])
         if k in answered_set:
             retune.at(k, autopilot)
             # As the autopilot node: sample 0 keeps the derivative kick, joining later primes.
@@ -185,12 +187,12 @@ def replay(run: RunData) -> Replay:
         pieces = []
         for offset, seq in by_step.get(k, ()):
             if seq < 0:
-                cmd = last_valid if hold else (0.0, 0.0, 0.0)
+                cmd = failsafe.command
             else:
                 if seq not in computed:
                     raise ReplayError(f"step {k} applied the answer to state {seq}, which the recording "
                                       "never received")
-                cmd = last_valid = computed[seq]
+                cmd = failsafe.last_valid = computed[seq]
             pieces.append((offset, cmd))
         plant.step_timed(pieces)
     n = len(states)
@@ -203,7 +205,7 @@ def replay(run: RunData) -> Replay:
     rec = np.full((n, 3), np.nan)
     for name, i in ANGLE_INDEX.items():
         rec[seqs[keep], i] = recorded_states[name][order][keep]
-    metrics = {ch: step_metrics(t, state[:, ANGLE_INDEX[f]], r) for (ch, f), r in zip(CHANNEL_ANGLE.items(), ref)}
-    rec_metrics = {ch: step_metrics(t, rec[:, ANGLE_INDEX[f]], r) for (ch, f), r in zip(CHANNEL_ANGLE.items(), ref)}
+    metrics = {ch: step_metrics(t, state[:, ANGLE_SLOT[ch]], r) for ch, r in zip(CHANNELS, ref, strict=True)}
+    rec_metrics = {ch: step_metrics(t, rec[:, ANGLE_SLOT[ch]], r) for ch, r in zip(CHANNELS, ref, strict=True)}
     return Replay(t, state, rec, metrics, rec_metrics, controller, config_source,
                   replay_tolerance_rad(transport))
