@@ -30,15 +30,17 @@ rehearse: $(STAMP)
 	$(BIN)/hil rehearse --scenario paper-nominal --transport mavlink --mode realtime --rt auto --out out/rehearsal.mcap
 
 # The tests that measure no time run on every core first (tests/conftest.py: PARALLEL_MODULES),
-# then the rest one at a time, with the vcan and two-host tests beside them (tools/alongside:
-# their output follows; on a machine busy with other work, after them and at a raised priority),
-# in a VM of one CPU where there is no vcan0; `pytest` alone runs them all one at a time. Each
-# half prints its slowest tests (--durations), so a CI run near its time limit says where it went. (`make`, not $(MAKE), in that line: make -n would run a line that holds $(MAKE).)
+# then the rest one at a time, with the vcan and two-host tests and the VM route beside them
+# (test-vcan, through tools/alongside: their output follows; on a machine busy with other work,
+# after them and at a raised priority), in a VM of one CPU where there is no vcan0; `pytest`
+# alone runs them all one at a time. Each half prints its slowest tests (--durations), so a CI
+# run near its time limit says where it went. (`make`, not $(MAKE), in that line: make -n would
+# run a line that holds $(MAKE).)
 test: $(STAMP)
 	$(BIN)/ruff check .
 	@$(MAKE) --no-print-directory c-autopilot
 	$(BIN)/pytest -m parallel -n auto --dist loadfile --durations=15
-	@tools/alongside --when-idle 60 --busy-nice -10 "HIL_VCAN_VM_CPUS=1 make --no-print-directory test-vcan" $(BIN)/pytest -m "not parallel" --durations=25
+	@tools/alongside --when-idle 60 --busy-nice -10 "HIL_VCAN_VM_CPUS=1 make --no-print-directory test-vcan" $(BIN)/pytest -m "not parallel" --durations=25 --ignore=$(VM_ROUTE_TEST)
 
 # The C reference autopilot (examples/c-autopilot): the MAVLink C library and its tables generated
 # from the pinned pymavlink and the Python autopilot, built with the system C compiler.
@@ -46,8 +48,11 @@ c-autopilot: $(STAMP)
 	@$(MAKE) --no-print-directory -C examples/c-autopilot PYTHON=$(abspath $(BIN)/python)
 
 # The vcan and two-host tests: natively where the kernel has vcan0 (and veth, bridge, vxcan,
-# sch_netem), else in a VM (tools/vcan-vm), else a loud skip.
+# sch_netem), else in a VM (tools/vcan-vm), else a loud skip. Then docs/can.md's VM route, run
+# from the host as a user types it (it skips itself where vcan0 is here or qemu cannot be had):
+# in this stage, not the serial half's, so that its VM never runs beside this stage's.
 VM_TESTS := tests/vcan tests/two_hosts
+VM_ROUTE_TEST := tests/test_can_vm_route.py
 HAS_VCAN0 := $(BIN)/python -c 'from protocols.can_link import vcan0_available as v; raise SystemExit(not v())'
 test-vcan: $(STAMP)
 	@if $(HAS_VCAN0) 2>/dev/null; then \
@@ -63,6 +68,7 @@ test-vcan: $(STAMP)
 		echo "*** as root: apt-get install qemu-system-x86 busybox-static kmod cpio can-utils ***"; \
 		echo "*******************************************************************************"; \
 	fi
+	$(BIN)/pytest -p no:cacheprovider --color=no $(VM_ROUTE_TEST)
 
 # The second main job: a 10,000-case dispersion campaign, PD against fuzzy (about 15 s here).
 # Each run replaces the previous results in out/campaigns/coupled-dispersions.
