@@ -23,6 +23,11 @@ DELAY_MS, JITTER_MS, LOSS_PCT = 20.0, 1.0, 8
 NETEM = f"delay {DELAY_MS:g}ms {JITTER_MS:g}ms loss {LOSS_PCT}%"
 # A lost command must not hold each lockstep step for the default second.
 FAST_TIMEOUT = ("--command-timeout-s", "0.2")
+# Realtime in the emulated CPU: a watchdog of a second (25 periods at 25 Hz), not 200 ms. A
+# fresh-clone run of d0b5923 flew 44 of the base run's 75 steps in failsafe (plant exit 4) with a
+# busy host beside its one CPU; what these runs check (netem's floors, the counters, the rogue
+# refused) needs answers, not answers within five periods.
+EMULATED_WATCHDOG = ("--stale-after-periods", "25")
 
 
 def _run(tmp_path, name, **kw):
@@ -34,7 +39,7 @@ def _run(tmp_path, name, **kw):
 
 def test_netem_one_way_shows_in_latency_actuation_delay_and_wire_counters(tmp_path):
     # The rogue in both runs, so they carry the same load; a slow rate, so answers never queue.
-    kw = dict(transport="mavlink", mode="realtime", duration_s=3.0, rate_hz=25.0)
+    kw = dict(transport="mavlink", mode="realtime", duration_s=3.0, rate_hz=25.0, plant_args=EMULATED_WATCHDOG)
     base = _run(tmp_path, "base", **kw)
     lossy = _run(tmp_path, "netem", netem=NETEM, **kw)
     b, n = base["loop"], lossy["loop"]
