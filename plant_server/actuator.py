@@ -18,7 +18,7 @@ many periods late (zero before). Servo states are integrated with the vehicle
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -227,12 +227,11 @@ def achieved(position: Command, limit: float) -> Command:
     return (clip(position[0], limit), clip(position[1], limit), clip(position[2], limit))
 
 
-def saturated_channels(position_limited: Sequence[bool], commands: Iterable[Sequence[float]],
+def saturated_channels(position_limited: Sequence[bool], commands: Sequence[Sequence[float]],
                        full_scale_rad: float) -> list[bool]:
     """Per channel, whether it was saturated in a period: at the stop, or one of `commands` (the
     command in effect and those that acted in the period) at full scale. The plant's step
     records and an offline run's recording count by this one rule."""
-    commands = list(commands)
     return [position_limited[i] or any(abs(c[i]) >= full_scale_rad for c in commands) for i in range(3)]
 
 

@@ -30,7 +30,7 @@ from hil.rig.processes import (
     wait_until_ready,
 )
 from logs.loop_metrics import latencies_ns, run_results
-from logs.recording import read_recording
+from logs.recording import RunData, read_recording
 from logs.tables import format_table
 from logs.topics import RAW_RX_TOPIC, RAW_TX_TOPIC
 from plant_server.scenario import countdown_periods
@@ -139,17 +139,18 @@ def run_case(case: FaultCase, rec: Path, rate_hz: float, duration_s: float, stal
     while case.process == "kill-plant" and time.monotonic() < deadline and not read_recording(rec).complete:
         time.sleep(0.2)  # the recorder process finishes the file once the plant's pipe closes
     plant_summary = json.loads(summary.read_text()) if summary.exists() else None
-    row = judge(case, rec, plant_summary, plant.returncode)
+    run = read_recording(rec)  # once, for the judgement and the restart's report
+    row = judge(case, run, plant_summary, plant.returncode)
     if restarted_ns is not None:
-        row["restarted_autopilot"] = restart_report(procs[-1], restart_summary, rec, restarted_ns)
+        row["restarted_autopilot"] = restart_report(procs[-1], restart_summary, run, restarted_ns)
     return row
 
 
-def restart_report(proc: subprocess.Popen, summary: Path, rec: Path, started_ns: int) -> dict[str, Any]:
+def restart_report(proc: subprocess.Popen, summary: Path, run: RunData, started_ns: int) -> dict[str, Any]:
     """How the restarted autopilot fared, so a row that did not recover says whether it came up
     late, answered nothing, or died."""
     doc = json.loads(summary.read_text()) if summary.exists() else {}
-    rx_ns = read_recording(rec).commands.get("rx_ns", np.empty(0, np.int64))
+    rx_ns = run.commands.get("rx_ns", np.empty(0, np.int64))
     after = rx_ns[rx_ns >= started_ns]
     return {"status": proc.returncode, "outcome": doc.get("outcome"), "answered": doc.get("answered"),
             # From its process's start to the plant's first command from it: imports, binding and
@@ -157,8 +158,7 @@ def restart_report(proc: subprocess.Popen, summary: Path, rec: Path, started_ns:
             "first_answer_after_s": round(int(after.min() - started_ns) / 1e9, 3) if after.size else None}
 
 
-def judge(case: FaultCase, rec: Path, plant_summary: dict | None, plant_status: int) -> dict:
-    run = read_recording(rec)
+def judge(case: FaultCase, run: RunData, plant_summary: dict | None, plant_status: int) -> dict:
     doc = run_results(run)
     loop = doc["loop"]
     st = run.steps
