@@ -45,9 +45,10 @@ METRIC_TOLERANCE = 5e-3
 EMULATED_WAIT = ("--wait-s", "120")
 
 
-def _can(tmp_path, name, **kw):
+def _can(tmp_path, name, plant_args=(), **kw):
     return run_rehearsal(Rehearsal(transport="can", can_interface="socketcan", can_channel="vcan0",
-                                   out=str(tmp_path / f"{name}.mcap"), quiet=True, plant_args=EMULATED_WAIT, **kw))
+                                   out=str(tmp_path / f"{name}.mcap"), quiet=True,
+                                   plant_args=EMULATED_WAIT + tuple(plant_args), **kw))
 
 
 @pytest.mark.parametrize("scenario", ["paper-coupled"])  # the coupled case exercises every channel
@@ -210,9 +211,14 @@ def test_injected_bad_frames_are_rejected_counted_and_recorded(tmp_path, free_ru
 def test_realtime_run_over_vcan_completes(tmp_path):
     """Realtime under emulation: only completion is checked; its timings are not figures. The
     emulated CPU's timing may leave a share of the run in failsafe (an autopilot slow to start)
-    or the recorder behind: the plant rightly warns and exits 4 for those, and only for those."""
-    res = _can(tmp_path, "rt", scenario="paper-nominal", mode="realtime", controller="pd", duration_s=2.0,
-               rate_hz=50.0)
+    or the recorder behind: the plant rightly warns and exits 4 for those, and only for those.
+
+    20 Hz, with a watchdog of a second (as the two-host tests): the emulated CPU steps the
+    interpreted plant in some 12 ms, so at 50 Hz the two processes on one emulated CPU fell behind
+    their clock, answers came 170-670 ms late (beside tools/cpu-hog), and a fresh-clone CI run
+    flew every step in failsafe."""
+    res = _can(tmp_path, "rt", plant_args=("--stale-after-periods", "20"), scenario="paper-nominal",
+               mode="realtime", controller="pd", duration_s=5.0, rate_hz=20.0)
     assert res["plant"]["outcome"] == "completed" and res["plant"]["steps"] == 100
     assert res["loop"]["states_answered"] > 0  # the loop closed over the bus
     warnings = res["plant"].get("warnings", [])
