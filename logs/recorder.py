@@ -29,7 +29,6 @@ Metadata records: "clock", then whatever the caller gives ("scenario", "run", "v
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import select
 import struct
@@ -42,7 +41,7 @@ from typing import IO, Any
 
 from mcap.writer import CompressionType, IndexType, Writer
 
-from logs import pipe_records
+from logs import json_codec, pipe_records
 from logs.schemas import (
     EVENT_SCHEMA,
     INJECTION_SCHEMA,
@@ -354,14 +353,15 @@ class McapSink:
                     topic = decoded_topic(direction, name)
                     cid = self._channel(topic, "json", name, MESSAGE_SCHEMAS[name])
                     doc = dict(zip(self._fields[name], values))
-                    data = json.dumps(doc, allow_nan=True).encode()
+                    data = json_codec.dumps(doc)
                     self._add(cid, time_ns, data)
                     if self.live is not None:
                         self.live.publish(topic, name, MESSAGE_SCHEMAS[name], data, time_ns)
                     if self.gcs is not None and name == "VehicleState" and direction == "tx":
                         self.gcs.on_state(*values[1:8])
         elif kind == "s":
-            self.json(STEP_TOPIC, rec[1], step_document(rec[2]))
+            doc = step_document(rec[2])
+            self.json(STEP_TOPIC, rec[1], doc, doc["applied_rad"] + doc["commanded_rad"])  # its only floats
         elif kind == "j":
             self.json(rec[1], rec[2], rec[3])
         elif kind == "meta":
@@ -369,7 +369,8 @@ class McapSink:
                 self._writer.add_metadata(name, {k: str(v) for k, v in data.items()})
             self.flush()
 
-    def json(self, topic: str, time_ns: int, data: dict[str, Any]) -> None:
+    def json(self, topic: str, time_ns: int, data: dict[str, Any], floats: list[float] | None = None) -> None:
+        """floats: as json_codec.dumps takes them."""
         if topic == EVENT_TOPIC:
             schema, name = EVENT_SCHEMA, "Event"
         elif topic == TRUE_STATE_TOPIC:
@@ -379,7 +380,7 @@ class McapSink:
         else:
             schema, name = STEP_SCHEMA, "PlantStep"
         cid = self._channel(topic, "json", name, schema)
-        raw = json.dumps(data, allow_nan=True).encode()
+        raw = json_codec.dumps(data, floats)
         self._add(cid, time_ns, raw)
         if self.live is not None:
             self.live.publish(topic, name, schema, raw, time_ns)

@@ -20,7 +20,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import orjson
 import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError, UnsupportedCompressionError
@@ -29,6 +28,7 @@ from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, Message, Metadata
 from mcap.stream_reader import StreamReader
 
+from logs import json_codec
 from logs.topics import (
     COMMAND_RX_TOPIC,
     EVENT_TOPIC,
@@ -107,14 +107,14 @@ class _Columns:
         pending, times = self._pending, self._pending_times
         self._pending, self._pending_times = [], []
         try:
-            self._extend(_loads(b"[" + b",".join(pending) + b"]"))  # one parse per batch: 2x faster
+            self._extend(json_codec.loads(b"[" + b",".join(pending) + b"]"))  # one parse per batch: 2x faster
             self.times.extend(times)
             return
         except (ValueError, KeyError, TypeError, IndexError, OverflowError):
             pass
         for data, t in zip(pending, times):  # a bad document in the batch: one at a time
             try:
-                doc = _loads(data)
+                doc = json_codec.loads(data)
                 if not isinstance(doc, dict):
                     raise TypeError("not an object")
                 self._extend([doc])
@@ -518,19 +518,9 @@ def _records(f: Any) -> Iterator[Any]:
             yield record
 
 
-def _loads(data: bytes) -> Any:
-    """orjson (measured: the review's JSON decoding in a third of the stdlib's time), with the
-    stdlib for what orjson refuses by the standard: the NaN and Infinity tokens that
-    json.dumps(allow_nan=True) writes."""
-    try:
-        return orjson.loads(data)
-    except orjson.JSONDecodeError:
-        return json.loads(data)
-
-
 def _document(data: bytes) -> dict[str, Any] | None:
     try:
-        doc = _loads(data)
+        doc = json_codec.loads(data)
     except ValueError:
         return None
     return doc if isinstance(doc, dict) else None

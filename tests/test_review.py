@@ -269,13 +269,3 @@ def test_a_plant_recording_without_its_stop_record_reviews_as_partial(tmp_path, 
     path = synthetic(tmp_path / "killed.mcap", np.ones_like(t), np.zeros_like(t), tx, tx + 1000, end=False)
     status, doc = review_json(capsys, path)
     assert status == EXIT_PARTIAL and any("ended early" in w for w in doc["warnings"])
-
-
-def test_the_fast_json_reader_still_reads_what_json_dumps_writes_with_nan(tmp_path):
-    """The recorder writes with allow_nan=True; orjson refuses NaN by the standard, so the
-    reader falls back to the stdlib for such a document instead of calling it malformed."""
-    from logs.recording import _loads
-
-    assert _loads(b'{"a": 1.5}') == {"a": 1.5}
-    doc = _loads(json.dumps({"a": float("nan"), "b": [1, 2]}, allow_nan=True).encode())
-    assert np.isnan(doc["a"]) and doc["b"] == [1, 2]
