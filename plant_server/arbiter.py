@@ -73,9 +73,11 @@ class CommandArbiter(Generic[C]):
             self.late.overtaken += self._arrivals.add(rx_ns, seq, command)
         return True
 
-    def flown_without(self, command: C) -> None:
-        """Lockstep: `command` came after its state's period was flown without it."""
-        self.late.after_its_period += 1
+    def flown_without(self, k: int, command: C) -> None:
+        """Lockstep, waiting on state k's answer: `command` answers an earlier flight state, whose
+        period was flown without it (the timeout passed), so it never acts."""
+        if 0 <= command.state_seq < k:
+            self.late.after_its_period += 1
 
     def age(self, k: int) -> int:
         """Periods from the newest latched command's state to state k. Until the first command the

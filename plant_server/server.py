@@ -534,8 +534,8 @@ class PlantServer:
                 else:
                     self._step(k, self._lockstep_actuations(k, cmd), None)
                 return
-            if cmd is not None and 0 <= cmd.state_seq < k:
-                self.arbiter.flown_without(cmd)  # its period went by in failsafe: it never acts
+            if cmd is not None:
+                self.arbiter.flown_without(k, cmd)
             if self.stop_requested:
                 return  # a stop is not a lost command
             if time.monotonic() >= deadline:

@@ -301,5 +301,6 @@ def test_the_arbiter_counts_every_command_that_never_acts_by_why():
     assert a.realtime(1000, 2000, fresh=False) == []
     assert (a.late.overtaken, a.late.answers_an_older_state, a.late.dropped_by_failsafe) == (1, 1, 2)
     b = CommandArbiter("lockstep", "arrival", CommandDelay(), 1e-3)
-    b.flown_without(Cmd(5))
+    b.flown_without(7, Cmd(5))
+    b.flown_without(7, Cmd(-1))  # a countdown's answer: it was never to act in flight
     assert b.late.after_its_period == 1 and a.late.total == 4 and b.late.total == 1

@@ -14,7 +14,7 @@ import signal
 import subprocess
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -158,7 +158,37 @@ def restart_report(proc: subprocess.Popen, summary: Path, run: RunData, started_
             "first_answer_after_s": round(int(after.min() - started_ns) / 1e9, 3) if after.size else None}
 
 
-def judge(case: FaultCase, run: RunData, plant_summary: dict | None, plant_status: int) -> dict:
+@dataclass
+class FaultRow:
+    """One case's row of the campaign (`hil faults --json` prints each as an object). A case that
+    could not be run or judged has its `error` and None (or nothing) for what was not measured."""
+
+    fault: str
+    specs: list[str]
+    process: str | None
+    plant_status: int | None = None
+    recording_complete: bool | None = None
+    detected_by: dict[str, int] = field(default_factory=dict)
+    failsafe_engaged_after_periods: int | None = None
+    failsafe_steps: int = 0
+    recovered_after_s: float | None = None
+    # The failsafe the fault engaged was cleared once commands came back. Not "off at the end": a
+    # stall of this machine's in the last periods can engage it again there, a second engagement
+    # that detected_by counts and that is not this fault's.
+    recovered: bool | None = None
+    lost_in_recording: int | None = None
+    latency_min_us: float | None = None
+    latency_p50_us: float | None = None
+    latency_max_us: float | None = None
+    step_lateness_max_us: float | None = None
+    command_silence_max_us: float | None = None
+    pitch: dict[str, float | None] = field(default_factory=lambda: {"sse": None, "overshoot": None})
+    plant_faults_applied: dict[str, Any] | None = None
+    restarted_autopilot: dict[str, Any] | None = None  # the kill-autopilot case: restart_report's
+    error: str | None = None
+
+
+def judge(case: FaultCase, run: RunData, plant_summary: dict | None, plant_status: int) -> dict[str, Any]:
     doc = run_results(run)
     loop = doc["loop"]
     st = run.steps
@@ -206,23 +236,16 @@ def judge(case: FaultCase, run: RunData, plant_summary: dict | None, plant_statu
     rx = c.get("rx_ns", np.empty(0, np.int64))
     heard_ns = np.sort(np.concatenate([tx[:1], rx, tx[-1:]])) if tx.size and rx.size else np.empty(0)
     silence_us = float(np.diff(heard_ns).max()) / 1e3 if heard_ns.size > 1 else None
-    return {
-        "fault": case.name, "specs": case.specs,
-        "process": case.process, "plant_status": plant_status, "recording_complete": run.complete,
-        "detected_by": detection, "failsafe_engaged_after_periods": engaged_after,
-        "failsafe_steps": int(failsafe.sum()), "recovered_after_s": recovered_s,
-        # The failsafe the fault engaged was cleared once commands came back. Not "off at the end":
-        # a stall of this machine's in the last periods can engage it again there, a second
-        # engagement that detected_by counts and that is not this fault's.
-        "recovered": recovered_s is not None if failsafe.any() else None,
-        "lost_in_recording": lost_in_recording,
-        "latency_min_us": float(latencies_ns(run).min()) / 1e3 if loop["latency"]["samples"] else None,
-        "latency_p50_us": loop["latency"]["p50_us"], "latency_max_us": loop["latency"]["max_us"],
-        "step_lateness_max_us": (loop.get("lateness") or {}).get("max_us"),
-        "command_silence_max_us": silence_us,
-        "pitch": {k: metrics.get(k) for k in ("sse", "overshoot")},
-        "plant_faults_applied": (plant_summary or {}).get("faults"),
-    }
+    return asdict(FaultRow(
+        case.name, case.specs, case.process, plant_status=plant_status, recording_complete=run.complete,
+        detected_by=detection, failsafe_engaged_after_periods=engaged_after, failsafe_steps=int(failsafe.sum()),
+        recovered_after_s=recovered_s, recovered=recovered_s is not None if failsafe.any() else None,
+        lost_in_recording=lost_in_recording,
+        latency_min_us=float(latencies_ns(run).min()) / 1e3 if loop["latency"]["samples"] else None,
+        latency_p50_us=loop["latency"]["p50_us"], latency_max_us=loop["latency"]["max_us"],
+        step_lateness_max_us=(loop.get("lateness") or {}).get("max_us"), command_silence_max_us=silence_us,
+        pitch={k: metrics.get(k) for k in ("sse", "overshoot")},
+        plant_faults_applied=(plant_summary or {}).get("faults")))
 
 
 def not_clean(rows: list[dict[str, Any]]) -> list[str]:
@@ -236,12 +259,7 @@ def not_clean(rows: list[dict[str, Any]]) -> list[str]:
 def failed_row(case: FaultCase, exc: Exception) -> dict[str, Any]:
     """A case that could not be run or judged: said in its row, and the campaign goes on (its
     recording, if any, stays in --out)."""
-    row: dict[str, Any] = dict.fromkeys((
-        "plant_status", "recording_complete", "failsafe_engaged_after_periods", "recovered_after_s", "recovered",
-        "lost_in_recording", "latency_min_us", "latency_p50_us", "latency_max_us", "step_lateness_max_us",
-        "command_silence_max_us", "plant_faults_applied"))
-    return {**row, "fault": case.name, "specs": case.specs, "process": case.process, "detected_by": {},
-            "failsafe_steps": 0, "pitch": {"sse": None, "overshoot": None}, "error": f"{type(exc).__name__}: {exc}"}
+    return asdict(FaultRow(case.name, case.specs, case.process, error=f"{type(exc).__name__}: {exc}"))
 
 
 def run_campaign(quick: bool = False, out_dir: str | None = None, progress: Any = None,
