@@ -158,10 +158,12 @@ def test_the_rig_confirms_the_delay_margin_within_a_period(tmp_path):
     """Lockstep (modelled delay) and realtime (a command-path delay fault): five periods either
     side of the PD's delay margin on paper-nominal, each judged from its recording by the damping
     it shows against the model's at the delays it really flew (the recording re-flown offline, each
-    command at its recorded offset: realtime flies the fault's delay plus the loop's own, which load
-    stretches by milliseconds). A last-quarter envelope rule judged a realtime run five periods below
-    the margin growing on a stranger's machine; a fit of the peaks' decay is not moved by one late
-    period, and under a busy process on each core the median delay alone did not predict the run."""
+    command at its recorded offset). Realtime flies the fault's delay plus the loop's own, and on
+    a loaded machine less: a plant a period behind re-anchors its schedule, so simulated time
+    skips (beside tools/cpu-hog 30-31 ms for 35.6 asked, docs/margins.md). A last-quarter envelope
+    rule judged a realtime run five periods below the margin growing on a stranger's machine; a fit
+    of the peaks' decay is not moved by one late period, and under a busy process on each core the
+    median delay alone did not predict the run."""
     from hil.margins.rig import rig_check
 
     s, c = load_scenario("paper-nominal"), AutopilotConfig("pd")
