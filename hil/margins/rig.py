@@ -178,6 +178,9 @@ def rig_check(scenario: Scenario, controller: str, boundary_ms: float, duration_
                              "expected_from": "median delay" if reflown is None else "re-flight",
                              "grows": grows or diverged, "expected_to_grow": expected,
                              "agrees": (grows or diverged) == expected, "stale_after_periods": stale,
+                             # What else makes a run "grow" than its sigma, so a disagreement says
+                             # which side said what (an excursion is the rest: EXCURSION_RAD).
+                             "recording_complete": run.complete, "diverged": diverged,
                              "channels_judged": [CHANNELS[i] for i in excited]})
     return rows
 
