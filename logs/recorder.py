@@ -50,6 +50,7 @@ from logs.schemas import (
     StepRecord,
     schema_bytes,
     step_document,
+    step_nones,
 )
 from logs.topics import EVENT_TOPIC, INJECTION_TOPIC, STEP_TOPIC, TRUE_STATE_TOPIC, decoded_topic, raw_topic
 from protocols.link import WireRecord
@@ -152,6 +153,7 @@ class Recorder:
         self.written = 0  # records accepted for the file
         self.dropped = 0  # records refused because the backlog was full
         self.backlog_max_bytes = 0  # the most the pipe left with the loop process after a commit
+        self.cpu_s: float | None = None  # the recorder process's CPU (user + system) serving the run, once closed
         self._dropped_reported = 0
         self.failed: str | None = None
         self._held: list[tuple[Callable[..., bytes], tuple[Any, ...]]] = []  # handed over, not yet packed
@@ -285,8 +287,10 @@ class Recorder:
         if self._proc.returncode != 0:
             self.failed = self.failed or f"recorder for {self.path} failed (status {self._proc.returncode})"
         elif self.failed is None:
-            lines = (out or b"").decode().split()
-            self.written = int(lines[-1]) if lines else self.written
+            # Its last line: the messages it wrote and the CPU time it used.
+            words = (out or b"").decode().split()
+            if len(words) >= 2:
+                self.written, self.cpu_s = int(words[-2]), float(words[-1])
 
     def __enter__(self) -> Recorder:
         return self
@@ -361,7 +365,7 @@ class McapSink:
                         self.gcs.on_state(*values[1:8])
         elif kind == "s":
             doc = step_document(rec[2])
-            self.json(STEP_TOPIC, rec[1], doc, doc["applied_rad"] + doc["commanded_rad"])  # its only floats
+            self.json(STEP_TOPIC, rec[1], doc, step_nones(doc))
         elif kind == "j":
             self.json(rec[1], rec[2], rec[3])
         elif kind == "meta":
@@ -369,8 +373,8 @@ class McapSink:
                 self._writer.add_metadata(name, {k: str(v) for k, v in data.items()})
             self.flush()
 
-    def json(self, topic: str, time_ns: int, data: dict[str, Any], floats: list[float] | None = None) -> None:
-        """floats: as json_codec.dumps takes them."""
+    def json(self, topic: str, time_ns: int, data: dict[str, Any], nones: int | None = None) -> None:
+        """nones: as json_codec.dumps takes it."""
         if topic == EVENT_TOPIC:
             schema, name = EVENT_SCHEMA, "Event"
         elif topic == TRUE_STATE_TOPIC:
@@ -380,7 +384,7 @@ class McapSink:
         else:
             schema, name = STEP_SCHEMA, "PlantStep"
         cid = self._channel(topic, "json", name, schema)
-        raw = json_codec.dumps(data, floats)
+        raw = json_codec.dumps(data, nones)
         self._add(cid, time_ns, raw)
         if self.live is not None:
             self.live.publish(topic, name, schema, raw, time_ns)
@@ -485,6 +489,7 @@ def main() -> int:
             print(f"error {exc}", flush=True)
             return 2
         print(f"ready {'' if live is None else f'ws://{live.host}:{live.port}'}", flush=True)
+    cpu_start_s = time.process_time()  # after the imports: what recording the run costs
     try:
         count = serve(args.path, args.flush_interval_s, sys.stdin.buffer, live, gcs)
     finally:
@@ -493,7 +498,9 @@ def main() -> int:
         if gcs is not None:
             gcs.close()
     try:
-        print(count, flush=True)  # the loop process reads it as the count it reports
+        # The loop process reports both: the count it says, and the CPU the recording took from
+        # the machine's cores beside the loop (in lockstep the recorder competes with both ends).
+        print(count, f"{time.process_time() - cpu_start_s:.6f}", flush=True)
     except BrokenPipeError:
         # The loop process is gone (killed): the file is finished all the same, and nobody is
         # left to tell. Point stdout at /dev/null so the interpreter's exit flush raises nothing.

@@ -137,6 +137,13 @@ def step_document(values: tuple[Any, ...]) -> dict[str, Any]:
     return doc
 
 
+def step_nones(doc: dict[str, Any]) -> int:
+    """How many of a /plant/step document's values are None, where a step has them: no command
+    yet, no lateness (lockstep), an actuation with no state (json_codec.dumps counts its nulls)."""
+    return ((doc.get("command_seq") is None) + (doc.get("late_ns") is None)
+            + sum(v is None for a in doc.get("actuations", ()) for v in a))
+
+
 def actuation(seq: int, period_ns: int, offset_ns: int, state_seq: int | None) -> tuple[int, int | None, int | None]:
     """One entry of a step's `actuations`: the command answering `state_seq` took effect
     `offset_ns` into period `seq`; its actuation delay counts from that state's sampling instant."""

@@ -74,8 +74,8 @@ class CommandArbiter(Generic[C]):
         return True
 
     def flown_without(self, k: int, command: C) -> None:
-        """Lockstep, waiting on state k's answer: `command` answers an earlier flight state, whose
-        period was flown without it (the timeout passed), so it never acts."""
+        """Lockstep, waiting on state k's answer, `command` came instead: counted late if it answers
+        an earlier flight state, whose period was flown without it (the timeout passed)."""
         if 0 <= command.state_seq < k:
             self.late.after_its_period += 1
 

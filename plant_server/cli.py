@@ -218,7 +218,8 @@ def main(argv: list[str] | None = None) -> int:
             recorder.close()
     if recorder is not None:
         summary["recording"] = {"path": str(recorder.path), "messages": recorder.written,
-                                "dropped": recorder.dropped, "failed": recorder.failed}
+                                "dropped": recorder.dropped, "failed": recorder.failed,
+                                "recorder_cpu_s": recorder.cpu_s}
         if recorder.failed and not any("recording failed" in w for w in summary.get("warnings", [])):
             summary.setdefault("warnings", []).append(f"recording failed: {recorder.failed}")
         if recorder.failed and status == 0:

@@ -288,6 +288,25 @@ def test_short_pipe_writes_never_tear_a_record(tmp_path, monkeypatch):
     assert [e["detail"] for e in _events(tmp_path / "torn.mcap")] == ["x" * (i % 50) for i in range(300)]
 
 
+def test_the_recorder_says_what_it_wrote_and_the_cpu_it_took(tmp_path):
+    """The count the plant reports is the file's (the mcap library's statistics), and the CPU the
+    recorder process took serving the run is said: more than nothing, and no more than the wall
+    time it ran (one thread)."""
+    from mcap.reader import make_reader
+
+    t0 = time.monotonic()
+    rec = Recorder(tmp_path / "said.mcap")
+    for i in range(3_000):
+        rec.event(i, "probe", detail="w" * 80)
+        rec.commit()
+    rec.close()
+    wall_s = time.monotonic() - t0
+    with (tmp_path / "said.mcap").open("rb") as f:
+        stats = make_reader(f).get_summary().statistics
+    assert rec.failed is None and rec.written == stats.message_count == 3_000
+    assert rec.cpu_s is not None and 0.0 < rec.cpu_s <= wall_s
+
+
 def test_a_slow_recorder_never_delays_the_loop_and_loses_nothing(tmp_path, monkeypatch):
     monkeypatch.setenv(SLOW_ENV, "0.2")
     rec = Recorder(tmp_path / "slow.mcap")

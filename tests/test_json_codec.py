@@ -19,9 +19,11 @@ from logs.schemas import StepRecord, actuation
 from protocols.link import WireRecord
 from protocols.messages import SwingCommand
 
-scalars = st.none() | st.booleans() | st.integers(-(2**63), 2**63 - 1) | st.floats(width=64) | st.text(max_size=8)
-documents = st.recursive(scalars, lambda inner: st.lists(inner, max_size=4)
-                         | st.dictionaries(st.text(max_size=6), inner, max_size=4), max_leaves=20)
+
+def documents(ints: st.SearchStrategy[int]) -> st.SearchStrategy[object]:
+    scalars = st.none() | st.booleans() | ints | st.floats(width=64) | st.text(max_size=8)
+    return st.recursive(scalars, lambda inner: st.lists(inner, max_size=4)
+                        | st.dictionaries(st.text(max_size=6), inner, max_size=4), max_leaves=20)
 
 
 def same(a: object, b: object) -> bool:
@@ -35,18 +37,32 @@ def same(a: object, b: object) -> bool:
     return type(a) is type(b) and a == b
 
 
-@given(documents)
+@given(documents(st.integers(-(2**70), 2**70)))
 def test_what_it_writes_the_stdlib_reads_as_what_the_stdlib_writes(doc):
-    expected = json.loads(json.dumps(doc, allow_nan=True))
-    assert same(json.loads(json_codec.dumps(doc)), expected)
-    assert same(json_codec.loads(json_codec.dumps(doc)), expected)
+    assert same(json.loads(json_codec.dumps(doc)), json.loads(json.dumps(doc, allow_nan=True)))
 
 
-@given(st.lists(st.floats(width=64), min_size=1, max_size=6), st.none() | st.integers(0, 10))
-def test_the_callers_floats_find_a_non_finite_one_as_the_walk_does(floats, seq):
-    doc = {"applied_rad": floats, "command_seq": seq}
+@given(documents(st.integers(-(2**63), 2**63 - 1)))  # a recording's integers are packed in 64 bits
+def test_what_it_reads_back_is_what_the_stdlib_reads(doc):
+    text = json.dumps(doc, allow_nan=True).encode()
+    assert same(json_codec.loads(text), json.loads(text))
+    assert same(json_codec.loads(json_codec.dumps(doc)), json.loads(text))
+
+
+def _nones(value: object) -> int:
+    if isinstance(value, dict):
+        return sum(_nones(v) for v in value.values())
+    if isinstance(value, list):
+        return sum(_nones(v) for v in value)
+    return value is None
+
+
+@given(documents(st.integers(-(2**63), 2**63 - 1)), st.integers(0, 3))
+def test_a_callers_count_of_its_nones_never_lets_a_non_finite_float_through(doc, fewer):
+    """The caller's count of None values (exact, or short of it): NaN and Infinity still come out as
+    the stdlib writes them."""
     expected = json.loads(json.dumps(doc, allow_nan=True))
-    assert same(json.loads(json_codec.dumps(doc, floats)), expected)
+    assert same(json.loads(json_codec.dumps(doc, max(0, _nones(doc) - fewer))), expected)
 
 
 def test_non_finite_values_are_written_as_the_stdlib_writes_them_never_null():
@@ -60,6 +76,24 @@ def test_non_finite_values_are_written_as_the_stdlib_writes_them_never_null():
     assert np.isnan(doc["a"]) and doc["b"] == [1, 2]
 
 
+def test_what_orjson_would_write_its_own_way_is_written_as_the_stdlib_writes_it():
+    """A dict subclass holding a NaN (orjson would write null inside it), an IntFlag, an int past
+    64 bits, a float enum whose value is NaN: each as the stdlib writes it."""
+    from collections import OrderedDict
+    from enum import Enum, IntFlag
+
+    class Bits(IntFlag):
+        A = 1
+        B = 2
+
+    class Odd(float, Enum):
+        NAN = float("nan")
+
+    for doc in ({"values": OrderedDict(x=float("nan"))}, {"flags": Bits.A | Bits.B}, {"n": 2**80},
+                {"odd": Odd.NAN}):
+        assert same(json.loads(json_codec.dumps(doc)), json.loads(json.dumps(doc, allow_nan=True))), doc
+
+
 def test_a_recorded_non_finite_command_and_step_read_back_as_they_were(tmp_path):
     path = tmp_path / "run.mcap"
     sink = McapSink(path, flush_interval_s=1.0)
@@ -68,10 +102,17 @@ def test_a_recorded_non_finite_command_and_step_read_back_as_they_were(tmp_path)
     step = StepRecord(7, 7000, (float("nan"), 0.0, 0.1), (0.0, -float("inf"), 0.1), None, True, False,
                       (False,) * 3, (False,) * 3, None, (actuation(7, 1_000_000, 0, None),), (False,) * 3)
     sink.handle(pipe_records.decode(pipe_records.encode_step(2_000, step)))
+    # A step the packed layout cannot carry travels pickled, its odd values kept: a NaN lateness.
+    odd = step._replace(seq=8, late_ns=float("nan"))
+    packed = pipe_records.encode_step(3_000, odd)
+    assert packed[0] == 0x80  # it did take the pickled path
+    sink.handle(pipe_records.decode(packed))
     sink.finish()
     with path.open("rb") as f:
-        docs = {channel.topic: json.loads(message.data) for _, channel, message in make_reader(f).iter_messages()
-                if channel.message_encoding == "json"}
+        messages = [(channel.topic, json.loads(message.data)) for _, channel, message in make_reader(f).iter_messages()
+                    if channel.message_encoding == "json"]
+    docs = dict(messages[:2])
+    assert messages[2][0] == "/plant/step" and math.isnan(messages[2][1]["late_ns"])
     rx = docs["/rx/SwingCommand"]
     assert math.isnan(rx["delta_theta_rad"]) and rx["delta_psi_rad"] == math.inf and rx["delta_phi_rad"] == 0.25
     applied, commanded = docs["/plant/step"]["applied_rad"], docs["/plant/step"]["commanded_rad"]

@@ -52,7 +52,14 @@ def run_loop_benchmark(duration_s: float = 5.0, rate_hz: float = 1000.0, out_dir
         / runs["lockstep, recording, blocking at once"]["realtime_factor"],
         "recording_cost_of_lockstep_step": (step_cost - bare_cost) / bare_cost,
         "recording_latency_delta_us": rt["latency_p50_us"] - runs["realtime, no recording"]["latency_p50_us"],
+        # What the recorder process itself burns a lockstep step, on the cores both ends poll on.
+        "recorder_cpu_us_per_lockstep_step": _recorder_cpu_us(ls),
     }
+
+
+def _recorder_cpu_us(run: dict[str, Any]) -> float | None:
+    cpu_s = (run.get("recording") or {}).get("recorder_cpu_s")
+    return None if cpu_s is None or not run["steps"] else cpu_s / run["steps"] * 1e6
 
 
 def format_loop_benchmark(b: dict) -> str:
@@ -75,5 +82,7 @@ def format_loop_benchmark(b: dict) -> str:
         f"lockstep speed: {b['lockstep_realtime_factor']:.1f}x real time "
         f"({b['lockstep_polling_gain']:.1f}x what it is with both ends blocking at once, --spin-us 0)",
         f"recording cost: {100 * b['recording_cost_of_lockstep_step']:.1f} % of a lockstep step, "
-        f"{b['recording_latency_delta_us']:+.0f} us on realtime latency p50",
+        f"{b['recording_latency_delta_us']:+.0f} us on realtime latency p50"
+        + ("" if b.get("recorder_cpu_us_per_lockstep_step") is None else
+           f"; the recorder process's CPU {b['recorder_cpu_us_per_lockstep_step']:.0f} us a lockstep step"),
     ])

@@ -108,7 +108,12 @@ def run_profile(sim_seconds: float = 30.0, rate_hz: int = 1000, out_dir: str = "
             "autopilot_wall_us_per_period": autopilot_wall_s / steps * 1e6 if autopilot_wall_s else None,
             "plant_cpu_us_per_step": res["plant"]["cpu_us_per_step"],
             "autopilot_cpu_us_per_answer": (res["autopilot"] or {}).get("cpu_us_per_answer"),
+            "recorder_cpu_us_per_period": _per_step(res["plant"].get("recording", {}).get("recorder_cpu_s"), steps),
             "us_per_period": per_process}
+
+
+def _per_step(seconds: float | None, steps: int) -> float | None:
+    return None if seconds is None or not steps else seconds / steps * 1e6
 
 
 def format_profile(p: dict[str, Any]) -> str:
@@ -117,4 +122,7 @@ def format_profile(p: dict[str, Any]) -> str:
             f"default scheduling):\n"
             + format_table(["process", "where", "us per period"], rows)
             + f"\nperiod {p['wall_us_per_period']:.0f} us wall; CPU per period (user + system, this run): "
-              f"plant {p['plant_cpu_us_per_step']:.0f} us, autopilot {p['autopilot_cpu_us_per_answer']:.0f} us")
+              f"plant {p['plant_cpu_us_per_step']:.0f} us, autopilot {p['autopilot_cpu_us_per_answer']:.0f} us"
+            + ("" if p.get("recorder_cpu_us_per_period") is None else
+               f", the recorder process {p['recorder_cpu_us_per_period']:.0f} us (on the cores the two "
+               "ends poll on)"))

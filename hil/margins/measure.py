@@ -10,7 +10,6 @@ transient. The analysis loop of hil margins is the same break, so the two compar
 
 from __future__ import annotations
 
-import json
 import math
 import tempfile
 from dataclasses import replace
@@ -28,6 +27,7 @@ from hil.margins.linear_plant import plant_response, schedule_points
 from hil.margins.loop import broken_loop
 from hil.rig.processes import free_udp_port
 from hil.rig.rehearse import Rehearsal, run_rehearsal
+from logs import json_codec
 from logs.recording import read_recording
 from logs.topics import INJECTION_TOPIC
 from plant_server.scenario import Scenario, to_toml
@@ -50,7 +50,7 @@ def _injection(path: Path) -> dict[int, float]:
     out = {}
     with path.open("rb") as f:
         for _, _, message in make_reader(f).iter_messages(topics=[INJECTION_TOPIC]):
-            doc = json.loads(message.data)
+            doc = json_codec.loads(message.data)
             out[int(doc["seq"])] = float(doc["injection_rad"][0])
     return out
 
