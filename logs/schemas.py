@@ -140,7 +140,8 @@ def step_document(values: tuple[Any, ...]) -> dict[str, Any]:
 def step_nones(doc: dict[str, Any]) -> int:
     """How many of a /plant/step document's values are None, where a step has them: no command
     yet, no lateness (lockstep), an actuation with no state (json_codec.dumps counts its nulls)."""
-    return ((doc.get("command_seq") is None) + (doc.get("late_ns") is None)
+    # A missing key is no None (counting one would let a NaN's null pass for it).
+    return ((doc.get("command_seq", 0) is None) + (doc.get("late_ns", 0) is None)
             + sum(v is None for a in doc.get("actuations", ()) for v in a))
 
 

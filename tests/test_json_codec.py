@@ -76,6 +76,19 @@ def test_non_finite_values_are_written_as_the_stdlib_writes_them_never_null():
     assert np.isnan(doc["a"]) and doc["b"] == [1, 2]
 
 
+def test_a_steps_count_of_nones_is_its_own_even_for_a_step_cut_short():
+    """A step with fewer fields than StepRecord (a pickled odd record) has no command_seq or
+    late_ns: they are not Nones it holds, and its NaN is still written as NaN."""
+    from logs.schemas import step_document, step_nones
+
+    short = step_document((1, 2, (float("nan"), 0.0, 0.0)))
+    assert step_nones(short) == 0
+    assert math.isnan(json.loads(json_codec.dumps(short, step_nones(short)))["applied_rad"][0])
+    full = step_document(StepRecord(1, 2, (0.0,) * 3, (0.0,) * 3, None, False, False, (False,) * 3,
+                                    (False,) * 3, None, ((0, None, None),), (False,) * 3))
+    assert step_nones(full) == 4
+
+
 def test_what_orjson_would_write_its_own_way_is_written_as_the_stdlib_writes_it():
     """A dict subclass holding a NaN (orjson would write null inside it), an IntFlag, an int past
     64 bits, a float enum whose value is NaN: each as the stdlib writes it."""
