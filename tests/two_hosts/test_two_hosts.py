@@ -32,8 +32,10 @@ EMULATED_WATCHDOG = ("--stale-after-periods", "25")
 
 def _run(tmp_path, name, **kw):
     res = run_two_hosts(out=str(tmp_path / f"{name}.mcap"), **kw)
-    # The plant exits non-zero on a warning of its own (its summary's), which the run's may lack.
-    assert res["exit_status"]["plant"] == 0, (res.get("warnings"), res.get("plant", {}).get("warnings"))
+    # The plant exits non-zero on a warning of its own (its summary's), which the run's may lack;
+    # a plant stopped at the run's time limit has no summary at all.
+    assert res["exit_status"]["plant"] == 0, (res["exit_status"], res.get("warnings"),
+                                              (res.get("plant") or {}).get("warnings"))
     return res
 
 
@@ -73,7 +75,12 @@ def test_lockstep_across_netem_answers_every_state_but_what_it_lost(tmp_path):
     unanswered = loop["states_sent"] - loop["states_answered"]
     # (+ 1: with the failsafe engaged the plant waits only about twice the last latency for an
     # answer, so the last state's answer can still be in netem's queue when the run ends.)
-    assert 0 <= unanswered <= res["two_hosts"]["netem_counters"]["dropped"] + 1
+    # Whole, so a failure says where the answers went (netem drops the autopilot's egress only).
+    said = {"unanswered": unanswered, "netem": res["two_hosts"]["netem_counters"],
+            "autopilot_answered": res["autopilot"].get("answered"), "states_sent": loop["states_sent"],
+            "late": res["plant"]["late_commands_by_reason"], "failsafe_steps": res["plant"]["failsafe_steps"],
+            "command_timeouts": res["plant"]["command_timeouts"], "rejected": res["plant"]["link"]["rejected"]}
+    assert 0 <= unanswered <= res["two_hosts"]["netem_counters"]["dropped"] + 1, said
     # Each state whose answer was lost was flown in failsafe (so may one whose answer came late),
     # but for the final state (t = duration): it is published and never flown, so an answer to it
     # lost or still in netem's queue leaves it unanswered without a step (a CI run saw 24 >= 25).
