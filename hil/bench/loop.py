@@ -53,13 +53,15 @@ def run_loop_benchmark(duration_s: float = 5.0, rate_hz: float = 1000.0, out_dir
         "recording_cost_of_lockstep_step": (step_cost - bare_cost) / bare_cost,
         "recording_latency_delta_us": rt["latency_p50_us"] - runs["realtime, no recording"]["latency_p50_us"],
         # What the recorder process itself burns a lockstep step, on the cores both ends poll on.
-        "recorder_cpu_us_per_lockstep_step": _recorder_cpu_us(ls),
+        "recorder_cpu_us_per_lockstep_step": recorder_cpu_us_per_step(ls),
     }
 
 
-def _recorder_cpu_us(run: dict[str, Any]) -> float | None:
-    cpu_s = (run.get("recording") or {}).get("recorder_cpu_s")
-    return None if cpu_s is None or not run["steps"] else cpu_s / run["steps"] * 1e6
+def recorder_cpu_us_per_step(plant_summary: dict[str, Any]) -> float | None:
+    """The recorder process's CPU a step of a run, from the plant's summary (None: not recorded)."""
+    cpu_s = (plant_summary.get("recording") or {}).get("recorder_cpu_s")
+    steps = plant_summary.get("steps")
+    return None if cpu_s is None or not steps else cpu_s / steps * 1e6
 
 
 def format_loop_benchmark(b: dict) -> str:

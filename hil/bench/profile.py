@@ -19,6 +19,7 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
+from hil.bench.loop import recorder_cpu_us_per_step
 from hil.rig.processes import free_udp_port
 from hil.rig.rehearse import Rehearsal, run_rehearsal
 from logs.tables import format_table
@@ -108,12 +109,8 @@ def run_profile(sim_seconds: float = 30.0, rate_hz: int = 1000, out_dir: str = "
             "autopilot_wall_us_per_period": autopilot_wall_s / steps * 1e6 if autopilot_wall_s else None,
             "plant_cpu_us_per_step": res["plant"]["cpu_us_per_step"],
             "autopilot_cpu_us_per_answer": (res["autopilot"] or {}).get("cpu_us_per_answer"),
-            "recorder_cpu_us_per_period": _per_step(res["plant"].get("recording", {}).get("recorder_cpu_s"), steps),
+            "recorder_cpu_us_per_period": recorder_cpu_us_per_step(res["plant"]),
             "us_per_period": per_process}
-
-
-def _per_step(seconds: float | None, steps: int) -> float | None:
-    return None if seconds is None or not steps else seconds / steps * 1e6
 
 
 def format_profile(p: dict[str, Any]) -> str:

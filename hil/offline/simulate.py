@@ -181,7 +181,7 @@ def record_offline(tr: Trajectory, scenario: Scenario, controller: str, path: Pa
             if acts:  # else the command in effect holds, as the plant's does
                 acting = acts[-1][1]
             in_effect = (0.0, 0.0, 0.0) if acting is None else tuple(map(float, commanded[acting]))
-            channels = saturated_channels(position, [in_effect, *[commanded[seq] for _, seq, _ in acts]],
+            channels = saturated_channels(position, [in_effect, *(commanded[seq] for _, seq, _ in acts)],
                                           scenario.swing_limit_rad)
             sink.json(STEP_TOPIC, t_ns, step_document(StepRecord(
                 k, t_us, tuple(map(float, a)), in_effect, acting, False, any(channels), rate, position,
